@@ -1,0 +1,3 @@
+from percopt_cli.cli.main import main
+
+main()

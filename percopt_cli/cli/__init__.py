@@ -1,0 +1,1 @@
+"""Command-line layer: parse, call, print. Nothing else lives here."""

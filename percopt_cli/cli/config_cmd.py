@@ -1,0 +1,30 @@
+"""``percopt config show CONFIG`` and ``percopt config schema``."""
+
+from __future__ import annotations
+
+import json
+
+import typer
+
+from ..config import ExperimentConfig, config_to_yaml, load_config
+from .common import ConfigArg, SeedOpt, SetOpt, console, handle_errors
+
+app = typer.Typer(help="Inspect experiment files.", no_args_is_help=True)
+
+
+@app.command("show")
+@handle_errors
+def show(config: ConfigArg, set_: SetOpt = None, seed: SeedOpt = None) -> None:
+    """Print the resolved experiment (defaults filled in, overrides applied) as YAML."""
+    cfg = load_config(config, set_, seed)
+    typer.echo(config_to_yaml(cfg), nl=False)
+
+
+@app.command("schema")
+@handle_errors
+def schema() -> None:
+    """Print the JSON Schema of the experiment file (for editor validation)."""
+    typer.echo(json.dumps(ExperimentConfig.model_json_schema(), indent=2))
+
+
+_ = console
