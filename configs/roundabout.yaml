@@ -3,9 +3,9 @@
 # island and a parked object, with a camera image read by a neural network.
 # Every field is documented in `percopt config schema` and docs/config.md.
 
-{name: roundabout}
+name: roundabout
 
-{seed: 0}
+seed: 0
 
 scene:
   workspace:
