@@ -41,4 +41,26 @@ app.add_typer(config_cmd.app, name="config")
 
 
 def main() -> None:
-    app()
+    """Entry point: usage errors become one ``error:`` line and exit code 2."""
+    import sys
+
+    try:  # typer >= 0.20 vendors click
+        from typer import _click as click
+    except ImportError:  # pragma: no cover
+        import click
+
+    try:
+        rv = app(standalone_mode=False)
+    except click.exceptions.UsageError as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":
+            click.echo(exc.format_message())
+            sys.exit(0)
+        hint = f" (see: percopt {exc.ctx.command_path.split(' ', 1)[1]} --help)" if exc.ctx and " " in exc.ctx.command_path else ""
+        click.echo(f"error: {exc.format_message()}{hint}", err=True)
+        sys.exit(2)
+    except click.exceptions.Abort:
+        click.echo("interrupted", err=True)
+        sys.exit(130)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    sys.exit(rv if isinstance(rv, int) else 0)
