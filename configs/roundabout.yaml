@@ -107,7 +107,7 @@ train:
 
 plant:
   kind: unicycle
-  kappa: 2.0
+  kappa: 4.0
   A: null
   B: null
   E: null
@@ -120,13 +120,13 @@ plant:
 
 cost:
   phi: {kind: zero, weight: 0.0, target: null}
-  lambda0: 1.0
-  gamma: 0.1
+  lambda0: 0.002
+  gamma: 0.002
   safety: 0.02
   barrier: true
 
 controller:
-  eta: 0.2
+  eta: 0.05
   Uc: {kind: box, lower: null, upper: null, vertices: null}
   u0: null
   schedule: {kind: time, period: 6.0, radius: 0.05}

@@ -316,9 +316,11 @@ class ModelConfig(Section):
     preset: Literal["default", "paper", "tiny", "custom"] = Field(
         "default", description="Named architecture; 'custom' uses the fields below."
     )
-    head: Literal["cells", "regress", "heatmap"] = Field("heatmap", description="Output head.")
-    width: int = Field(16, ge=4, le=512, description="Channels of the first stage.")
-    depth: list[int] = Field(default_factory=lambda: [1, 1, 1], description="Residual blocks per stage.")
+    head: Literal["cells", "regress", "heatmap"] = Field("heatmap", description="custom: output head.")
+    width: int = Field(16, ge=4, le=512, description="custom: channels of the first stage.")
+    depth: list[int] = Field(default_factory=lambda: [1, 1, 1], description="custom: residual blocks per stage.")
+    stem: Literal["conv", "resnet", "patch"] = Field("conv", description="custom: stem kind (docs/perception.md).")
+    stem_stride: int = Field(2, ge=1, le=8, description="custom: stride of the stem.")
     heading: bool = Field(False, description="Also predict the heading (cos, sin).")
 
 
@@ -356,10 +358,13 @@ class PlantConfig(Section):
     """The plant x' = f(x, u, w): the stabilized unicycle of the paper or an LTI system."""
 
     kind: Literal["unicycle", "lti"] = Field("unicycle", description="Plant model.")
-    kappa: float = Field(2.0, gt=0, description="Gain of the unicycle's stabilizer, 1/second.")
+    kappa: float = Field(4.0, gt=0, description="Gain of the unicycle's stabilizer, 1/second (the paper gives none; 4 tracks the default waypoints).")
     A: list[list[float]] | None = Field(None, description="lti: Hurwitz state matrix (n x n).")
     B: list[list[float]] | None = Field(None, description="lti: input matrix (n x m).")
     E: list[list[float]] | None = Field(None, description="lti: disturbance matrix (n x p); default zero.")
+    C: list[list[float]] | None = Field(
+        None, description="lti: output matrix (2 x n): the position r = C x the cost and camera see; default identity (n = 2)."
+    )
     x0: list[float] | None = Field(None, description="lti: initial state; default the steady state of u0.")
     disturbance: DisturbanceConfig = Field(default_factory=DisturbanceConfig, description="w(t).")
 
@@ -384,6 +389,12 @@ class PlantConfig(Section):
             E = np.asarray(self.E, dtype=float)
             if E.ndim != 2 or E.shape[0] != A.shape[0]:
                 raise ValueError(f"E must have {A.shape[0]} rows like A (got shape {list(E.shape)})")
+        if self.C is not None:
+            C = np.asarray(self.C, dtype=float)
+            if C.ndim != 2 or C.shape != (2, A.shape[0]):
+                raise ValueError(f"C must be 2 x {A.shape[0]} (got shape {list(C.shape)})")
+        elif A.shape[0] != 2:
+            raise ValueError(f"C (2 x {A.shape[0]}) is required: the default identity output needs n = 2")
         if self.x0 is not None and len(self.x0) != A.shape[0]:
             raise ValueError(f"x0 must have {A.shape[0]} entries (got {len(self.x0)})")
         eig = np.linalg.eigvals(A)
@@ -406,8 +417,8 @@ class CostConfig(Section):
     """psi_k(r) = 1/2 |r - r_d,k|^2 - lambda_k sum_i log(b_i - a_i^T r), lambda_k = lambda0 exp(-gamma k)."""
 
     phi: PhiConfig = Field(default_factory=PhiConfig, description="The input cost phi_k.")
-    lambda0: float = Field(1.0, ge=0, description="Barrier weight at k = 0 (paper: 1).")
-    gamma: float = Field(0.1, ge=0, description="Decay rate of the barrier weight per sample (paper: 0.1).")
+    lambda0: float = Field(0.002, ge=0, description="Barrier weight at k = 0, m^2 (paper: 1, in its unknown map units; see docs/dynamics.md).")
+    gamma: float = Field(0.002, ge=0, description="Decay rate of the barrier weight per sample (paper: 0.1; see docs/dynamics.md).")
     safety: float = Field(0.02, ge=0, description="Safety distance added to the vehicle half-size, metres.")
     barrier: bool = Field(True, description="Include the obstacle log-barrier.")
 
@@ -447,7 +458,7 @@ class ScheduleConfig(Section):
 class ControllerConfig(Section):
     """Algorithm 1: u_k = Proj_Uc{u_{k-1} - eta (grad phi_k + H^T grad psi_k(x_hat_k))}."""
 
-    eta: float = Field(0.2, gt=0, description="Step size of the projected-gradient update.")
+    eta: float = Field(0.05, gt=0, description="Step size of the projected-gradient update (eta / tau = kappa / 4: critically damped).")
     Uc: UcConfig = Field(default_factory=UcConfig, description="Input constraint set.")
     u0: list[float] | None = Field(None, description="Initial input u_{-1}; default the start position.")
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig, description="Waypoint schedule.")

@@ -40,9 +40,14 @@ ThreadsOpt = Annotated[
 
 
 def fail(*problems: str, code: int = 2) -> None:
-    """Print one line per problem to stderr and exit with ``code``."""
+    """Print one line per problem to stderr and exit with ``code``.
+
+    Code 2 (bad input) lines start with ``error:``; code 1 is a verdict, not an error,
+    and its lines start with ``verdict:``.
+    """
+    prefix = "verdict" if code == 1 else "error"
     for p in problems:
-        err_console.print(f"error: {p}", markup=False, highlight=False)
+        err_console.print(f"{prefix}: {p}", markup=False, highlight=False)
     raise typer.Exit(code)
 
 

@@ -1,10 +1,79 @@
-"""Placeholder registration; replaced by the issue that implements this command."""
+"""``percopt evaluate MODEL_DIR --data DATA_DIR [--out DIR]``: a model's errors on any dataset."""
 
 from __future__ import annotations
 
-from ..errors import PercoptError
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from .common import ForceOpt, ThreadsOpt, console, handle_errors, progress_bar
+from .train import _print_metrics, print_eps
 
 
-def main() -> None:
-    """Not implemented yet."""
-    raise PercoptError("this command is not implemented yet")
+@handle_errors
+def main(
+    model_dir: Annotated[Path, typer.Argument(help="Model directory (from `percopt train`).", show_default=False)],
+    data: Annotated[Path, typer.Option("--data", help="Dataset directory to evaluate on.", show_default=False)],
+    out: Annotated[
+        Optional[Path], typer.Option("--out", help="Write evaluation.json and error_map.png into this directory.")
+    ] = None,
+    delta: Annotated[
+        Optional[float], typer.Option("--delta", min=1e-9, max=0.999999, help="Miscoverage of eps_hat (default: the model's).")
+    ] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", min=1, help="Inference batch size.")] = 1024,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    force: ForceOpt = False,
+    threads: ThreadsOpt = None,
+) -> None:
+    """Position errors (mean, median, p95, p99, max; m and px) and a conformal eps_hat on a dataset."""
+    from ..atomic import atomic_dir, check_output_path
+    from ..dataset import open_dataset
+    from ..errors import ModelError
+    from ..perception.estimators import _first_difference, json_short
+    from ..perception.model import META_FILE, load_model_dir
+    from .common import set_threads
+
+    if out is not None:
+        check_output_path(out, force, "output directory")
+    n_threads = set_threads(threads)
+    import torch
+
+    torch.set_num_threads(n_threads)
+    model, meta = load_model_dir(model_dir)
+    ds = open_dataset(data)
+    where = Path(model_dir) / META_FILE
+    cam = ds.camera.to_dict()
+    for key in ("size", "center", "extent"):
+        if _first_difference(meta["camera"].get(key), cam[key]) is not None:
+            raise ModelError(
+                f"{where}: camera.{key} is {json_short(meta['camera'].get(key))} but the dataset {data} has "
+                f"{json_short(cam[key])}; evaluate on data rendered with the model's camera"
+            )
+
+    from ..perception.metrics import error_map_figure
+    from ..perception.train import evaluate
+
+    same = meta.get("dataset", {}).get("manifest_hash") == ds.manifest_hash
+    total = len(meta["split"]["test"]) if same and "split" in meta else ds.n
+    with progress_bar("evaluate", total, unit="img", enabled=not as_json) as advance:
+        ev = evaluate(model, meta, ds, delta=delta, batch_size=batch_size, progress=advance)
+    record = {"model": str(model_dir), "data": str(data), "dataset_manifest_hash": ds.manifest_hash, **ev.to_dict()}
+    if out is not None:
+        with atomic_dir(out, force=force) as tmp:
+            (tmp / "evaluation.json").write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
+            error_map_figure(tmp / "error_map.png", ev.positions, ev.errors_m, ds.camera,
+                             title=f"{Path(model_dir).name} on {Path(data).name}: error over the road")
+    if as_json:
+        typer.echo(json.dumps(record, indent=1))
+        return
+    console.print(f"{model_dir} on {data}: {ev.subset}")
+    _print_metrics("errors", ev.metrics)
+    print_eps(ev.eps_hat)
+    if ev.model_eps_hat_m is not None and ev.model_eps_coverage is not None:
+        console.print(
+            f"the model's stored eps_hat {ev.model_eps_hat_m:.6g} m covers {ev.model_eps_coverage:.2%} of these images"
+        )
+    if out is not None:
+        console.print(f"wrote {out}/evaluation.json and {out}/error_map.png")

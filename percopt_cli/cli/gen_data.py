@@ -1,10 +1,72 @@
-"""Placeholder registration; replaced by the issue that implements this command."""
+"""``percopt gen-data CONFIG --out DATA_DIR`` and ``percopt gen-data --verify DATA_DIR``."""
 
 from __future__ import annotations
 
-from ..errors import PercoptError
+import time
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from ..config import load_config
+from ..errors import ArgumentError
+from .common import ForceOpt, SeedOpt, SetOpt, ThreadsOpt, console, handle_errors, progress_bar, set_threads
 
 
-def main() -> None:
-    """Not implemented yet."""
-    raise PercoptError("this command is not implemented yet")
+@handle_errors
+def main(
+    config: Annotated[
+        Optional[Path], typer.Argument(help="Experiment YAML file (optional with --verify).", show_default=False)
+    ] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", help="Dataset directory to create.")] = None,
+    n: Annotated[Optional[int], typer.Option("--n", help="Number of images (default: dataset.n).")] = None,
+    seed: SeedOpt = None,
+    workers: Annotated[
+        Optional[int], typer.Option("--workers", help="Worker processes (default: dataset.workers); bytes do not depend on it.")
+    ] = None,
+    preview: Annotated[bool, typer.Option("--preview", help="Also write preview.png, a grid of labelled samples.")] = False,
+    force: ForceOpt = False,
+    set_: SetOpt = None,
+    threads: ThreadsOpt = None,
+    verify: Annotated[
+        Optional[Path], typer.Option("--verify", help="Re-check every SHA-256 and shape of DATA_DIR instead.")
+    ] = None,
+) -> None:
+    """Render the training set X_tr: images of the vehicle near the road, labelled with state and road cell."""
+    from ..dataset import check_compatible, verify_dataset, write_dataset
+
+    if verify is not None:
+        if out is not None:
+            raise ArgumentError("--verify: checks an existing dataset; do not pass --out with it")
+        manifest = verify_dataset(verify)
+        if config is not None:
+            check_compatible(manifest, load_config(config, set_, seed), source=f"{verify}/manifest.json")
+        files = 3 * len(manifest.shards)
+        h, w, _ = manifest.image_shape
+        typer.echo(f"ok: {verify}: {manifest.n} images {h}x{w}, {files} shard files match their SHA-256 and shapes")
+        return
+    if config is None:
+        raise ArgumentError("CONFIG: missing; usage: percopt gen-data CONFIG --out DATA_DIR (or --verify DATA_DIR)")
+    if out is None:
+        raise ArgumentError("--out: missing; name the dataset directory to create")
+    if n is not None and n < 1:
+        raise ArgumentError(f"--n: must be a positive number of images (got {n})")
+    if workers is not None and workers < 1:
+        raise ArgumentError(f"--workers: must be at least 1 (got {workers})")
+    cfg = load_config(config, set_, seed)
+    set_threads(threads)
+    total = cfg.dataset.n if n is None else n
+    t0 = time.perf_counter()
+    with progress_bar("rendering", total=total, unit="images") as advance:
+        manifest = write_dataset(cfg, out, n=n, workers=workers, force=force, preview=preview, progress=advance)
+    dt = time.perf_counter() - t0
+    h, w, _ = manifest.image_shape
+    typer.echo(f"wrote {out}")
+    extra = f", preview {out / 'preview.png'}" if preview else ""
+    typer.echo(
+        f"{manifest.n} images {h}x{w} in {len(manifest.shards)} shard(s), {manifest.n_classes} road-cell classes, "
+        f"seed {manifest.seed}: {dt:.2f} s ({manifest.n / max(dt, 1e-9):,.0f} images/s){extra}"
+    )
+
+
+_ = console

@@ -1,10 +1,78 @@
-"""Placeholder registration; replaced by the issue that implements this command."""
+"""``percopt report RUN_DIR``: figures and summary.json again, from run.mcap alone."""
 
 from __future__ import annotations
 
-from ..errors import PercoptError
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from ..atomic import atomic_file
+from ..errors import ArgumentError
+from .common import console, err_console, handle_errors
+from .simulate import print_statuses, summary_table
+
+RunDirArg = Annotated[Path, typer.Argument(help="Run directory written by percopt simulate (or its run.mcap).",
+                                           show_default=False)]
+SalvageOpt = Annotated[bool, typer.Option("--salvage", help="Redraw from the readable part of a truncated or "
+                                          "corrupt run.mcap instead of refusing it.")]
 
 
-def main() -> None:
-    """Not implemented yet."""
-    raise PercoptError("this command is not implemented yet")
+def _keep_timings(summary: dict, old_path: Path) -> None:
+    """Carry the time per phase over from the summary.json simulate wrote.
+
+    run.mcap holds no wall-clock figures (the same run gives the same bytes), so the
+    timings can only come from the earlier summary; without one they stay empty.
+    """
+    try:
+        old = json.loads(old_path.read_text())
+        for label, loop in summary["loops"].items():
+            if not loop["timings"]:
+                loop["timings"] = dict(old["loops"][label]["timings"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        pass
+
+
+@handle_errors
+def main(run_dir: RunDirArg, salvage: SalvageOpt = False) -> None:
+    """Rebuild trajectory.png, error.png and summary.json from RUN_DIR/run.mcap and print
+    the summary table. Exit 0 when every episode ended ok, 1 otherwise, 2 when the file
+    is missing, not MCAP, truncated or corrupt (unless --salvage)."""
+    from ..logging_mcap import read_run
+    from ..report import diverged, summarize, write_figures
+
+    run_dir = Path(run_dir)
+    if run_dir.is_file() and run_dir.suffix == ".mcap":
+        mcap, out = run_dir, run_dir.parent
+    elif run_dir.is_dir():
+        mcap, out = run_dir / "run.mcap", run_dir
+    elif not run_dir.exists():
+        raise ArgumentError(f"{run_dir}: no such run directory")
+    else:
+        raise ArgumentError(f"{run_dir}: expected a run directory or a .mcap file")
+    log = read_run(mcap, salvage=salvage)
+    if not log.complete:
+        err_console.print(f"warning: {log.problem}: redrawing from {log.samples_read} of {log.samples_total} "
+                          "samples", markup=False)
+    cfg = log.config()
+    summary = summarize(log.run)
+    _keep_timings(summary, out / "summary.json")
+    if not log.complete:
+        summary["salvaged"] = {"samples_read": log.samples_read, "samples_total": log.samples_total,
+                               "problem": log.problem}
+    try:
+        with atomic_file(out / "summary.json") as tmp:
+            tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+        write_figures(log.run, cfg, out)
+    except OSError as exc:
+        raise ArgumentError(f"{out}: cannot write the report there ({exc.strerror or exc})") from None
+    run = log.run
+    console.print(summary_table(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
+                                         f"{run.perception.samples - 1} samples (percopt {log.version})"))
+    typer.echo(f"wrote {out}/summary.json, trajectory.png, error.png")
+    bad = diverged(summary)
+    if bad:
+        print_statuses(summary)
+        err_console.print(f"verdict: {bad} episode(s) did not end ok", markup=False)
+        raise typer.Exit(1)

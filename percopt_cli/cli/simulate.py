@@ -1,10 +1,142 @@
-"""Placeholder registration; replaced by the issue that implements this command."""
+"""``percopt simulate CONFIG [--model MODEL_DIR] --out RUN_DIR``: Algorithm 1 in closed loop."""
 
 from __future__ import annotations
 
-from ..errors import PercoptError
+import hashlib
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich import box
+from rich.table import Table
+
+from ..atomic import atomic_dir, check_output_path
+from ..config import load_config
+from ..errors import ArgumentError
+from .common import (
+    ConfigArg,
+    ForceOpt,
+    SeedOpt,
+    SetOpt,
+    ThreadsOpt,
+    console,
+    err_console,
+    handle_errors,
+    progress_bar,
+    set_threads,
+)
+
+ModelOpt = Annotated[
+    Optional[Path],
+    typer.Option("--model", help="Model directory written by percopt train (needed by perception.kind: network)."),
+]
+OutOpt = Annotated[Path, typer.Option("--out", help="Run directory to write (must not exist unless --force).")]
+EpisodesOpt = Annotated[
+    Optional[int],
+    typer.Option("--episodes", help="Episodes simulated as one batch (replaces simulation.episodes)."),
+]
 
 
-def main() -> None:
-    """Not implemented yet."""
-    raise PercoptError("this command is not implemented yet")
+def model_hash(model_dir: Path | None) -> str | None:
+    """SHA-256 over the model directory's files (names and bytes, sorted by name)."""
+    if model_dir is None or not Path(model_dir).is_dir():
+        return None
+    h = hashlib.sha256()
+    for f in sorted(p for p in Path(model_dir).iterdir() if p.is_file()):
+        h.update(f.name.encode() + b"\0")
+        with open(f, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    return h.hexdigest()
+
+
+def summary_table(summary: dict, title: str) -> Table:
+    """A rich table of the aggregated summary: one row per loop.
+
+    Columns: episodes ``E``, how many ended ok, the largest final ``|z_k|`` and ``max |z_k|``
+    over episodes, the mean RMS ``|r - r*|``, the smallest clearance, the faults."""
+    table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    table.add_column("loop", no_wrap=True, min_width=10)
+    for col in ("E", "ok", "|z| end", "|z| max", "rms err", "min clear", "faults"):
+        table.add_column(col, justify="right", no_wrap=True)
+
+    def f(v):
+        return "-" if v is None else f"{v:.3g}"
+
+    for label, loop in summary["loops"].items():
+        agg = loop["aggregate"]
+        clear = [v for v in agg["min_clearance"].values() if v is not None]
+        table.add_row(label, str(agg["episodes"]), str(agg["ok"]), f(agg["final_z"]["max"]), f(agg["max_z"]["max"]),
+                      f(agg["r_err_rms"]["mean"]), f(min(clear) if clear else None), str(agg["faults"]))
+    return table
+
+
+def print_statuses(summary: dict) -> None:
+    """One line per episode that did not end 'ok' (first 10 per loop)."""
+    from ..report import OK_STATUSES
+
+    for label, loop in summary["loops"].items():
+        bad = [ep for ep in loop["episodes"] if ep["status"] not in OK_STATUSES]
+        for ep in bad[:10]:
+            err_console.print(f"{label} episode {ep['episode']}: {ep['status']} at t = {ep['final_time']:.3g} s",
+                              markup=False)
+        if len(bad) > 10:
+            err_console.print(f"{label}: {len(bad) - 10} more episodes did not end ok", markup=False)
+
+
+@handle_errors
+def main(
+    config: ConfigArg,
+    out: OutOpt,
+    model: ModelOpt = None,
+    episodes: EpisodesOpt = None,
+    set_: SetOpt = None,
+    seed: SeedOpt = None,
+    force: ForceOpt = False,
+    threads: ThreadsOpt = None,
+) -> None:
+    """Run the closed loop with perception and its perfect-state twin; write run.mcap,
+    summary.json, trajectory.png and error.png into RUN_DIR.
+
+    Exit code 0 when every episode ended ok, 1 when one diverged or left the
+    workspace (the outputs are still written), 2 for bad input (nothing written).
+    """
+    from .. import simulate as sim
+    from ..logging_mcap import write_run
+    from ..report import diverged, summarize, write_figures
+
+    overrides = list(set_ or [])
+    if episodes is not None:
+        if episodes < 1:
+            raise ArgumentError(f"--episodes {episodes}: must be at least 1")
+        overrides.append(f"simulation.episodes={episodes}")
+    cfg = load_config(config, overrides, seed)
+    check_output_path(out, force, "output directory")
+    if cfg.perception.kind == "network":
+        if model is None:
+            raise ArgumentError("perception.kind is network: pass --model MODEL_DIR (a directory from percopt train)"
+                                " or choose --set perception.kind=exact")
+    if model is not None and not model.is_dir():
+        raise ArgumentError(f"--model {model}: no such directory")
+    set_threads(threads)
+    estimator = sim.make_estimator(cfg, model_dir=model)
+    keep = cfg.simulation.log_episodes or cfg.simulation.episodes
+    keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
+    # run_experiment advances once per sample of each loop: 2 (K + 1) in all.
+    with progress_bar("simulate", total=2 * (cfg.simulation.horizon + 1), unit="samples") as advance:
+        run = sim.run_experiment(cfg, estimator, progress=advance, keep_images=keep_images)
+    summary = summarize(run)
+    with atomic_dir(out, force=force) as tmp:
+        with progress_bar("log", total=run.perception.samples, unit="samples") as advance:
+            write_run(tmp / "run.mcap", run, cfg, model_hash=model_hash(model), progress=advance)
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+        write_figures(run, cfg, tmp)
+    console.print(summary_table(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
+                                         f"{run.perception.samples - 1} samples of tau = {cfg.simulation.tau} s"))
+    typer.echo(f"wrote {out}/run.mcap, summary.json, trajectory.png, error.png")
+    bad = diverged(summary)
+    if bad:
+        print_statuses(summary)
+        err_console.print(f"verdict: {bad} episode(s) did not end ok (see summary.json)", markup=False)
+        raise typer.Exit(1)

@@ -1,10 +1,87 @@
-"""Placeholder registration; replaced by the issue that implements this command."""
+"""``percopt sweep SWEEP.yaml --out SWEEP_DIR [--scheduler local | local:N | tcp://HOST:PORT] [--resume]``."""
 
 from __future__ import annotations
 
-from ..errors import PercoptError
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from .. import sweep as sweep_mod
+from ..errors import ArgumentError
+from .common import ForceOpt, SeedOpt, SetOpt, err_console, handle_errors, progress_bar
 
 
-def main() -> None:
-    """Not implemented yet."""
-    raise PercoptError("this command is not implemented yet")
+@handle_errors
+def main(
+    sweep_file: Annotated[Path, typer.Argument(help="Sweep YAML file (configs/sweeps/*.yaml).", show_default=False)],
+    out: Annotated[Optional[Path], typer.Option("--out", help="Output sweep directory.", show_default=False)] = None,
+    scheduler: Annotated[
+        str,
+        typer.Option(
+            "--scheduler",
+            help="local (process pool over all cores), local:N (Dask LocalCluster, N workers), "
+            "tcp://HOST:PORT (an existing Dask scheduler) or sequential.",
+        ),
+    ] = "local",
+    workers: Annotated[
+        Optional[int], typer.Option("--workers", min=1, help="Processes of the local pool (default: all cores).")
+    ] = None,
+    resume: Annotated[
+        bool, typer.Option("--resume", help="Continue an unfinished (or finished) sweep in --out: run only the "
+                           "points without an ok row.")
+    ] = False,
+    force: ForceOpt = False,
+    connect_timeout: Annotated[
+        float, typer.Option("--connect-timeout", min=0.1, help="Seconds to reach a tcp:// scheduler and a worker.")
+    ] = 10.0,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Validate the sweep and every point; run nothing.")] = False,
+    no_figures: Annotated[bool, typer.Option("--no-figures", help="Skip stability_map.png / sweep.png.")] = False,
+    set_: SetOpt = None,
+    seed: SeedOpt = None,
+) -> None:
+    """Run a parameter study: every point of the sweep file's axes, on a pool or a Dask cluster.
+
+    Writes SWEEP_DIR/results.jsonl (streamed), results.csv, spec.json, base.json and
+    stability_map.png (2 axes) or sweep.png (1 axis). Exit 0: every point ran; 1: some
+    points failed (rows with their error); 2: bad input.
+    """
+    spec = sweep_mod.parse_scheduler(scheduler, workers)
+    if workers is not None and spec.kind != "local":
+        raise ArgumentError(f"--workers {workers}: only sizes the local pool; with --scheduler {scheduler} "
+                            "the cluster decides (local:N sets N)")
+    plan = sweep_mod.load_sweep(sweep_file, set_, seed)
+    if dry_run:
+        typer.echo(f"{sweep_file}: {len(plan.points)} points over {', '.join(a.path for a in plan.axes)} "
+                   f"({plan.spec.mode}); all valid")
+        return
+    if out is None:
+        raise ArgumentError("--out SWEEP_DIR is required (or pass --dry-run)")
+    sweep_mod.check_target(plan, out, resume=resume, force=force)
+    prepared = None
+    try:
+        # Connect first: an unreachable scheduler fails before any output exists.
+        with sweep_mod.open_executor(spec, connect_timeout) as executor:
+            prepared = sweep_mod.prepare_output(plan, out, resume=resume, force=force)
+            if prepared.resumed_from is not None:
+                err_console.print(f"resuming from {prepared.resumed_from}: {len(prepared.done)} of "
+                                  f"{len(plan.points)} points done, {len(prepared.pending)} to run", markup=False)
+            err_console.print(f"{len(prepared.pending)} points on {spec.describe()}", markup=False)
+            with progress_bar("sweep", len(prepared.pending), unit="pt") as advance:
+                outcome = sweep_mod.run_sweep(plan, prepared, executor, progress=advance, figures=not no_figures)
+    except KeyboardInterrupt:
+        where = prepared.work if prepared is not None else out
+        err_console.print(f"interrupted: the finished points are kept in {where}; rerun with --resume "
+                          "to complete the sweep", markup=False)
+        raise typer.Exit(130) from None
+    for note in outcome.notes:
+        err_console.print(note, markup=False)
+    for line in outcome.failures:
+        err_console.print(f"failed: {line}", markup=False)
+    typer.echo(
+        f"{outcome.out}: {outcome.points} points ({outcome.computed} computed, {outcome.skipped} kept, "
+        f"{outcome.failed} failed) in {outcome.seconds:.1f} s; results.csv"
+        + "".join(f", {f}" for f in outcome.figures)
+    )
+    if outcome.failed:
+        raise typer.Exit(1)

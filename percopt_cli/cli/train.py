@@ -1,10 +1,129 @@
-"""Placeholder registration; replaced by the issue that implements this command."""
+"""``percopt train CONFIG --data DATA_DIR --out MODEL_DIR``: fit the perception network."""
 
 from __future__ import annotations
 
-from ..errors import PercoptError
+import contextlib
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from ..config import load_config
+from ..errors import ArgumentError
+from .common import ConfigArg, ForceOpt, SeedOpt, SetOpt, ThreadsOpt, console, err_console, handle_errors, progress_bar
+
+DataOpt = Annotated[Path, typer.Option("--data", help="Dataset directory (from `percopt gen-data`).", show_default=False)]
+OutOpt = Annotated[Path, typer.Option("--out", help="Model directory to write.", show_default=False)]
 
 
-def main() -> None:
-    """Not implemented yet."""
-    raise PercoptError("this command is not implemented yet")
+def _print_metrics(title: str, m: dict) -> None:
+    console.print(f"[bold]{title}[/bold] ({m.get('n', 0)} images)")
+    if not m.get("n"):
+        return
+    console.print("            mean    median    p95       p99       max")
+    for unit, scale in (("px", 1.0), ("mm", 1000.0)):
+        key = "px" if unit == "px" else "m"
+        vals = "  ".join(f"{m[f'{s}_{key}'] * scale:8.4f}" for s in ("mean", "median", "p95", "p99", "max"))
+        console.print(f"  {unit:<4}  {vals}")
+
+
+def print_eps(eps: dict) -> None:
+    if eps.get("eps_hat_m") is None:
+        console.print(
+            f"eps_hat: not available at confidence {eps['confidence']:.4g}: {eps['n_calibration']} calibration "
+            f"images are too few (need >= {eps['rank']}); use more images or a larger train.delta"
+        )
+        return
+    console.print(
+        f"eps_hat = {eps['eps_hat_m']:.6g} m ({eps['eps_hat_px']:.4g} px) at confidence {eps['confidence']:.4g} "
+        f"(split conformal, rank {eps['rank']} of {eps['n_calibration']} calibration residuals)"
+    )
+
+
+@handle_errors
+def main(
+    config: ConfigArg,
+    data: DataOpt,
+    out: OutOpt,
+    budget: Annotated[Optional[str], typer.Option("--budget", help="Wall-clock training budget: 90s, 5m, 1h.")] = None,
+    epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Train this many epochs (deterministic).")] = None,
+    device: Annotated[Optional[str], typer.Option("--device", help="auto, cpu or cuda (default: train.device).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
+    set_: SetOpt = None,
+    seed: SeedOpt = None,
+    force: ForceOpt = False,
+    threads: ThreadsOpt = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+) -> None:
+    """Train p_hat (images -> position) on a dataset; write model.pt, model.json, train.mcap."""
+    from ..atomic import check_output_path
+    from ..dataset import check_compatible, open_dataset
+
+    cfg = load_config(config, set_, seed)
+    if budget is not None and epochs is not None:
+        raise ArgumentError("--budget and --epochs: give one of them, not both")
+    from ..perception.train import parse_budget, resolve_device
+
+    if epochs is None and budget is None:
+        epochs = cfg.train.epochs
+        budget_s = None if epochs is not None else parse_budget(cfg.train.budget, "train.budget")
+    else:
+        budget_s = parse_budget(budget) if budget is not None else None
+    dev = resolve_device(device or cfg.train.device)
+    check_output_path(out, force, "output directory")
+    ds = open_dataset(data)
+    check_compatible(ds.manifest, cfg)
+
+    from .common import set_threads
+
+    n_threads = set_threads(threads or cfg.train.threads)
+    import torch
+
+    from ..perception.model import resolve_architecture
+    from ..perception.train import find_partial, resumable_dir, train
+
+    torch.set_num_threads(n_threads)
+    resolve_architecture(cfg.model, ds.camera.size, ds.cells.n_classes if ds.cells is not None else 0)
+    if resume and find_partial(out) is None:
+        err_console.print(f"note: no checkpoint of {out} found; starting from the beginning", markup=False)
+
+    with contextlib.ExitStack() as stack:
+        state: dict = {"advance": None, "elapsed": 0.0}
+
+        def progress(**info) -> None:
+            if state["advance"] is None:
+                if info["total_steps"] is not None:
+                    state["advance"] = stack.enter_context(
+                        progress_bar("train", info["total_steps"], unit="step", enabled=not quiet))
+                    state["advance"](info["step"] - 1)
+                else:
+                    state["advance"] = stack.enter_context(
+                        progress_bar("train (s)", int(round(info["budget"])), unit="s", enabled=not quiet))
+            fields = {"loss": info["loss"], "img/s": f"{info['img_s']:,.0f}"}
+            if "val_px" in info:
+                fields.update(val_px=info["val_px"], val_mm=info["val_m"] * 1000)
+            if info["total_steps"] is not None:
+                state["advance"](1, **fields)
+            else:
+                state["advance"](info["elapsed"] - state["elapsed"], **fields)
+                state["elapsed"] = info["elapsed"]
+
+        try:
+            with resumable_dir(out, force=force, resume=resume) as workdir:
+                state["workdir"] = workdir
+                result = train(cfg, ds, workdir, epochs=epochs, budget_s=budget_s, device=dev, progress=progress)
+        except KeyboardInterrupt:
+            stack.close()
+            where = state.get("workdir")
+            err_console.print(
+                f"interrupted: checkpoint saved in {where}; rerun the same command with --resume to continue",
+                markup=False,
+            )
+            raise typer.Exit(130) from None
+
+    console.print(
+        f"trained {result.architecture.head} model ({result.steps} steps, {result.epochs:.3g} epochs, "
+        f"{result.elapsed_s:.1f} s{', resumed' if result.resumed else ''}) -> {out}"
+    )
+    _print_metrics("test split", result.metrics["test"])
+    print_eps(result.eps_hat)

@@ -63,3 +63,143 @@ class NoisyEstimator:
         radius = self.noise * np.sqrt(self.rng.random(n))
         angle = self.rng.uniform(-np.pi, np.pi, n)
         return x + radius[:, None] * np.stack([np.cos(angle), np.sin(angle)], axis=-1)
+
+
+def _first_difference(a, b, path: str = "") -> str | None:
+    """The first YAML-style path where two JSON-like values differ, or None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in list(a) + [k for k in b if k not in a]:
+            if k not in a or k not in b:
+                return f"{path}.{k}" if path else str(k)
+            d = _first_difference(a[k], b[k], f"{path}.{k}" if path else str(k))
+            if d is not None:
+                return d
+        return None
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        if len(a) != len(b):
+            return f"{path} (length {len(a)} vs {len(b)})"
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            d = _first_difference(x, y, f"{path}[{i}]")
+            if d is not None:
+                return d
+        return None
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return None if abs(float(a) - float(b)) <= 1e-12 * max(1.0, abs(float(a))) else path
+    return None if a == b else path
+
+
+def _lookup(d, path: str):
+    import re
+
+    node = d
+    for tok in re.findall(r"[^.\[\]]+|\[\d+\]", path.split(" ")[0]):
+        if tok.startswith("["):
+            node = node[int(tok[1:-1])]
+        else:
+            node = node.get(tok) if isinstance(node, dict) else None
+    return node
+
+
+def check_model_matches(meta: dict, cfg, where: str) -> None:
+    """Raise ModelError when the config's camera or scene differs from the model's.
+
+    ``where`` names the model.json for the message.
+    """
+    from ..config import config_to_dict
+    from ..errors import ModelError
+
+    problems = []
+    want_cam = {"size": cfg.camera.size, "center": list(cfg.camera.center), "extent": cfg.camera.extent}
+    have_cam = meta.get("camera") or {}
+    for key in ("size", "center", "extent"):
+        if _first_difference(have_cam.get(key), want_cam[key]) is not None:
+            fix = f"retrain or pass --set camera.{key}={json_short(have_cam.get(key))}"
+            problems.append(
+                f"{where}: camera.{key} is {json_short(have_cam.get(key))} but the config asks for "
+                f"{json_short(want_cam[key])}; {fix}"
+            )
+    scene = meta.get("scene")
+    if scene is not None:
+        want_scene = config_to_dict(cfg.scene)
+        d = _first_difference(scene, want_scene)
+        if d is not None:
+            problems.append(
+                f"{where}: scene.{d} is {json_short(_lookup(scene, d))} in the model's training data but "
+                f"{json_short(_lookup(want_scene, d))} in the config; retrain on data of this scene"
+            )
+    if problems:
+        raise ModelError(*problems)
+
+
+def json_short(v) -> str:
+    import json
+
+    text = json.dumps(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+class NetworkEstimator:
+    """The trained network ``p_hat``: camera images -> positions, metres.
+
+    ``estimate(images (N, H, W, 3) uint8) -> (N, 2)`` float64 world coordinates, batched
+    (``batch_size`` images per forward pass) under ``torch.inference_mode``. Load with
+    :meth:`load`; ``metrics`` and ``eps_hat`` are those stored in ``model.json``.
+    """
+
+    needs_images = True
+
+    def __init__(self, model, meta: dict, device: str = "cpu", batch_size: int = 1024) -> None:
+        from ..scene import Camera
+
+        self.model = model
+        self.meta = meta
+        self.device = device
+        self.batch_size = int(batch_size)
+        cam = meta["camera"]
+        self.camera = dict(cam)
+        self._camera = Camera(size=int(cam["size"]), center=tuple(cam["center"]), extent=float(cam["extent"]))
+        self.metrics = dict(meta.get("metrics", {}))
+        self.eps_hat = dict(meta.get("eps_hat", {}))
+
+    @classmethod
+    def load(cls, model_dir, cfg=None, device: str = "cpu", batch_size: int = 1024) -> NetworkEstimator:
+        """Read a model directory (``percopt train``'s output).
+
+        Parameters
+        ----------
+        model_dir : the directory with ``model.json`` and ``model.pt``.
+        cfg : an ExperimentConfig; when given, its camera (size, center, extent) and
+            scene must equal the model's, else ModelError names the differing field.
+
+        Raises
+        ------
+        ModelError
+            Incomplete directory, newer format, unsafe or mismatched weights, a camera or
+            scene that differs from ``cfg``.
+        """
+        from pathlib import Path
+
+        from .model import META_FILE, load_model_dir
+
+        model, meta = load_model_dir(model_dir, device=device)
+        if cfg is not None:
+            check_model_matches(meta, cfg, str(Path(model_dir) / META_FILE))
+        return cls(model, meta, device=device, batch_size=batch_size)
+
+    def estimate(self, observation: np.ndarray) -> np.ndarray:
+        """Positions ``(N, 2)`` metres from camera images ``(N, H, W, 3)`` uint8."""
+        import torch
+
+        images = np.asarray(observation)
+        s = self._camera.size
+        if images.ndim != 4 or images.shape[1:] != (s, s, 3) or images.dtype != np.uint8:
+            raise ValueError(
+                f"expected uint8 images of shape (N, {s}, {s}, 3), got {images.dtype} {list(images.shape)}"
+            )
+        n = images.shape[0]
+        pixels = np.empty((n, 2), dtype=np.float64)
+        with torch.inference_mode():
+            for i in range(0, n, self.batch_size):
+                x = torch.from_numpy(np.ascontiguousarray(images[i:i + self.batch_size])).to(self.device)
+                pixels[i:i + x.shape[0]] = self.model(x)["pixel"].cpu().numpy()
+        return self._camera.pixel_to_world(pixels)

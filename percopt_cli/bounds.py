@@ -1,0 +1,1098 @@
+"""Theorem 1 of Cothren et al. (IFAC 2023): constants, conditions, ``r_M1, c_M1`` and the bound.
+
+Three variants (:data:`VARIANTS`), all computed from one set of constants
+(:class:`BoundInputs`):
+
+* ``printed``   -- the theorem exactly as the paper prints it (``l_hx`` read as ``l_hu``);
+* ``corrected`` -- what the appendix's argument supports with causal timing (``u_k`` held
+  on ``[k tau, (k+1) tau)``); the default for guarantees;
+* ``tight``     -- the corrected recursion summed exactly (``|P M1^k Q|`` and
+  ``(I - M1)^-1`` instead of ``r c^k`` and ``r / (1 - c)``).
+
+Notation (docs/theory.md derives every line)::
+
+    omega_k = (|u_k - u*_k|, W_k),  W_k = sqrt(V(x_k, u_k, w_k)),  e = exp(-d3 tau / 2)
+    c_w = e sqrt(d2 / d1),  l = l_u + l_hu^2 l_x,  c_P = sqrt(1 - eta (2 mu - eta l^2)),
+    X = eta l_x l_hu^2,  m1 = min(1, sqrt d1),  m2 = max(1, sqrt d2)
+
+    corrected:  omega_{k+1} <= M1 omega_k + M2 (drift, eps) + M3 sqrt(sigma_w)
+    M1 = [[c_P, eta l_x l_hu e / sqrt d1], [sqrt d2 l_hu (1 + c_P), c_w (1 + X)]]
+    M2 = [[c_P, eta l_x l_hu], [sqrt d2 l_hu (1 + c_P), sqrt d2 X]]
+    M3 = [[eta l_x l_hu sqrt(tau) / sqrt d1], [sqrt(d2 / d1) (1 + X) sqrt(tau)]]
+    |z_k| <= N1 N2 r c^k |z_0| + N1 r / (1 - c) (|M2| |(drift, eps)| + |M3| sqrt(sigma_w))
+
+The module is pure numpy/scipy; it never prints. The derivation of constants from an
+experiment config (:func:`derive_constants`) is here too, so ``percopt bounds --derive``
+and the tests share it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, DataError, ModelError
+
+__all__ = [
+    "CONSTANT_NAMES",
+    "VARIANTS",
+    "BoundInputs",
+    "VariantReport",
+    "BoundReport",
+    "LogComparison",
+    "compute_report",
+    "theorem_matrices",
+    "spectral_norm",
+    "spectral_radius",
+    "schur_2x2",
+    "power_norms",
+    "r_of_c",
+    "choose_c",
+    "lyapunov_r",
+    "c_star",
+    "tau_min_schur",
+    "eta_max_schur",
+    "unicycle_J",
+    "unicycle_tau_for_J",
+    "derive_constants",
+    "resolve_inputs",
+    "compare_with_log",
+    "drift_from_u_star",
+]
+
+CONSTANT_NAMES: tuple[str, ...] = (
+    "d1", "d2", "d3", "mu", "l_u", "l_x", "l_hu", "sigma_w", "drift", "eps", "z0",
+)
+"""The constants of Theorem 1 a user gives in ``bounds.constants`` (tau, eta come from the loop)."""
+
+VARIANTS: tuple[str, ...] = ("printed", "corrected", "tight")
+
+#: Largest power of M1 examined when computing r(c) (the certificate index K must be below it).
+K_MAX = 1 << 14
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+@dataclass(frozen=True)
+class BoundInputs:
+    """The constants of Theorem 1, the loop's ``tau`` and ``eta``, and where each came from.
+
+    Attributes
+    ----------
+    d1, d2, d3 : Lyapunov constants: ``d1 |x - h|^2 <= V <= d2 |x - h|^2``, ``V' <= -d3 V + sigma_w``.
+    mu : strong convexity of ``u -> phi(u) + psi(h(u))``.
+    l_u, l_x, l_hu : Lipschitz constants of ``grad phi``, ``grad psi`` and ``h``.
+    sigma_w : the disturbance term ``sigma_w(sup |w'|)`` (enters the corrected bound as its square root).
+    drift : ``sup_k |u*_{k+1} - u*_k|``.
+    eps : perception error bound ``eps_hat + eps_bar``.
+    z0 : ``|z_0|``.
+    tau, eta : sampling period and step size.
+    sources : name -> where the value came from (``"config"``, ``"derived: ..."``, ``"log: ..."``).
+    unicycle_kappa : when ``d3`` is the unicycle's equivalent rate ``2 J(kappa tau) / tau``, the
+        gain ``kappa``: the smallest Schur ``tau`` is then found through ``J`` instead of the
+        exponential closed form.
+    """
+
+    d1: float
+    d2: float
+    d3: float
+    mu: float
+    l_u: float
+    l_x: float
+    l_hu: float
+    sigma_w: float
+    drift: float
+    eps: float
+    z0: float
+    tau: float
+    eta: float
+    sources: Mapping[str, str] = field(default_factory=dict)
+    unicycle_kappa: float | None = None
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, float | None], tau: float, eta: float,
+                     sources: Mapping[str, str] | None = None, unicycle_kappa: float | None = None,
+                     where: str = "bounds.constants") -> "BoundInputs":
+        """Validate and build; raises :class:`ConfigError` with one line per problem.
+
+        A missing constant names ``--derive`` as the fix; non-positive ``d1, d2, d3, tau, eta``
+        and negative or non-finite others are errors. ``eta`` outside ``(0, 2 mu / l^2)`` is not
+        an input error: it is a verdict of :func:`compute_report`.
+        """
+        problems = []
+        vals: dict[str, float] = {}
+        for name in CONSTANT_NAMES:
+            v = values.get(name)
+            if v is None:
+                problems.append(
+                    f"{where}.{name}: missing; give it in the config (or --set {where}.{name}=VALUE) "
+                    "or pass --derive to derive it from the plant and cost"
+                )
+                continue
+            v = float(v)
+            if not math.isfinite(v):
+                problems.append(f"{where}.{name}: must be finite (got {v})")
+            elif name in ("d1", "d2", "d3") and v <= 0:
+                problems.append(f"{where}.{name}: must be > 0 (got {v:.6g})")
+            elif v < 0:
+                problems.append(f"{where}.{name}: must be >= 0 (got {v:.6g})")
+            vals[name] = v
+        for _name, v, place in (("tau", tau, "simulation.tau"), ("eta", eta, "controller.eta")):
+            if not (math.isfinite(v) and v > 0):
+                problems.append(f"{place}: must be > 0 (got {v})")
+        if problems:
+            raise ConfigError(*problems)
+        src = {name: (sources or {}).get(name, "config") for name in CONSTANT_NAMES}
+        src["tau"] = "config: simulation.tau"
+        src["eta"] = "config: controller.eta"
+        return cls(**vals, tau=float(tau), eta=float(eta), sources=src, unicycle_kappa=unicycle_kappa)
+
+    def values(self) -> dict[str, float]:
+        return {name: getattr(self, name) for name in CONSTANT_NAMES + ("tau", "eta")}
+
+    @property
+    def l(self) -> float:  # noqa: E743 - the paper's name
+        """``l = l_u + l_hu^2 l_x``: Lipschitz constant of the composite gradient."""
+        return self.l_u + self.l_hu ** 2 * self.l_x
+
+    @property
+    def e(self) -> float:
+        """``exp(-d3 tau / 2)``: contraction of ``W`` over one interval with ``u`` held."""
+        return math.exp(-self.d3 * self.tau / 2)
+
+    @property
+    def c_w(self) -> float:
+        """``c_w = exp(-d3 tau / 2) sqrt(d2 / d1)``: sampled contraction including the jump of ``u``."""
+        return self.e * math.sqrt(self.d2 / self.d1)
+
+    @property
+    def c_P_squared(self) -> float:
+        return 1.0 - self.eta * (2.0 * self.mu - self.eta * self.l ** 2)
+
+    @property
+    def c_P(self) -> float | None:
+        """``sqrt(1 - eta (2 mu - eta l^2))`` or None where the radicand is negative (``mu > l``)."""
+        s = self.c_P_squared
+        return math.sqrt(s) if s >= 0 else None
+
+    @property
+    def X(self) -> float:
+        return self.eta * self.l_x * self.l_hu ** 2
+
+
+# --------------------------------------------------------------------------- linear algebra
+
+
+def spectral_norm(M: np.ndarray) -> np.ndarray:
+    """Largest singular value of each matrix of a batch ``(..., p, q)`` (a vector: its 2-norm)."""
+    M = np.asarray(M, dtype=np.float64)
+    if M.ndim == 1:
+        return np.linalg.norm(M)
+    return np.linalg.norm(M, ord=2, axis=(-2, -1))
+
+
+def _norm2x2(M: np.ndarray) -> np.ndarray:
+    """Closed-form spectral norm of a batch of 2x2 matrices ``(N, 2, 2)``."""
+    f2 = np.einsum("nij,nij->n", M, M)
+    det = M[:, 0, 0] * M[:, 1, 1] - M[:, 0, 1] * M[:, 1, 0]
+    disc = np.maximum(f2 * f2 - 4.0 * det * det, 0.0)
+    return np.sqrt(np.maximum((f2 + np.sqrt(disc)) / 2.0, 0.0))
+
+
+def spectral_radius(M: np.ndarray) -> float:
+    """``rho(M) = max |eigenvalue|``."""
+    return float(np.max(np.abs(np.linalg.eigvals(np.asarray(M, dtype=np.float64)))))
+
+
+def schur_2x2(M: np.ndarray) -> tuple[bool, float]:
+    """Schur test of a nonnegative 2x2 ``[[a, b], [c, d]]``: ``rho < 1`` iff ``a < 1`` and ``(1-a)(1-d) > bc``.
+
+    Returns ``(schur, (1 - a)(1 - d) - b c)``; the second is the algebraic margin of the test.
+    """
+    a, b = float(M[0, 0]), float(M[0, 1])
+    c, d = float(M[1, 0]), float(M[1, 1])
+    margin = (1 - a) * (1 - d) - b * c
+    return bool(a < 1 and d < 1 and margin > 0), margin
+
+
+def power_norms(M: np.ndarray, kmax: int = K_MAX) -> tuple[np.ndarray, float]:
+    """``log |B^k|`` for ``k = 0..kmax`` with ``B = M / s``, and the scale ``s`` (``log|M^k| = . + k log s``).
+
+    ``s = max(rho(M), 1e-3 |M|)``, so the normalized powers neither overflow nor underflow
+    over long horizons (``rho(B) <= 1`` and ``|B| <= 1000``). The powers are formed by doubling, in batches.
+    """
+    M = np.asarray(M, dtype=np.float64)
+    rho = spectral_radius(M)
+    # rho tiny against |M| (nearly nilpotent) would make M / rho overflow: floor the scale.
+    s = max(rho, 1e-3 * float(spectral_norm(M))) or 1.0
+    B = M / s
+    pw = np.empty((kmax + 1, 2, 2))
+    pw[0] = np.eye(2)
+    n = 1
+    step = B.copy()
+    while n <= kmax:
+        m = min(n, kmax + 1 - n)
+        pw[n:n + m] = pw[:m] @ step
+        n += m
+        step = step @ step
+    with np.errstate(divide="ignore"):
+        logs = np.log(_norm2x2(pw))
+    return logs, s
+
+
+def r_of_c(M: np.ndarray, c: float, logs: tuple[np.ndarray, float] | None = None) -> tuple[float, int | None]:
+    """``r(c) = sup_k |M^k| / c^k`` exactly, and the certificate index ``K``.
+
+    With ``A = M / c``, ``K`` is the first ``k >= 1`` with ``|A^K| <= 1``; every power is then
+    bounded by one of ``A^0 .. A^(K-1)`` (write ``k = qK + j``: ``|A^k| <= |A^K|^q |A^j|``), so
+    ``r(c) = max_{0 <= j < K} |A^j|``; ``r >= |A^0| = 1``. Returns ``(inf, None)`` when no such
+    ``K <= K_MAX`` exists (``c <= rho`` or ``c`` too close to ``rho``).
+    """
+    logn, s = logs if logs is not None else power_norms(M)
+    k = np.arange(logn.shape[0])
+    lr = logn + k * (math.log(s) - math.log(c))
+    # A small margin below 1 so that rounding in the powers cannot make |A^K| slightly > 1.
+    hit = np.nonzero(lr[1:] <= -1e-12)[0]
+    if hit.size == 0:
+        return math.inf, None
+    K = int(hit[0]) + 1
+    return float(np.exp(np.max(lr[:K]))), K
+
+
+def choose_c(M: np.ndarray, objective: Callable[[float, float], float]) -> tuple[float, float, int | None]:
+    """Pick ``c`` in ``(rho, 1)`` minimising ``objective(r(c), c)``; returns ``(c, r, K)``.
+
+    A coarse logit-spaced grid over ``(rho, 1)`` then a finer grid around the best point.
+    Any ``c`` in the interval gives a valid bound; the search only makes it smaller.
+    """
+    rho = spectral_radius(M)
+    if not rho < 1:
+        return math.nan, math.inf, None
+    logs = power_norms(M)
+
+    def evaluate(ts: np.ndarray) -> tuple[float, float, float, int | None]:
+        best = (math.inf, math.nan, math.inf, None)
+        for t in ts:
+            c = rho + (1 - rho) * float(t)
+            if not rho < c < 1:
+                continue
+            r, K = r_of_c(M, c, logs)
+            if K is None:
+                continue
+            val = objective(r, c)
+            if val < best[0]:
+                best = (val, c, r, K)
+        return best
+
+    ts = 1.0 / (1.0 + np.exp(-np.linspace(-12, 12, 97)))
+    val, c, r, K = evaluate(ts)
+    if K is None:
+        return math.nan, math.inf, None
+    t0 = (c - rho) / (1 - rho)
+    logit = math.log(t0 / (1 - t0))
+    fine = 1.0 / (1.0 + np.exp(-np.linspace(logit - 0.3, logit + 0.3, 61)))
+    val2, c2, r2, K2 = evaluate(fine)
+    if K2 is not None and val2 < val:
+        c, r, K = c2, r2, K2
+    return c, r, K
+
+
+def lyapunov_r(M: np.ndarray, c: float) -> float:
+    """A looser but valid ``r``: ``sqrt(cond X)`` with ``A^T X A - X = -I``, ``A = M / c`` (cross-check).
+
+    ``|A^k v|_X <= |v|_X`` since ``A^T X A < X``, so ``|A^k| <= sqrt(lambda_max(X) / lambda_min(X))``.
+    """
+    from scipy.linalg import solve_discrete_lyapunov
+
+    A = np.asarray(M, dtype=np.float64) / c
+    X = solve_discrete_lyapunov(A.T, np.eye(2))
+    ev = np.linalg.eigvalsh((X + X.T) / 2)
+    if ev[0] <= 0:
+        return math.inf
+    return float(math.sqrt(ev[-1] / ev[0]))
+
+
+# --------------------------------------------------------------------------- the theorem's matrices
+
+
+def theorem_matrices(variant: str, inp: BoundInputs) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``(M1, M2, M3)`` of a variant, or None where ``c_P`` is undefined.
+
+    printed (paper, Theorem 1, ``l_hx`` read as ``l_hu``)::
+
+        M1 = [[c_P, eta l_x l_hu c_w / sqrt d1], [c_w l_hu sqrt d1 (1 + c_P), c_w (1 + c_w eta l_x l_hu^2)]]
+        M2 = [[1, eta l_x l_hu], [c_w l_hu sqrt d1 (c_P + 1), c_w sqrt d1 l_hu eta l_x l_hu]]
+        M3 = [[c_w eta l_x l_hu^2 (sqrt tau + 1)], [eta l_x l_hu sqrt tau / sqrt d1]]
+
+    corrected and tight: see the module docstring.
+    """
+    c_P = inp.c_P
+    if c_P is None:
+        return None
+    eta, l_x, l_hu, d1, d2, tau = inp.eta, inp.l_x, inp.l_hu, inp.d1, inp.d2, inp.tau
+    c_w, e, X = inp.c_w, inp.e, inp.X
+    sd1, sd2, st = math.sqrt(d1), math.sqrt(d2), math.sqrt(tau)
+    if variant == "printed":
+        M1 = [[c_P, eta * l_x * l_hu * c_w / sd1],
+              [c_w * l_hu * sd1 * (1 + c_P), c_w * (1 + c_w * eta * l_x * l_hu ** 2)]]
+        M2 = [[1.0, eta * l_x * l_hu],
+              [c_w * l_hu * sd1 * (c_P + 1), c_w * sd1 * l_hu * eta * l_x * l_hu]]
+        M3 = [[c_w * eta * l_x * l_hu ** 2 * (st + 1)], [eta * l_x * l_hu * st / sd1]]
+    elif variant in ("corrected", "tight"):
+        M1 = [[c_P, eta * l_x * l_hu * e / sd1],
+              [sd2 * l_hu * (1 + c_P), c_w * (1 + X)]]
+        M2 = [[c_P, eta * l_x * l_hu],
+              [sd2 * l_hu * (1 + c_P), sd2 * X]]
+        M3 = [[eta * l_x * l_hu * st / sd1], [math.sqrt(d2 / d1) * (1 + X) * st]]
+    else:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
+    return np.array(M1), np.array(M2), np.array(M3)
+
+
+def output_matrices(inp: BoundInputs) -> tuple[np.ndarray, np.ndarray]:
+    """``P``, ``Q`` with ``(|x - x*|, |u - u*|) <= P omega`` and ``omega_0 <= Q (|x_0 - x*_0|, |u_0 - u*_0|)``.
+
+    ``|x - x*| <= |x - h(u)| + |h(u) - h(u*)| <= W / sqrt d1 + l_hu |u - u*|`` and
+    ``W_0 <= sqrt d2 |x_0 - h(u_0)| <= sqrt d2 (|x_0 - x*_0| + l_hu |u_0 - u*_0|)``.
+    """
+    P = np.array([[inp.l_hu, 1 / math.sqrt(inp.d1)], [1.0, 0.0]])
+    Q = np.array([[0.0, 1.0], [math.sqrt(inp.d2), math.sqrt(inp.d2) * inp.l_hu]])
+    return P, Q
+
+
+# --------------------------------------------------------------------------- thresholds
+
+
+def c_star(variant: str, g: float) -> float:
+    """Largest ``c_w`` for which some ``eta`` makes M1 Schur, ``g = mu / (2 l_x l_hu^2)``.
+
+    Schur iff ``(1 - c_P)(1 - c_w) > 2 eta l_x l_hu^2 c_w`` (corrected) or ``... > 2 eta l_x
+    l_hu^2 c_w^2`` (printed); ``sup_eta (1 - c_P) / eta = mu`` (as ``eta -> 0``) gives
+    corrected ``c* = g / (1 + g)``, printed ``c* = (-g + sqrt(g^2 + 4 g)) / 2``.
+    """
+    if math.isinf(g):
+        return 1.0
+    if variant == "printed":
+        return (-g + math.sqrt(g * g + 4 * g)) / 2
+    return g / (1 + g)
+
+
+def _kappa_ratio(variant: str, c_w: float, L: float) -> float:
+    if c_w >= 1:
+        return math.inf
+    return 2 * L * (c_w ** 2 if variant == "printed" else c_w) / (1 - c_w)
+
+
+def eta_max_schur(variant: str, inp: BoundInputs) -> float | None:
+    """For the given ``tau``, the supremum of the ``eta`` for which M1 is Schur (None: no ``eta``).
+
+    The Schur test reads ``1 - c_P(eta) > k eta`` with ``k = 2 L c_w / (1 - c_w)`` (printed:
+    ``c_w^2``), ``L = l_x l_hu^2``. ``1 - c_P`` is concave with slope ``mu`` at 0, so the set is
+    ``(0, eta_max)`` when ``k < mu``, and squaring ``1 - k eta = c_P`` gives
+    ``eta_max = 2 (mu - k) / (l^2 - k^2)``.
+    """
+    L = inp.l_x * inp.l_hu ** 2
+    k = _kappa_ratio(variant, inp.c_w, L)
+    mu, lip = inp.mu, inp.l
+    if not k < mu or mu > lip:
+        return None
+    if lip == 0:
+        return math.inf
+    return 2 * (mu - k) / (lip * lip - k * k)
+
+
+def tau_min_schur(variant: str, inp: BoundInputs) -> float | None:
+    """The infimum of the ``tau`` for which some ``eta`` makes M1 Schur (None: no ``tau`` works).
+
+    Exponential contraction: ``c_w(tau) < c*`` iff ``tau > (log(d2/d1) - 2 log c*) / d3``.
+    Unicycle (``inp.unicycle_kappa``): ``exp(-J(kappa tau)) < c*`` iff ``J(kappa tau) > -log c*``,
+    solved by bisection on the non-decreasing ``J``.
+    """
+    L = inp.l_x * inp.l_hu ** 2
+    if inp.mu <= 0 or inp.mu > inp.l:
+        return None
+    g = math.inf if L == 0 else inp.mu / (2 * L)
+    cs = c_star(variant, g)
+    if cs >= 1:
+        return 0.0
+    if inp.unicycle_kappa is not None:
+        T = unicycle_tau_for_J(-math.log(cs))
+        return T / inp.unicycle_kappa
+    return max(0.0, (math.log(inp.d2 / inp.d1) - 2 * math.log(cs)) / inp.d3)
+
+
+# --------------------------------------------------------------------------- the unicycle's contraction
+
+
+_PHI_TABLE: dict[float, Any] = {}
+
+
+def _phi_table(t_end: float) -> tuple[np.ndarray, Any]:
+    """``G(t) = int_0^t cos^2 Phi``, ``Phi' = -(Phi + sin Phi)``, ``Phi(0) = pi``, on a grid to ``t_end``."""
+    # One table per 5 s block of t_end (at least 40 s), never a longer one left by an earlier
+    # call: J(T) must not depend on the process's history (a sweep's points give identical
+    # bytes on any worker).
+    t_end = max(40.0, 5.0 * math.ceil(t_end / 5.0))
+    cached = _PHI_TABLE.get(t_end)
+    if cached is not None:
+        return cached
+    from scipy.integrate import solve_ivp
+    from scipy.interpolate import CubicSpline
+
+    grid = np.linspace(0.0, t_end, int(t_end * 2000) + 1)
+
+    def rhs(t, y):
+        return [-(y[0] + math.sin(y[0])), math.cos(y[0]) ** 2]
+
+    sol = solve_ivp(rhs, (0.0, t_end), [math.pi, 0.0], t_eval=grid, rtol=1e-12, atol=1e-14, method="DOP853")
+    G = CubicSpline(grid, sol.y[1])
+    _PHI_TABLE[t_end] = (grid, G)
+    return grid, G
+
+
+def unicycle_J(T: float) -> float:
+    """``J(T) = min_phi0 int_0^T cos^2 phi(s) ds`` along ``phi' = -(phi + sin phi)`` (time ``s = kappa t``).
+
+    The stabilizer gives ``|u - r|' = -kappa cos^2(phi) |u - r|`` and ``phi' = -kappa (phi + sin phi)``,
+    so over one interval ``W`` contracts by ``exp(-J(kappa tau))`` in the worst heading. Every
+    heading lies on the one trajectory ``Phi`` from ``pi`` (the flow is monotone towards 0 and
+    symmetric), so ``J(T) = min_t0 G(t0 + T) - G(t0)`` (``t0 = inf``: ``phi0 = 0``, value ``T``).
+    The worst window straddles ``phi = pi/2``, where ``cos phi = 0`` and ``phi`` moves at speed
+    ``pi/2 + 1``: ``J(T) ~ (pi/2 + 1)^2 T^3 / 12`` for small ``T``.
+    """
+    T = float(T)
+    if T <= 0:
+        return 0.0
+    from scipy.optimize import minimize_scalar
+
+    grid, G = _phi_table(T + 40.0)
+    t0 = grid[grid <= grid[-1] - T]
+    vals = G(t0 + T) - G(t0)
+    i = int(np.argmin(vals))
+    best = float(vals[i])
+    lo, hi = t0[max(i - 1, 0)], t0[min(i + 1, t0.size - 1)]
+    if hi > lo:
+        res = minimize_scalar(lambda s: float(G(s + T) - G(s)), bounds=(lo, hi), method="bounded",
+                              options={"xatol": 1e-12})
+        best = min(best, float(res.fun))
+    return max(0.0, min(best, T))
+
+
+def unicycle_tau_for_J(target: float) -> float:
+    """The smallest ``T`` with ``J(T) >= target`` (``J`` is non-decreasing): bisection."""
+    if target <= 0:
+        return 0.0
+    hi = max(1.0, target)
+    while unicycle_J(hi) < target:
+        hi *= 2
+    lo = 0.0
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        if unicycle_J(mid) < target:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+# --------------------------------------------------------------------------- reports
+
+
+@dataclass(frozen=True)
+class VariantReport:
+    """One variant of Theorem 1 evaluated; fields are None where the variant certifies nothing.
+
+    Attributes
+    ----------
+    name : 'printed', 'corrected' or 'tight'.
+    M1, M2, M3 : the matrices (None where ``c_P`` is undefined).
+    rho, schur, schur_margin : spectral radius of M1, whether it is < 1, and ``1 - rho``.
+    r_M1, c_M1, K : ``|M1^k| <= r c^k`` for all k, exact with certificate index ``K``.
+    r_lyap : the discrete-Lyapunov ``r`` at the same ``c`` (valid, looser: a cross-check).
+    b : the asymptotic gain (printed: ``r c / (m1 (1 + c))``; corrected: ``N1 r / (1 - c)``;
+        tight: ``|P (I - M1)^-1|``).
+    N1, N2 : ``|P|``, ``|Q|`` (corrected and tight).
+    transient : the transient term at ``k = 0``.
+    asymptotic : the constant term of the bound.
+    bound : the bound on ``|z_k|`` for ``k = 0..K_seq``.
+    certified : the variant gives a bound; ``reason`` says why not otherwise.
+    """
+
+    name: str
+    M1: np.ndarray | None
+    M2: np.ndarray | None
+    M3: np.ndarray | None
+    rho: float | None
+    schur: bool
+    schur_margin: float | None
+    r_M1: float | None
+    c_M1: float | None
+    K: int | None
+    r_lyap: float | None
+    b: float | None
+    N1: float | None
+    N2: float | None
+    transient: float | None
+    asymptotic: float | None
+    bound: np.ndarray | None
+    certified: bool
+    reason: str
+
+    def to_dict(self) -> dict[str, Any]:
+        def mat(M):
+            return None if M is None else [[float(v) for v in row] for row in M]
+
+        return {
+            "M1": mat(self.M1), "M2": mat(self.M2), "M3": mat(self.M3),
+            "rho": _num(self.rho), "schur": self.schur, "schur_margin": _num(self.schur_margin),
+            "r_M1": _num(self.r_M1), "c_M1": _num(self.c_M1), "K": self.K, "r_lyap": _num(self.r_lyap),
+            "b": _num(self.b), "N1": _num(self.N1), "N2": _num(self.N2),
+            "transient": _num(self.transient), "asymptotic": _num(self.asymptotic),
+            "bound": None if self.bound is None else [float(v) for v in self.bound],
+            "certified": self.certified, "reason": self.reason,
+        }
+
+
+def _num(v: float | None) -> float | None:
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+@dataclass(frozen=True)
+class BoundReport:
+    """Theorem 1 for one set of constants: shared quantities, the paper's conditions, each variant.
+
+    ``conditions`` holds ``tau_condition`` (the paper's ``tau > log(d2/d1)/d3``), ``eta_condition``
+    (``0 < eta < 2 mu / l^2``), ``tau_min_schur`` and ``eta_max_schur`` per variant family and
+    ``schur_margin`` per variant; ``warnings`` lists inconsistent constants.
+    """
+
+    inputs: BoundInputs
+    l: float  # noqa: E741 - the paper's name
+    c_w: float
+    c_P: float | None
+    e: float
+    m1: float
+    m2: float
+    conditions: dict[str, Any]
+    variants: dict[str, VariantReport]
+    warnings: tuple[str, ...]
+    selected: str = "corrected"
+
+    @property
+    def certified(self) -> bool:
+        """Whether the selected variant certifies a bound (``all``: the corrected one decides)."""
+        name = "corrected" if self.selected == "all" else self.selected
+        return self.variants[name].certified
+
+    def verdict_lines(self) -> list[str]:
+        """Why the deciding variant certifies nothing, one line each (empty when certified)."""
+        name = "corrected" if self.selected == "all" else self.selected
+        v = self.variants[name]
+        return [] if v.certified else [f"{name}: {v.reason}"]
+
+    def to_dict(self) -> dict[str, Any]:
+        inp = self.inputs
+        out: dict[str, Any] = {
+            "variant": self.selected,
+            "certified": self.certified,
+            "c_w": _num(self.c_w), "c_P": _num(self.c_P), "l": _num(self.l),
+            "m1": _num(self.m1), "m2": _num(self.m2), "e": _num(self.e),
+            "constants": {name: {"value": float(val), "source": inp.sources.get(name, "config")}
+                          for name, val in inp.values().items()},
+            "conditions": self.conditions,
+            "warnings": list(self.warnings),
+        }
+        for name, v in self.variants.items():
+            out[name] = v.to_dict()
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, allow_nan=False)
+
+
+def _variant(name: str, inp: BoundInputs, k_seq: int, m1: float, m2: float) -> VariantReport:
+    none = dict(M1=None, M2=None, M3=None, rho=None, schur=False, schur_margin=None, r_M1=None, c_M1=None,
+                K=None, r_lyap=None, b=None, N1=None, N2=None, transient=None, asymptotic=None, bound=None,
+                certified=False)
+    mats = theorem_matrices(name, inp)
+    if mats is None:
+        return VariantReport(name=name, reason=(
+            f"c_P is undefined: 1 - eta (2 mu - eta l^2) = {inp.c_P_squared:.4g} < 0, which needs mu > l "
+            f"(mu = {inp.mu:.4g}, l = {inp.l:.4g}); the constants are inconsistent"), **none)
+    M1, M2, M3 = mats
+    rho = spectral_radius(M1)
+    schur = rho < 1
+    base = dict(M1=M1, M2=M2, M3=M3, rho=rho, schur=schur, schur_margin=1 - rho)
+    c_P = inp.c_P
+    problems = []
+    if c_P >= 1:
+        problems.append(
+            f"c_P = {c_P:.4g} >= 1: the gradient step does not contract (eta = {inp.eta:.4g} is outside "
+            f"(0, 2 mu / l^2) = (0, {2 * inp.mu / inp.l ** 2 if inp.l > 0 else math.inf:.4g}))")
+    if not schur:
+        fam = "printed" if name == "printed" else "corrected"
+        tmin = tau_min_schur(fam, inp)
+        emax = eta_max_schur(fam, inp)
+        hint = ("no tau makes it Schur" if tmin is None else f"some eta works only for tau > {tmin:.4g} s "
+                f"(tau = {inp.tau:.4g} s)")
+        hint += "; " + ("no eta works at this tau" if emax is None else
+                        f"at this tau it is Schur for eta < {emax:.4g} (eta = {inp.eta:.4g})")
+        problems.append(f"M1 is not Schur: rho(M1) = {rho:.6g} >= 1 (margin 1 - rho = {1 - rho:.4g}); {hint}")
+    if name == "printed":
+        tc = inp.tau - math.log(inp.d2 / inp.d1) / inp.d3
+        if not tc > 0:
+            problems.append(f"the paper's condition tau > log(d2/d1)/d3 fails by {-tc:.4g} s")
+    if problems:
+        return VariantReport(name=name, **base, r_M1=None, c_M1=None, K=None, r_lyap=None, b=None, N1=None,
+                             N2=None, transient=None, asymptotic=None, bound=None, certified=False,
+                             reason="; ".join(problems))
+    nu = math.hypot(inp.drift, inp.eps)
+    nM2, nM3 = float(spectral_norm(M2)), float(spectral_norm(M3))
+    ks = np.arange(k_seq + 1)
+    P, Q = output_matrices(inp)
+    N1, N2 = float(spectral_norm(P)), float(spectral_norm(Q))
+    if name == "printed":
+        c, r, K = choose_c(M1, lambda r, c: r * c / (m1 * (1 + c)))
+        if K is None:
+            return VariantReport(name=name, **base, r_M1=None, c_M1=None, K=None, r_lyap=None, b=None, N1=None,
+                                 N2=None, transient=None, asymptotic=None, bound=None, certified=False,
+                                 reason=f"rho(M1) = {rho:.8g} is so close to 1 that no certificate index "
+                                        f"K <= {K_MAX} exists for any c in (rho, 1)")
+        b = r * c / (m1 * (1 + c))
+        trans0 = r * m2 / m1 * c * inp.z0
+        asym = b * nM3 * inp.sigma_w + b * nM2 * nu
+        bound = r * m2 / m1 * c ** (ks + 1) * inp.z0 + asym
+        N1 = N2 = None
+    else:
+        c, r, K = choose_c(M1, lambda r, c: r / (1 - c))
+        if K is None:
+            return VariantReport(name=name, **base, r_M1=None, c_M1=None, K=None, r_lyap=None, b=None, N1=None,
+                                 N2=None, transient=None, asymptotic=None, bound=None, certified=False,
+                                 reason=f"rho(M1) = {rho:.8g} is so close to 1 that no certificate index "
+                                        f"K <= {K_MAX} exists for any c in (rho, 1)")
+        if name == "corrected":
+            b = N1 * r / (1 - c)
+            trans0 = N1 * N2 * r * inp.z0
+            asym = b * (nM2 * nu + nM3 * math.sqrt(inp.sigma_w))
+            bound = trans0 * c ** ks + asym
+        else:
+            inv = np.linalg.inv(np.eye(2) - M1)
+            b = float(spectral_norm(P @ inv))
+            drive = M2 @ np.array([inp.drift, inp.eps]) + M3[:, 0] * math.sqrt(inp.sigma_w)
+            asym = float(np.linalg.norm(P @ inv @ drive))
+            pw = np.empty((k_seq + 1, 2, 2))
+            pw[0] = np.eye(2)
+            for j in range(1, k_seq + 1):
+                pw[j] = pw[j - 1] @ M1
+            trans = _norm2x2(P @ pw @ Q) * inp.z0
+            trans0 = float(trans[0])
+            bound = trans + asym
+    r_lyap = lyapunov_r(M1, c) if K is not None else None
+    return VariantReport(name=name, **base, r_M1=r, c_M1=c, K=K, r_lyap=r_lyap, b=b, N1=N1, N2=N2,
+                         transient=trans0, asymptotic=asym, bound=np.asarray(bound, dtype=np.float64),
+                         certified=True, reason="certified")
+
+
+def compute_report(inp: BoundInputs, variant: str = "corrected", k: int = 100) -> BoundReport:
+    """Evaluate Theorem 1 for ``inp``: every selected variant, the conditions and the thresholds.
+
+    Parameters
+    ----------
+    inp : the constants.
+    variant : 'printed', 'corrected', 'tight' or 'all'.
+    k : the bound sequence is given for ``k = 0..k``.
+
+    Notes
+    -----
+    ``eta`` outside ``(0, 2 mu / l^2)`` (``c_P >= 1``) or a non-Schur M1 are verdicts (the
+    variant's ``certified`` is False, with the reason), never exceptions.
+    """
+    if variant not in VARIANTS + ("all",):
+        raise ConfigError(f"bounds.variant: unknown variant {variant!r}; expected printed, corrected, tight or all")
+    names = VARIANTS if variant == "all" else (variant,)
+    lip = inp.l
+    warnings = []
+    if inp.d2 < inp.d1:
+        warnings.append(f"d2 = {inp.d2:.4g} < d1 = {inp.d1:.4g}: d1 |x-h|^2 <= V <= d2 |x-h|^2 needs d1 <= d2")
+    if inp.mu > lip:
+        warnings.append(f"mu = {inp.mu:.4g} > l = l_u + l_hu^2 l_x = {lip:.4g}: strong convexity cannot exceed "
+                        "the gradient's Lipschitz constant")
+    if inp.c_P is None:
+        warnings.append("c_P is undefined (1 - eta (2 mu - eta l^2) < 0)")
+    m1 = min(1.0, math.sqrt(inp.d1))
+    m2 = max(1.0, math.sqrt(inp.d2))
+    variants = {name: _variant(name, inp, k, m1, m2) for name in names}
+    tau_thr = math.log(inp.d2 / inp.d1) / inp.d3
+    eta_up = 2 * inp.mu / lip ** 2 if lip > 0 else math.inf
+    fams = sorted({"printed" if n == "printed" else "corrected" for n in names}, key=VARIANTS.index)
+    conditions = {
+        "tau_condition": {"holds": bool(inp.tau > tau_thr), "threshold": _num(tau_thr), "tau": inp.tau,
+                          "margin": _num(inp.tau - tau_thr),
+                          "meaning": "tau > log(d2/d1)/d3: only makes c_w < 1, not M1 Schur"},
+        "eta_condition": {"holds": bool(0 < inp.eta < eta_up), "upper": _num(eta_up), "eta": inp.eta,
+                          "margin": _num(eta_up - inp.eta), "meaning": "0 < eta < 2 mu / l^2, i.e. c_P < 1"},
+        "tau_min_schur": {f: _num(tau_min_schur(f, inp)) for f in fams},
+        "eta_max_schur": {f: _num(eta_max_schur(f, inp)) for f in fams},
+        "schur_margin": {n: _num(v.schur_margin) for n, v in variants.items()},
+    }
+    return BoundReport(inputs=inp, l=lip, c_w=inp.c_w, c_P=inp.c_P, e=inp.e, m1=m1, m2=m2,
+                       conditions=conditions, variants=variants, warnings=tuple(warnings), selected=variant)
+
+
+# --------------------------------------------------------------------------- logs
+
+
+@dataclass(frozen=True)
+class LogComparison:
+    """Simulated ``|z_k|`` against a bound sequence.
+
+    ``max_ratio`` is the largest ``|z_k| / bound_k`` over every episode and sample;
+    ``violations`` lists ``(episode, k, |z_k|, bound_k)`` wherever ``|z_k| > bound_k``.
+    """
+
+    variant: str
+    max_ratio: float
+    argmax: tuple[int, int]
+    violations: tuple[tuple[int, int, float, float], ...]
+    samples: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"variant": self.variant, "max_ratio": _num(self.max_ratio), "argmax": list(self.argmax),
+                "samples": self.samples, "violations": [
+                    {"episode": e, "k": k, "z": z, "bound": b} for e, k, z, b in self.violations]}
+
+
+def compare_with_log(variant: str, bound: np.ndarray, z_norm: np.ndarray, rtol: float = 1e-9) -> LogComparison:
+    """Compare simulated errors ``z_norm (E, K+1)`` with ``bound (>= K+1,)``; non-finite samples are skipped."""
+    z = np.atleast_2d(np.asarray(z_norm, dtype=np.float64))
+    n = z.shape[1]
+    if bound.shape[0] < n:
+        raise ValueError(f"bound has {bound.shape[0]} samples, the log {n}")
+    b = bound[:n][None, :]
+    ok = np.isfinite(z)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(ok, z / b, -np.inf)
+    flat = int(np.argmax(ratio))
+    e, k = divmod(flat, n)
+    viol = np.argwhere(ok & (z > b * (1 + rtol)))
+    return LogComparison(
+        variant=variant, max_ratio=float(ratio[e, k]) if ok.any() else math.nan, argmax=(int(e), int(k)),
+        violations=tuple((int(i), int(j), float(z[i, j]), float(b[0, j])) for i, j in viol),
+        samples=int(ok.sum()))
+
+
+def drift_from_u_star(u_star: np.ndarray) -> float:
+    """``sup_k |u*_{k+1} - u*_k|`` over every episode of ``u_star (E, K+1, m)`` (non-finite skipped)."""
+    u = np.asarray(u_star, dtype=np.float64)
+    if u.ndim == 2:
+        u = u[None]
+    d = np.linalg.norm(np.diff(u, axis=1), axis=-1)
+    d = d[np.isfinite(d)]
+    return float(d.max()) if d.size else 0.0
+
+
+# --------------------------------------------------------------------------- derived constants
+
+
+def _eps_from_model(model_dir: Path) -> tuple[float, str]:
+    path = Path(model_dir) / "model.json"
+    if not path.is_file():
+        raise ModelError(f"{path}: not found; --model must be a model directory written by percopt train")
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelError(f"{path}: cannot read model metadata ({exc.__class__.__name__}: {exc})") from None
+    val = meta.get("eps_hat") if isinstance(meta, dict) else None
+    where = "eps_hat"
+    if val is None and isinstance(meta, dict) and isinstance(meta.get("metrics"), dict):
+        val, where = meta["metrics"].get("eps_hat"), "metrics.eps_hat"
+    if isinstance(val, dict):  # {"value": ..., "confidence": ...}
+        val = val.get("value")
+    if not isinstance(val, (int, float)) or isinstance(val, bool) or not math.isfinite(val) or val < 0:
+        raise ModelError(f"{path}: no usable eps_hat (got {val!r}); retrain, or give bounds.constants.eps")
+    return float(val), f"model: {path} {where}"
+
+
+def _uc_box(cfg, m: int) -> tuple[np.ndarray, np.ndarray] | None:
+    uc = cfg.controller.Uc
+    if uc.kind != "box":
+        return None
+    lo = uc.lower if uc.lower is not None else (list(cfg.scene.workspace.a[:1]) + list(cfg.scene.workspace.b[:1])
+                                               if m == 2 else [-np.inf] * m)
+    hi = uc.upper if uc.upper is not None else (list(cfg.scene.workspace.a[1:]) + list(cfg.scene.workspace.b[1:])
+                                               if m == 2 else [np.inf] * m)
+    return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+
+
+def derive_constants(cfg, model_dir: Path | None = None, log: Mapping[str, np.ndarray] | None = None,
+                     names: Sequence[str] = CONSTANT_NAMES) -> tuple[dict[str, float], dict[str, str], float | None]:
+    """Derive the constants ``names`` from an experiment config; returns ``(values, sources, kappa)``.
+
+    lti (``x' = A x + B u + E w``, ``r = C x``): ``P`` solves ``A^T P + P A = -I`` (``Q = I``),
+    ``V = (x - h)^T P (x - h)``: ``d1 = lambda_min(P)``, ``d2 = lambda_max(P)``,
+    ``d3 = lambda_min(Q) / lambda_max(P)`` (halved when ``w`` varies, which buys
+    ``sigma_w = 2 |P A^-1 E|^2 sup|w'|^2 / lambda_min(Q)``); ``l_hu = |A^-1 B|``,
+    ``l_x = |C|^2 l_psi``, ``mu = w_phi + sigma_min(H)^2``, ``l_u = w_phi``, ``H = C (-A^-1 B)``.
+
+    unicycle: ``d1 = d2 = 1``, ``d3 = 2 J(kappa tau) / tau`` (so ``c_w = exp(-J)``), ``l_hu = 1``,
+    ``mu = 1 + w_phi``, ``l_x = 1 + lambda0 M / delta^2`` on the region at least ``delta`` from
+    every one of the ``M`` constraints (``1`` without the barrier).
+
+    ``eps`` from ``model_dir/model.json`` (``eps_hat``), else ``perception.noise``; ``drift`` and
+    ``z0`` from ``log`` (keys ``u_star``, ``z_norm``) or from the waypoint schedule.
+    Raises :class:`ConfigError` for a constant with no derivation, naming what to give by hand.
+    """
+    p = cfg.plant
+    tau = cfg.simulation.tau
+    lam0 = cfg.cost.lambda0 if cfg.cost.barrier else 0.0
+    M_con = len(cfg.scene.obstacles)
+    delta = cfg.bounds.delta
+    phi = cfg.cost.phi
+    w_phi = float(phi.weight) if phi.kind == "quadratic" else 0.0
+    l_psi = 1.0 + lam0 * M_con / delta ** 2
+    src_psi = (f"1 + lambda0 M / delta^2 = 1 + {lam0:g} * {M_con} / {delta:g}^2 (barrier Hessian where every "
+               "constraint is >= bounds.delta away)") if lam0 > 0 else "1 (quadratic psi: Hessian I)"
+    vals: dict[str, float] = {}
+    src: dict[str, str] = {}
+    problems: list[str] = []
+    kappa = None
+    dist = p.disturbance
+    amp = np.asarray(dist.amplitude, dtype=np.float64)
+    w_rate = 2 * math.pi * dist.frequency * float(np.linalg.norm(amp)) if dist.kind == "sinusoidal" else 0.0
+
+    if p.kind == "lti":
+        from scipy.linalg import solve_continuous_lyapunov
+
+        A = np.asarray(p.A, dtype=np.float64)
+        B = np.asarray(p.B, dtype=np.float64)
+        n, m = B.shape
+        C = np.asarray(p.C, dtype=np.float64) if getattr(p, "C", None) is not None else np.eye(n)[:2]
+        E = np.asarray(p.E, dtype=np.float64) if p.E is not None else np.zeros((n, amp.shape[0]))
+        P = solve_continuous_lyapunov(A.T, -np.eye(n))
+        P = (P + P.T) / 2
+        ev = np.linalg.eigvalsh(P)
+        AinvB = np.linalg.solve(A, B)
+        H = -C @ AinvB
+        nC = float(spectral_norm(C))
+        sv = np.linalg.svd(H, compute_uv=False)
+        smin = float(sv[-1]) if H.shape[1] <= H.shape[0] else 0.0
+        varying = w_rate > 0 and np.any(E != 0)
+        g = float(spectral_norm(P @ np.linalg.solve(A, E))) if E.size else 0.0
+        vals.update(d1=float(ev[0]), d2=float(ev[-1]), d3=(0.5 if varying else 1.0) / float(ev[-1]))
+        src["d1"] = "derived: lambda_min(P), A^T P + P A = -I (Q = I)"
+        src["d2"] = "derived: lambda_max(P), A^T P + P A = -I (Q = I)"
+        src["d3"] = ("derived: lambda_min(Q) / (2 lambda_max(P)) (half the decay pays for the varying w)"
+                     if varying else "derived: lambda_min(Q) / lambda_max(P), Q = I")
+        vals["sigma_w"] = 2 * g * g * w_rate ** 2 if varying else 0.0
+        src["sigma_w"] = (f"derived: 2 |P A^-1 E|^2 sup|w'|^2 with sup|w'| <= 2 pi f |amplitude| = {w_rate:.4g}"
+                          if varying else "derived: 0 (w is constant)")
+        vals["l_hu"] = float(spectral_norm(AinvB))
+        src["l_hu"] = "derived: |A^-1 B| (Lipschitz constant of h)"
+        vals["l_x"] = nC ** 2 * l_psi
+        src["l_x"] = f"derived: |C|^2 l_psi, l_psi = {src_psi}"
+        vals["mu"] = w_phi + smin ** 2
+        src["mu"] = "derived: w_phi + sigma_min(H)^2, H = C (-A^-1 B) (Hessian of the cost in u)"
+        vals["l_u"] = w_phi
+        src["l_u"] = "derived: phi's weight" if w_phi else "derived: 0 (phi = 0)"
+        eps_scale = 1.0 / nC if nC > 0 else 1.0
+        dH = float(spectral_norm(H.T)) if H.size else 0.0
+        shift = float(spectral_norm(H.T @ C @ np.linalg.solve(A, E))) * w_rate * tau if E.size else 0.0
+    elif p.kind == "unicycle":
+        kappa = float(p.kappa)
+        J = unicycle_J(kappa * tau)
+        vals.update(d1=1.0, d2=1.0)
+        src["d1"] = src["d2"] = "derived: unicycle, V = |r - u|^2"
+        if J <= 0:
+            problems.append(
+                f"bounds.constants.d3: the unicycle's worst-heading contraction J(kappa tau) = 0 at kappa tau = "
+                f"{kappa * tau:.3g}: it certifies nothing; give d3 by hand")
+        else:
+            vals["d3"] = 2 * J / tau
+            src["d3"] = (f"derived: equivalent 2 J(kappa tau) / tau with J({kappa * tau:.4g}) = {J:.6g}, "
+                         f"c_w = exp(-J) = {math.exp(-J):.6g} (worst heading)")
+        if dist.kind == "none" or not np.any(amp != 0):
+            vals["sigma_w"] = 0.0
+            src["sigma_w"] = "derived: 0 (no disturbance)"
+        elif "sigma_w" in names:
+            problems.append(
+                "bounds.constants.sigma_w: no derivation for a unicycle with a disturbance (the drift also "
+                "changes the heading dynamics behind J); give sigma_w by hand")
+        vals["l_hu"] = 1.0
+        src["l_hu"] = "derived: unicycle, h_u(u) = u"
+        vals["l_x"] = l_psi
+        src["l_x"] = f"derived: {src_psi}"
+        vals["mu"] = 1.0 + w_phi
+        src["mu"] = "derived: 1 + w_phi (psi's Hessian >= I, H = I)"
+        vals["l_u"] = w_phi
+        src["l_u"] = "derived: phi's weight" if w_phi else "derived: 0 (phi = 0)"
+        eps_scale = 1.0
+        dH = 1.0
+        shift = 0.0
+        C = np.eye(2)
+        m = 2
+    else:
+        raise ConfigError(f"plant.kind: no derivation of Theorem 1's constants for {p.kind!r}; give "
+                          "bounds.constants.d1, d2, d3, mu, l_u, l_x, l_hu, sigma_w by hand")
+
+    # eps: the perception error bound in the state's units.
+    if "eps" in names:
+        per = cfg.perception
+        if model_dir is not None:
+            eps, s = _eps_from_model(Path(model_dir))
+            vals["eps"], src["eps"] = eps * eps_scale, s
+        elif per.kind == "exact":
+            vals["eps"], src["eps"] = 0.0, "derived: 0 (perception.kind exact)"
+        elif per.kind == "noisy" and per.noise_kind in ("bounded", "bias"):
+            vals["eps"], src["eps"] = per.noise * eps_scale, f"derived: perception.noise ({per.noise_kind})"
+        elif per.kind == "noisy":
+            problems.append("bounds.constants.eps: gaussian perception noise has no bound; give eps by hand")
+        else:
+            problems.append(f"bounds.constants.eps: perception.kind {per.kind} needs --model MODEL_DIR (its "
+                            "model.json eps_hat) or eps by hand")
+        if "eps" in vals and eps_scale != 1.0:
+            src["eps"] += " / |C| (position error in state units)"
+
+    mu = vals["mu"]
+    # drift and z0: from the log where given, else from the schedule.
+    if log is not None and log.get("u_star") is not None:
+        vals["drift"], src["drift"] = drift_from_u_star(log["u_star"]), "log: sup |u*_{k+1} - u*_k|"
+    elif mu > 0:
+        wp = np.asarray(cfg.scene.waypoints, dtype=np.float64)
+        jump = float(np.max(np.linalg.norm(np.diff(wp, axis=0), axis=-1))) if len(wp) > 1 else 0.0
+        vals["drift"] = dH * jump / mu + shift / mu
+        approx = " (approximation: the barrier's and lambda_k's motion of u* is not included)" if lam0 > 0 else ""
+        src["drift"] = (f"derived: |H| max |r_d,i+1 - r_d,i| / mu = {dH:.4g} * {jump:.4g} / {mu:.4g}"
+                        + (" + w's sample-to-sample change" if shift else "") + approx)
+    elif "drift" in names:
+        problems.append("bounds.constants.drift: mu = 0, u* is not unique; give drift by hand")
+
+    if log is not None and log.get("z_norm") is not None:
+        z = np.asarray(log["z_norm"], dtype=np.float64)[..., 0]
+        z = z[np.isfinite(z)]
+        if z.size:
+            vals["z0"], src["z0"] = float(z.max()), "log: max over episodes of |z_0|"
+    if "z0" not in vals and "z0" in names:
+        try:
+            eps_r = vals["eps"] / eps_scale if "eps" in vals else float(cfg.bounds.constants.eps or 0.0) / eps_scale
+            vals["z0"], src["z0"] = _z0_from_config(cfg, C, m, w_phi, l_psi, eps_r, lam0)
+        except ConfigError as exc:
+            problems.extend(exc.problems)
+    missing = [nm for nm in names if nm not in vals and not any(pr.startswith(f"bounds.constants.{nm}:")
+                                                              for pr in problems)]
+    for nm in missing:
+        problems.append(f"bounds.constants.{nm}: no derivation for this config; give it by hand")
+    if problems:
+        raise ConfigError(*problems)
+    return {k: vals[k] for k in names}, {k: src[k] for k in names}, kappa
+
+
+def _z0_from_config(cfg, C: np.ndarray, m: int, w_phi: float, l_psi: float, eps_r: float,
+                    lam0: float) -> tuple[float, str]:
+    """``|z_0|`` of the nominal start: ``u_0`` one exact gradient step from ``u_{-1}``, ``u*_0`` the QP's solution."""
+    from scipy.optimize import lsq_linear
+
+    p = cfg.plant
+    box = _uc_box(cfg, m)
+    if box is None:
+        raise ConfigError("bounds.constants.z0: no derivation with a polygon U_c; give z0 by hand "
+                          "(or pass --log to read it from a run)")
+    lo, hi = box
+    r_d = np.asarray(cfg.scene.waypoints[0], dtype=np.float64)
+    start = np.asarray(cfg.scene.start, dtype=np.float64)
+    t_phi = np.asarray(cfg.cost.phi.target, dtype=np.float64) if cfg.cost.phi.target is not None else np.zeros(m)
+    if p.kind == "lti":
+        A = np.asarray(p.A, dtype=np.float64)
+        B = np.asarray(p.B, dtype=np.float64)
+        n = A.shape[0]
+        E = np.asarray(p.E, dtype=np.float64) if p.E is not None else None
+        w0 = (np.asarray(p.disturbance.amplitude, dtype=np.float64) * (
+            1.0 if p.disturbance.kind == "constant" else math.sin(p.disturbance.phase))
+              if p.disturbance.kind != "none" and E is not None else None)
+        cw = -np.linalg.solve(A, E @ w0) if w0 is not None else np.zeros(n)
+
+        def h(u):
+            return -np.linalg.solve(A, B @ u) + cw
+
+        H = -C @ np.linalg.solve(A, B)
+        if cfg.controller.u0 is not None:
+            u_prev = np.asarray(cfg.controller.u0, dtype=np.float64)
+        else:
+            u_prev = np.linalg.lstsq(H, start[:2] - C @ cw, rcond=None)[0]
+        x0 = np.asarray(p.x0, dtype=np.float64) if p.x0 is not None else h(u_prev)
+    else:
+        H = np.eye(2)
+        cw = np.zeros(2)
+
+        def h(u):
+            return np.asarray(u, dtype=np.float64)
+
+        u_prev = (np.asarray(cfg.controller.u0, dtype=np.float64) if cfg.controller.u0 is not None
+                  else start[:2].copy())
+        x0 = start[:2]
+    # u*_0: min w/2 |u - t|^2 + 1/2 |H u + C cw - r_d|^2 over the box (barrier ignored).
+    Aq = np.vstack([H, math.sqrt(w_phi) * np.eye(m)]) if w_phi > 0 else H
+    bq = np.concatenate([r_d - C @ cw, math.sqrt(w_phi) * t_phi]) if w_phi > 0 else r_d - C @ cw
+    lo_f = np.where(np.isfinite(lo), lo, -np.inf)
+    hi_f = np.where(np.isfinite(hi), hi, np.inf)
+    u_star = lsq_linear(Aq, bq, bounds=(lo_f, hi_f), tol=1e-12, lsmr_tol="auto").x
+    r0 = C @ x0 if p.kind == "lti" else x0
+    grad = w_phi * (u_prev - t_phi) + H.T @ (r0 - r_d)
+    u0 = np.clip(u_prev - cfg.controller.eta * grad, lo, hi)
+    # The estimate's error moves u_0 by at most eta |H| l_psi eps (the projection is non-expansive).
+    du = float(np.linalg.norm(u0 - u_star)) + cfg.controller.eta * float(spectral_norm(H)) * l_psi * eps_r
+    dx = float(np.linalg.norm(x0 - h(u_star)))
+    z0 = math.hypot(dx, du)
+    note = " (approximation: the barrier is ignored)" if lam0 > 0 else ""
+    return z0, ("derived: nominal start, u_0 one gradient step from u_{-1}, u*_0 the box-constrained optimum "
+                "for the first waypoint, plus eta |H| l_psi eps for the perception error" + note)
+
+
+def resolve_inputs(cfg, derive: bool = False, model_dir: Path | None = None,
+                   log: Mapping[str, np.ndarray] | None = None) -> BoundInputs:
+    """The constants of ``cfg.bounds.constants``, the missing ones derived when ``derive``.
+
+    Explicit values win; with ``derive`` the rest come from :func:`derive_constants` (each with
+    its source). Raises :class:`ConfigError` naming every missing constant.
+    """
+    given = cfg.bounds.constants.model_dump()
+    values: dict[str, float | None] = {k: given.get(k) for k in CONSTANT_NAMES}
+    sources = {k: "config: bounds.constants" for k, v in values.items() if v is not None}
+    kappa = None
+    missing = [k for k, v in values.items() if v is None]
+    if log is not None and not derive:
+        # A log supplies the measured drift and |z_0| even without --derive.
+        if values["drift"] is None and log.get("u_star") is not None:
+            values["drift"], sources["drift"] = drift_from_u_star(log["u_star"]), "log: sup |u*_{k+1} - u*_k|"
+        if values["z0"] is None and log.get("z_norm") is not None:
+            z = np.asarray(log["z_norm"], dtype=np.float64)[..., 0]
+            z = z[np.isfinite(z)]
+            if z.size:
+                values["z0"], sources["z0"] = float(z.max()), "log: max over episodes of |z_0|"
+        missing = [k for k, v in values.items() if v is None]
+    if derive and missing:
+        # Derivations of eps, drift, z0 can use constants given by hand (mu, l_x).
+        dv, ds, kappa = derive_constants(cfg, model_dir=model_dir, log=log, names=missing)
+        values.update(dv)
+        sources.update(ds)
+        if values["d3"] is not None and "d3" not in missing:
+            kappa = None  # d3 given by hand: an exponential contraction.
+    elif missing and model_dir is not None and "eps" in missing:
+        eps, s = _eps_from_model(Path(model_dir))
+        values["eps"], sources["eps"] = eps, s
+    return BoundInputs.from_mapping(values, tau=cfg.simulation.tau, eta=cfg.controller.eta, sources=sources,
+                                    unicycle_kappa=kappa)
+
+
+def missing_log_fields(path: Path, what: str) -> DataError:
+    """The error for a run log lacking a field the bound comparison needs."""
+    return DataError(f"{path}: {what}; --log needs a run.mcap written by percopt simulate")

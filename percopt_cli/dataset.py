@@ -1,0 +1,698 @@
+"""The training set X_tr of the paper: sampling, the sharded writer and reader, the manifest.
+
+Positions are drawn uniformly from ``X_tr = X_eq + B[r_tr]`` -- the drivable region
+dilated by ``dataset.r_tr`` (``Scene.road_distance(p) <= r_tr``) -- inside the part of
+the camera view where the whole vehicle is visible, headings uniformly in (-pi, pi].
+Each sample is labelled with its state ``(a, b, theta)`` (float32) and its road-cell
+class (int32; the paper's 135 road-pixel labels, see :func:`percopt_cli.scene.road_cells`).
+
+Layout on disk (DESIGN.md section 5): ``manifest.json`` and shards ``images-00000.npy``
+(uint8 ``(n, H, W, 3)``), ``states-00000.npy`` (float32 ``(n, 3)``), ``cells-00000.npy``
+(int32 ``(n,)``), each a plain ``np.save`` file that opens with ``np.load(mmap_mode="r")``
+and none over 1 GiB.
+
+Determinism: the images are cut into chunks of ``dataset.chunk_size``; chunk ``c`` draws
+its positions and its randomization from ``SeedSequence(seed).spawn(n_chunks)[c]``, so
+the bytes do not depend on how many workers draw them.  A worker writes whole shards
+(in order, hashing as it writes); a chunk that straddles two shards is drawn by both
+(its positions again, the randomization of the images before the shard skipped).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import multiprocessing as mp
+import signal
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import __version__
+from .atomic import PARTIAL_TAG, atomic_dir, check_output_path
+from .config import ExperimentConfig, config_hash, config_to_dict
+from .errors import ArgumentError, ConfigError, DataError
+from .render import Renderer
+from .scene import Camera, CellTable, Scene, road_cells, wrap_angle
+
+__all__ = [
+    "FORMAT_VERSION",
+    "DatasetManifest",
+    "Dataset",
+    "write_dataset",
+    "open_dataset",
+    "verify_dataset",
+    "check_compatible",
+    "sample_states",
+    "sampling_box",
+]
+
+FORMAT_VERSION = 1
+MAX_SHARD_BYTES = (1 << 30) - (1 << 20)  # every shard file stays under 1 GiB
+MANIFEST = "manifest.json"
+PREVIEW = "preview.png"
+# Sections whose values shape the images and labels: a model or a run must agree on them.
+COMPATIBLE_SECTIONS = ("camera", "scene", "render", "dataset.cells")
+
+Progress = Callable[..., None]
+
+
+# --------------------------------------------------------------------------- manifest
+
+
+@dataclass(frozen=True)
+class DatasetManifest:
+    """What ``manifest.json`` says about a dataset (written last; it marks the dataset complete).
+
+    ``shards`` lists, per shard: ``index``, ``start`` (global index of its first image),
+    ``n``, the three file names (``images``, ``states``, ``cells``) and ``sha256`` (a
+    mapping from those keys to the hex digest of each file).
+    """
+
+    format_version: int
+    percopt_version: str
+    config: dict[str, Any]
+    config_hash: str
+    seed: int
+    n: int
+    image_shape: tuple[int, int, int]
+    camera: dict[str, Any]
+    cells: dict[str, Any]
+    n_classes: int
+    shards: tuple[dict[str, Any], ...]
+    chunk_size: int
+    shard_size: int
+    r_tr: float
+    sampling_box: tuple[float, float, float, float]
+    render: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format_version": self.format_version,
+            "percopt_version": self.percopt_version,
+            "seed": self.seed,
+            "n": self.n,
+            "image_shape": list(self.image_shape),
+            "camera": self.camera,
+            "n_classes": self.n_classes,
+            "chunk_size": self.chunk_size,
+            "shard_size": self.shard_size,
+            "r_tr": self.r_tr,
+            "sampling_box": list(self.sampling_box),
+            "render": self.render,
+            "shards": [dict(s) for s in self.shards],
+            "config_hash": self.config_hash,
+            "config": self.config,
+            "cells": self.cells,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = MANIFEST) -> "DatasetManifest":
+        if not isinstance(d, dict):
+            raise DataError(f"{source}: must be a JSON object")
+        required = [
+            "format_version", "percopt_version", "config", "config_hash", "seed", "n", "image_shape", "camera",
+            "cells", "n_classes", "shards", "chunk_size", "shard_size", "r_tr", "sampling_box",
+        ]
+        missing = [k for k in required if k not in d]
+        if missing:
+            raise DataError(f"{source}: missing {', '.join(missing)}; regenerate the dataset with percopt gen-data")
+        if d["format_version"] != FORMAT_VERSION:
+            raise DataError(
+                f"{source}: format_version is {d['format_version']} but this percopt reads {FORMAT_VERSION}; "
+                "regenerate the dataset"
+            )
+        try:
+            return cls(
+                format_version=int(d["format_version"]),
+                percopt_version=str(d["percopt_version"]),
+                config=dict(d["config"]),
+                config_hash=str(d["config_hash"]),
+                seed=int(d["seed"]),
+                n=int(d["n"]),
+                image_shape=tuple(int(v) for v in d["image_shape"]),
+                camera=dict(d["camera"]),
+                cells=dict(d["cells"]),
+                n_classes=int(d["n_classes"]),
+                shards=tuple(dict(s) for s in d["shards"]),
+                chunk_size=int(d["chunk_size"]),
+                shard_size=int(d["shard_size"]),
+                r_tr=float(d["r_tr"]),
+                sampling_box=tuple(float(v) for v in d["sampling_box"]),
+                render=dict(d.get("render", {})),
+            )
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"{source}: malformed field ({exc}); regenerate the dataset") from None
+
+    def to_json(self) -> bytes:
+        return (json.dumps(self.to_dict(), indent=1) + "\n").encode()
+
+
+# --------------------------------------------------------------------------- sampling
+
+
+def sampling_box(scene: Scene, camera: Camera, margin: float) -> tuple[float, float, float, float]:
+    """``(a_min, a_max, b_min, b_max)``: the workspace inside the camera view shrunk by ``margin``.
+
+    ``margin`` is the vehicle's reach (half-diagonal plus the one-pixel filter), so every
+    sampled vehicle lies wholly in the image.
+    """
+    a0, a1, b0, b1 = camera.bounds
+    ws = scene.config.workspace
+    return (max(a0 + margin, ws.a[0]), min(a1 - margin, ws.a[1]), max(b0 + margin, ws.b[0]), min(b1 - margin, ws.b[1]))
+
+
+def _acceptance(scene: Scene, box: tuple[float, float, float, float], r_tr: float) -> float:
+    g = 256
+    a = np.linspace(box[0], box[1], g)
+    b = np.linspace(box[2], box[3], g)
+    pts = np.stack(np.meshgrid(a, b), axis=-1).reshape(-1, 2)
+    return float(np.mean(scene.road_distance(pts) <= r_tr))
+
+
+def sample_states(
+    scene: Scene, box: tuple[float, float, float, float], r_tr: float, n: int, rng: np.random.Generator,
+    acceptance: float = 0.5,
+) -> np.ndarray:
+    """``(n, 3)`` states uniform on ``X_tr = {p in box : road_distance(p) <= r_tr}``, headings uniform.
+
+    Rejection sampling: candidates uniform in ``box``, kept when within ``r_tr`` of the
+    drivable region; ``theta`` uniform in (-pi, pi].  Deterministic given ``rng``.
+    """
+    lo = np.array([box[0], box[2]])
+    hi = np.array([box[1], box[3]])
+    got: list[np.ndarray] = []
+    have = 0
+    for _ in range(10_000):
+        if have >= n:
+            break
+        m = max(64, int(math.ceil(1.25 * (n - have) / max(acceptance, 1e-3))))
+        cand = lo + (hi - lo) * rng.random((m, 2))
+        keep = cand[scene.road_distance(cand) <= r_tr]
+        got.append(keep)
+        have += keep.shape[0]
+    else:  # pragma: no cover - guarded by the acceptance check
+        raise ConfigError("dataset.r_tr: the training region X_tr is (almost) empty inside the camera view")
+    pos = np.concatenate(got)[:n] if got else np.zeros((0, 2))
+    theta = wrap_angle(rng.uniform(-math.pi, math.pi, n))
+    return np.column_stack([pos, theta])
+
+
+# --------------------------------------------------------------------------- plan and workers
+
+
+@dataclass(frozen=True)
+class _Plan:
+    n: int
+    seed: int
+    chunk_size: int
+    shard_size: int
+    box: tuple[float, float, float, float]
+    r_tr: float
+    acceptance: float
+
+    def shards(self) -> list[tuple[int, int, int]]:
+        return [(i, s, min(self.shard_size, self.n - s)) for i, s in enumerate(range(0, self.n, self.shard_size))]
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-self.n // self.chunk_size)
+
+
+@dataclass
+class _State:
+    plan: _Plan
+    renderer: Renderer
+    cells: CellTable
+    outdir: Path
+    seeds: list[np.random.SeedSequence]
+
+
+_STATE: _State | None = None
+_COUNTER: Any = None
+_CALLBACK: Progress | None = None
+
+
+def _report(k: int) -> None:
+    if _COUNTER is not None:
+        with _COUNTER.get_lock():
+            _COUNTER.value += k
+    elif _CALLBACK is not None:
+        _CALLBACK(k)
+
+
+def _worker_init(counter: Any) -> None:
+    global _COUNTER
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates the pool
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    _COUNTER = counter
+
+
+def _npy_bytes(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr, allow_pickle=False)
+    return buf.getvalue()
+
+
+def _npy_header(shape: tuple[int, ...], dtype: np.dtype) -> bytes:
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        buf, {"descr": np.lib.format.dtype_to_descr(np.dtype(dtype)), "fortran_order": False, "shape": shape}
+    )
+    return buf.getvalue()
+
+
+def shard_names(i: int) -> dict[str, str]:
+    return {"images": f"images-{i:05d}.npy", "states": f"states-{i:05d}.npy", "cells": f"cells-{i:05d}.npy"}
+
+
+def _chunk_rngs(seed: np.random.SeedSequence) -> tuple[np.random.Generator, np.random.Generator]:
+    """The chunk's two streams (positions, randomization): its children 0 and 1.
+
+    Built from the spawn key, not with ``seed.spawn`` (which is stateful: a chunk drawn
+    by two shards must get the same streams both times).
+    """
+    s_pos, s_img = (
+        np.random.SeedSequence(seed.entropy, spawn_key=tuple(seed.spawn_key) + (k,), pool_size=seed.pool_size)
+        for k in (0, 1)
+    )
+    return np.random.Generator(np.random.PCG64(s_pos)), np.random.Generator(np.random.PCG64(s_img))
+
+
+def _write_shard(job: tuple[int, int, int]) -> dict[str, Any]:
+    """Draw and write shard ``i`` (images ``start .. start+count``); returns its manifest entry."""
+    st = _STATE
+    assert st is not None
+    i, start, count = job
+    plan, r = st.plan, st.renderer
+    names = shard_names(i)
+    states = np.empty((count, 3), np.float32)
+    h_img = hashlib.sha256()
+    buf = np.empty((4 * r.block,) + r.image_shape, np.uint8)
+    with open(st.outdir / names["images"], "wb") as f:
+        header = _npy_header((count,) + r.image_shape, np.uint8)
+        f.write(header)
+        h_img.update(header)
+        c0 = start // plan.chunk_size
+        c1 = (start + count - 1) // plan.chunk_size
+        for c in range(c0, c1 + 1):
+            cs, ce = c * plan.chunk_size, min(plan.n, (c + 1) * plan.chunk_size)
+            pos_rng, img_rng = _chunk_rngs(st.seeds[c])
+            chunk = sample_states(r.scene, plan.box, plan.r_tr, ce - cs, pos_rng, plan.acceptance)
+            chunk = chunk.astype(np.float32)
+            lo, hi = max(start, cs), min(start + count, ce)
+            r.skip(img_rng, lo - cs)
+            part = chunk[lo - cs:hi - cs]
+            states[lo - start:hi - start] = part
+            for s in range(0, part.shape[0], buf.shape[0]):
+                e = min(part.shape[0], s + buf.shape[0])
+                view = buf[: e - s]
+                r.render(part[s:e].astype(np.float64), img_rng, out=view)
+                f.write(view.data)
+                h_img.update(view.data)
+                _report(e - s)
+    cells = st.cells.label(states.astype(np.float64)[:, :2])
+    digests = {"images": h_img.hexdigest()}
+    for key, arr in (("states", states), ("cells", cells.astype(np.int32))):
+        data = _npy_bytes(arr)
+        (st.outdir / names[key]).write_bytes(data)
+        digests[key] = hashlib.sha256(data).hexdigest()
+    return {"index": i, "start": start, "n": count, **names, "sha256": digests}
+
+
+def _run_jobs(jobs: list[tuple[int, int, int]], workers: int, progress: Progress | None) -> list[dict[str, Any]]:
+    global _CALLBACK, _COUNTER
+    workers = max(1, min(workers, len(jobs)))
+    if workers == 1:
+        _CALLBACK, _COUNTER = progress, None
+        try:
+            return [_write_shard(j) for j in jobs]
+        finally:
+            _CALLBACK = None
+    method = "fork" if "fork" in mp.get_all_start_methods() else None
+    if method is None:  # pragma: no cover - Linux and macOS have fork
+        _CALLBACK, _COUNTER = progress, None
+        try:
+            return [_write_shard(j) for j in jobs]
+        finally:
+            _CALLBACK = None
+    ctx = mp.get_context(method)
+    counter = ctx.Value("q", 0)
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(counter,))
+    try:
+        pending = pool.map_async(_write_shard, jobs, chunksize=1)
+        seen = 0
+        while True:
+            pending.wait(0.1)
+            now = counter.value
+            if progress is not None and now > seen:
+                progress(now - seen)
+                seen = now
+            if pending.ready():
+                break
+        results = pending.get()
+        pool.close()
+        pool.join()
+        return results
+    except BaseException:
+        pool.terminate()
+        pool.join()
+        raise
+
+
+# --------------------------------------------------------------------------- writer
+
+
+def _write_preview(path: Path, ds: "Dataset", count: int = 16) -> None:
+    """A grid of the first samples, x4, with the labelled position marked by a cyan cross."""
+    import cv2
+
+    k = min(count, ds.n)
+    images, states, _ = ds.read(np.arange(k))
+    cols = int(math.ceil(math.sqrt(k)))
+    rows = int(math.ceil(k / cols))
+    h, w = ds.image_shape[:2]
+    z = max(1, 256 // max(h, w))
+    grid = np.full((rows * (h * z + 4) + 4, cols * (w * z + 4) + 4, 3), 255, np.uint8)
+    px = ds.camera.world_to_pixel(states[:, :2].astype(np.float64))
+    for j in range(k):
+        tile = cv2.resize(images[j], (w * z, h * z), interpolation=cv2.INTER_NEAREST)
+        cu = (px[j, 0] + 0.5) * z - 0.5
+        cv_ = (px[j, 1] + 0.5) * z - 0.5
+        cv2.drawMarker(tile, (int(round(cu)), int(round(cv_))), (0, 255, 255), cv2.MARKER_CROSS, 3 * z, 1)
+        r0, c0 = 4 + (j // cols) * (h * z + 4), 4 + (j % cols) * (w * z + 4)
+        grid[r0:r0 + h * z, c0:c0 + w * z] = tile
+    if not cv2.imwrite(str(path), cv2.cvtColor(grid, cv2.COLOR_RGB2BGR)):
+        raise DataError(f"{path}: could not write the preview image")
+
+
+def write_dataset(
+    cfg: ExperimentConfig,
+    out: Path,
+    *,
+    n: int | None = None,
+    workers: int | None = None,
+    force: bool = False,
+    preview: bool = False,
+    progress: Progress | None = None,
+) -> DatasetManifest:
+    """Draw the dataset of ``cfg`` into the directory ``out`` (atomically) and return its manifest.
+
+    Parameters
+    ----------
+    cfg : the experiment (scene, camera, render, dataset sections; ``seed``).
+    out : the dataset directory to create; built under a temporary sibling and renamed
+        when complete.
+    n : number of images (default ``dataset.n``); workers : processes (default
+        ``dataset.workers``; the bytes do not depend on it).
+    force : replace an existing ``out``.  preview : also write ``preview.png``.
+    progress : called with the number of images finished since the last call.
+
+    Raises
+    ------
+    ArgumentError, ConfigError
+        Before anything is written.
+    """
+    n = cfg.dataset.n if n is None else n
+    workers = cfg.dataset.workers if workers is None else workers
+    if not isinstance(n, int) or n < 1:
+        raise ArgumentError(f"--n: must be a positive number of images (got {n})")
+    if not isinstance(workers, int) or workers < 1:
+        raise ArgumentError(f"--workers: must be at least 1 (got {workers})")
+    out = Path(out)
+    check_output_path(out, force, "output directory")
+    renderer = Renderer.from_config(cfg)
+    scene, camera = renderer.scene, renderer.camera
+    cells = road_cells(scene, camera, cfg.dataset.cells)
+    if cells.n_classes == 0:
+        raise ConfigError(
+            "dataset.cells: no grid cell of the camera view is drivable enough to be a class; "
+            "lower dataset.cells.min_road_fraction or check the camera and roads"
+        )
+    box = sampling_box(scene, camera, renderer.vehicle_margin())
+    if not (box[0] < box[1] and box[2] < box[3]):
+        raise ConfigError("camera: no part of the workspace shows the whole vehicle; check camera.center/extent")
+    acc = _acceptance(scene, box, cfg.dataset.r_tr)
+    if acc <= 0:
+        raise ConfigError(
+            f"dataset.r_tr: no position within {cfg.dataset.r_tr} m of the road lies inside the camera view "
+            f"a in [{box[0]:.3g}, {box[1]:.3g}], b in [{box[2]:.3g}, {box[3]:.3g}]; enlarge r_tr or move the camera"
+        )
+    per_shard = max(1, MAX_SHARD_BYTES // renderer.image_bytes)
+    shard_size = min(cfg.dataset.shard_size, per_shard)
+    plan = _Plan(n=n, seed=cfg.seed, chunk_size=cfg.dataset.chunk_size, shard_size=shard_size, box=box,
+                 r_tr=cfg.dataset.r_tr, acceptance=acc)
+    seeds = np.random.SeedSequence(cfg.seed).spawn(plan.n_chunks)
+    resolved = config_to_dict(cfg)
+    resolved["dataset"]["n"] = n
+    resolved["dataset"].pop("workers", None)  # how many processes drew the data is not part of it
+
+    global _STATE
+    with atomic_dir(out, force=force) as tmp:
+        _STATE = _State(plan=plan, renderer=renderer, cells=cells, outdir=tmp, seeds=seeds)
+        try:
+            shards = _run_jobs(plan.shards(), workers, progress)
+        finally:
+            _STATE = None
+        shards.sort(key=lambda s: s["index"])
+        manifest = DatasetManifest(
+            format_version=FORMAT_VERSION,
+            percopt_version=__version__,
+            config=resolved,
+            config_hash=config_hash(resolved),
+            seed=cfg.seed,
+            n=n,
+            image_shape=renderer.image_shape,
+            camera=camera.to_dict(),
+            cells=cells.to_dict(),
+            n_classes=cells.n_classes,
+            shards=tuple(shards),
+            chunk_size=plan.chunk_size,
+            shard_size=shard_size,
+            r_tr=plan.r_tr,
+            sampling_box=box,
+            render=renderer.describe(),
+        )
+        if preview:
+            _write_preview(tmp / PREVIEW, Dataset(tmp, manifest, "", *_open_shards(tmp, manifest, str(tmp))))
+        (tmp / MANIFEST).write_bytes(manifest.to_json())  # last: its presence marks completion
+    return manifest
+
+
+# --------------------------------------------------------------------------- reader
+
+
+def _open_shards(path: Path, manifest: DatasetManifest, source: str) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    images, states, cells = [], [], []
+    problems = []
+    h, w, c = manifest.image_shape
+    total = 0
+    for s in manifest.shards:
+        k = int(s["n"])
+        total += k
+        for key, dtype, shape in (
+            ("images", np.uint8, (k, h, w, c)),
+            ("states", np.float32, (k, 3)),
+            ("cells", np.int32, (k,)),
+        ):
+            f = path / str(s.get(key, ""))
+            if not f.is_file():
+                problems.append(f"{source}/{s.get(key)}: shard file is missing; regenerate the dataset")
+                continue
+            try:
+                arr = np.load(f, mmap_mode="r", allow_pickle=False)
+            except (ValueError, OSError, EOFError) as exc:
+                problems.append(f"{source}/{f.name}: not a readable .npy file ({exc}); regenerate the dataset")
+                continue
+            if arr.dtype != dtype or arr.shape != shape:
+                problems.append(
+                    f"{source}/{f.name}: holds {arr.dtype}{list(arr.shape)} but the manifest says "
+                    f"{np.dtype(dtype)}{list(shape)}; regenerate the dataset"
+                )
+                continue
+            {"images": images, "states": states, "cells": cells}[key].append(arr)
+    if total != manifest.n and not problems:
+        problems.append(f"{source}/{MANIFEST}: the shards hold {total} images but n is {manifest.n}")
+    if problems:
+        raise DataError(*problems)
+    st = np.concatenate([np.asarray(a) for a in states]) if states else np.zeros((0, 3), np.float32)
+    cl = np.concatenate([np.asarray(a) for a in cells]) if cells else np.zeros(0, np.int32)
+    return images, st, cl
+
+
+class Dataset:
+    """A dataset directory opened for reading (shards memory-mapped).
+
+    Attributes
+    ----------
+    path, manifest, n, image_shape, camera (:class:`Camera`), cells (:class:`CellTable`),
+    manifest_hash (SHA-256 of ``manifest.json``), images (list of shard memmaps).
+    """
+
+    def __init__(self, path: Path, manifest: DatasetManifest, manifest_hash: str,
+                 images: list[np.ndarray], states: np.ndarray, cells: np.ndarray) -> None:
+        self.path = Path(path)
+        self.manifest = manifest
+        self.manifest_hash = manifest_hash
+        self.n = manifest.n
+        self.image_shape = tuple(manifest.image_shape)
+        cam = manifest.camera
+        self.camera = Camera(size=int(cam["size"]), center=tuple(cam["center"]), extent=float(cam["extent"]))
+        self.cells = CellTable.from_dict(manifest.cells)
+        self.images = images
+        self._states = states
+        self._cells = cells
+        sizes = [a.shape[0] for a in images]
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def states(self) -> np.ndarray:
+        """All states ``(N, 3)`` float32: a, b, theta."""
+        return self._states
+
+    def cell_labels(self) -> np.ndarray:
+        """All road-cell classes ``(N,)`` int32."""
+        return self._cells
+
+    def read(self, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Images ``(k, H, W, 3)`` uint8, states ``(k, 3)`` float32, cells ``(k,)`` int32 of ``indices``.
+
+        Reads each shard once, in increasing index order (sorted or random indices alike).
+        """
+        idx = np.asarray(indices, dtype=np.int64).ravel()
+        if idx.size and (idx.min() < 0 or idx.max() >= self.n):
+            raise IndexError(f"dataset index out of range [0, {self.n}): {idx.min()}..{idx.max()}")
+        out = np.empty((idx.size,) + self.image_shape, np.uint8)
+        if idx.size:
+            order = np.argsort(idx, kind="stable")
+            sidx = idx[order]
+            shard = np.searchsorted(self.offsets, sidx, side="right") - 1
+            cuts = np.flatnonzero(np.diff(shard)) + 1
+            for seg_lo, seg_hi in zip(np.r_[0, cuts], np.r_[cuts, sidx.size], strict=True):
+                s = int(shard[seg_lo])
+                local = sidx[seg_lo:seg_hi] - self.offsets[s]
+                dst = order[seg_lo:seg_hi]
+                mm = self.images[s]
+                contiguous_src = local[-1] - local[0] + 1 == local.size
+                contiguous_dst = dst[-1] - dst[0] + 1 == dst.size and (dst.size < 2 or np.all(np.diff(dst) == 1))
+                if contiguous_dst:
+                    target = out[dst[0]:dst[-1] + 1]
+                    if contiguous_src:
+                        target[...] = mm[local[0]:local[-1] + 1]
+                    else:
+                        np.take(mm, local, axis=0, out=target, mode="clip")
+                else:
+                    out[dst] = mm[local[0]:local[-1] + 1] if contiguous_src else mm[local]
+        return out, self._states[idx], self._cells[idx]
+
+    def check_compatible(self, cfg: ExperimentConfig) -> None:
+        """:func:`check_compatible` naming this dataset's manifest."""
+        check_compatible(self.manifest, cfg, source=f"{self.path}/{MANIFEST}")
+
+
+def _read_manifest(path: Path) -> tuple[DatasetManifest, bytes]:
+    path = Path(path)
+    if PARTIAL_TAG in path.name:
+        raise DataError(f"{path}: is an incomplete dataset left by an interrupted gen-data; delete it and regenerate")
+    if not path.exists():
+        raise DataError(f"{path}: dataset directory not found")
+    if not path.is_dir():
+        raise DataError(f"{path}: is not a directory; pass the dataset directory written by percopt gen-data")
+    mf = path / MANIFEST
+    if not mf.is_file():
+        raise DataError(f"{mf}: missing; {path} is not a complete percopt dataset (regenerate it with percopt gen-data)")
+    try:
+        raw = mf.read_bytes()
+        data = json.loads(raw)
+    except OSError as exc:
+        raise DataError(f"{mf}: cannot read ({exc})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        where = f":{exc.lineno}:{exc.colno}" if isinstance(exc, json.JSONDecodeError) else ""
+        raise DataError(f"{mf}{where}: not valid JSON; the dataset is corrupt, regenerate it") from None
+    return DatasetManifest.from_dict(data, source=str(mf)), raw
+
+
+def open_dataset(path: Path, verify: bool = False) -> Dataset:
+    """Open a dataset directory: manifest read, shard shapes checked, shards memory-mapped.
+
+    ``verify`` also re-checks every SHA-256 (reads every byte).  Raises :class:`DataError`.
+    """
+    path = Path(path)
+    if verify:
+        verify_dataset(path)
+    manifest, raw = _read_manifest(path)
+    images, states, cells = _open_shards(path, manifest, str(path))
+    return Dataset(path, manifest, hashlib.sha256(raw).hexdigest(), images, states, cells)
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            block = f.read(1 << 24)
+            if not block:
+                break
+            h.update(block)
+    return h.hexdigest()
+
+
+def verify_dataset(path: Path) -> DatasetManifest:
+    """Re-check the SHA-256 and shape of every shard file; returns the manifest or raises DataError."""
+    path = Path(path)
+    manifest, _ = _read_manifest(path)
+    _open_shards(path, manifest, str(path))  # shapes and dtypes
+    problems = []
+    for s in manifest.shards:
+        for key in ("images", "states", "cells"):
+            f = path / s[key]
+            want = s.get("sha256", {}).get(key)
+            got = _file_sha256(f)
+            if got != want:
+                problems.append(f"{f}: SHA-256 is {got[:16]}... but the manifest says {str(want)[:16]}...; the file is corrupt, regenerate the dataset")
+    if problems:
+        raise DataError(*problems)
+    return manifest
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    return {prefix: d}
+
+
+def _section(d: dict[str, Any], dotted: str) -> Any:
+    for part in dotted.split("."):
+        d = d.get(part, {}) if isinstance(d, dict) else {}
+    return d
+
+
+def check_compatible(manifest: DatasetManifest, cfg: ExperimentConfig, source: str | None = None) -> None:
+    """Raise :class:`DataError` naming every value of camera, scene, render, dataset.cells that differs.
+
+    The fix names the ``--set`` that reproduces the dataset's value.
+    """
+    where = source or MANIFEST
+    ours = config_to_dict(cfg)
+    problems = []
+    for sec in COMPATIBLE_SECTIONS:
+        a = _flatten(_section(manifest.config, sec), sec)
+        b = _flatten(_section(ours, sec), sec)
+        for key in sorted(set(a) | set(b)):
+            if a.get(key) != b.get(key):
+                old = json.dumps(a.get(key))
+                problems.append(
+                    f"{where}: {key} is {old} but the config asks for {json.dumps(b.get(key))}; "
+                    f"regenerate the dataset or pass --set {key}={old}"
+                )
+    if problems:
+        raise DataError(*problems)

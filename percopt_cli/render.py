@@ -1,0 +1,628 @@
+"""q(x): the camera images of states, batched, with seeded randomization.
+
+The paper's measurement is ``zeta_k = q(x(k tau))``: a top-down RGB image of the scene
+with a red square vehicle at the position ``(a, b)`` rotated by the heading ``theta``.
+:class:`Renderer` draws the static background once per scene and then composites, for a
+batch of states ``(N, 3)``, the vehicle and the per-image randomization.
+
+How each image is drawn (one pass over memory per block of images):
+
+1. *background* -- a copy of one of ``LEVELS**2`` pre-jittered backgrounds (brightness
+   offset x contrast gain drawn per image, quantized to ``LEVELS`` values each);
+2. *distractors* -- up to ``render.randomize.distractors`` non-red blobs at random places;
+3. *vehicle* -- the red square, coverage ``alpha = 1_S * T`` (the square convolved with the
+   tent filter ``T(x, y) = tri(x) tri(y)`` of half-width one pixel, sampled at pixel
+   centres).  The tent's spectrum has double zeros at every non-zero integer frequency,
+   so the sampled coverage has exactly the square's area and centroid, whatever the
+   sub-pixel position: the red centroid moves with the vehicle.  The coverage comes from
+   a table over sub-pixel offsets (bilinear) and headings (nearest of ``ANGLE_BINS``
+   per quarter turn; the square repeats every quarter turn);
+4. *blur* -- an optional Gaussian blur (optics);
+5. *noise* -- additive sensor noise from a precomputed bank of Gaussian samples at a
+   random offset per image.  The backgrounds and colours are limited to
+   ``[m, 255 - m]`` with ``m`` the largest noise value, so the addition never saturates
+   and runs in plain ``uint8`` arithmetic.
+
+Randomness: ``render(states, rng)`` draws one row of uniforms per image,
+``rng.random((N, K))``, and every random choice of an image is a function of its row.
+Rendering a batch is therefore the same as rendering its pieces in order with the same
+generator, and the same generator state always gives the same bytes.  ``rng=None``
+draws clean images: background at unit gain, the vehicle, nothing else.
+
+Effects are entries of :data:`EFFECTS` (a registry) applied in the order a difficulty
+preset lists (:data:`PRESETS`); adding an effect is adding one class and one name.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+from .config import DiscObstacle, EnclosureObstacle, ExperimentConfig, RandomizeConfig, RenderConfig
+from .errors import ConfigError
+from .scene import Camera, Scene
+
+__all__ = ["Renderer", "Frame", "Effect", "EFFECTS", "PRESETS", "redness", "redness_centroid"]
+
+LEVELS = 15  # brightness and contrast levels each (odd, so unit gain / zero offset is one of them)
+OFFSET_BINS = 16  # sub-pixel offsets of the vehicle coverage table, per axis
+ANGLE_BINS = 32  # headings of the vehicle coverage table per quarter turn
+NOISE_BANK_BYTES = 1 << 22
+BLOCK_BYTES = 8 << 20  # images drawn together (fewer numpy calls per image; stays in the cache)
+BANK_BYTES_MAX = 48 << 20  # memory for the pre-jittered backgrounds
+
+# Scene palette (RGB). Every colour has redness R - (G + B)/2 = -12 (distractors: <= -12),
+# a quantity that is linear in the colour, preserved by luminance grain and brightness
+# offsets and scaled by contrast; so every mixture of them is equally "not red" and the
+# redness of a pixel measures the vehicle's coverage (see :func:`redness_centroid`).
+BASE_REDNESS = -12.0
+GRASS = np.array([78.0, 122.0, 58.0])
+ISLAND = np.array([70.0, 124.0, 40.0])
+ASPHALT = np.array([88.0, 94.0, 106.0])
+MARK = np.array([214.0, 226.0, 226.0])
+KERB = np.array([170.0, 180.0, 184.0])
+PARKED = np.array([56.0, 64.0, 72.0])
+DISTRACTOR_COLOURS = np.array(
+    [[220, 232, 232], [40, 80, 200], [50, 190, 210], [30, 40, 44], [136, 146, 150], [110, 200, 60]],
+    dtype=np.float64,
+)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _noise_margin(sigma: float) -> int:
+    """Largest absolute noise value: samples are clipped to +-3.5 sigma."""
+    return int(math.ceil(3.5 * sigma)) if sigma > 0 else 0
+
+
+def _jitter(values: np.ndarray, gain: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """Contrast ``gain`` around mid-grey and brightness ``offset`` (grey levels)."""
+    return gain * (values - 128.0) + 128.0 + offset
+
+
+def _smooth_noise(rng: np.random.Generator, size: int, scale: float) -> np.ndarray:
+    """Zero-mean unit-std low-frequency noise ``(size, size)`` (Gaussian-filtered white noise)."""
+    import cv2
+
+    white = rng.standard_normal((size, size)).astype(np.float32)
+    if scale > 0:
+        white = cv2.GaussianBlur(white, (0, 0), sigmaX=scale, borderType=cv2.BORDER_REFLECT_101)
+    white -= white.mean()
+    std = float(white.std())
+    return white / std if std > 0 else white
+
+
+def redness(images: np.ndarray, vehicle_color: tuple[int, int, int] = (220, 30, 30)) -> np.ndarray:
+    """Vehicle coverage estimated from colour, ``(N, H, W)`` float32, 0 on the scene, 1 on the vehicle.
+
+    ``(R - (G + B)/2 - BASE_REDNESS) / (redness of the vehicle - BASE_REDNESS)``: every scene
+    colour has the same redness, so this is linear in the vehicle's coverage.
+    """
+    img = np.asarray(images, dtype=np.float32)
+    vc = np.asarray(vehicle_color, dtype=np.float32)
+    scale = float(vc[0] - 0.5 * (vc[1] + vc[2]) - BASE_REDNESS)
+    return (img[..., 0] - 0.5 * (img[..., 1] + img[..., 2]) - BASE_REDNESS) / scale
+
+
+def redness_centroid(
+    images: np.ndarray, threshold: float = 0.1, vehicle_color: tuple[int, int, int] = (220, 30, 30)
+) -> np.ndarray:
+    """Centroid ``(N, 2)`` (u, v), pixels, of the red part of each image (NaN where none).
+
+    Pixels weigh their :func:`redness` clipped to [0, 1], and zero below ``threshold``
+    (which removes sensor noise); only the vehicle is red.
+    """
+    w = np.clip(redness(images, vehicle_color), 0.0, 1.0)
+    w[w < threshold] = 0.0
+    total = w.sum(axis=(1, 2))
+    h, wd = w.shape[1:3]
+    vv, uu = np.mgrid[0:h, 0:wd].astype(np.float32)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cu = (w * uu).sum(axis=(1, 2)) / total
+        cv = (w * vv).sum(axis=(1, 2)) / total
+    return np.stack([cu, cv], axis=-1).astype(np.float64)
+
+
+# --------------------------------------------------------------------------- frame and effects
+
+
+@dataclass
+class Frame:
+    """One block of images being drawn; effects read and modify it in place.
+
+    Attributes
+    ----------
+    images : (n, H, W, 3) uint8, a view of the output.
+    pixels : (n, 2) continuous pixel position (u, v) of the vehicle centre.
+    theta : (n,) heading, radians.
+    draws : uniforms in [0, 1) per effect name, ``(n, k)``; absent for clean images.
+    gain, offset : (n,) contrast gain and brightness offset (grey levels) the background used.
+    level : (n,) index of the pre-jittered background.
+    """
+
+    images: np.ndarray
+    pixels: np.ndarray
+    theta: np.ndarray
+    draws: dict[str, np.ndarray] | None
+    gain: np.ndarray = field(default=None)  # type: ignore[assignment]
+    offset: np.ndarray = field(default=None)  # type: ignore[assignment]
+    level: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    @property
+    def clean(self) -> bool:
+        return self.draws is None
+
+    @property
+    def n(self) -> int:
+        return int(self.images.shape[0])
+
+
+def _shift_patches(alpha: np.ndarray, dr: np.ndarray, dc: np.ndarray) -> np.ndarray:
+    """``alpha (m, P, P)`` re-read from an origin moved by ``(dr, dc)`` pixels (zeros outside)."""
+    m, p, _ = alpha.shape
+    padded = np.zeros((m, 3 * p, 3 * p), alpha.dtype)
+    padded[:, p:2 * p, p:2 * p] = alpha
+    k = np.arange(p)
+    rows = np.clip(p + dr[:, None] + k[None, :], 0, 3 * p - 1)
+    cols = np.clip(p + dc[:, None] + k[None, :], 0, 3 * p - 1)
+    return padded[np.arange(m)[:, None, None], rows[:, :, None], cols[:, None, :]]
+
+
+def composite_patches(
+    images: np.ndarray, img: np.ndarray, row0: np.ndarray, col0: np.ndarray, alpha: np.ndarray, colour: np.ndarray
+) -> None:
+    """Blend ``colour`` into square patches: ``x = x + alpha (colour - x)``, rounded, in place.
+
+    Parameters
+    ----------
+    images : (n, H, W, 3) uint8, C-contiguous.
+    img : (m,) image index of each patch; row0, col0 : (m,) top-left pixel of each patch
+        (anywhere: the parts outside the image are dropped).
+    alpha : (m, P, P) float32 coverage; colour : (m, 3) float32.
+    """
+    n, h, w, _ = images.shape
+    p = alpha.shape[1]
+    r0 = np.clip(row0, 0, h - p)
+    c0 = np.clip(col0, 0, w - p)
+    moved = (r0 != row0) | (c0 != col0)
+    if moved.any():
+        alpha = alpha.copy()
+        alpha[moved] = _shift_patches(alpha[moved], (r0 - row0)[moved], (c0 - col0)[moved])
+    s0, s1, s2, s3 = images.strides
+    win = np.lib.stride_tricks.as_strided(images, shape=(n, h, w - p + 1, p, 3), strides=(s0, s1, s2, s2, s3))
+    rows = r0[:, None] + np.arange(p)[None, :]
+    key = (img[:, None], rows, c0[:, None])
+    x = win[key].astype(np.float32)  # (m, P, P, 3)
+    x += alpha[..., None] * (colour[:, None, None, :] - x)
+    x += 0.5
+    win[key] = x.astype(np.uint8)
+
+
+class Effect:
+    """An image effect: ``draws`` uniforms per image, ``apply(frame)`` in place."""
+
+    name: ClassVar[str] = ""
+    draws: int = 0
+    randomizes: bool = True  # skipped on clean images (rng=None)
+
+    def apply(self, frame: Frame) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class Background(Effect):
+    """Copy a pre-jittered background: brightness offset and contrast gain per image."""
+
+    name = "background"
+    randomizes = False
+
+    def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
+        self.r = r
+        self.draws = 2 if (cfg.brightness > 0 or cfg.contrast > 0) else 0
+        steps = np.linspace(-1.0, 1.0, LEVELS)
+        self.n_levels = LEVELS
+        gains = 1.0 + cfg.contrast * steps
+        offsets = 255.0 * cfg.brightness * steps
+        self.gains, self.offsets = np.meshgrid(gains, offsets, indexing="ij")
+        self.gains, self.offsets = self.gains.ravel(), self.offsets.ravel()
+        m = r.margin
+        bg = r.background.astype(np.float32)
+        self.bank = np.empty((LEVELS * LEVELS,) + bg.shape, np.uint8)
+        for i, (g, o) in enumerate(zip(self.gains, self.offsets, strict=True)):
+            self.bank[i] = np.clip(np.rint(_jitter(bg, g, o)), m, 255 - m)
+        self.identity = (LEVELS // 2) * LEVELS + LEVELS // 2
+
+    def apply(self, frame: Frame) -> None:
+        if frame.clean:
+            frame.images[...] = self.r.background
+            level = np.full(frame.n, -1)
+            frame.gain, frame.offset = np.ones(frame.n), np.zeros(frame.n)
+        else:
+            if self.draws:
+                u = frame.draws[self.name]
+                q = np.minimum((u * LEVELS).astype(np.int64), LEVELS - 1)
+                level = q[:, 0] * LEVELS + q[:, 1]
+            else:
+                level = np.full(frame.n, self.identity)
+            np.take(self.bank, level, axis=0, out=frame.images, mode="clip")  # 'clip': unbuffered
+            frame.gain, frame.offset = self.gains[level], self.offsets[level]
+        frame.level = level
+
+
+class Distractors(Effect):
+    """Up to ``k`` non-red blobs (discs of 1 to 2.5 px radius) per image, away from the vehicle."""
+
+    name = "distractors"
+    R_MIN, R_MAX = 1.0, 2.5
+
+    def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
+        self.r = r
+        self.k = cfg.distractors
+        self.draws = 1 + 4 * self.k  # count, then per blob: u, v, radius, colour
+        self.half = int(math.ceil(self.R_MAX + 0.5))
+        k = np.arange(2 * self.half + 1) - self.half
+        self.dist = np.hypot(k[:, None], k[None, :]).astype(np.float32)  # (P, P) from the patch centre
+        self.keepout = r.vehicle_reach + self.R_MAX + 1.0
+
+    def apply(self, frame: Frame) -> None:
+        u = frame.draws[self.name]
+        h, w = frame.images.shape[1:3]
+        count = np.minimum((u[:, 0] * (self.k + 1)).astype(np.int64), self.k)
+        palette = DISTRACTOR_COLOURS
+        for j in range(self.k):
+            du, dv, dr, dc = (u[:, 1 + 4 * j + i] for i in range(4))
+            cu = (du * w).astype(np.int64)
+            cv = (dv * h).astype(np.int64)
+            far = np.hypot(cu - frame.pixels[:, 0], cv - frame.pixels[:, 1]) > self.keepout
+            on = np.nonzero((count > j) & far)[0]
+            if on.size == 0:
+                continue
+            radius = (self.R_MIN + (self.R_MAX - self.R_MIN) * dr[on]).astype(np.float32)
+            colour = palette[np.minimum((dc[on] * len(palette)).astype(np.int64), len(palette) - 1)]
+            colour = _jitter(colour, frame.gain[on, None], frame.offset[on, None])
+            colour = np.clip(colour, self.r.margin, 255 - self.r.margin).astype(np.float32)
+            alpha = np.clip(radius[:, None, None] + 0.5 - self.dist[None], 0.0, 1.0)
+            composite_patches(frame.images, on, cv[on] - self.half, cu[on] - self.half, alpha, colour)
+
+
+class Vehicle(Effect):
+    """The red square of side ``render.vehicle_size`` rotated by the heading, tent-filtered coverage."""
+
+    name = "vehicle"
+    randomizes = False
+
+    def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
+        self.r = r
+        self.colour = np.asarray(r.config.vehicle_color, dtype=np.float64)
+
+    def apply(self, frame: Frame) -> None:
+        r = self.r
+        alpha, rows, cols = r.vehicle_coverage(frame.pixels, frame.theta)
+        n = alpha.shape[0]
+        if frame.clean:
+            colour = np.broadcast_to(self.colour, (n, 3))
+        else:
+            colour = np.clip(_jitter(self.colour, frame.gain[:, None], frame.offset[:, None]), r.margin, 255 - r.margin)
+        composite_patches(frame.images, np.arange(n), rows[:, 0], cols[:, 0], alpha, colour.astype(np.float32))
+
+
+class Blur(Effect):
+    """Gaussian blur of sigma ``render.randomize.blur`` pixels, all images at once (separable, OpenCV)."""
+
+    name = "blur"
+
+    def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
+        import cv2
+
+        self.sigma = cfg.blur
+        radius = max(1, int(math.ceil(3 * self.sigma)))
+        k = cv2.getGaussianKernel(2 * radius + 1, self.sigma).ravel()
+        # Horizontal pass on rows of interleaved RGB: taps three bytes apart stay in one channel
+        # (reflect-101 borders map channel to channel as well).
+        self.kx = np.zeros(3 * (2 * radius) + 1, np.float32)
+        self.kx[::3] = k
+        self.ky = k.astype(np.float32)
+
+    def apply(self, frame: Frame) -> None:
+        import cv2
+
+        x = frame.images
+        n, h, w, _ = x.shape
+        one = np.ones(1, np.float32)
+        rows = cv2.sepFilter2D(x.reshape(n * h, w * 3), -1, self.kx, one, borderType=cv2.BORDER_REFLECT_101)
+        cols = np.ascontiguousarray(rows.reshape(n, h, w * 3).transpose(1, 0, 2)).reshape(h, n * w * 3)
+        cols = cv2.sepFilter2D(cols, -1, one, self.ky, borderType=cv2.BORDER_REFLECT_101)
+        x[...] = cols.reshape(h, n, w, 3).transpose(1, 0, 2, 3)
+
+
+class Noise(Effect):
+    """Additive Gaussian sensor noise of std ``render.randomize.noise`` grey levels (bank + random offset)."""
+
+    name = "noise"
+    draws = 1
+
+    def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
+        self.r = r
+        self.nbytes = r.image_bytes
+        size = max(NOISE_BANK_BYTES, 4 * self.nbytes)
+        rng = np.random.default_rng(np.random.SeedSequence([r.config.texture_seed, 1]))
+        m = r.margin
+        noise = np.clip(np.rint(rng.standard_normal(size, dtype=np.float32) * cfg.noise), -m, m)
+        self.bank = noise.astype(np.int8).view(np.uint8)  # two's complement: uint8 addition wraps exactly
+        self.windows = np.lib.stride_tricks.sliding_window_view(self.bank, self.nbytes)
+        self.span = size - self.nbytes + 1
+
+    def apply(self, frame: Frame) -> None:
+        off = (frame.draws[self.name][:, 0] * self.span).astype(np.int64)
+        flat = frame.images.reshape(frame.n, -1)
+        np.add(flat, self.windows[off], out=flat)
+
+
+EFFECTS: dict[str, type[Effect]] = {
+    "background": Background,
+    "distractors": Distractors,
+    "vehicle": Vehicle,
+    "blur": Blur,
+    "noise": Noise,
+}
+
+PRESETS: dict[str, tuple[str, ...]] = {
+    "paper": ("background", "distractors", "vehicle", "blur", "noise"),
+}
+
+
+def _enabled(name: str, cfg: RandomizeConfig) -> bool:
+    """Whether the randomization config switches the effect on (0 switches it off)."""
+    return {
+        "distractors": cfg.distractors > 0,
+        "blur": cfg.blur > 0,
+        "noise": cfg.noise > 0,
+    }.get(name, True)
+
+
+# --------------------------------------------------------------------------- the renderer
+
+
+class Renderer:
+    """q(x): draws camera images of states ``(a, b, theta)``.
+
+    Build one with :meth:`from_config`; :attr:`background` is drawn once per scene.
+    """
+
+    def __init__(self, scene: Scene, camera: Camera, config: RenderConfig) -> None:
+        self.scene = scene
+        self.camera = camera
+        self.config = config
+        rand = config.randomize
+        preset = PRESETS.get(config.difficulty)
+        if preset is None:
+            raise ConfigError(
+                f"render.difficulty: '{config.difficulty}' has no effect pipeline yet; "
+                f"use one of {', '.join(sorted(PRESETS))}"
+            )
+        names = list(preset)
+        for key, value in config.effects.items():
+            if key not in EFFECTS:
+                raise ConfigError(f"render.effects.{key}: unknown effect; expected one of {', '.join(EFFECTS)}")
+            if value is False and key in names:
+                names.remove(key)
+            elif value is True and key not in names:
+                names.append(key)
+            elif not isinstance(value, bool):
+                raise ConfigError(f"render.effects.{key}: must be true or false (got {value!r})")
+        names = [nm for nm in names if _enabled(nm, rand)]
+        if "vehicle" not in names:
+            raise ConfigError("render.effects.vehicle: the vehicle cannot be switched off")
+        self.effect_names = tuple(names)
+        size = camera.size
+        self.image_shape = (size, size, 3)
+        self.image_bytes = size * size * 3
+        self.margin = _noise_margin(rand.noise) if "noise" in names else 0
+        if self.margin > 100:
+            raise ConfigError(f"render.randomize.noise: {rand.noise} is too strong for 8-bit images; use <= 28")
+        self.side_px = config.vehicle_size / camera.metres_per_pixel
+        if self.side_px > size:
+            raise ConfigError(
+                f"render.vehicle_size: {config.vehicle_size} m is {self.side_px:.1f} px, larger than the "
+                f"{size}-px image; lower it or enlarge camera.extent"
+            )
+        self.vehicle_reach = self.side_px / math.sqrt(2.0) + 1.0  # coverage support radius, px
+        self.background = self._draw_background()
+        self._build_vehicle_table()
+        self.effects: list[Effect] = [EFFECTS[nm](self, rand) for nm in names]
+        self.n_draws = sum(e.draws for e in self.effects)
+        self.block = max(1, BLOCK_BYTES // self.image_bytes)
+
+    @classmethod
+    def from_config(cls, cfg: ExperimentConfig) -> "Renderer":
+        """The renderer of an experiment (scene, camera and render sections)."""
+        return cls(Scene.from_config(cfg.scene), Camera.from_config(cfg.camera), cfg.render)
+
+    # ----------------------------------------------------------------- background
+
+    def _draw_background(self) -> np.ndarray:
+        """Grass, asphalt ring and roads, lane mark, island kerb, parked obstacles (drawn once)."""
+        cam, scene = self.camera, self.scene
+        size = cam.size
+        rng = np.random.default_rng(np.random.SeedSequence([self.config.texture_seed, 0]))
+        ss = 4
+        offs = (np.arange(ss) + 0.5) / ss - 0.5
+        fine = (np.arange(size, dtype=np.float64)[:, None] + offs[None, :]).ravel()
+        uu, vv = np.meshgrid(fine, fine)
+        pts = cam.pixel_to_world(np.stack([uu.ravel(), vv.ravel()], axis=-1))
+
+        def coverage(mask: np.ndarray) -> np.ndarray:
+            return mask.reshape(size, ss, size, ss).mean(axis=(1, 3))[..., None]
+
+        mpp = cam.metres_per_pixel
+        grain = _smooth_noise(rng, size, scale=max(1.0, 0.06 / mpp))[..., None]
+        fine_grain = rng.standard_normal((size, size, 1))
+        img = GRASS + 9.0 * grain + 3.0 * fine_grain
+        ring = scene.config.roundabout
+        if ring is not None:
+            rr = np.linalg.norm(pts - np.asarray(ring.center), axis=1)
+            isl = coverage(rr < ring.island_radius)
+            img = img + isl * (ISLAND - GRASS)
+        road = scene.road_coverage(cam, supersample=ss)[..., None]
+        asphalt = ASPHALT + 2.5 * fine_grain
+        img = img + road * (asphalt - img)
+        if ring is not None:
+            kerb_w = max(0.012, 0.8 * mpp)
+            kerb = coverage(np.abs(rr - ring.island_radius) < kerb_w / 2)
+            img = img + kerb * (KERB - img)
+            if ring.lane_mark:
+                mid = 0.5 * (ring.island_radius + ring.outer_radius)
+                phi = np.arctan2(pts[:, 1] - ring.center[1], pts[:, 0] - ring.center[0])
+                dashes = max(8, int(round(2 * math.pi * mid / 0.06)))
+                on = (np.abs(rr - mid) < max(0.006, 0.35 * mpp)) & (np.sin(dashes * phi) > 0)
+                img = img + coverage(on) * (MARK - img)
+        for obs in scene.config.obstacles:
+            if isinstance(obs, EnclosureObstacle) or any(v != 0 for v in obs.velocity):
+                continue  # curbs are not drawn; moving obstacles are not part of the static background
+            if isinstance(obs, DiscObstacle) and ring is not None:
+                cd = math.hypot(obs.center[0] - ring.center[0], obs.center[1] - ring.center[1])
+                if cd + obs.radius <= ring.island_radius + 1e-9:
+                    continue  # the island is drawn as such
+            single = Scene.from_config(scene.config.model_copy(update={"obstacles": [obs], "roads": []}))
+            inside = single.obstacle_clearance(pts)[:, 0] < 0
+            img = img + coverage(inside) * (PARKED - img)
+        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+    # ----------------------------------------------------------------- vehicle
+
+    def _build_vehicle_table(self) -> None:
+        """Tent-filtered coverage of the square for OFFSET_BINS^2 sub-pixel offsets x ANGLE_BINS headings.
+
+        Each map is the splat (bilinear weights = tent filter) of an M x M grid of point
+        masses filling the square: its sum is the square's area and its centroid the
+        square's centre, exactly.
+        """
+        side = self.side_px
+        e = side / math.sqrt(2.0) + 1.0
+        self.k_min = -int(math.floor(e))
+        p = 2 * int(math.floor(e)) + 2
+        self.patch = p
+        q = OFFSET_BINS
+        m = int(np.clip(round(side * 4), 8, 64))
+        s = ((np.arange(m) + 0.5) / m - 0.5) * side
+        sx, sy = (g.ravel() for g in np.meshgrid(s, s))  # square frame, world-oriented (y north)
+        phi = np.arange(ANGLE_BINS) * (0.5 * math.pi / ANGLE_BINS)
+        c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
+        du = c * sx - sn * sy  # (A, M*M) pixel offsets: u east, v south
+        dv = -(sn * sx + c * sy)
+        f = np.arange(q + 1) / q
+        tables = np.zeros(((q + 1) * (q + 1) * ANGLE_BINS, p * p))
+        w_pt = side * side / (m * m)
+        for iu, fu in enumerate(f):
+            # local patch coordinates: column j is pixel iu + k_min + j
+            pu = (fu - self.k_min) + du[None, :, :]  # (1, A, MM)
+            pv = (f[:, None, None] - self.k_min) + dv[None, :, :]  # (Q+1, A, MM)
+            pu = np.broadcast_to(pu, pv.shape)
+            u0, v0 = np.floor(pu), np.floor(pv)
+            wu, wv = pu - u0, pv - v0
+            u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
+            cfg_idx = np.arange((q + 1) * ANGLE_BINS).reshape(q + 1, ANGLE_BINS, 1)
+            acc = np.zeros((q + 1) * ANGLE_BINS * p * p)
+            for dy, wy in ((0, 1 - wv), (1, wv)):
+                for dx, wx in ((0, 1 - wu), (1, wu)):
+                    cols, rows = u0 + dx, v0 + dy
+                    ok = (cols >= 0) & (cols < p) & (rows >= 0) & (rows < p)
+                    if not ok.all():
+                        raise AssertionError("vehicle coverage table: patch too small")  # pragma: no cover
+                    bins = (cfg_idx * p + rows) * p + cols
+                    acc += np.bincount(bins.ravel(), (wx * wy).ravel() * w_pt, minlength=acc.size)
+            tables[iu * (q + 1) * ANGLE_BINS:(iu + 1) * (q + 1) * ANGLE_BINS] = acc.reshape(-1, p * p)
+        self._table = np.clip(tables, 0.0, 1.0).astype(np.float32)
+
+    def vehicle_coverage(self, pixels: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Coverage ``alpha (n, P, P)`` and the patch's pixel ``rows (n, P)``, ``cols (n, P)``.
+
+        ``alpha = (1_S * T)`` sampled at the patch's pixel centres, for the square ``S``
+        of side ``side_px`` centred at ``pixels`` and rotated by ``theta``; bilinear in the
+        sub-pixel offset, nearest of ANGLE_BINS in ``theta mod pi/2``.
+        """
+        q, p = OFFSET_BINS, self.patch
+        u, v = pixels[:, 0], pixels[:, 1]
+        iu, iv = np.floor(u), np.floor(v)
+        fu, fv = (u - iu) * q, (v - iv) * q
+        qu, qv = np.minimum(fu.astype(np.int64), q - 1), np.minimum(fv.astype(np.int64), q - 1)
+        wu, wv = (fu - qu).astype(np.float32)[:, None], (fv - qv).astype(np.float32)[:, None]
+        ang = np.mod(np.asarray(theta, dtype=np.float64), 0.5 * math.pi) * (ANGLE_BINS / (0.5 * math.pi))
+        ai = np.rint(ang).astype(np.int64) % ANGLE_BINS
+        base = (qu * (q + 1) + qv) * ANGLE_BINS + ai
+        t = self._table
+        du, dv = (q + 1) * ANGLE_BINS, ANGLE_BINS
+        alpha = (t[base] * (1 - wv) + t[base + dv] * wv) * (1 - wu) + (t[base + du] * (1 - wv) + t[base + du + dv] * wv) * wu
+        k = np.arange(p) + self.k_min
+        rows = iv.astype(np.int64)[:, None] + k[None, :]
+        cols = iu.astype(np.int64)[:, None] + k[None, :]
+        return alpha.reshape(-1, p, p), rows, cols
+
+    # ----------------------------------------------------------------- rendering
+
+    def render(self, states: np.ndarray, rng: np.random.Generator | None = None, out: np.ndarray | None = None) -> np.ndarray:
+        """Images ``zeta = q(x)`` of a batch of states.
+
+        Parameters
+        ----------
+        states : (N, 3) float, ``(a, b, theta)`` in metres and radians (a (3,) state is one image).
+        rng : the generator of the randomization; None draws clean images. Consumes exactly
+            ``rng.random((N, n_draws))``.
+        out : optional (N, H, W, 3) uint8 C-contiguous array to draw into.
+
+        Returns
+        -------
+        (N, H, W, 3) uint8 images (``out`` when given).
+        """
+        x = np.asarray(states, dtype=np.float64)
+        if x.ndim == 1:
+            x = x[None]
+        if x.ndim != 2 or x.shape[1] != 3:
+            raise ValueError(f"states must be (N, 3) (a, b, theta); got shape {x.shape}")
+        n = x.shape[0]
+        shape = (n,) + self.image_shape
+        if out is None:
+            out = np.empty(shape, np.uint8)
+        elif out.shape != shape or out.dtype != np.uint8 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous uint8 array of shape {shape}")
+        pixels = self.camera.world_to_pixel(x[:, :2])
+        theta = x[:, 2]
+        for s in range(0, n, self.block):
+            e = min(n, s + self.block)
+            draws = None
+            if rng is not None:
+                u = rng.random((e - s, self.n_draws))
+                draws, c = {}, 0
+                for eff in self.effects:
+                    draws[eff.name] = u[:, c:c + eff.draws]
+                    c += eff.draws
+            frame = Frame(images=out[s:e], pixels=pixels[s:e], theta=theta[s:e], draws=draws)
+            for eff in self.effects:
+                if eff.randomizes and frame.clean:
+                    continue
+                eff.apply(frame)
+        return out
+
+    def skip(self, rng: np.random.Generator, n: int) -> None:
+        """Advance ``rng`` exactly as rendering ``n`` images would."""
+        if n > 0 and self.n_draws:
+            for s in range(0, n, self.block):
+                rng.random((min(n, s + self.block) - s, self.n_draws))
+
+    def vehicle_margin(self) -> float:
+        """World distance, metres, from the vehicle centre to the edge of what it colours."""
+        return self.vehicle_reach * self.camera.metres_per_pixel
+
+    def describe(self) -> dict[str, Any]:
+        """Plain description (for manifests and logs)."""
+        return {
+            "effects": list(self.effect_names),
+            "levels": LEVELS,
+            "offset_bins": OFFSET_BINS,
+            "angle_bins": ANGLE_BINS,
+            "noise_margin": self.margin,
+            "vehicle_side_px": self.side_px,
+        }

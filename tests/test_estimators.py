@@ -1,0 +1,96 @@
+"""perception/estimators.py: the exact, noisy and network estimators behind one protocol."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from percopt_cli.config import config_to_dict, load_config
+from percopt_cli.errors import ModelError
+from percopt_cli.perception.estimators import ExactEstimator, NetworkEstimator, NoisyEstimator
+from percopt_cli.perception.model import Architecture, build_model, save_model_dir
+
+
+def test_exact_estimator_returns_the_position():
+    x = np.array([[0.1, -0.2, 3.0], [0.5, 0.4, -1.0]])
+    np.testing.assert_array_equal(ExactEstimator().estimate(x), x[:, :2])
+
+
+def test_bounded_noise_stays_within_its_radius_and_fills_the_disc():
+    x = np.zeros((20_000, 3))
+    e = NoisyEstimator(0.05, "bounded", np.random.default_rng(1)).estimate(x)
+    r = np.linalg.norm(e, axis=1)
+    assert r.max() <= 0.05 + 1e-12
+    # Uniform on the disc: P(r <= 0.05 / sqrt(2)) = 1/2 (binomial sd 0.0035 at n = 20,000).
+    assert abs(np.mean(r <= 0.05 / np.sqrt(2)) - 0.5) < 0.015
+
+
+def test_gaussian_noise_has_the_stated_standard_deviation_and_bias_is_exact():
+    e = NoisyEstimator(0.02, "gaussian", np.random.default_rng(2)).estimate(np.zeros((40_000, 2)))
+    # The sample sd of 40,000 normals is within 1.5 % of sigma with overwhelming probability.
+    np.testing.assert_allclose(e.std(axis=0), [0.02, 0.02], rtol=0.015)
+    b = NoisyEstimator(0.03, "bias", direction=(0.0, 2.0)).estimate(np.ones((3, 2)))
+    np.testing.assert_allclose(b, np.tile([1.0, 1.03], (3, 1)))
+
+
+def _model_dir(tmp_path, cfg):
+    arch = Architecture(head="heatmap", width=8, depth=(1,), stem="patch", stem_stride=4, image_size=cfg.camera.size)
+    model = build_model(arch, seed=11)
+    with torch.no_grad():  # a non-trivial heatmap so the estimate depends on the image
+        model.head.conv.weight.normal_(generator=torch.Generator().manual_seed(0))
+    model.set_normalization([100.0, 90.0, 80.0], [50.0, 40.0, 30.0])
+    meta = {
+        "camera": {"size": cfg.camera.size, "center": list(cfg.camera.center), "extent": cfg.camera.extent},
+        "scene": config_to_dict(cfg.scene),
+        "normalization": {"mean": [100.0, 90.0, 80.0], "std": [50.0, 40.0, 30.0]},
+        "metrics": {"test": {"mean_m": 0.001}},
+        "eps_hat": {"eps_hat_m": 0.004, "delta": 0.01},
+    }
+    save_model_dir(tmp_path, model, meta)
+    return model.eval()
+
+
+def test_network_estimator_maps_the_networks_pixels_to_metres_in_batches(tmp_path):
+    cfg = load_config(None, ["camera.size=32", "camera.center=[0.1, -0.2]", "camera.extent=1.6"])
+    model = _model_dir(tmp_path, cfg)
+    images = np.random.default_rng(0).integers(0, 256, (9, 32, 32, 3), dtype=np.uint8)
+    with torch.inference_mode():
+        px = model(torch.from_numpy(images))["pixel"].double().numpy()
+    # Pixel centres: a = a_min + (u + 1/2) s, b = b_max - (v + 1/2) s, s = extent / size.
+    s = 1.6 / 32
+    want = np.stack([0.1 - 0.8 + (px[:, 0] + 0.5) * s, -0.2 + 0.8 - (px[:, 1] + 0.5) * s], -1)
+    est = NetworkEstimator.load(tmp_path, cfg, batch_size=4)
+    assert est.needs_images and est.camera["size"] == 32
+    assert est.eps_hat["eps_hat_m"] == 0.004 and est.metrics["test"]["mean_m"] == 0.001
+    got = est.estimate(images)
+    assert got.shape == (9, 2) and got.dtype == np.float64
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+    # One image at a time gives the same numbers as batches of four.
+    np.testing.assert_allclose(np.concatenate([est.estimate(images[i:i + 1]) for i in range(9)]), got, atol=1e-6)
+    with pytest.raises(ValueError, match=r"expected uint8 images of shape \(N, 32, 32, 3\)"):
+        est.estimate(images[:, :16])
+
+
+def test_network_estimator_names_the_camera_or_scene_field_that_differs(tmp_path):
+    cfg = load_config(None, ["camera.size=32"])
+    _model_dir(tmp_path, cfg)
+    with pytest.raises(ModelError, match=r"camera.extent is 2.0 but the config asks for 3.0; retrain or pass --set camera.extent=2.0"):
+        NetworkEstimator.load(tmp_path, load_config(None, ["camera.size=32", "camera.extent=3.0"]))
+    with pytest.raises(ModelError, match=r"camera.size is 32 but the config asks for 64"):
+        NetworkEstimator.load(tmp_path, load_config(None, []))
+    with pytest.raises(ModelError, match=r"scene.obstacles\[1\].radius is 0.05 in the model's training data but 0.06"):
+        NetworkEstimator.load(tmp_path, load_config(None, ["camera.size=32", "scene.obstacles[1].radius=0.06"]))
+    NetworkEstimator.load(tmp_path)  # without a config nothing is compared
+
+
+def test_network_estimator_load_refuses_a_newer_model_format(tmp_path):
+    cfg = load_config(None, ["camera.size=32"])
+    _model_dir(tmp_path, cfg)
+    meta = json.loads((tmp_path / "model.json").read_text())
+    meta["format_version"] = 99
+    (tmp_path / "model.json").write_text(json.dumps(meta))
+    with pytest.raises(ModelError, match="format_version 99 is newer"):
+        NetworkEstimator.load(tmp_path, cfg)
