@@ -128,6 +128,16 @@ def naive_episode(cfg, x0: np.ndarray, with_optimum: bool) -> tuple[np.ndarray, 
     return np.array(xs), np.array(us)
 
 
+def objective(cfg, k: int, r: np.ndarray, v: np.ndarray) -> float:
+    """The sample's objective at ``v`` with F_k built at the true position ``r`` (for disagreements)."""
+    margin = cfg.render.vehicle_size / 2 + cfg.cost.safety
+    wps = np.asarray(cfg.scene.waypoints)
+    j = min(int(math.floor(k * cfg.simulation.tau / cfg.controller.schedule.period + 1e-9)), len(wps) - 1)
+    lam = cfg.cost.lambda0 * math.exp(-cfg.cost.gamma * k)
+    s = np.array([b - a @ v for a, b in _halfplanes(cfg, r, margin)])
+    return math.inf if np.any(s <= 0) else 0.5 * float((v - wps[j]) @ (v - wps[j])) - lam * float(np.log(s).sum())
+
+
 # --------------------------------------------------------------------------- driver
 
 
@@ -173,6 +183,14 @@ def main() -> None:
               f"x {naive_plain * N / dt:7.1f}x naive (no optimum), {naive_full * N / dt:8.1f}x naive (with optimum)  "
               f"max|x - x_naive| {agree:.1e}  max|u* - u*_naive| {agree_u:.1e}  load {os.getloadavg()[0]:.2f}")
         print(f"    shares: {_shares(tr.timings)}")
+        if N == args.episodes[-1]:
+            worse = total = 0
+            for e in range(min(N, len(naive_opt))):
+                for k in np.flatnonzero(np.abs(tr.u_star[e] - naive_opt[e][1]).max(axis=1) > 1e-6):
+                    total += 1
+                    worse += objective(cfg, k, tr.r[e, k], tr.u_star[e, k]) > objective(cfg, k, tr.r[e, k],
+                                                                                           naive_opt[e][1][k]) + 1e-12
+            print(f"    u* differs from SLSQP's by > 1e-6 at {total} samples; percopt's objective is higher at {worse}")
 
     if args.model is None:
         print("network run skipped: pass --model MODEL_DIR (a trained model directory)")

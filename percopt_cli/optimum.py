@@ -120,7 +120,8 @@ def solve_barrier(Q: np.ndarray, q: np.ndarray, G: np.ndarray, g: np.ndarray, w:
     Qa, qa, Ga, ga, wa, za, mua = Q, q, G, g, w, z.copy(), mu.copy()
     GT = np.swapaxes(Ga, 1, 2)
     it = 0
-    for it in range(1, max_iter + 1):
+    for _ in range(max_iter):
+        it += 1
         s = ga - (Ga @ za[..., None])[..., 0]
         c = wa + mua[:, None]
         inv = c / s

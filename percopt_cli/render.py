@@ -50,7 +50,7 @@ __all__ = ["Renderer", "Frame", "Effect", "EFFECTS", "PRESETS", "redness", "redn
 LEVELS = 15  # brightness and contrast levels each (odd, so unit gain / zero offset is one of them)
 OFFSET_BINS = 16  # sub-pixel offsets of the vehicle coverage table, per axis
 ANGLE_BINS = 32  # headings of the vehicle coverage table per quarter turn
-NOISE_BANK_BYTES = 1 << 22
+NOISE_BANK_BYTES = 1 << 20
 BLOCK_BYTES = 8 << 20  # images drawn together (fewer numpy calls per image; stays in the cache)
 BANK_BYTES_MAX = 48 << 20  # memory for the pre-jittered backgrounds
 
@@ -319,12 +319,7 @@ class Blur(Effect):
 
         self.sigma = cfg.blur
         radius = max(1, int(math.ceil(3 * self.sigma)))
-        k = cv2.getGaussianKernel(2 * radius + 1, self.sigma).ravel()
-        # Horizontal pass on rows of interleaved RGB: taps three bytes apart stay in one channel
-        # (reflect-101 borders map channel to channel as well).
-        self.kx = np.zeros(3 * (2 * radius) + 1, np.float32)
-        self.kx[::3] = k
-        self.ky = k.astype(np.float32)
+        self.k = cv2.getGaussianKernel(2 * radius + 1, self.sigma).astype(np.float32).ravel()
 
     def apply(self, frame: Frame) -> None:
         import cv2
@@ -332,9 +327,11 @@ class Blur(Effect):
         x = frame.images
         n, h, w, _ = x.shape
         one = np.ones(1, np.float32)
-        rows = cv2.sepFilter2D(x.reshape(n * h, w * 3), -1, self.kx, one, borderType=cv2.BORDER_REFLECT_101)
-        cols = np.ascontiguousarray(rows.reshape(n, h, w * 3).transpose(1, 0, 2)).reshape(h, n * w * 3)
-        cols = cv2.sepFilter2D(cols, -1, one, self.ky, borderType=cv2.BORDER_REFLECT_101)
+        # Rows of all images side by side as one 3-channel image (n*H, W), then columns
+        # as (H, n*W): each pass filters within one image, borders reflected per image.
+        rows = cv2.sepFilter2D(x.reshape(n * h, w, 3), -1, self.k, one, borderType=cv2.BORDER_REFLECT_101)
+        cols = np.ascontiguousarray(rows.reshape(n, h, w, 3).transpose(1, 0, 2, 3)).reshape(h, n * w, 3)
+        cols = cv2.sepFilter2D(cols, -1, one, self.k, borderType=cv2.BORDER_REFLECT_101)
         x[...] = cols.reshape(h, n, w, 3).transpose(1, 0, 2, 3)
 
 

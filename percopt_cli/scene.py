@@ -321,9 +321,15 @@ class CellTable:
     def label(self, points: np.ndarray) -> np.ndarray:
         """Class ``(N,)`` int32 of each position: the road cell nearest to it."""
         p = np.atleast_2d(np.asarray(points, dtype=np.float64))
-        d = np.linalg.norm(p[:, None, :] - self.centres[None], axis=-1)
-        # Ties (equidistant centres) resolve to the lowest class index: deterministic.
-        return np.argmin(d, axis=1).astype(np.int32)
+        out = np.empty(p.shape[0], np.int32)
+        # Squared distances in blocks (no square root, bounded temporaries). Ties
+        # (equidistant centres) resolve to the lowest class index: deterministic.
+        step = max(1, (1 << 21) // max(1, self.centres.shape[0]))
+        for s in range(0, p.shape[0], step):
+            diff = p[s:s + step, None, :] - self.centres[None]
+            d2 = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
+            out[s:s + step] = np.argmin(d2, axis=1)
+        return out
 
     def to_dict(self) -> dict:
         return {

@@ -663,21 +663,33 @@ class LocalPoolExecutor:
     """A ``concurrent.futures.ProcessPoolExecutor`` over ``workers`` processes (default: all cores)."""
 
     def __init__(self, spec: SchedulerSpec, connect_timeout: float = 10.0) -> None:
-        self.spec = spec
-        self.pool = None
-
-    def run(self, fn: PointFn, tasks: list[dict[str, Any]]) -> Iterator[dict[str, Any]]:
         import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from concurrent.futures import ProcessPoolExecutor
         from concurrent.futures.process import BrokenProcessPool
 
-        n = min(self.spec.workers or os.cpu_count() or 1, max(1, len(tasks)))
+        self.spec = spec
+        n = spec.workers or os.cpu_count() or 1
         # forkserver: workers are forked from a clean server that has imported percopt once,
         # not from this process (whose threads, e.g. the progress bar's, must not be forked).
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(["percopt_cli.sweep", "percopt_cli.simulate", "percopt_cli.bounds"])
         with _env(_ONE_THREAD):  # one BLAS thread per worker process, like Dask's nanny
             self.pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx)
+            # Start every worker now (as a Dask cluster does), so a broken start fails before any output.
+            try:
+                for f in [self.pool.submit(os.getpid) for _ in range(n)]:
+                    f.result()
+            except BrokenProcessPool:
+                self.pool.shutdown(wait=False, cancel_futures=True)
+                raise PercoptError(
+                    "--scheduler local: the process pool's workers died while starting; a script that runs a "
+                    "sweep must guard its main code with `if __name__ == '__main__':`"
+                ) from None
+
+    def run(self, fn: PointFn, tasks: list[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+        from concurrent.futures import as_completed
+        from concurrent.futures.process import BrokenProcessPool
+
         futures = {self.pool.submit(fn, t): t for t in tasks}
         for fut in as_completed(futures):
             try:

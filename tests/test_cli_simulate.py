@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from percopt_cli.cli.main import app
 from percopt_cli.logging_mcap import read_run
 from percopt_cli.report import summarize
 
+CONFIG = Path(__file__).parents[1] / "configs" / "roundabout.yaml"
 TINY = ["--set", "simulation.horizon=12", "--set", "simulation.log_episodes=1", "--episodes", "2"]
 FILES = {"run.mcap", "summary.json", "trajectory.png", "error.png"}
 
@@ -28,7 +30,7 @@ def error_lines(result) -> list[str]:
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "run"
-    result = invoke("simulate", "configs/roundabout.yaml", "--out", out, *TINY)
+    result = invoke("simulate", CONFIG, "--out", out, *TINY)
     assert result.exit_code == 0, result.stderr
     return out, result
 
@@ -56,7 +58,7 @@ def test_simulate_writes_the_run_directory(run_dir):
 def test_same_seed_same_bytes_of_run_mcap(run_dir, tmp_path):
     out, _ = run_dir
     again = tmp_path / "again"
-    assert invoke("simulate", "configs/roundabout.yaml", "--out", again, *TINY).exit_code == 0
+    assert invoke("simulate", CONFIG, "--out", again, *TINY).exit_code == 0
     assert (again / "run.mcap").read_bytes() == (out / "run.mcap").read_bytes()
     for name in ("trajectory.png", "error.png"):
         assert (again / name).read_bytes() == (out / name).read_bytes()
@@ -85,7 +87,7 @@ def test_report_rebuilds_the_same_summary_and_figures(run_dir, tmp_path):
 def test_existing_out_is_refused_without_force(run_dir):
     out, _ = run_dir
     before = (out / "run.mcap").stat().st_mtime_ns
-    result = invoke("simulate", "configs/roundabout.yaml", "--out", out, *TINY)
+    result = invoke("simulate", CONFIG, "--out", out, *TINY)
     assert result.exit_code == 2
     assert error_lines(result) == [f"error: {out}: output directory already exists; pass --force to replace it"]
     assert (out / "run.mcap").stat().st_mtime_ns == before
@@ -103,7 +105,7 @@ def test_existing_out_is_refused_without_force(run_dir):
 )
 def test_bad_input_is_one_line_exit_2_and_nothing_written(tmp_path, extra, expect):
     out = tmp_path / "run"
-    result = invoke("simulate", "configs/roundabout.yaml", "--out", out, *TINY, *extra)
+    result = invoke("simulate", CONFIG, "--out", out, *TINY, *extra)
     assert result.exit_code == 2, result.stdout + result.stderr
     lines = error_lines(result)
     assert len(lines) == 1 and expect in lines[0], lines
@@ -123,7 +125,7 @@ def test_a_diverged_episode_is_exit_1_with_outputs_written(tmp_path, monkeypatch
     run, cfg = synthetic_run()
     monkeypatch.setattr(sim, "run_experiment", lambda *a, **k: run)
     out = tmp_path / "run"
-    result = invoke("simulate", "configs/roundabout.yaml", "--out", out, *TINY)
+    result = invoke("simulate", CONFIG, "--out", out, *TINY)
     assert result.exit_code == 1
     assert "perception episode 2: diverged: state is not finite" in result.stderr
     assert "verdict: 1 episode(s) did not end ok" in result.stderr

@@ -39,7 +39,7 @@ def test_polygon_projection_matches_a_constrained_solver():
     G, g = POLY.halfspaces()
     rng = np.random.default_rng(0)
     for p in rng.uniform(-2, 2, size=(10, 2)):
-        ref = minimize(lambda u: np.sum((u - p) ** 2), x0=np.zeros(2), method="SLSQP",
+        ref = minimize(lambda u, p=p: np.sum((u - p) ** 2), x0=np.zeros(2), method="SLSQP",
                        constraints=[{"type": "ineq", "fun": lambda u: g - G @ u}], options={"ftol": 1e-14})
         np.testing.assert_allclose(POLY.project(p[None])[0], ref.x, atol=1e-6)
 

@@ -14,6 +14,15 @@ from percopt_cli.perception.estimators import ExactEstimator, NetworkEstimator, 
 from percopt_cli.perception.model import Architecture, build_model, save_model_dir
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """One torch thread per test process: the suite runs under xdist on a shared 2-core machine."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
 def test_exact_estimator_returns_the_position():
     x = np.array([[0.1, -0.2, 3.0], [0.5, 0.4, -1.0]])
     np.testing.assert_array_equal(ExactEstimator().estimate(x), x[:, :2])

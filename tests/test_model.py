@@ -24,6 +24,15 @@ from percopt_cli.perception.model import (
 )
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """One torch thread per test process: the suite runs under xdist on a shared 2-core machine."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
 def _meta():
     return {"camera": {"size": 32, "center": [0.0, 0.0], "extent": 2.0}, "normalization": {"mean": [0] * 3, "std": [1] * 3}}
 

@@ -162,3 +162,32 @@ def test_network_without_model_is_a_clear_error():
     cfg = load_config(None, ["perception.kind=network"])
     with pytest.raises(SimulationError, match="pass --model MODEL_DIR"):
         make_estimator(cfg)
+
+
+class _CentroidFromImages:
+    """An image-reading estimator for the test: the red centroid through the camera model."""
+
+    needs_images = True
+
+    def __init__(self, cfg):
+        from percopt_cli.render import redness_centroid
+        from percopt_cli.scene import Camera
+
+        self._centroid = redness_centroid
+        self.camera = Camera.from_config(cfg.camera)
+        self.shapes = []
+
+    def estimate(self, images):
+        self.shapes.append(images.shape)
+        return self.camera.pixel_to_world(self._centroid(images))
+
+
+def test_image_estimator_sees_the_rendered_true_state():
+    pytest.importorskip("percopt_cli.render")
+    cfg = load_config(None, ["simulation.horizon=15"])
+    est = _CentroidFromImages(cfg)
+    tr = simulate(cfg, est, episodes=2, keep_images=1, keep_dense=False)
+    assert est.shapes[0] == (2, cfg.camera.size, cfg.camera.size, 3) and len(est.shapes) == tr.samples
+    assert tr.images.shape == (1, tr.samples, cfg.camera.size, cfg.camera.size, 3)
+    # The centroid of a rendered 0.1 m square is within a pixel (2 m / 64) of the true centre.
+    assert np.abs(tr.x_hat - tr.r).max() < cfg.camera.extent / cfg.camera.size

@@ -42,7 +42,7 @@ def main(
 
     torch.set_num_threads(n_threads)
     model, meta = load_model_dir(model_dir)
-    ds = open_dataset(data)
+    ds = open_dataset(data, verify=True)
     where = Path(model_dir) / META_FILE
     cam = ds.camera.to_dict()
     for key in ("size", "center", "extent"):

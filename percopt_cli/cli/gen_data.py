@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 from typing import Annotated, Optional
@@ -57,7 +58,15 @@ def main(
     set_threads(threads)
     total = cfg.dataset.n if n is None else n
     t0 = time.perf_counter()
-    with progress_bar("rendering", total=total, unit="images") as advance:
+    with contextlib.ExitStack() as stack:
+        bar: list = []
+
+        def advance(k: int) -> None:
+            # The bar opens with the first finished images, so input errors print alone.
+            if not bar:
+                bar.append(stack.enter_context(progress_bar("rendering", total=total, unit="images")))
+            bar[0](k)
+
         manifest = write_dataset(cfg, out, n=n, workers=workers, force=force, preview=preview, progress=advance)
     dt = time.perf_counter() - t0
     h, w, _ = manifest.image_shape

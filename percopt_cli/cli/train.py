@@ -57,7 +57,7 @@ def main(
 ) -> None:
     """Train p_hat (images -> position) on a dataset; write model.pt, model.json, train.mcap."""
     from ..atomic import check_output_path
-    from ..dataset import check_compatible, open_dataset
+    from ..dataset import open_dataset
 
     cfg = load_config(config, set_, seed)
     if budget is not None and epochs is not None:
@@ -71,8 +71,8 @@ def main(
         budget_s = parse_budget(budget) if budget is not None else None
     dev = resolve_device(device or cfg.train.device)
     check_output_path(out, force, "output directory")
-    ds = open_dataset(data)
-    check_compatible(ds.manifest, cfg)
+    ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
+    ds.check_compatible(cfg)
 
     from .common import set_threads
 
@@ -80,10 +80,12 @@ def main(
     import torch
 
     from ..perception.model import resolve_architecture
-    from ..perception.train import find_partial, resumable_dir, train
+    from ..perception.train import find_partial, make_split, resumable_dir, train
 
     torch.set_num_threads(n_threads)
+    # Every check that can fail on the input runs before the output directory exists.
     resolve_architecture(cfg.model, ds.camera.size, ds.cells.n_classes if ds.cells is not None else 0)
+    make_split(ds.n, cfg.train.split, cfg.train.max_test, cfg.seed)
     if resume and find_partial(out) is None:
         err_console.print(f"note: no checkpoint of {out} found; starting from the beginning", markup=False)
 

@@ -161,11 +161,22 @@ def lr_at(frac: float, peak: float) -> float:
     return peak * (1e-3 + (1 - 1e-3) * 0.5 * (1 + math.cos(math.pi * s)))
 
 
-def augment(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+def noise_bank(seed: int, size: int = 1 << 22) -> torch.Tensor:
+    """Standard normal samples that :func:`augment` slices its sensor noise from.
+
+    Drawing fresh normals for every pixel of every batch costs more than the network's
+    forward pass; a window at a random offset of a fixed bank is as good for a light
+    augmentation and costs nothing.
+    """
+    return torch.randn(size, generator=torch.Generator().manual_seed(seed))
+
+
+def augment(x: torch.Tensor, g: torch.Generator, bank: torch.Tensor) -> torch.Tensor:
     """Light photometric augmentation of float images in grey levels ``(N, 3, H, W)``.
 
     Per image: brightness offset ``U(-b, b) * 255``, contrast gain ``1 + U(-c, c)`` about
-    the image mean, Gaussian noise; clipped to [0, 255]. No geometric change, so the
+    the image mean, Gaussian noise of standard deviation ``AUGMENT['noise']`` (a window
+    of ``bank`` at a random offset); clipped to [0, 255]. No geometric change, so the
     position labels stay exact.
     """
     n = x.shape[0]
@@ -173,8 +184,13 @@ def augment(x: torch.Tensor, g: torch.Generator) -> torch.Tensor:
     off = (torch.rand(n, 1, 1, 1, generator=g) * 2 - 1) * (b * 255)
     gain = 1 + (torch.rand(n, 1, 1, 1, generator=g) * 2 - 1) * c
     mean = x.mean(dim=(1, 2, 3), keepdim=True)
-    x = (x - mean) * gain + mean + off
-    x = x + s * torch.randn(x.shape, generator=g)
+    x = (x - mean) * gain + (mean + off)
+    k = x.numel()
+    if k <= bank.numel():
+        start = int(torch.randint(0, bank.numel() - k + 1, (1,), generator=g))
+        x.add_(bank[start:start + k].view(x.shape), alpha=s)
+    else:
+        x.add_(torch.randn(x.shape, generator=g), alpha=s)
     return x.clamp_(0, 255)
 
 
@@ -199,7 +215,7 @@ def _seed_int(*key: int, root: int) -> int:
 
 
 # Spawn-key roots of the independent streams (split uses SeedSequence(seed).spawn(1)[0]).
-_KEY_INIT, _KEY_EPOCH, _KEY_BATCH = 1, 2, 3
+_KEY_INIT, _KEY_EPOCH, _KEY_BATCH, _KEY_NOISE = 1, 2, 3, 4
 
 
 def predict_pixels(model: PerceptionNet, dataset, indices: np.ndarray, batch_size: int = 1024,
@@ -262,9 +278,9 @@ def resumable_dir(target: Path, force: bool = False, resume: bool = False) -> It
     """Yield the partial directory a training run writes into; rename it onto ``target`` at the end.
 
     With ``resume`` the newest partial directory of ``target`` that holds a checkpoint is
-    reused (a fresh one when none exists). On an error or interruption the partial
-    directory stays, under its ``.partial-`` name, so it never looks complete and
-    ``--resume`` can continue from it.
+    reused (a fresh one when none exists). On an error or interruption a partial
+    directory that holds a checkpoint stays, under its ``.partial-`` name, so it never
+    looks complete and ``--resume`` can continue from it; one without is removed.
     """
     target = Path(target)
     check_output_path(target, force, "output directory")
@@ -272,7 +288,12 @@ def resumable_dir(target: Path, force: bool = False, resume: bool = False) -> It
     if tmp is None:
         tmp = partial_name(target)
         tmp.mkdir()
-    yield tmp
+    try:
+        yield tmp
+    except BaseException:
+        if not (tmp / CHECKPOINT_FILE).is_file():  # nothing to resume: leave nothing behind
+            shutil.rmtree(tmp, ignore_errors=True)
+        raise
     (tmp / CHECKPOINT_FILE).unlink(missing_ok=True)
     if target.exists() or target.is_symlink():
         old = partial_name(target)
@@ -378,6 +399,7 @@ def train(
     steps_per_epoch = max(1, split.train.size // bs)  # drop the last partial batch: stable BN statistics
     total_steps = epochs * steps_per_epoch if epochs is not None else None
     loss_fn = LOSSES[arch.head]
+    bank = noise_bank(_seed_int(_KEY_NOISE, root=root)) if tc.augment else None
 
     epoch, batch, step, elapsed = 0, 0, 0, 0.0
     history: dict[str, list] = {"loss": [], "val": []}
@@ -436,7 +458,7 @@ def train(
                     x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float()
                     if tc.augment:
                         g = torch.Generator().manual_seed(_seed_int(_KEY_BATCH, epoch, batch, root=root))
-                        x = augment(x, g)
+                        x = augment(x, g, bank)
                     x = ((x.to(device) - model.mean) / model.std)
                     st = np.asarray(states, dtype=np.float64)
                     target = torch.as_tensor(camera.world_to_pixel(st[:, :2]), dtype=torch.float32, device=device)

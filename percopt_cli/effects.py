@@ -1,0 +1,937 @@
+"""Harder images for q(x): the ``realistic`` and ``hard`` difficulty presets and their effects.
+
+The paper's images (one red square on a green and grey background) are so easy that a
+colour threshold and a centroid (:mod:`percopt_cli.perception.centroid`) locate the vehicle
+as well as a network. The effects here make the colour cue unreliable while keeping the
+vehicle identifiable, each one switchable alone and seeded:
+
+============== ================================================================ =========
+name           what it draws                                                    stage
+============== ================================================================ =========
+red_objects    parked red cars, red roofs, dark cars with lit brake lights      scene
+marking        a white square on the vehicle's roof (the vehicle's signature)   vehicle
+motion_blur    the vehicle smeared along its heading (static camera)            vehicle
+occlusion      tree canopies and bridges hiding part of the vehicle             scene
+shadows        long cast shadows of a low sun                                   light
+tilt           a slightly tilted camera (fixed perspective warp)                optics
+white_balance  exposure and white-balance shifts per image                      light
+sensor_noise   signal-dependent (shot + read) noise, saturating                 sensor
+jpeg           JPEG compression at a chosen quality (libjpeg via OpenCV)        codec
+============== ================================================================ =========
+
+They run inside :class:`percopt_cli.render.Renderer`'s pipeline with the effects of the
+``paper`` preset (``background, distractors, vehicle, blur, noise``), in the fixed order
+of :data:`ORDER`; ``marking`` and ``motion_blur`` change how the vehicle is drawn
+(:class:`MarkedVehicle` replaces the plain vehicle). :func:`resolve` turns
+``render.difficulty`` and ``render.effects`` into the pipeline: a preset is a table
+(:data:`PRESETS`) of effect -> parameters; ``render.effects.NAME`` is ``false`` (off),
+``true`` (on, the preset's or the default parameters) or a mapping of parameters (on,
+merged over the preset's). With every effect of this module off, the pipeline is exactly
+the ``paper`` one, so the images are byte-for-byte the paper's.
+
+Randomness: every effect draws its uniforms from the renderer's per-image row
+(``frame.draws[name]``), so an image's effects are a function of its row only. Fixed
+scene content (shadow masks, tree and roof shapes, the perspective map) comes from
+``render.texture_seed``. Labels are never touched: occlusion hides part of the vehicle,
+the label stays the true state.
+
+Every function here is batched on the leading axis and works on ``uint8`` images
+``(n, H, W, 3)`` in place or returns new arrays; nothing prints.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from .errors import ConfigError
+
+__all__ = [
+    "ORDER",
+    "PAPER",
+    "DEFAULTS",
+    "PRESETS",
+    "EFFECTS",
+    "ResolvedEffects",
+    "resolve",
+    "stamp",
+    "jpeg",
+    "white_balance",
+    "sensor_noise",
+    "apply_shadows",
+    "SquareCoverage",
+]
+
+PAPER = ("background", "distractors", "vehicle", "blur", "noise")
+"""The paper preset's pipeline (render.py's effects)."""
+
+ORDER = (
+    "background", "distractors", "red_objects", "vehicle", "occlusion", "shadows", "tilt",
+    "white_balance", "blur", "noise", "sensor_noise", "jpeg",
+)
+"""Pipeline order; ``marking`` and ``motion_blur`` are properties of the ``vehicle`` stage."""
+
+VEHICLE_SWITCHES = ("marking", "motion_blur")
+
+# Parameters of each effect when it is on: name -> (default, minimum, maximum, kind).
+SPEC: dict[str, dict[str, tuple[float, float, float, type]]] = {
+    "red_objects": {
+        "cars": (2, 0, 16, int),          # max parked red cars per image
+        "roofs": (1, 0, 8, int),          # max red roofs per image
+        "brake_lights": (1, 0, 8, int),   # max dark cars with lit brake lights per image
+        "near": (0.3, 0.0, 1.0, float),   # probability that one red car is parked next to the vehicle
+    },
+    "marking": {
+        "size": (0.5, 0.2, 0.8, float),   # side of the white roof square, fraction of the vehicle side
+    },
+    "motion_blur": {
+        "max_px": (1.5, 0.0, 8.0, float),  # longest smear along the heading, pixels (uniform in [0, max])
+    },
+    "occlusion": {
+        "trees": (0.15, 0.0, 1.0, float),    # probability of a canopy over part of the vehicle
+        "bridges": (0.05, 0.0, 1.0, float),  # probability of a bridge over part of the vehicle
+        "cover": (0.35, 0.0, 0.5, float),    # how far an occluder's edge reaches past the vehicle centre,
+                                             # fraction of the side (<= 0.5: the centre stays visible)
+    },
+    "shadows": {
+        "probability": (0.5, 0.0, 1.0, float),  # fraction of images in the shade of a low sun
+        "strength": (0.35, 0.0, 0.9, float),    # darkening inside a shadow (0: none, 1: black)
+        "length_px": (10.0, 1.0, 64.0, float),  # mean shadow length, pixels
+    },
+    "tilt": {
+        "degrees": (3.0, 0.0, 15.0, float),          # tilt of the optical axis from the vertical
+        "azimuth_degrees": (30.0, -360.0, 360.0, float),  # direction of the tilt, from +a towards +b
+    },
+    "white_balance": {
+        "exposure": (0.25, 0.0, 1.0, float),  # exposure change up to +-this many stops
+        "balance": (0.06, 0.0, 0.5, float),   # red and blue channel gain change up to +-this fraction
+    },
+    "sensor_noise": {
+        "read": (1.5, 0.0, 32.0, float),  # read-noise standard deviation, grey levels
+        "shot": (0.15, 0.0, 4.0, float),  # shot-noise variance per grey level (var = read^2 + shot * x)
+    },
+    "jpeg": {
+        "quality": (70, 1, 100, int),  # JPEG quality (IJG scale, 4:2:0 chroma)
+    },
+}
+
+DEFAULTS: dict[str, dict[str, Any]] = {name: {k: v[0] for k, v in spec.items()} for name, spec in SPEC.items()}
+
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {},
+    "realistic": {
+        "red_objects": {},
+        "marking": {},
+        "motion_blur": {},
+        "occlusion": {},
+        "shadows": {},
+        "white_balance": {},
+        "sensor_noise": {},
+        "jpeg": {},
+    },
+    "hard": {
+        "red_objects": {"cars": 4, "roofs": 2, "brake_lights": 2, "near": 0.7},
+        "marking": {},
+        "motion_blur": {"max_px": 2.5},
+        "occlusion": {"trees": 0.3, "bridges": 0.1, "cover": 0.4},
+        "shadows": {"probability": 0.7, "strength": 0.5, "length_px": 14.0},
+        "white_balance": {"exposure": 0.5, "balance": 0.12},
+        "sensor_noise": {"read": 3.0, "shot": 0.4},
+        "jpeg": {"quality": 40},
+    },
+}
+"""Difficulty -> {effect: parameter overrides of :data:`DEFAULTS`} (absent: off). ``tilt``
+is in no preset: a tilted camera is a property of the set-up, asked for in the config."""
+
+
+@dataclass(frozen=True)
+class ResolvedEffects:
+    """The pipeline a render config asks for: effect names in order and their parameters."""
+
+    names: tuple[str, ...]
+    params: dict[str, dict[str, Any]]
+
+    @property
+    def vehicle(self) -> str:
+        """The vehicle stage: ``'vehicle'`` (the paper's) or ``'marked_vehicle'``."""
+        return "marked_vehicle" if "marked_vehicle" in self.names else "vehicle"
+
+
+def _check_params(name: str, given: dict[str, Any]) -> dict[str, Any]:
+    spec = SPEC[name]
+    problems = []
+    out = {}
+    for key, value in given.items():
+        where = f"render.effects.{name}.{key}"
+        if key not in spec:
+            problems.append(f"{where}: unknown parameter; expected one of {', '.join(spec)}")
+            continue
+        _, lo, hi, kind = spec[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (kind is int and value != int(value)):
+            problems.append(f"{where}: must be {'an integer' if kind is int else 'a number'} (got {value!r})")
+            continue
+        if not (lo <= value <= hi) or not math.isfinite(value):
+            problems.append(f"{where}: must be in [{lo}, {hi}] (got {value!r})")
+            continue
+        out[key] = kind(value)
+    if problems:
+        raise ConfigError(*problems)
+    return out
+
+
+def resolve(difficulty: str, overrides: dict[str, Any] | None = None) -> ResolvedEffects:
+    """The effect pipeline of ``render.difficulty`` with ``render.effects`` applied.
+
+    Parameters
+    ----------
+    difficulty : ``paper``, ``realistic`` or ``hard`` (a key of :data:`PRESETS`).
+    overrides : ``render.effects``: effect name -> ``true`` / ``false`` / a mapping of
+        parameters. The paper's effects (``distractors``, ``blur``, ``noise``) take
+        ``true`` / ``false`` only; ``background`` and ``vehicle`` cannot be switched off.
+
+    Returns
+    -------
+    ResolvedEffects
+        Names in :data:`ORDER` (``vehicle`` becomes ``marked_vehicle`` when ``marking``
+        or ``motion_blur`` is on) and the merged parameters of every effect that is on.
+
+    Raises
+    ------
+    ConfigError
+        Unknown difficulty, effect or parameter; a value of the wrong type or range.
+    """
+    if difficulty not in PRESETS:
+        raise ConfigError(f"render.difficulty: unknown preset {difficulty!r}; use one of {', '.join(PRESETS)}")
+    on: dict[str, dict[str, Any]] = {k: {**DEFAULTS[k], **v} for k, v in PRESETS[difficulty].items()}
+    paper_on = {k: True for k in PAPER}
+    problems: list[str] = []
+    known = [*PAPER, *SPEC]
+    for key, value in (overrides or {}).items():
+        where = f"render.effects.{key}"
+        if key not in known:
+            problems.append(f"{where}: unknown effect; expected one of {', '.join(known)}")
+        elif key in PAPER:
+            if not isinstance(value, bool):
+                problems.append(f"{where}: must be true or false (got {value!r})")
+            elif key in ("background", "vehicle") and not value:
+                problems.append(f"{where}: the {key} cannot be switched off")
+            else:
+                paper_on[key] = value
+        elif value is False or value is None:
+            on.pop(key, None)
+        elif value is True:
+            on.setdefault(key, dict(DEFAULTS[key]))
+        elif isinstance(value, dict):
+            try:
+                on[key] = {**on.get(key, DEFAULTS[key]), **_check_params(key, value)}
+            except ConfigError as exc:
+                problems.extend(exc.lines if hasattr(exc, "lines") else [str(exc)])
+        else:
+            problems.append(f"{where}: must be true, false or a mapping of parameters (got {value!r})")
+    if problems:
+        raise ConfigError(*problems)
+    names = []
+    for nm in ORDER:
+        if nm == "vehicle":
+            names.append("marked_vehicle" if any(s in on for s in VEHICLE_SWITCHES) else "vehicle")
+        elif nm in PAPER:
+            if paper_on[nm]:
+                names.append(nm)
+        elif nm in on:
+            names.append(nm)
+    if "marked_vehicle" in names:
+        on["marked_vehicle"] = {"marking": on.get("marking"), "motion_blur": on.get("motion_blur")}
+    return ResolvedEffects(names=tuple(names), params=on)
+
+
+# --------------------------------------------------------------------------- pure functions
+
+
+def _jitter(colour: np.ndarray, gain: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """Contrast ``gain`` around mid-grey and brightness ``offset``, as the background's."""
+    return gain * (colour - 128.0) + 128.0 + offset
+
+
+def _shift_patches(alpha: np.ndarray, dr: np.ndarray, dc: np.ndarray) -> np.ndarray:
+    """Patches ``(m, P, P, ...)`` re-read from an origin moved by ``(dr, dc)`` (zeros outside)."""
+    m, p = alpha.shape[:2]
+    padded = np.zeros((m, 3 * p, 3 * p) + alpha.shape[3:], alpha.dtype)
+    padded[:, p:2 * p, p:2 * p] = alpha
+    k = np.arange(p)
+    rows = np.clip(p + dr[:, None] + k[None, :], 0, 3 * p - 1)
+    cols = np.clip(p + dc[:, None] + k[None, :], 0, 3 * p - 1)
+    return padded[np.arange(m)[:, None, None], rows[:, :, None], cols[:, None, :]]
+
+
+def stamp(images: np.ndarray, img: np.ndarray, row0: np.ndarray, col0: np.ndarray, alpha: np.ndarray,
+          colour: np.ndarray, extra: np.ndarray | None = None, lo: float = 0.0, hi: float = 255.0) -> None:
+    """Blend square patches into images in place: ``x <- x + alpha (colour - x) + extra``.
+
+    Parameters
+    ----------
+    images : (n, H, W, 3) uint8, C-contiguous.
+    img : (m,) image of each patch; row0, col0 : (m,) its top-left pixel (parts outside
+        the image are dropped; ``P <= min(H, W)``).
+    alpha : (m, P, P) coverage in [0, 1]; colour : (m, 3) or (m, P, P, 3).
+    extra : optional (m, P, P, 3) term added after the blend (a second layer already
+        multiplied by its coverage); the result is clipped to ``[lo, hi]`` and rounded.
+    """
+    n, h, w, _ = images.shape
+    p = alpha.shape[1]
+    if img.size == 0:
+        return
+    r0 = np.clip(row0, 0, h - p)
+    c0 = np.clip(col0, 0, w - p)
+    moved = (r0 != row0) | (c0 != col0)
+    colour = np.asarray(colour, np.float32)
+    if moved.any():
+        dr, dc = (r0 - row0)[moved], (c0 - col0)[moved]
+        alpha = alpha.copy()
+        alpha[moved] = _shift_patches(alpha[moved], dr, dc)
+        if colour.ndim == 4:
+            colour = colour.copy()
+            colour[moved] = _shift_patches(colour[moved], dr, dc)
+        if extra is not None:
+            extra = extra.copy()
+            extra[moved] = _shift_patches(extra[moved], dr, dc)
+    s0, s1, s2, s3 = images.strides
+    win = np.lib.stride_tricks.as_strided(images, shape=(n, h, w - p + 1, p, 3), strides=(s0, s1, s2, s2, s3))
+    rows = r0[:, None] + np.arange(p)[None, :]
+    key = (img[:, None], rows, c0[:, None])
+    x = win[key].astype(np.float32)  # (m, P, P, 3)
+    c = colour[:, None, None, :] if colour.ndim == 2 else colour
+    x += alpha[..., None] * (c - x)
+    if extra is not None:
+        x += extra
+    np.clip(x, lo, hi, out=x)
+    x += 0.5
+    win[key] = x.astype(np.uint8)
+
+
+def _grid(p: int, ss: int) -> tuple[np.ndarray, np.ndarray]:
+    """Supersample offsets ``(p*ss, p*ss)`` (u right, v down) from the centre of a ``p x p`` patch."""
+    o = (np.arange(ss) + 0.5) / ss - 0.5
+    g = (np.arange(p)[:, None] + o[None, :]).ravel() - (p - 1) / 2
+    return np.meshgrid(g, g)
+
+
+def _box(p: int, length: float, width: float, angle: float, ss: int = 6, du: float = 0.0, dv: float = 0.0) -> np.ndarray:
+    """Coverage ``(p, p)`` of a rectangle (long side ``length`` at ``angle`` from +u, counter-clockwise
+    as seen on the map) centred at ``(du, dv)`` from the patch centre."""
+    uu, vv = _grid(p, ss)
+    uu, vv = uu - du, vv - dv
+    c, s = math.cos(angle), math.sin(angle)
+    x = c * uu - s * vv  # the map's y is -v
+    y = -s * uu - c * vv
+    inside = (np.abs(x) <= length / 2) & (np.abs(y) <= width / 2)
+    return inside.reshape(p, ss, p, ss).mean(axis=(1, 3)).astype(np.float32)
+
+
+def _disc(p: int, radius: float, ss: int = 6, du: float = 0.0, dv: float = 0.0) -> np.ndarray:
+    uu, vv = _grid(p, ss)
+    inside = np.hypot(uu - du, vv - dv) <= radius
+    return inside.reshape(p, ss, p, ss).mean(axis=(1, 3)).astype(np.float32)
+
+
+class SquareCoverage:
+    """Tent-filtered coverage of a square of side ``side`` px, tabulated over sub-pixel offsets and headings.
+
+    The same construction as the paper's vehicle (render.py): a grid of point masses
+    filling the square, splatted bilinearly (the tent filter), so every coverage map has
+    exactly the square's area and centroid. ``lookup`` is bilinear in the sub-pixel
+    offset and nearest of ``angles`` per quarter turn in the heading.
+    """
+
+    def __init__(self, side: float, offsets: int = 16, angles: int = 32) -> None:
+        self.side, self.q, self.a = float(side), int(offsets), int(angles)
+        e = side / math.sqrt(2.0) + 1.0
+        self.k_min = -int(math.floor(e))
+        p = 2 * int(math.floor(e)) + 2
+        self.patch = p
+        q = self.q
+        m = int(np.clip(round(side * 4), 8, 64))
+        s = ((np.arange(m) + 0.5) / m - 0.5) * side
+        sx, sy = (g.ravel() for g in np.meshgrid(s, s))
+        phi = np.arange(self.a) * (0.5 * math.pi / self.a)
+        c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
+        du = c * sx - sn * sy  # (A, M*M): u east, v south
+        dv = -(sn * sx + c * sy)
+        f = np.arange(q + 1) / q
+        # (Q+1 [u], Q+1 [v], A, M*M) point positions in patch coordinates
+        pu = np.broadcast_to((f[:, None, None, None] - self.k_min) + du[None, None], (q + 1, q + 1, self.a, m * m))
+        pv = np.broadcast_to((f[None, :, None, None] - self.k_min) + dv[None, None], pu.shape)
+        u0, v0 = np.floor(pu), np.floor(pv)
+        wu, wv = pu - u0, pv - v0
+        u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
+        cfg = np.arange((q + 1) * (q + 1) * self.a).reshape(q + 1, q + 1, self.a, 1)
+        acc = np.zeros((q + 1) * (q + 1) * self.a * p * p)
+        w_pt = side * side / (m * m)
+        for dy, wy in ((0, 1 - wv), (1, wv)):
+            for dx, wx in ((0, 1 - wu), (1, wu)):
+                bins = (cfg * p + (v0 + dy)) * p + (u0 + dx)
+                acc += np.bincount(bins.ravel(), (wx * wy).ravel() * w_pt, minlength=acc.size)
+        self.table = np.clip(acc.reshape(-1, p, p), 0.0, 1.0).astype(np.float32)
+
+    def lookup(self, pixels: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``alpha (n, P, P)`` and the patch origin ``row0, col0 (n,)`` for centres ``pixels (n, 2)``."""
+        q = self.q
+        u, v = pixels[:, 0], pixels[:, 1]
+        iu, iv = np.floor(u), np.floor(v)
+        fu, fv = (u - iu) * q, (v - iv) * q
+        qu, qv = np.minimum(fu.astype(np.int64), q - 1), np.minimum(fv.astype(np.int64), q - 1)
+        wu = (fu - qu).astype(np.float32)[:, None, None]
+        wv = (fv - qv).astype(np.float32)[:, None, None]
+        ang = np.mod(np.asarray(theta, dtype=np.float64), 0.5 * math.pi) * (self.a / (0.5 * math.pi))
+        ai = np.rint(ang).astype(np.int64) % self.a
+        base = (qu * (q + 1) + qv) * self.a + ai
+        t = self.table
+        du, dv = (q + 1) * self.a, self.a
+        alpha = (t[base] * (1 - wv) + t[base + dv] * wv) * (1 - wu) + (t[base + du] * (1 - wv) + t[base + du + dv] * wv) * wu
+        return alpha, iv.astype(np.int64) + self.k_min, iu.astype(np.int64) + self.k_min
+
+
+def smeared_coverage(cov: SquareCoverage, pixels: np.ndarray, theta: np.ndarray, length: np.ndarray,
+                     taps: int = 5, pad: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Coverage of the square averaged over ``taps`` positions along the heading (motion blur).
+
+    ``alpha = (1/T) sum_j cov(x + t_j L d)``, ``t_j`` evenly spaced in ``[-1/2, 1/2]``, ``d =
+    (cos theta, -sin theta)`` in pixels: a box smear of length ``L`` centred on the true
+    position, so the smeared coverage keeps the square's area and centroid. Returns
+    ``alpha (n, P + 2 pad, P + 2 pad)`` and its origin; ``pad >= ceil(max L / 2)``.
+    """
+    n = pixels.shape[0]
+    p = cov.patch
+    big = p + 2 * pad
+    iu, iv = np.floor(pixels[:, 0]).astype(np.int64), np.floor(pixels[:, 1]).astype(np.int64)
+    row0, col0 = iv + cov.k_min - pad, iu + cov.k_min - pad
+    out = np.zeros((n, big, big), np.float32)
+    d = np.stack([np.cos(theta), -np.sin(theta)], axis=-1)
+    ts = [0.0] if taps <= 1 else list(np.linspace(-0.5, 0.5, taps))
+    k = np.arange(p)
+    nn = np.arange(n)[:, None, None]
+    for t in ts:
+        a, r0, c0 = cov.lookup(pixels + (t * length)[:, None] * d, theta)
+        rr = (r0 - row0)[:, None, None] + k[None, :, None]
+        cc = (c0 - col0)[:, None, None] + k[None, None, :]
+        out[nn, rr, cc] += a
+    out *= 1.0 / len(ts)
+    return out, row0, col0
+
+
+def white_balance(images: np.ndarray, gains: np.ndarray, lo: int = 0, hi: int = 255) -> None:
+    """Per-image, per-channel gains ``x <- clip(round(g_c x), lo, hi)`` in place (one lookup table per image).
+
+    Parameters
+    ----------
+    images : (n, H, W, 3) uint8; gains : (n, 3) exposure x white-balance gains.
+    """
+    import cv2
+
+    lut = np.clip(np.rint(np.arange(256, dtype=np.float32)[None, :, None] * gains[:, None, :].astype(np.float32)),
+                  lo, hi).astype(np.uint8)
+    for i in range(images.shape[0]):  # one C call per image: cheaper than any numpy pass over the block
+        cv2.LUT(images[i], lut[i][:, None, :], dst=images[i])
+
+
+def apply_shadows(images: np.ndarray, masks: np.ndarray, lo: int = 0) -> None:
+    """Darken images in place by multiplicative masks: ``x <- max(round(x m / 256), lo)``.
+
+    Parameters
+    ----------
+    images : (n, H, W, 3) uint8; masks : (n, H, W) uint16 in [0, 256] (256: no shade).
+    """
+    x = images.astype(np.uint16)
+    x *= masks[..., None]
+    x += 128
+    x >>= 8
+    if lo:
+        np.maximum(x, lo, out=x)
+    images[...] = x
+
+
+def sensor_noise(images: np.ndarray, z: np.ndarray, read: float, shot: float) -> None:
+    """Signal-dependent noise in place: ``x <- clip(round(x + sqrt(read^2 + shot x) z), 0, 255)``.
+
+    ``z (n, H, W, 3)`` are standard normal samples (float32); the variance
+    ``read^2 + shot x`` is the usual Poisson-Gaussian model of a photodiode (shot
+    noise proportional to the signal, read noise constant).
+    """
+    sigma = np.sqrt(read * read + shot * np.arange(256, dtype=np.float32)).astype(np.float32)
+    y = sigma[images]
+    y *= z
+    y += images
+    np.clip(y, 0, 255, out=y)
+    y += 0.5
+    images[...] = y.astype(np.uint8)
+
+
+def jpeg(images: np.ndarray, quality: int) -> np.ndarray:
+    """JPEG-compress and decompress each image (baseline, 4:2:0, IJG ``quality``), ``(n, H, W, 3)`` uint8.
+
+    The images are encoded as one tall mosaic: every 16 x 16 MCU lies inside one image
+    when ``H`` and ``W`` are multiples of 16 (others are padded by edge replication and
+    cropped), so the result equals compressing each image alone (tested) at a fraction
+    of the per-call cost. Colour order is handled (RGB in, RGB out).
+    """
+    import cv2
+
+    n, h, w, _ = images.shape
+    ph, pw = -h % 16, -w % 16
+    x = images[..., ::-1]
+    if ph or pw:
+        x = np.pad(x, ((0, 0), (0, ph), (0, pw), (0, 0)), mode="edge")
+    big = np.ascontiguousarray(x).reshape(n * (h + ph), w + pw, 3)
+    ok, buf = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:  # pragma: no cover - OpenCV built without JPEG
+        raise RuntimeError("OpenCV could not encode JPEG")
+    dec = cv2.imdecode(buf, cv2.IMREAD_COLOR).reshape(n, h + ph, w + pw, 3)
+    return np.ascontiguousarray(dec[:, :h, :w, ::-1])
+
+
+def perspective_map(size: int, degrees: float, azimuth_degrees: float) -> tuple[np.ndarray, np.ndarray]:
+    """Source coordinates ``(map_u, map_v)`` ``(size, size)`` float32 of a camera tilted by ``degrees``.
+
+    A pinhole camera at height ``f`` (one focal length, the image half-width over
+    ``tan(fov/2)`` with a 60 degree field of view) above the image centre, rotated by
+    ``degrees`` about the horizontal axis perpendicular to the azimuth, sees the ground
+    through the homography ``H = K R K^-1``; the map gives, for each output pixel, the
+    pixel of the vertical view it shows.
+    """
+    c = (size - 1) / 2.0
+    f = (size / 2.0) / math.tan(math.radians(30.0))
+    kmat = np.array([[f, 0, c], [0, f, c], [0, 0, 1.0]])
+    az = math.radians(azimuth_degrees)
+    axis = np.array([-math.sin(az), -math.cos(az), 0.0])  # image axes: u east, v south
+    t = math.radians(degrees)
+    kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    rot = np.eye(3) + math.sin(t) * kx + (1 - math.cos(t)) * kx @ kx
+    hmat = kmat @ rot @ np.linalg.inv(kmat)
+    vv, uu = np.mgrid[0:size, 0:size].astype(np.float64)
+    pts = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])
+    src = hmat @ pts
+    mu = (src[0] / src[2]).reshape(size, size).astype(np.float32)
+    mv = (src[1] / src[2]).reshape(size, size).astype(np.float32)
+    return mu, mv
+
+
+def warp(images: np.ndarray, map_u: np.ndarray, map_v: np.ndarray) -> None:
+    """Resample every image through the same map (bilinear, edge replicated), in place.
+
+    The block is remapped as one tall image whose map is the per-image map tiled with a
+    row offset per image; source rows are clipped to their own image first, so no image
+    reads its neighbour.
+    """
+    import cv2
+
+    n, h, w, _ = images.shape
+    mv = np.clip(map_v, 0, h - 1)[None] + (h * np.arange(n, dtype=np.float32))[:, None, None]
+    mu = np.broadcast_to(np.clip(map_u, 0, w - 1)[None], mv.shape)
+    big = images.reshape(n * h, w, 3)
+    out = cv2.remap(big, np.ascontiguousarray(mu.reshape(n * h, w)), mv.reshape(n * h, w), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    images[...] = out.reshape(n, h, w, 3)
+
+
+# --------------------------------------------------------------------------- effects
+
+
+class _Fx:
+    """Base of this module's effects (the Effect interface of render.py, duck-typed).
+
+    ``draws`` uniforms per image, ``apply(frame)`` in place; ``randomizes`` effects are
+    skipped for clean images (``render(states, rng=None)``).
+    """
+
+    name: ClassVar[str] = ""
+    draws: int = 0
+    randomizes: bool = True
+
+    def __init__(self, r, cfg) -> None:
+        self.r = r
+        params = getattr(r, "effect_params", None) or {}
+        self.p = params.get(self.name) or dict(DEFAULTS.get(self.name, {}))
+
+    def apply(self, frame) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def _lohi(self) -> tuple[int, int]:
+        m = int(getattr(self.r, "margin", 0))
+        return m, 255 - m
+
+
+RED_CAR = np.array([[205, 28, 32], [225, 40, 36], [185, 22, 30]], np.float64)
+ROOF = np.array([[190, 62, 46], [205, 40, 36], [165, 48, 40]], np.float64)
+DARK_CAR = np.array([42.0, 44.0, 50.0])
+BRAKE = np.array([250.0, 24.0, 20.0])
+CANOPY = np.array([38.0, 74.0, 34.0])
+CONCRETE = np.array([168.0, 166.0, 160.0])
+RAIL = np.array([70.0, 70.0, 74.0])
+WHITE = np.array([244.0, 244.0, 240.0])
+
+
+class RedObjects(_Fx):
+    """Parked red cars, red roofs and dark cars with lit brake lights: red that is not the vehicle.
+
+    Shapes come from banks drawn once (16 headings, supersampled coverage); each image
+    draws a count per kind and, per object, a place, a heading and a colour. With
+    probability ``near`` the first red car is parked right beside the vehicle (its edge
+    one to three pixels from the vehicle's), which pulls a colour centroid by about a
+    pixel and more; no object overlaps the vehicle itself.
+    """
+
+    name = "red_objects"
+    ANGLES = 16
+
+    def __init__(self, r, cfg) -> None:
+        super().__init__(r, cfg)
+        self.k = (int(self.p["cars"]), int(self.p["roofs"]), int(self.p["brake_lights"]))
+        self.kmax = max(1, *self.k)
+        self.draws = 3 + 1 + 4 * sum(self.k)
+        s = float(r.side_px)  # the vehicle's side: cars are s long, s/2 wide
+        angles = np.arange(self.ANGLES) * (math.pi / self.ANGLES)
+        self.p_car = int(2 * math.ceil(s * 0.56 + 1) + 1)
+        self.cars = np.stack([_box(self.p_car, s, 0.5 * s, a) for a in angles])
+        self.p_roof = int(2 * math.ceil(s * 1.42 + 1) + 1)
+        self.roofs = np.stack([_box(self.p_roof, 2.0 * s, 1.6 * s, a) for a in angles])
+        # roof ridge: a darker line along the long axis
+        self.ridges = np.stack([_box(self.p_roof, 2.0 * s, 0.25 * s, a) for a in angles])
+        lights = []
+        for a in angles:
+            c, sn = math.cos(a), math.sin(a)
+            acc = np.zeros((self.p_car, self.p_car), np.float32)
+            for side in (-1.0, 1.0):
+                # rear corners: -0.42 s along the car, +-0.17 s across (map frame; v = -y)
+                x, y = -0.42 * s, side * 0.17 * s
+                du, dv = c * x - sn * y, -(sn * x + c * y)
+                acc = np.maximum(acc, _disc(self.p_car, 0.16 * s + 0.25, du=du, dv=dv))
+            lights.append(acc)
+        self.brakes = np.stack(lights)
+        self.r_car = self.p_car / 2.0
+        self.r_roof = self.p_roof / 2.0
+
+    def _places(self, u: np.ndarray, frame, radius: float, near: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Object centres (integer pixels) from uniforms ``u (m, 2)``, kept off the vehicle."""
+        h, w = frame.images.shape[1:3]
+        veh = frame.pixels[: u.shape[0]] if near is None else frame.pixels
+        cu, cv = u[:, 0] * w, u[:, 1] * h
+        keep = self.r.vehicle_reach + radius * 0.75 + 0.5
+        d = np.hypot(cu - veh[:, 0], cv - veh[:, 1])
+        ang = np.arctan2(cv - veh[:, 1], cu - veh[:, 0])
+        want = np.maximum(d, keep)
+        if near is not None:
+            want = np.where(near, keep + 2.0 * u[:, 0], want)
+            ang = np.where(near, 2 * math.pi * u[:, 1], ang)
+        cu = veh[:, 0] + want * np.cos(ang)
+        cv = veh[:, 1] + want * np.sin(ang)
+        return np.rint(cu).astype(np.int64), np.rint(cv).astype(np.int64)
+
+    def apply(self, frame) -> None:
+        u = frame.draws[self.name]
+        n = frame.n
+        lo, hi = self._lohi()
+        counts = [np.minimum((u[:, i] * (k + 1)).astype(np.int64), k) for i, k in enumerate(self.k)]
+        near = u[:, 3] < self.p["near"]
+        c = 4
+        kinds = (("car", self.cars, self.p_car), ("roof", self.roofs, self.p_roof), ("brake", self.brakes, self.p_car))
+        for kind_i, (kind, bank, p) in enumerate(kinds):
+            for j in range(self.k[kind_i]):
+                uu = u[:, c:c + 4]
+                c += 4
+                first_car = kind == "car" and j == 0
+                on = np.nonzero((counts[kind_i] > j) | (near if first_car else False))[0]
+                if on.size == 0:
+                    continue
+                place_near = near[on] if first_car else None
+                # frame.pixels of the selected images
+                sub = _Sub(frame, on)
+                cu, cv = self._places(uu[on, :2], sub, p / 2.0, place_near)
+                ai = np.minimum((uu[on, 2] * self.ANGLES).astype(np.int64), self.ANGLES - 1)
+                ci = np.minimum((uu[on, 3] * 3).astype(np.int64), 2)
+                g, o = frame.gain[on, None], frame.offset[on, None]
+                half = p // 2
+                if kind == "car":
+                    col = np.clip(_jitter(RED_CAR[ci], g, o), lo, hi)
+                    stamp(frame.images, on, cv - half, cu - half, bank[ai], col, lo=lo, hi=hi)
+                elif kind == "roof":
+                    col = np.clip(_jitter(ROOF[ci], g, o), lo, hi)
+                    ridge = np.clip(_jitter(ROOF[ci] * 0.7, g, o), lo, hi)
+                    extra = self.ridges[ai][..., None] * (ridge - col)[:, None, None, :]
+                    stamp(frame.images, on, cv - half, cu - half, bank[ai], col, extra=extra.astype(np.float32),
+                          lo=lo, hi=hi)
+                else:
+                    body = np.clip(_jitter(DARK_CAR[None], g, o), lo, hi)
+                    light = np.clip(_jitter(BRAKE[None], g, o), lo, hi)
+                    extra = self.brakes[ai][..., None] * (light - body)[:, None, None, :]
+                    stamp(frame.images, on, cv - half, cu - half, self.cars[ai], body, extra=extra.astype(np.float32),
+                          lo=lo, hi=hi)
+
+
+class _Sub:
+    """The rows ``idx`` of a frame (pixels, theta, images' shape) for placement."""
+
+    def __init__(self, frame, idx: np.ndarray) -> None:
+        self.images = frame.images
+        self.pixels = frame.pixels[idx]
+        self.theta = frame.theta[idx]
+
+
+class MarkedVehicle(_Fx):
+    """The vehicle with a white roof square (``marking``) and smeared along its heading (``motion_blur``).
+
+    The red body and the white square are both tent-filtered squares (exact area and
+    centroid, see :class:`SquareCoverage`); the blend is linear,
+    ``x <- x + A_body (red - x) + A_mark (white - red)``. Motion blur averages the
+    coverage over five positions along the heading spread over a length drawn uniformly
+    in ``[0, max_px]`` (a static camera sees only the moving vehicle smeared); clean
+    images are drawn without blur. The label stays the centre of the smear.
+    """
+
+    name = "marked_vehicle"
+    randomizes = False
+
+    def __init__(self, r, cfg) -> None:
+        super().__init__(r, cfg)
+        mk, mb = self.p.get("marking"), self.p.get("motion_blur")
+        self.body = SquareCoverage(r.side_px)
+        self.mark = SquareCoverage(r.side_px * float(mk["size"])) if mk else None
+        self.max_px = float(mb["max_px"]) if mb else 0.0
+        self.draws = 1 if mb else 0
+        self.pad = int(math.ceil(self.max_px / 2)) + 1
+        self.colour = np.asarray(r.config.vehicle_color, dtype=np.float64)
+
+    def apply(self, frame) -> None:
+        n = frame.n
+        lo, hi = self._lohi()
+        if frame.clean or not self.draws:
+            length = np.zeros(n)
+        else:
+            length = frame.draws[self.name][:, 0] * self.max_px
+        taps = 5 if self.max_px > 0 else 1
+        a_body, row0, col0 = smeared_coverage(self.body, frame.pixels, frame.theta, length, taps, self.pad)
+        red = np.clip(_jitter(self.colour[None], frame.gain[:, None], frame.offset[:, None]), lo, hi)
+        extra = None
+        if self.mark is not None:
+            # the same origin: pad the smaller square's patch to the body's
+            extra_pad = self.pad + (self.body.patch - self.mark.patch) // 2
+            a_mark, r1, c1 = smeared_coverage(self.mark, frame.pixels, frame.theta, length, taps, extra_pad)
+            big = a_body.shape[1]
+            if a_mark.shape[1] != big or np.any(r1 != row0) or np.any(c1 != col0):
+                a_mark = _align(a_mark, r1 - row0, c1 - col0, big)
+            white = np.clip(_jitter(WHITE[None], frame.gain[:, None], frame.offset[:, None]), lo, hi)
+            extra = (a_mark[..., None] * (white - red)[:, None, None, :]).astype(np.float32)
+        stamp(frame.images, np.arange(n), row0, col0, a_body, red, extra=extra, lo=lo, hi=hi)
+
+
+def _align(a: np.ndarray, dr: np.ndarray, dc: np.ndarray, size: int) -> np.ndarray:
+    """Patches ``a (n, p, p)`` with origin offsets ``(dr, dc)`` placed into ``(n, size, size)`` patches."""
+    n, p, _ = a.shape
+    out = np.zeros((n, size + 2 * p, size + 2 * p), a.dtype)
+    k = np.arange(p)
+    rr = (dr + p)[:, None, None] + k[None, :, None]
+    cc = (dc + p)[:, None, None] + k[None, None, :]
+    out[np.arange(n)[:, None, None], rr, cc] = a
+    return out[:, p:p + size, p:p + size]
+
+
+class Occlusion(_Fx):
+    """Tree canopies and bridges over part of the vehicle; the label stays the true position.
+
+    A canopy (disc of 2.2 to 3.5 vehicle half-sides, textured dark green) or a bridge (a
+    concrete band with dark rails, 1.2 to 1.8 vehicle sides wide, across the whole
+    image at a random angle) is placed so that its edge passes ``cover * side`` or less
+    beyond the vehicle's centre: part of the vehicle is hidden, its centre never.
+    """
+
+    name = "occlusion"
+    draws = 6
+
+    def __init__(self, r, cfg) -> None:
+        super().__init__(r, cfg)
+        s = float(r.side_px)
+        self.s = s
+        self.radii = np.linspace(1.1 * s, 1.75 * s, 6)
+        self.p_tree = int(2 * math.ceil(self.radii[-1] + 1) + 1)
+        rng = np.random.default_rng(np.random.SeedSequence([r.config.texture_seed, 21]))
+        self.trees = np.stack([_disc(self.p_tree, rad) for rad in self.radii])
+        tex = rng.standard_normal((len(self.radii), self.p_tree, self.p_tree, 1)).astype(np.float32)
+        self.tree_tex = 10.0 * tex  # leaf texture, grey levels
+
+    def apply(self, frame) -> None:
+        u = frame.draws[self.name]
+        lo, hi = self._lohi()
+        s = self.s
+        # edge of the occluder at signed distance e in [-cover s, 0.5 s] ... beyond the centre: e < 0 hides it
+        edge = (0.5 - u[:, 1] * (0.5 + self.p["cover"])) * s
+        ang = 2 * math.pi * u[:, 2]
+        tree = u[:, 0] < self.p["trees"]
+        bridge = (~tree) & (u[:, 0] < self.p["trees"] + self.p["bridges"])
+        idx = np.nonzero(tree)[0]
+        if idx.size:
+            ri = np.minimum((u[idx, 3] * len(self.radii)).astype(np.int64), len(self.radii) - 1)
+            rad = self.radii[ri]
+            dist = rad + edge[idx]
+            cu = frame.pixels[idx, 0] + dist * np.cos(ang[idx])
+            cv = frame.pixels[idx, 1] + dist * np.sin(ang[idx])
+            icu, icv = np.rint(cu).astype(np.int64), np.rint(cv).astype(np.int64)
+            # sub-pixel centre: re-draw the disc at the fractional offset from the bank's nearest radius
+            p = self.p_tree
+            alpha = np.stack([_disc(p, float(rr), ss=4, du=float(fu), dv=float(fv))
+                              for rr, fu, fv in zip(rad, cu - icu, cv - icv, strict=True)]) if idx.size <= 64 else \
+                self.trees[ri]
+            g, o = frame.gain[idx, None], frame.offset[idx, None]
+            col = _jitter(CANOPY[None], g, o)[:, None, None, :] + self.tree_tex[ri] * (1.0 - 0.5 * (u[idx, 4] > 0.5))[:, None, None, None]
+            col = np.clip(col, lo, hi).astype(np.float32)
+            stamp(frame.images, idx, icv - p // 2, icu - p // 2, alpha, col, lo=lo, hi=hi)
+        idx = np.nonzero(bridge)[0]
+        if idx.size:
+            h, w = frame.images.shape[1:3]
+            width = s * (1.2 + 0.6 * u[idx, 3])
+            nrm = np.stack([np.cos(ang[idx]), np.sin(ang[idx])], axis=-1)
+            centre = frame.pixels[idx] + (width / 2 + edge[idx])[:, None] * nrm
+            vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
+            d = (uu[None] - centre[:, 0, None, None]) * nrm[:, 0, None, None] + \
+                (vv[None] - centre[:, 1, None, None]) * nrm[:, 1, None, None]
+            half = (width / 2)[:, None, None].astype(np.float32)
+            alpha = np.clip(half + 0.5 - np.abs(d), 0.0, 1.0)
+            rail = np.clip(np.abs(d) - (half - 1.0) + 0.5, 0.0, 1.0)[..., None]
+            g, o = frame.gain[idx, None], frame.offset[idx, None]
+            conc = _jitter(CONCRETE[None], g, o)[:, None, None, :]
+            rl = _jitter(RAIL[None], g, o)[:, None, None, :]
+            col = (conc + rail * (rl - conc)).astype(np.float32)
+            x = frame.images[idx].astype(np.float32)
+            x += alpha[..., None] * (col - x)
+            np.clip(x, lo, hi, out=x)
+            x += 0.5
+            frame.images[idx] = x.astype(np.uint8)
+
+
+class Shadows(_Fx):
+    """Long cast shadows of a low sun: one of 32 masks drawn once per scene, per shaded image.
+
+    Each mask holds the shadows of eight to fourteen casters (trees and buildings, many
+    outside the view) swept along one sun azimuth by about ``length_px``; the soft edge is
+    a penumbra of about a pixel. Inside a shadow the image is darkened by ``strength``.
+    """
+
+    name = "shadows"
+    draws = 2
+    BANK = 32
+
+    def __init__(self, r, cfg) -> None:
+        super().__init__(r, cfg)
+        import cv2
+
+        size = r.camera.size
+        rng = np.random.default_rng(np.random.SeedSequence([r.config.texture_seed, 31]))
+        ss = 2
+        o = (np.arange(ss) + 0.5) / ss - 0.5
+        g = (np.arange(size)[:, None] + o[None, :]).ravel()
+        uu, vv = np.meshgrid(g, g)
+        masks = np.empty((self.BANK, size, size), np.uint16)
+        length = float(self.p["length_px"])
+        for b in range(self.BANK):
+            az = rng.uniform(0, 2 * math.pi)
+            d = np.array([math.cos(az), math.sin(az)])
+            shade = np.zeros(uu.shape, bool)
+            for _ in range(int(rng.integers(8, 15))):
+                c0 = rng.uniform(-0.2 * size, 1.2 * size, 2)
+                rad = rng.uniform(0.03, 0.09) * size
+                ln = length * rng.uniform(0.6, 1.4)
+                rel_u, rel_v = uu - c0[0], vv - c0[1]
+                t = np.clip(rel_u * d[0] + rel_v * d[1], 0.0, ln)
+                dist = np.hypot(rel_u - t * d[0], rel_v - t * d[1])
+                shade |= dist <= rad
+            cov = shade.reshape(size, ss, size, ss).mean(axis=(1, 3)).astype(np.float32)
+            cov = cv2.GaussianBlur(cov, (0, 0), 0.6)
+            masks[b] = np.rint(256.0 * (1.0 - float(self.p["strength"]) * cov)).astype(np.uint16)
+        self.masks = masks
+
+    def apply(self, frame) -> None:
+        u = frame.draws[self.name]
+        idx = np.nonzero(u[:, 0] < self.p["probability"])[0]
+        if idx.size == 0:
+            return
+        k = np.minimum((u[idx, 1] * self.BANK).astype(np.int64), self.BANK - 1)
+        sub = frame.images[idx]
+        apply_shadows(sub, self.masks[k], lo=self._lohi()[0])
+        frame.images[idx] = sub
+
+
+class WhiteBalance(_Fx):
+    """Exposure (+-``exposure`` stops) and red/blue gains (+-``balance``) per image."""
+
+    name = "white_balance"
+    draws = 3
+
+    def apply(self, frame) -> None:
+        u = frame.draws[self.name]
+        e = 2.0 ** (self.p["exposure"] * (2 * u[:, 0] - 1))
+        b = self.p["balance"]
+        gains = np.stack([e * (1 + b * (2 * u[:, 1] - 1)), e, e * (1 + b * (2 * u[:, 2] - 1))], axis=-1)
+        lo, hi = self._lohi()
+        white_balance(frame.images, gains, lo, hi)
+
+
+class Tilt(_Fx):
+    """A camera tilted by ``degrees`` towards ``azimuth_degrees``: one fixed perspective warp of every image.
+
+    Applied to clean images as well (it is the camera, not a nuisance). The label stays
+    the world state: the vehicle appears where the tilted camera sees it.
+    """
+
+    name = "tilt"
+    randomizes = False
+
+    def __init__(self, r, cfg) -> None:
+        super().__init__(r, cfg)
+        self.map_u, self.map_v = perspective_map(r.camera.size, float(self.p["degrees"]),
+                                                 float(self.p["azimuth_degrees"]))
+
+    def apply(self, frame) -> None:
+        warp(frame.images, self.map_u, self.map_v)
+
+
+class SensorNoise(_Fx):
+    """Poisson-Gaussian sensor noise (``read``, ``shot``) from a bank of normals at a random offset per image."""
+
+    name = "sensor_noise"
+    draws = 1
+
+    def __init__(self, r, cfg) -> None:
+        super().__init__(r, cfg)
+        rng = np.random.default_rng(np.random.SeedSequence([r.config.texture_seed, 41]))
+        self.nbytes = int(np.prod(r.image_shape))
+        size = max(1 << 21, 4 * self.nbytes)
+        self.bank = np.clip(rng.standard_normal(size, dtype=np.float32), -4, 4)
+        self.windows = np.lib.stride_tricks.sliding_window_view(self.bank, self.nbytes)
+        self.span = size - self.nbytes + 1
+
+    def apply(self, frame) -> None:
+        off = (frame.draws[self.name][:, 0] * self.span).astype(np.int64)
+        z = self.windows[off].reshape(frame.images.shape)
+        sensor_noise(frame.images, z, float(self.p["read"]), float(self.p["shot"]))
+
+
+class Jpeg(_Fx):
+    """JPEG compression artefacts at ``quality`` (deterministic; see :func:`jpeg`)."""
+
+    name = "jpeg"
+
+    def apply(self, frame) -> None:
+        frame.images[...] = jpeg(frame.images, int(self.p["quality"]))
+
+
+EFFECTS: dict[str, type] = {
+    "red_objects": RedObjects,
+    "marked_vehicle": MarkedVehicle,
+    "occlusion": Occlusion,
+    "shadows": Shadows,
+    "tilt": Tilt,
+    "white_balance": WhiteBalance,
+    "sensor_noise": SensorNoise,
+    "jpeg": Jpeg,
+}
+"""This module's effects by pipeline name (render.py merges them into its registry)."""

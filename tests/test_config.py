@@ -1,0 +1,108 @@
+"""The experiment file: good files load, every bad input fails with one clear line naming place and fix."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from percopt_cli.cli.main import app
+from percopt_cli.config import ExperimentConfig, config_to_dict, config_to_yaml, load_config
+from percopt_cli.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "roundabout.yaml"
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "x.yaml"
+    p.write_text(text)
+    return p
+
+
+def _problems(path, overrides=None) -> tuple[str, ...]:
+    with pytest.raises(ConfigError) as exc:
+        load_config(path, overrides)
+    return exc.value.problems
+
+
+def test_the_paper_config_and_the_defaults_load():
+    cfg = load_config(CONFIG)
+    assert cfg.camera.size == 64 and cfg.dataset.n == 94_500
+    assert cfg.scene.start == (-0.87, -0.14, 0.0) and len(cfg.scene.waypoints) == 5
+    assert cfg.scene.roundabout.center == (0.32, -0.11) and cfg.scene.roundabout.island_radius == 0.25
+    assert config_to_dict(load_config(None)) == config_to_dict(ExperimentConfig())
+    # show -> load round trip
+    assert config_to_dict(ExperimentConfig.model_validate(yaml.safe_load(config_to_yaml(cfg)))) == config_to_dict(cfg)
+
+
+def test_set_overrides_and_seed():
+    cfg = load_config(CONFIG, ["camera.size=96", "scene.obstacles[1].radius=0.04", "render.randomize={noise: 0}"], seed=9)
+    assert cfg.camera.size == 96 and cfg.scene.obstacles[1].radius == 0.04 and cfg.seed == 9
+    assert cfg.render.randomize.noise == 0 and cfg.render.randomize.brightness == 0.08
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("camera:\n  size: 64\n  zoom: 2\n", "x.yaml:3: camera.zoom: unknown key"),
+        ("camera:\n  size: big\n", "x.yaml:2: camera.size: Input should be a valid integer"),
+        ("camera:\n  size: 0\n", "x.yaml:2: camera.size: must be >= 16 (got 0)"),
+        ("scene:\n  obstacles:\n  - kind: disc\n    center: [0, 0]\n    radius: -0.1\n",
+         "x.yaml:5: scene.obstacles[0].radius: must be > 0"),
+        ("scene:\n  start: [2.5, 0.0, 0.0]\n", "scene: start: [2.5, 0.0] is outside the workspace"),
+        ("scene:\n  waypoints: [[0.32, -0.11]]\n", "scene: waypoints[0]: [0.32, -0.11] lies inside obstacles[0] (island)"),
+        ("camera:\n  center: [5.0, 5.0]\n  extent: 1.0\n", "sees none of the road; move camera.center or enlarge camera.extent"),
+        ("dataset:\n  n: 0\n", "x.yaml:2: dataset.n: must be >= 1 (got 0)"),
+    ],
+)
+def test_bad_files_fail_with_one_line_each(tmp_path, text, expected):
+    problems = _problems(_write(tmp_path, text))
+    assert len(problems) == 1, problems
+    assert expected in problems[0], problems[0]
+    assert problems[0].startswith(str(tmp_path / "x.yaml"))
+
+
+def test_yaml_syntax_error_names_line_and_column(tmp_path):
+    (p,) = _problems(_write(tmp_path, "camera:\n  size: [64\n  center: 1\n"))
+    assert p.startswith(f"{tmp_path / 'x.yaml'}:3:") and "YAML syntax error" in p
+
+
+def test_missing_and_unreadable_files(tmp_path):
+    (p,) = _problems(tmp_path / "none.yaml")
+    assert p == f"{tmp_path / 'none.yaml'}: config file not found"
+    (p,) = _problems(tmp_path)
+    assert "is a directory" in p
+    bad = tmp_path / "bin.yaml"
+    bad.write_bytes(b"\xff\xfe\x00bad")
+    (p,) = _problems(bad)
+    assert "cannot read config file" in p
+
+
+def test_bad_set_is_named_as_such():
+    (p,) = _problems(CONFIG, ["camera.size=-3"])
+    assert p == "--set: camera.size: must be >= 16 (got -3)"
+    (p,) = _problems(CONFIG, ["camera.size"])
+    assert p == "--set camera.size: expected section.key=value"
+    (p,) = _problems(CONFIG, ["camera.colour=1"])
+    assert p == "--set: camera.colour: unknown key"
+
+
+def test_several_problems_give_several_lines(tmp_path):
+    problems = _problems(_write(tmp_path, "camera:\n  size: 0\n  extent: -1\n"))
+    assert len(problems) == 2
+
+
+def test_config_show_and_schema_commands():
+    runner = CliRunner()
+    res = runner.invoke(app, ["config", "show", str(CONFIG), "--set", "camera.size=32"])
+    assert res.exit_code == 0
+    assert yaml.safe_load(res.stdout)["camera"]["size"] == 32
+    res = runner.invoke(app, ["config", "schema"])
+    schema = json.loads(res.stdout)
+    assert res.exit_code == 0 and "camera" in schema["properties"]
+    res = runner.invoke(app, ["config", "show", "nope.yaml"])
+    assert res.exit_code == 2 and res.stderr.strip() == "error: nope.yaml: config file not found"
