@@ -98,7 +98,7 @@ train:
   batch_size: 256
   lr: 0.003
   weight_decay: 0.0001
-  split: [0.1, 0.05, 0.05]
+  split: [0.05, 0.05, 0.06]
   max_test: 5000
   delta: 0.01
   augment: true

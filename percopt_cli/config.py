@@ -333,7 +333,8 @@ class TrainConfig(Section):
     lr: float = Field(3e-3, gt=0, description="Peak learning rate.")
     weight_decay: float = Field(1e-4, ge=0, description="AdamW weight decay.")
     split: tuple[float, float, float] = Field(
-        (0.1, 0.05, 0.05), description="Validation, calibration and test fractions (train: the rest)."
+        (0.05, 0.05, 0.06),
+        description="Validation, calibration and test fractions (train: the rest); test is capped at max_test.",
     )
     max_test: int = Field(5_000, ge=1, description="Cap on the test split size, images.")
     delta: float = Field(0.01, gt=0, lt=1, description="Miscoverage of the conformal bound eps_hat (confidence 1 - delta).")

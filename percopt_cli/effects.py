@@ -228,7 +228,7 @@ def resolve(difficulty: str, overrides: dict[str, Any] | None = None) -> Resolve
             try:
                 on[key] = {**on.get(key, DEFAULTS[key]), **_check_params(key, value)}
             except ConfigError as exc:
-                problems.extend(exc.lines if hasattr(exc, "lines") else [str(exc)])
+                problems.extend(exc.problems)
         else:
             problems.append(f"{where}: must be true, false or a mapping of parameters (got {value!r})")
     if problems:
@@ -407,16 +407,16 @@ def smeared_coverage(cov: SquareCoverage, pixels: np.ndarray, theta: np.ndarray,
     big = p + 2 * pad
     iu, iv = np.floor(pixels[:, 0]).astype(np.int64), np.floor(pixels[:, 1]).astype(np.int64)
     row0, col0 = iv + cov.k_min - pad, iu + cov.k_min - pad
-    out = np.zeros((n, big, big), np.float32)
+    out = np.zeros(n * big * big, np.float32)
     d = np.stack([np.cos(theta), -np.sin(theta)], axis=-1)
     ts = [0.0] if taps <= 1 else list(np.linspace(-0.5, 0.5, taps))
-    k = np.arange(p)
-    nn = np.arange(n)[:, None, None]
+    grid = (np.arange(p)[:, None] * big + np.arange(p)[None, :]).ravel()
+    base = np.arange(n) * (big * big)
     for t in ts:
         a, r0, c0 = cov.lookup(pixels + (t * length)[:, None] * d, theta)
-        rr = (r0 - row0)[:, None, None] + k[None, :, None]
-        cc = (c0 - col0)[:, None, None] + k[None, None, :]
-        out[nn, rr, cc] += a
+        idx = (base + (r0 - row0) * big + (c0 - col0))[:, None] + grid[None, :]
+        out[idx] += a.reshape(n, -1)  # one tap: no index repeats
+    out = out.reshape(n, big, big)
     out *= 1.0 / len(ts)
     return out, row0, col0
 
@@ -437,57 +437,69 @@ def white_balance(images: np.ndarray, gains: np.ndarray, lo: int = 0, hi: int = 
 
 
 def apply_shadows(images: np.ndarray, masks: np.ndarray, lo: int = 0) -> None:
-    """Darken images in place by multiplicative masks: ``x <- max(round(x m / 256), lo)``.
+    """Darken images in place by multiplicative masks: ``x <- max(round(x m / 255), lo)``.
 
     Parameters
     ----------
-    images : (n, H, W, 3) uint8; masks : (n, H, W) uint16 in [0, 256] (256: no shade).
+    images : (n, H, W, 3) uint8; masks : (n, H, W, 3) uint8, 255 meaning no shade.
     """
-    x = images.astype(np.uint16)
-    x *= masks[..., None]
-    x += 128
-    x >>= 8
+    import cv2
+
+    n = images.shape[0]
+    flat = images.reshape(n, -1)
+    cv2.multiply(flat, masks.reshape(n, -1), dst=flat, scale=1.0 / 255.0)
     if lo:
-        np.maximum(x, lo, out=x)
-    images[...] = x
+        cv2.max(flat, lo, dst=flat)
 
 
-def sensor_noise(images: np.ndarray, z: np.ndarray, read: float, shot: float) -> None:
-    """Signal-dependent noise in place: ``x <- clip(round(x + sqrt(read^2 + shot x) z), 0, 255)``.
+def sensor_noise(images: np.ndarray, z16: np.ndarray, read: float, shot: float) -> None:
+    """Signal-dependent noise in place: ``x <- clip(x + round(sigma(x) z), 0, 255)``, ``sigma^2 = read^2 + shot x``.
 
-    ``z (n, H, W, 3)`` are standard normal samples (float32); the variance
-    ``read^2 + shot x`` is the usual Poisson-Gaussian model of a photodiode (shot
-    noise proportional to the signal, read noise constant).
+    The variance ``read^2 + shot x`` is the usual Poisson-Gaussian model of a photodiode
+    (shot noise proportional to the signal, read noise constant). ``z16 (n, H, W, 3)``
+    int16 are standard normal samples times 16 (|z| <= 4); ``sigma`` is tabulated per
+    grey level in 1/16 grey levels, so ``sigma z = (16 sigma)(16 z) / 256`` in integer
+    arithmetic (OpenCV, saturating, one pass each).
     """
-    sigma = np.sqrt(read * read + shot * np.arange(256, dtype=np.float32)).astype(np.float32)
-    y = sigma[images]
-    y *= z
-    y += images
-    np.clip(y, 0, 255, out=y)
-    y += 0.5
-    images[...] = y.astype(np.uint8)
+    import cv2
+
+    n = images.shape[0]
+    sigma = np.sqrt(read * read + shot * np.arange(256, dtype=np.float64))
+    lut = np.clip(np.rint(16.0 * sigma), 0, 255).astype(np.uint8)
+    flat = images.reshape(n, -1)
+    sig = cv2.LUT(flat, lut)
+    noise = cv2.multiply(sig, z16.reshape(n, -1), scale=1.0 / 256.0, dtype=cv2.CV_16S)
+    cv2.add(flat, noise, dst=flat, dtype=cv2.CV_8U)
 
 
 def jpeg(images: np.ndarray, quality: int) -> np.ndarray:
     """JPEG-compress and decompress each image (baseline, 4:2:0, IJG ``quality``), ``(n, H, W, 3)`` uint8.
 
-    The images are encoded as one tall mosaic: every 16 x 16 MCU lies inside one image
-    when ``H`` and ``W`` are multiples of 16 (others are padded by edge replication and
-    cropped), so the result equals compressing each image alone (tested) at a fraction
-    of the per-call cost. Colour order is handled (RGB in, RGB out).
+    The images are encoded as one tall mosaic, each followed by a 16-row grey gap: every
+    16 x 16 MCU lies inside one image or one gap when ``H`` and ``W`` are multiples of 16
+    (others are padded by edge replication and cropped), and the decoder's chroma
+    upsampling, which reads the neighbouring chroma rows, sees the constant gap rather
+    than the next image. So the result does not depend on the other images of the batch
+    (tested), at a fraction of the per-image call cost. RGB in, RGB out.
     """
     import cv2
 
     n, h, w, _ = images.shape
     ph, pw = -h % 16, -w % 16
-    x = images[..., ::-1]
-    if ph or pw:
-        x = np.pad(x, ((0, 0), (0, ph), (0, pw), (0, 0)), mode="edge")
-    big = np.ascontiguousarray(x).reshape(n * (h + ph), w + pw, 3)
-    ok, buf = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    hh = h + ph + 16
+    big = np.full((n + 1, hh, w + pw, 3), 128, np.uint8)  # an extra leading gap above the first image
+    body = big[1:, :h, :w]
+    body[...] = images[..., ::-1]
+    if ph:
+        big[1:, h:h + ph, :w] = images[:, -1:, :, ::-1]
+    if pw:
+        big[1:, : h + ph, w:] = big[1:, : h + ph, w - 1:w]
+    # rows: [gap 16][image 0 + pad][gap 16][image 1 + pad]...; the gap is the tail of each slot
+    flat = np.concatenate([big[0, :16], big[1:].reshape(n * hh, w + pw, 3)])
+    ok, buf = cv2.imencode(".jpg", flat, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:  # pragma: no cover - OpenCV built without JPEG
         raise RuntimeError("OpenCV could not encode JPEG")
-    dec = cv2.imdecode(buf, cv2.IMREAD_COLOR).reshape(n, h + ph, w + pw, 3)
+    dec = cv2.imdecode(buf, cv2.IMREAD_COLOR)[16:].reshape(n, hh, w + pw, 3)
     return np.ascontiguousarray(dec[:, :h, :w, ::-1])
 
 
@@ -498,7 +510,8 @@ def perspective_map(size: int, degrees: float, azimuth_degrees: float) -> tuple[
     ``tan(fov/2)`` with a 60 degree field of view) above the image centre, rotated by
     ``degrees`` about the horizontal axis perpendicular to the azimuth, sees the ground
     through the homography ``H = K R K^-1``; the map gives, for each output pixel, the
-    pixel of the vertical view it shows.
+    pixel of the vertical view it shows; a translation keeps the image centre fixed (the
+    camera is re-aimed at the same ground point), so the warp is a pure keystone.
     """
     c = (size - 1) / 2.0
     f = (size / 2.0) / math.tan(math.radians(30.0))
@@ -509,6 +522,10 @@ def perspective_map(size: int, degrees: float, azimuth_degrees: float) -> tuple[
     kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     rot = np.eye(3) + math.sin(t) * kx + (1 - math.cos(t)) * kx @ kx
     hmat = kmat @ rot @ np.linalg.inv(kmat)
+    # re-aim at the same ground point: the image centre stays put, the rest is keystoned
+    cc = hmat @ np.array([c, c, 1.0])
+    shift = np.array([[1.0, 0, c - cc[0] / cc[2]], [0, 1.0, c - cc[1] / cc[2]], [0, 0, 1.0]])
+    hmat = shift @ hmat
     vv, uu = np.mgrid[0:size, 0:size].astype(np.float64)
     pts = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])
     src = hmat @ pts
@@ -520,19 +537,15 @@ def perspective_map(size: int, degrees: float, azimuth_degrees: float) -> tuple[
 def warp(images: np.ndarray, map_u: np.ndarray, map_v: np.ndarray) -> None:
     """Resample every image through the same map (bilinear, edge replicated), in place.
 
-    The block is remapped as one tall image whose map is the per-image map tiled with a
-    row offset per image; source rows are clipped to their own image first, so no image
-    reads its neighbour.
+    One fixed-point map (``cv2.convertMaps``) serves every image, so each image gets
+    exactly the same arithmetic whatever the batch; one OpenCV call per image.
     """
     import cv2
 
-    n, h, w, _ = images.shape
-    mv = np.clip(map_v, 0, h - 1)[None] + (h * np.arange(n, dtype=np.float32))[:, None, None]
-    mu = np.broadcast_to(np.clip(map_u, 0, w - 1)[None], mv.shape)
-    big = images.reshape(n * h, w, 3)
-    out = cv2.remap(big, np.ascontiguousarray(mu.reshape(n * h, w)), mv.reshape(n * h, w), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE)
-    images[...] = out.reshape(n, h, w, 3)
+    m1, m2 = cv2.convertMaps(np.ascontiguousarray(map_u, np.float32), np.ascontiguousarray(map_v, np.float32),
+                             cv2.CV_16SC2)
+    for i in range(images.shape[0]):
+        images[i] = cv2.remap(images[i], m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
 # --------------------------------------------------------------------------- effects
@@ -588,7 +601,6 @@ class RedObjects(_Fx):
     def __init__(self, r, cfg) -> None:
         super().__init__(r, cfg)
         self.k = (int(self.p["cars"]), int(self.p["roofs"]), int(self.p["brake_lights"]))
-        self.kmax = max(1, *self.k)
         self.draws = 3 + 1 + 4 * sum(self.k)
         s = float(r.side_px)  # the vehicle's side: cars are s long, s/2 wide
         angles = np.arange(self.ANGLES) * (math.pi / self.ANGLES)
@@ -615,7 +627,7 @@ class RedObjects(_Fx):
     def _places(self, u: np.ndarray, frame, radius: float, near: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Object centres (integer pixels) from uniforms ``u (m, 2)``, kept off the vehicle."""
         h, w = frame.images.shape[1:3]
-        veh = frame.pixels[: u.shape[0]] if near is None else frame.pixels
+        veh = frame.pixels
         cu, cv = u[:, 0] * w, u[:, 1] * h
         keep = self.r.vehicle_reach + radius * 0.75 + 0.5
         d = np.hypot(cu - veh[:, 0], cv - veh[:, 1])
@@ -630,7 +642,6 @@ class RedObjects(_Fx):
 
     def apply(self, frame) -> None:
         u = frame.draws[self.name]
-        n = frame.n
         lo, hi = self._lohi()
         counts = [np.minimum((u[:, i] * (k + 1)).astype(np.int64), k) for i, k in enumerate(self.k)]
         near = u[:, 3] < self.p["near"]
@@ -747,6 +758,7 @@ class Occlusion(_Fx):
 
     name = "occlusion"
     draws = 6
+    SUB = 4  # sub-pixel positions of the canopy bank per axis
 
     def __init__(self, r, cfg) -> None:
         super().__init__(r, cfg)
@@ -755,7 +767,10 @@ class Occlusion(_Fx):
         self.radii = np.linspace(1.1 * s, 1.75 * s, 6)
         self.p_tree = int(2 * math.ceil(self.radii[-1] + 1) + 1)
         rng = np.random.default_rng(np.random.SeedSequence([r.config.texture_seed, 21]))
-        self.trees = np.stack([_disc(self.p_tree, rad) for rad in self.radii])
+        q = self.SUB
+        off = (np.arange(q) + 0.5) / q - 0.5  # sub-pixel centres of the bank
+        self.trees = np.stack([[[_disc(self.p_tree, rad, ss=4, du=fu, dv=fv) for fu in off] for fv in off]
+                               for rad in self.radii])  # (R, Q [v], Q [u], P, P)
         tex = rng.standard_normal((len(self.radii), self.p_tree, self.p_tree, 1)).astype(np.float32)
         self.tree_tex = 10.0 * tex  # leaf texture, grey levels
 
@@ -776,11 +791,11 @@ class Occlusion(_Fx):
             cu = frame.pixels[idx, 0] + dist * np.cos(ang[idx])
             cv = frame.pixels[idx, 1] + dist * np.sin(ang[idx])
             icu, icv = np.rint(cu).astype(np.int64), np.rint(cv).astype(np.int64)
-            # sub-pixel centre: re-draw the disc at the fractional offset from the bank's nearest radius
+            q = self.SUB
+            fu = np.clip(((cu - icu + 0.5) * q).astype(np.int64), 0, q - 1)
+            fv = np.clip(((cv - icv + 0.5) * q).astype(np.int64), 0, q - 1)
             p = self.p_tree
-            alpha = np.stack([_disc(p, float(rr), ss=4, du=float(fu), dv=float(fv))
-                              for rr, fu, fv in zip(rad, cu - icu, cv - icv, strict=True)]) if idx.size <= 64 else \
-                self.trees[ri]
+            alpha = self.trees[ri, fv, fu]
             g, o = frame.gain[idx, None], frame.offset[idx, None]
             col = _jitter(CANOPY[None], g, o)[:, None, None, :] + self.tree_tex[ri] * (1.0 - 0.5 * (u[idx, 4] > 0.5))[:, None, None, None]
             col = np.clip(col, lo, hi).astype(np.float32)
@@ -830,7 +845,7 @@ class Shadows(_Fx):
         o = (np.arange(ss) + 0.5) / ss - 0.5
         g = (np.arange(size)[:, None] + o[None, :]).ravel()
         uu, vv = np.meshgrid(g, g)
-        masks = np.empty((self.BANK, size, size), np.uint16)
+        masks = np.full((self.BANK + 1, size, size, 3), 255, np.uint8)  # the last: no shade
         length = float(self.p["length_px"])
         for b in range(self.BANK):
             az = rng.uniform(0, 2 * math.pi)
@@ -846,18 +861,14 @@ class Shadows(_Fx):
                 shade |= dist <= rad
             cov = shade.reshape(size, ss, size, ss).mean(axis=(1, 3)).astype(np.float32)
             cov = cv2.GaussianBlur(cov, (0, 0), 0.6)
-            masks[b] = np.rint(256.0 * (1.0 - float(self.p["strength"]) * cov)).astype(np.uint16)
+            masks[b] = np.rint(255.0 * (1.0 - float(self.p["strength"]) * cov)).astype(np.uint8)[..., None]
         self.masks = masks
 
     def apply(self, frame) -> None:
         u = frame.draws[self.name]
-        idx = np.nonzero(u[:, 0] < self.p["probability"])[0]
-        if idx.size == 0:
-            return
-        k = np.minimum((u[idx, 1] * self.BANK).astype(np.int64), self.BANK - 1)
-        sub = frame.images[idx]
-        apply_shadows(sub, self.masks[k], lo=self._lohi()[0])
-        frame.images[idx] = sub
+        k = np.minimum((u[:, 1] * self.BANK).astype(np.int64), self.BANK - 1)
+        k[u[:, 0] >= self.p["probability"]] = self.BANK  # the identity mask: x * 255 / 255 = x exactly
+        apply_shadows(frame.images, self.masks[k], lo=self._lohi()[0])
 
 
 class WhiteBalance(_Fx):
@@ -895,7 +906,9 @@ class Tilt(_Fx):
 
 
 class SensorNoise(_Fx):
-    """Poisson-Gaussian sensor noise (``read``, ``shot``) from a bank of normals at a random offset per image."""
+    """Poisson-Gaussian sensor noise (``read``, ``shot``) from a bank of normals at a random offset per image.
+
+    The noise saturates at 0 and 255 (as a sensor does), unlike the paper's noise."""
 
     name = "sensor_noise"
     draws = 1
@@ -905,7 +918,7 @@ class SensorNoise(_Fx):
         rng = np.random.default_rng(np.random.SeedSequence([r.config.texture_seed, 41]))
         self.nbytes = int(np.prod(r.image_shape))
         size = max(1 << 21, 4 * self.nbytes)
-        self.bank = np.clip(rng.standard_normal(size, dtype=np.float32), -4, 4)
+        self.bank = np.rint(16.0 * np.clip(rng.standard_normal(size), -4, 4)).astype(np.int16)
         self.windows = np.lib.stride_tricks.sliding_window_view(self.bank, self.nbytes)
         self.span = size - self.nbytes + 1
 

@@ -41,7 +41,9 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from . import effects as _fx
 from .config import DiscObstacle, EnclosureObstacle, ExperimentConfig, RandomizeConfig, RenderConfig
+from .effects import resolve as resolve_effects
 from .errors import ConfigError
 from .scene import Camera, Scene
 
@@ -369,6 +371,8 @@ EFFECTS: dict[str, type[Effect]] = {
 PRESETS: dict[str, tuple[str, ...]] = {
     "paper": ("background", "distractors", "vehicle", "blur", "noise"),
 }
+EFFECTS.update(_fx.EFFECTS)  # the realistic / hard effects (effects.py)
+PRESETS.update({name: resolve_effects(name).names for name in _fx.PRESETS if name != "paper"})
 
 
 def _enabled(name: str, cfg: RandomizeConfig) -> bool:
@@ -394,25 +398,10 @@ class Renderer:
         self.camera = camera
         self.config = config
         rand = config.randomize
-        preset = PRESETS.get(config.difficulty)
-        if preset is None:
-            raise ConfigError(
-                f"render.difficulty: '{config.difficulty}' has no effect pipeline yet; "
-                f"use one of {', '.join(sorted(PRESETS))}"
-            )
-        names = list(preset)
-        for key, value in config.effects.items():
-            if key not in EFFECTS:
-                raise ConfigError(f"render.effects.{key}: unknown effect; expected one of {', '.join(EFFECTS)}")
-            if value is False and key in names:
-                names.remove(key)
-            elif value is True and key not in names:
-                names.append(key)
-            elif not isinstance(value, bool):
-                raise ConfigError(f"render.effects.{key}: must be true or false (got {value!r})")
-        names = [nm for nm in names if _enabled(nm, rand)]
-        if "vehicle" not in names:
-            raise ConfigError("render.effects.vehicle: the vehicle cannot be switched off")
+        # render.difficulty + render.effects -> the pipeline (effects.py); 'paper' is PRESETS['paper'].
+        resolved = resolve_effects(config.difficulty, config.effects)
+        self.effect_params = resolved.params
+        names = [nm for nm in resolved.names if _enabled(nm, rand)]
         self.effect_names = tuple(names)
         size = camera.size
         self.image_shape = (size, size, 3)

@@ -301,13 +301,24 @@ class SweepPlan:
         }
 
 
+#: Config keys no point reads (the closed loop and Theorem 1 do not use them): left out of the
+#: point hash, so editing them (or a new default there) keeps a sweep resumable.
+UNHASHED_KEYS = ("name", "dataset", "train")
+
+
 def _point_hash(config: dict[str, Any], compute: dict[str, Any]) -> str:
-    text = json.dumps({"config": config, "compute": compute}, sort_keys=True, separators=(",", ":"))
+    """SHA-256 of the canonical JSON of ``{"config": config less UNHASHED_KEYS, "compute": compute}``."""
+    used = {k: v for k, v in config.items() if k not in UNHASHED_KEYS}
+    text = json.dumps({"config": used, "compute": compute}, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _label(values: dict[str, Any]) -> str:
     return ", ".join(f"{k}={_fmt(v)}" for k, v in values.items())
+
+
+def _tick(v: Any) -> str:
+    return f"{v:.3g}" if isinstance(v, float) else str(v)
 
 
 def _fmt(v: Any) -> str:
@@ -1118,7 +1129,7 @@ def _grid_stats(plan: SweepPlan, rows: list[dict[str, Any]], axes: list[Axis]):
     """Mean over the seed axis of z_tail and rho per (axis0, axis1) cell; NaN where none ok."""
     shape = tuple(len(a.values) for a in axes)
     lookup = [{v: i for i, v in enumerate(a.values)} for a in axes]
-    sums = {k: np.zeros(shape) for k in ("z", "rho_printed", "rho_corrected")}
+    sums = {k: np.zeros(shape) for k in ("z", "rho_printed", "rho_corrected", "certified")}
     counts = {k: np.zeros(shape) for k in sums}
     diverged = np.zeros(shape, dtype=bool)
     failed = np.zeros(shape, dtype=bool)
@@ -1131,7 +1142,8 @@ def _grid_stats(plan: SweepPlan, rows: list[dict[str, Any]], axes: list[Axis]):
         if m.get("diverged"):
             diverged[idx] = True
         for key, val in (("z", m.get("z_tail")), ("rho_printed", b.get("rho_M1_printed")),
-                         ("rho_corrected", b.get("rho_M1_corrected"))):
+                         ("rho_corrected", b.get("rho_M1_corrected")),
+                         ("certified", b.get("certified_corrected"))):
             if val is not None:
                 sums[key][idx] += val
                 counts[key][idx] += 1
@@ -1168,7 +1180,7 @@ def _stability_map(plan: SweepPlan, rows: list[dict[str, Any]], axes: list[Axis]
     means, diverged, failed = _grid_stats(plan, rows, axes)
     z = means["z"]
     ay, ax = axes  # the first axis runs down the rows, the second across the columns
-    fig, axp = plt.subplots(figsize=(7.2, 5.6), dpi=110)
+    fig, axp = plt.subplots(figsize=(7.2, 6.2), dpi=110)
     have_z = np.isfinite(z).any()
     if have_z:
         pos = z[np.isfinite(z) & (z > 0)]
@@ -1187,8 +1199,11 @@ def _stability_map(plan: SweepPlan, rows: list[dict[str, Any]], axes: list[Axis]
     rr, cc = np.nonzero(failed)
     if rr.size:
         axp.scatter(cc, rr, marker="s", facecolor="none", edgecolor="white", s=60, label="point failed")
+    rr, cc = np.nonzero(np.nan_to_num(means["certified"]) >= 0.5)
+    if rr.size:
+        axp.scatter(cc, rr, marker="o", color="white", edgecolor="black", s=14, label="certified (corrected)")
     handles = []
-    for key, color, style in (("rho_printed", "orange", "--"), ("rho_corrected", "white", "-")):
+    for key, color, style in (("rho_printed", "orange", "--"), ("rho_corrected", "deeppink", "-")):
         rho = means[key]
         variant = key.split("_", 1)[1]
         if np.isfinite(rho).sum() >= 4 and min(rho.shape) >= 2 and np.nanmin(rho) < 1 < np.nanmax(rho):
@@ -1198,8 +1213,8 @@ def _stability_map(plan: SweepPlan, rows: list[dict[str, Any]], axes: list[Axis]
         elif np.isfinite(rho).any():
             state = "Schur everywhere" if np.nanmax(rho) < 1 else "Schur nowhere"
             handles.append(Line2D([], [], color=color, linestyle=style, label=f"{variant}: {state} on this grid"))
-    axp.set_xticks(range(len(ax.values)), [_fmt(v) for v in ax.values], rotation=45, ha="right", fontsize=8)
-    axp.set_yticks(range(len(ay.values)), [_fmt(v) for v in ay.values], fontsize=8)
+    axp.set_xticks(range(len(ax.values)), [_tick(v) for v in ax.values], rotation=45, ha="right", fontsize=8)
+    axp.set_yticks(range(len(ay.values)), [_tick(v) for v in ay.values], fontsize=8)
     axp.set_xlabel(ax.path)
     axp.set_ylabel(ay.path)
     n_seed = next((len(a.values) for a in plan.axes if a.path == "seed"), 1)
@@ -1207,8 +1222,8 @@ def _stability_map(plan: SweepPlan, rows: list[dict[str, Any]], axes: list[Axis]
     axp.set_title(f"{plan.spec.name}: empirical tracking error and Theorem 1's Schur boundary{extra}", fontsize=9)
     sc_handles, _ = axp.get_legend_handles_labels()
     if handles or sc_handles:
-        leg = axp.legend(handles=sc_handles + handles, loc="upper right", fontsize=7, framealpha=0.8)
-        leg.get_frame().set_facecolor("0.85")
+        axp.legend(handles=sc_handles + handles, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2,
+                   fontsize=7, frameon=False)
     fig.tight_layout()
     with atomic_file(path) as tmp:
         fig.savefig(tmp, format="png")

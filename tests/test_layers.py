@@ -11,7 +11,7 @@ PKG = Path(__file__).resolve().parents[1] / "percopt_cli"
 LAYERS = [
     {"errors", "__init__"},  # errors is imported by config and atomic, the rest of the top layer
     {"config", "atomic"},
-    {"scene", "plant", "costs"},
+    {"scene", "plant", "costs", "effects"},
     {"render", "controller", "optimum", "bounds"},
     {"dataset", "perception"},
     {"simulate"},

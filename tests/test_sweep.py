@@ -122,6 +122,14 @@ def test_plan_resolves_each_point_and_hashes_config_and_compute(tmp_path):
     p2 = write_sweep(tmp_path, "set: {simulation.horizon: 7}\naxes:\n  controller.eta: [0.1, 0.2]\n"
                                 "  seed: {range: 2}\ncompute: {simulate: {episodes: 4}, bounds: null}\n", "t.yaml")
     assert sweep.load_sweep(p2).points[1].hash != p1.hash
+    # config keys no point reads (train, dataset, name) are left out of the hash: still resumable
+    p3 = write_sweep(tmp_path, "name: other\nset: {simulation.horizon: 7, train.lr: 0.5, dataset.n: 9}\n"
+                                "axes:\n  controller.eta: [0.1, 0.2]\n  seed: {range: 2}\n"
+                                "compute: {simulate: {episodes: 3}, bounds: null}\n", "u.yaml")
+    plan3 = sweep.load_sweep(p3)
+    assert plan3.points[1].config["train"]["lr"] == 0.5
+    assert [q.hash for q in plan3.points] == [q.hash for q in plan.points]
+    assert plan3.sweep_hash == plan.sweep_hash
 
 
 def test_axis_naming_a_missing_config_path_is_one_line_with_the_line_number(tmp_path):

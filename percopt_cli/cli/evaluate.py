@@ -38,9 +38,9 @@ def main(
     if out is not None:
         check_output_path(out, force, "output directory")
     n_threads = set_threads(threads)
-    import torch
+    from ..perception.train import set_torch_threads
 
-    torch.set_num_threads(n_threads)
+    set_torch_threads(n_threads)
     model, meta = load_model_dir(model_dir)
     ds = open_dataset(data, verify=True)
     where = Path(model_dir) / META_FILE

@@ -77,12 +77,10 @@ def main(
     from .common import set_threads
 
     n_threads = set_threads(threads or cfg.train.threads)
-    import torch
-
     from ..perception.model import resolve_architecture
-    from ..perception.train import find_partial, make_split, resumable_dir, train
+    from ..perception.train import find_partial, make_split, resumable_dir, set_torch_threads, train
 
-    torch.set_num_threads(n_threads)
+    set_torch_threads(n_threads)
     # Every check that can fail on the input runs before the output directory exists.
     resolve_architecture(cfg.model, ds.camera.size, ds.cells.n_classes if ds.cells is not None else 0)
     make_split(ds.n, cfg.train.split, cfg.train.max_test, cfg.seed)

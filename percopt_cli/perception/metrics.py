@@ -65,7 +65,8 @@ def conformal_bound(residuals: np.ndarray, delta: float) -> dict:
     -------
     dict
         ``eps_hat_m`` (None when ``k > n``: too few calibration samples for that
-        confidence; at least ``ceil(1/delta) - 1`` are needed), ``delta``,
+        confidence; at least ``ceil(1/delta) - 1`` are needed), ``value`` (the same, the
+        key ``percopt bounds --model`` reads), ``delta``,
         ``confidence``, ``n_calibration``, ``rank`` (k).
     """
     if not 0 < delta < 1:
@@ -75,7 +76,8 @@ def conformal_bound(residuals: np.ndarray, delta: float) -> dict:
     # The tolerance keeps float rounding ((99 + 1) * 0.99 = 99.00000000000001) off the rank.
     k = math.ceil((n + 1) * (1 - delta) - 1e-9)
     value = float(e[k - 1]) if 1 <= k <= n else None
-    return {"eps_hat_m": value, "delta": float(delta), "confidence": 1.0 - float(delta), "n_calibration": n, "rank": k}
+    return {"eps_hat_m": value, "value": value, "delta": float(delta), "confidence": 1.0 - float(delta),
+            "n_calibration": n, "rank": k}
 
 
 def error_map_figure(path, positions: np.ndarray, errors_m: np.ndarray, camera, title: str = "") -> None:

@@ -321,8 +321,12 @@ class PerceptionNet(nn.Module):
 
     def prepare(self, images: torch.Tensor) -> torch.Tensor:
         """uint8 ``(N, H, W, 3)`` -> normalized float ``(N, 3, H, W)``."""
-        x = images.permute(0, 3, 1, 2).float()
-        return (x - self.mean) / self.std
+        if images.device.type == "cpu" and images.dtype == torch.uint8:
+            # numpy converts uint8 -> float32 several times faster than torch on a CPU.
+            x = torch.from_numpy(images.numpy().astype(np.float32)).permute(0, 3, 1, 2)
+        else:
+            x = images.permute(0, 3, 1, 2).float()
+        return torch.addcmul(-self.mean / self.std, x, 1.0 / self.std)
 
     def forward_float(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """Outputs from normalized float images ``(N, 3, H, W)``."""

@@ -85,6 +85,11 @@ def parse_budget(text: str, where: str = "--budget") -> float:
     return value
 
 
+def set_torch_threads(n: int) -> None:
+    """``torch.set_num_threads(n)`` (the CLI does not import torch itself)."""
+    torch.set_num_threads(int(n))
+
+
 def resolve_device(device: str) -> str:
     """``auto`` -> ``cuda`` when available, else ``cpu``; ``cuda`` without CUDA is an error."""
     if device == "auto":
@@ -164,34 +169,45 @@ def lr_at(frac: float, peak: float) -> float:
 def noise_bank(seed: int, size: int = 1 << 22) -> torch.Tensor:
     """Standard normal samples that :func:`augment` slices its sensor noise from.
 
-    Drawing fresh normals for every pixel of every batch costs more than the network's
+    Drawing fresh normals for every pixel of every batch costs as much as the network's
     forward pass; a window at a random offset of a fixed bank is as good for a light
-    augmentation and costs nothing.
+    augmentation and costs one read.
     """
     return torch.randn(size, generator=torch.Generator().manual_seed(seed))
 
 
-def augment(x: torch.Tensor, g: torch.Generator, bank: torch.Tensor) -> torch.Tensor:
-    """Light photometric augmentation of float images in grey levels ``(N, 3, H, W)``.
+def prepare_batch(images: np.ndarray, mean: torch.Tensor, std: torch.Tensor, g: torch.Generator | None,
+                  bank: torch.Tensor | None) -> torch.Tensor:
+    """uint8 ``(N, H, W, 3)`` -> normalized float ``(N, 3, H, W)``, optionally augmented.
 
-    Per image: brightness offset ``U(-b, b) * 255``, contrast gain ``1 + U(-c, c)`` about
-    the image mean, Gaussian noise of standard deviation ``AUGMENT['noise']`` (a window
-    of ``bank`` at a random offset); clipped to [0, 255]. No geometric change, so the
-    position labels stay exact.
+    The light photometric augmentation (``g`` given) is, per image, a brightness offset
+    ``o ~ U(-b, b) * 255``, a contrast gain ``k ~ 1 + U(-c, c)`` about the image mean
+    ``m`` and Gaussian sensor noise ``s n`` (``AUGMENT``; ``n`` a window of ``bank`` at a
+    random offset): ``x' = k (x - m) + m + o + s n``. It is fused with the normalization
+    ``(x' - mu) / sigma`` into one multiply-add per pixel (memory traffic, not
+    arithmetic, bounds this step on a CPU). No geometric change, so the position labels
+    stay exact; no clipping to [0, 255] (the shifts are a few grey levels).
     """
+    # numpy's uint8 -> float32 conversion is several times faster than torch's on a CPU;
+    # the permuted view is channels-last, which the convolutions take as it is.
+    x = torch.from_numpy(np.asarray(images, dtype=np.float32)).permute(0, 3, 1, 2)
     n = x.shape[0]
+    if g is None:
+        return torch.addcmul(-mean / std, x, 1.0 / std)
     b, c, s = AUGMENT["brightness"], AUGMENT["contrast"], AUGMENT["noise"]
     off = (torch.rand(n, 1, 1, 1, generator=g) * 2 - 1) * (b * 255)
     gain = 1 + (torch.rand(n, 1, 1, 1, generator=g) * 2 - 1) * c
-    mean = x.mean(dim=(1, 2, 3), keepdim=True)
-    x = (x - mean) * gain + (mean + off)
-    k = x.numel()
-    if k <= bank.numel():
+    m = x[:, :, ::4, ::4].mean(dim=(1, 2, 3), keepdim=True)  # a 1/16 subsample is enough for the mean
+    scale = gain / std  # (N, 3, 1, 1)
+    shift = (m * (1 - gain) + off - mean) / std
+    out = torch.addcmul(shift, x, scale)
+    k = out.numel()
+    if bank is not None and k <= bank.numel():
         start = int(torch.randint(0, bank.numel() - k + 1, (1,), generator=g))
-        x.add_(bank[start:start + k].view(x.shape), alpha=s)
+        out.addcmul_(bank[start:start + k].view(out.shape), s / std)
     else:
-        x.add_(torch.randn(x.shape, generator=g), alpha=s)
-    return x.clamp_(0, 255)
+        out.addcmul_(torch.randn(out.shape, generator=g), s / std)
+    return out
 
 
 def _loss_distance(out: dict, target_px: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
@@ -400,6 +416,7 @@ def train(
     total_steps = epochs * steps_per_epoch if epochs is not None else None
     loss_fn = LOSSES[arch.head]
     bank = noise_bank(_seed_int(_KEY_NOISE, root=root)) if tc.augment else None
+    mean_t, std_t = model.mean.detach().cpu().clone(), model.std.detach().cpu().clone()
 
     epoch, batch, step, elapsed = 0, 0, 0, 0.0
     history: dict[str, list] = {"loss": [], "val": []}
@@ -455,11 +472,10 @@ def train(
                     t0 = time.perf_counter()
                     idx = np.sort(perm[batch * bs:(batch + 1) * bs])
                     images, states, labels = dataset.read(idx)
-                    x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float()
+                    g = None
                     if tc.augment:
                         g = torch.Generator().manual_seed(_seed_int(_KEY_BATCH, epoch, batch, root=root))
-                        x = augment(x, g, bank)
-                    x = ((x.to(device) - model.mean) / model.std)
+                    x = prepare_batch(images, mean_t, std_t, g, bank).to(device)
                     st = np.asarray(states, dtype=np.float64)
                     target = torch.as_tensor(camera.world_to_pixel(st[:, :2]), dtype=torch.float32, device=device)
                     lab = torch.as_tensor(np.asarray(labels), device=device)

@@ -1,0 +1,155 @@
+# The paper's easy images (Cothren et al., IFAC 2023, Sec. 5): the roundabout experiment
+# of configs/roundabout.yaml rendered at `render.difficulty: paper` -- one red square on
+# a green and grey background, light brightness/contrast jitter, sensor noise and a few
+# non-red distractor blobs. A colour threshold and a centroid (perception.kind: centroid)
+# locate the vehicle on these images to about 0.03 px on average (p99 < 0.1 px), as well
+# as a trained network: use this file to reproduce the paper's experiment, and the
+# `realistic` / `hard` presets (docs/perception-difficulty.md) to study perception that
+# needs a network. Every field is documented in `percopt config schema`.
+
+name: paper
+
+seed: 0
+
+scene:
+  workspace:
+    a: [-1.0, 1.0]
+    b: [-1.0, 1.0]
+  roundabout:
+    center: [0.32, -0.11]
+    island_radius: 0.25
+    outer_radius: 0.5
+    lane_mark: true
+  roads:
+  - name: west
+    points:
+    - [-1.05, -0.14]
+    - [-0.05, -0.14]
+    width: 0.16
+  - name: east
+    points:
+    - [0.7, -0.22]
+    - [1.05, -0.26]
+    width: 0.16
+  - name: north
+    points:
+    - [0.32, 0.3]
+    - [0.32, 1.05]
+    width: 0.16
+  - name: south
+    points:
+    - [0.32, -0.52]
+    - [0.32, -1.05]
+    width: 0.16
+  obstacles:
+  - velocity: [0.0, 0.0]
+    name: island
+    kind: disc
+    center: [0.32, -0.11]
+    radius: 0.25
+  - velocity: [0.0, 0.0]
+    name: parked
+    kind: disc
+    center: [-0.33, 0.0]
+    radius: 0.05
+  - velocity: [0.0, 0.0]
+    name: workspace
+    kind: enclosure
+    vertices:
+    - [-1.0, -1.0]
+    - [1.0, -1.0]
+    - [1.0, 1.0]
+    - [-1.0, 1.0]
+  start: [-0.87, -0.14, 0.0]
+  waypoints:
+  - [-0.55, -0.14]
+  - [-0.15, -0.16]
+  - [0.05, -0.32]
+  - [0.3, -0.45]
+  - [0.81, -0.26]
+
+camera:
+  size: 64
+  center: [0.0, 0.0]
+  extent: 2.0
+
+render:
+  difficulty: paper
+  vehicle_size: 0.1
+  vehicle_color: [220, 30, 30]
+  texture_seed: 7
+  randomize: {brightness: 0.08, contrast: 0.08, noise: 3.0, blur: 0.0, distractors: 2}
+  effects: {}
+
+dataset:
+  n: 94500
+  r_tr: 0.05
+  shard_size: 16384
+  chunk_size: 2048
+  workers: 2
+  cells: {nx: 20, ny: 20, min_road_fraction: 0.3}
+
+model:
+  preset: default
+  head: heatmap
+  width: 16
+  depth: [1, 1, 1]
+  heading: false
+
+train:
+  epochs: null
+  budget: 5m
+  batch_size: 256
+  lr: 0.003
+  weight_decay: 0.0001
+  split: [0.05, 0.05, 0.06]
+  max_test: 5000
+  delta: 0.01
+  augment: true
+  threads: null
+  device: cpu
+
+plant:
+  kind: unicycle
+  kappa: 4.0
+  A: null
+  B: null
+  E: null
+  x0: null
+  disturbance:
+    kind: none
+    amplitude: [0.0, 0.0]
+    frequency: 0.0
+    phase: 0.0
+
+cost:
+  phi: {kind: zero, weight: 0.0, target: null}
+  lambda0: 0.002
+  gamma: 0.002
+  safety: 0.02
+  barrier: true
+
+controller:
+  eta: 0.05
+  Uc: {kind: box, lower: null, upper: null, vertices: null}
+  u0: null
+  schedule: {kind: time, period: 6.0, radius: 0.05}
+
+simulation:
+  tau: 0.05
+  horizon: 600
+  substeps: 4
+  integrator: rk4
+  episodes: 1
+  start_spread: [0.02, 0.2]
+  log_images: true
+  log_episodes: 4
+
+perception: {kind: exact, noise: 0.0, noise_kind: bounded, batch_size: 1024}
+
+bounds:
+  variant: corrected
+  constants: {d1: null, d2: null, d3: null, mu: null, l_u: null, l_x: null, l_hu: null, sigma_w: null,
+    drift: null, eps: null, z0: null}
+  delta: 0.05
+  k: 100

@@ -1,0 +1,97 @@
+"""render.difficulty presets end to end: the pipeline each preset names, labels under occlusion, datasets."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from percopt_cli import effects as fx
+from percopt_cli.config import load_config
+from percopt_cli.perception.centroid import CentroidEstimator
+from percopt_cli.render import PRESETS, Renderer
+
+
+def _cfg(difficulty, effects=None, extra=()):
+    from conftest import CONFIG
+
+    cfg = load_config(CONFIG, ["dataset.shard_size=64", "dataset.chunk_size=32", "dataset.workers=1", *extra])
+    cfg.render.difficulty = difficulty
+    cfg.render.effects = dict(effects or {})
+    return cfg
+
+
+def test_presets_name_their_pipelines():
+    assert PRESETS["paper"] == fx.PAPER
+    for name in ("realistic", "hard"):
+        names = Renderer.from_config(_cfg(name)).effect_names
+        for stage in ("red_objects", "marked_vehicle", "occlusion", "shadows", "white_balance", "sensor_noise", "jpeg"):
+            assert stage in names, (name, stage)
+        assert "tilt" not in names  # only when the config asks
+    real, hard = fx.resolve("realistic").params, fx.resolve("hard").params
+    assert hard["jpeg"]["quality"] < real["jpeg"]["quality"]
+    assert hard["red_objects"]["near"] > real["red_objects"]["near"]
+
+
+def test_occlusion_hides_part_of_the_vehicle_and_never_moves_the_label():
+    only = {n: False for n in ("red_objects", "motion_blur", "shadows", "white_balance", "sensor_noise", "jpeg")}
+    plain = _cfg("hard", only)
+    occl = _cfg("hard", {**only, "occlusion": {"trees": 0.5, "bridges": 0.5, "cover": 0.5}})
+    r0, r1 = Renderer.from_config(plain), Renderer.from_config(occl)
+    rng = np.random.default_rng(0)
+    m = r0.vehicle_margin() + 0.1
+    st = np.column_stack([rng.uniform(-1 + m, 1 - m, (120, 2)), rng.uniform(-math.pi, math.pi, 120)])
+    a = r0.render(st)  # clean: the marked vehicle on the background
+    b = a.copy()
+    from percopt_cli.render import Frame
+
+    occ = next(e for e in r1.effects if e.name == "occlusion")
+    frame = Frame(images=b, pixels=r1.camera.world_to_pixel(st[:, :2]), theta=st[:, 2],
+                  draws={"occlusion": np.random.default_rng(1).random((120, occ.draws))})
+    frame.gain, frame.offset = np.ones(120), np.zeros(120)
+    occ.apply(frame)
+    est = CentroidEstimator(camera=r0.camera, threshold=0.05)
+    px_true = r0.camera.world_to_pixel(st[:, :2])
+    red_a, _ = est.estimate_pixels(a)
+    # the white roof square is centred on the body: the red centroid is the label
+    assert np.abs(red_a - px_true).max() < 0.15
+    red_b, found = est.estimate_pixels(b)
+    shift = np.linalg.norm(red_b - red_a, axis=1)
+    assert found.all()  # the centre is never hidden: some red always shows
+    assert (b != a).any(axis=(1, 2, 3)).all()  # every image got a tree or a bridge
+    assert np.quantile(shift, 0.5) > 0.2  # the visible part's centroid is off the label ...
+    # ... and the label is untouched: rendering takes the states and returns only images
+    assert np.array_equal(r1.render(st, np.random.default_rng(1)), r1.render(st, np.random.default_rng(1)))
+
+
+def test_hard_dataset_labels_are_the_sampled_states(tmp_path):
+    from percopt_cli.dataset import open_dataset, write_dataset
+
+    cfg = _cfg("hard", {"occlusion": {"trees": 1.0}})
+    write_dataset(cfg, tmp_path / "hard", n=96, workers=1)
+    ds = open_dataset(tmp_path / "hard")
+    paper = _cfg("paper")
+    write_dataset(paper, tmp_path / "paper", n=96, workers=1)
+    dp = open_dataset(tmp_path / "paper")
+    # same seed, same sampler: the same states, whatever the images look like
+    assert np.array_equal(ds.states(), dp.states())
+    img_h, _, _ = ds.read(np.arange(96))
+    img_p, _, _ = dp.read(np.arange(96))
+    assert not np.array_equal(img_h, img_p)
+    assert ds.manifest.config["render"]["difficulty"] == "hard"
+    assert "occlusion" in ds.manifest.render["effects"]
+
+
+@pytest.mark.parametrize("difficulty", ["realistic", "hard"])
+def test_the_centroid_p99_grows_with_difficulty(difficulty):
+    r = Renderer.from_config(_cfg(difficulty))
+    rp = Renderer.from_config(_cfg("paper"))
+    rng = np.random.default_rng(0)
+    st = np.column_stack([rng.uniform(-0.85, 0.85, (150, 2)), rng.uniform(-math.pi, math.pi, 150)])
+    est = CentroidEstimator(camera=r.camera)
+
+    def p99(images):
+        return np.quantile(np.linalg.norm(est.estimate(images) - st[:, :2], axis=1), 0.99) / r.camera.metres_per_pixel
+
+    assert p99(r.render(st, np.random.default_rng(1))) > 20 * p99(rp.render(st, np.random.default_rng(1)))
