@@ -28,6 +28,7 @@ and the tests share it.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -485,21 +486,20 @@ def unicycle_J(T: float) -> float:
     return max(0.0, min(best, T))
 
 
+@functools.lru_cache(maxsize=256)
 def unicycle_tau_for_J(target: float) -> float:
-    """The smallest ``T`` with ``J(T) >= target`` (``J`` is non-decreasing): bisection."""
+    """The smallest ``T`` with ``J(T) >= target`` (``J`` is increasing): Brent's method.
+
+    Cached per target: a report asks for the same ``c*`` from several variants.
+    """
     if target <= 0:
         return 0.0
+    from scipy.optimize import brentq
+
     hi = max(1.0, target)
     while unicycle_J(hi) < target:
         hi *= 2
-    lo = 0.0
-    for _ in range(60):
-        mid = (lo + hi) / 2
-        if unicycle_J(mid) < target:
-            lo = mid
-        else:
-            hi = mid
-    return hi
+    return float(brentq(lambda T: unicycle_J(T) - target, 0.0, hi, xtol=1e-12, rtol=1e-12))
 
 
 # --------------------------------------------------------------------------- reports
