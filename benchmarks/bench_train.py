@@ -45,8 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     import torch
-    from percopt_cli.dataset import open_dataset, write_dataset
 
+    from percopt_cli.dataset import open_dataset, write_dataset
     from percopt_cli.perception.estimators import NetworkEstimator
     from percopt_cli.perception.train import parse_budget, train
 
@@ -105,23 +105,27 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  targets for {cand}: mean {t['mean_px']:.4f} <= 0.1 px: {t['mean_px'] <= 0.1}; "
               f"max {t['max_px']:.4f} <= 0.5 px: {t['max_px'] <= 0.5}")
 
-        # Inference speed of the candidate through the closed loop's estimator.
+        # Inference speed of the candidate through the closed loop's estimator, at one
+        # thread and at --threads (on a shared machine one thread is often faster).
         est = NetworkEstimator.load(results[cand][1], batch_size=256)
         images, _, _ = ds.read(np.arange(min(ds.n, 2048)))
-        est.estimate(images[:256])
-        reps = max(1, 2048 // 256)
-        t0 = time.perf_counter()
-        for i in range(reps):
-            est.estimate(images[(i * 256) % images.shape[0]:][:256])
-        rate = reps * 256 / (time.perf_counter() - t0)
-        lat = []
-        for i in range(200):
+        for th in sorted({1, args.threads}):
+            torch.set_num_threads(th)
+            est.estimate(images[:256])
+            reps = max(1, images.shape[0] // 256)
             t0 = time.perf_counter()
-            est.estimate(images[i:i + 1])
-            lat.append(time.perf_counter() - t0)
-        lat_ms = 1000 * float(np.median(lat))
-        print(f"  inference: {rate:,.0f} img/s at batch 256 (target >= 5,000); batch-1 latency median "
-              f"{lat_ms:.2f} ms, p90 {1000 * float(np.quantile(lat, 0.9)):.2f} ms (target <= 2 ms); {_load()}")
+            for i in range(reps):
+                est.estimate(images[i * 256:(i + 1) * 256])
+            rate = reps * 256 / (time.perf_counter() - t0)
+            lat = []
+            for i in range(200):
+                t0 = time.perf_counter()
+                est.estimate(images[i:i + 1])
+                lat.append(time.perf_counter() - t0)
+            print(f"  inference, {th} thread(s): {rate:,.0f} img/s at batch 256 (target >= 5,000); batch-1 latency "
+                  f"median {1000 * float(np.median(lat)):.2f} ms, p90 {1000 * float(np.quantile(lat, 0.9)):.2f} ms "
+                  f"(target <= 2 ms); {_load()}")
+        torch.set_num_threads(args.threads)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return 0

@@ -486,21 +486,22 @@ def jpeg(images: np.ndarray, quality: int) -> np.ndarray:
 
     n, h, w, _ = images.shape
     ph, pw = -h % 16, -w % 16
-    hh = h + ph + 16
-    big = np.full((n + 1, hh, w + pw, 3), 128, np.uint8)  # an extra leading gap above the first image
-    body = big[1:, :h, :w]
-    body[...] = images[..., ::-1]
+    hh, ww = h + ph + 16, w + pw
+    # rows: [gap 16][image 0 + pad][gap 16][image 1 + pad][gap 16]...: the gap is each slot's tail
+    flat = np.full((16 + n * hh, ww, 3), 128, np.uint8)
+    slots = flat[16:].reshape(n, hh, ww, 3)
+    src = images if images.flags.c_contiguous else np.ascontiguousarray(images)
+    slots[:, :h, :w] = cv2.cvtColor(src.reshape(n * h, w, 3), cv2.COLOR_RGB2BGR).reshape(n, h, w, 3)
     if ph:
-        big[1:, h:h + ph, :w] = images[:, -1:, :, ::-1]
+        slots[:, h:h + ph, :w] = slots[:, h - 1:h, :w]
     if pw:
-        big[1:, : h + ph, w:] = big[1:, : h + ph, w - 1:w]
-    # rows: [gap 16][image 0 + pad][gap 16][image 1 + pad]...; the gap is the tail of each slot
-    flat = np.concatenate([big[0, :16], big[1:].reshape(n * hh, w + pw, 3)])
+        slots[:, : h + ph, w:] = slots[:, : h + ph, w - 1:w]
     ok, buf = cv2.imencode(".jpg", flat, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:  # pragma: no cover - OpenCV built without JPEG
         raise RuntimeError("OpenCV could not encode JPEG")
-    dec = cv2.imdecode(buf, cv2.IMREAD_COLOR)[16:].reshape(n, hh, w + pw, 3)
-    return np.ascontiguousarray(dec[:, :h, :w, ::-1])
+    dec = cv2.imdecode(buf, cv2.IMREAD_COLOR)[16:].reshape(n, hh, ww, 3)
+    body = np.ascontiguousarray(dec[:, :h, :w])
+    return cv2.cvtColor(body.reshape(n * h, w, 3), cv2.COLOR_BGR2RGB).reshape(n, h, w, 3)
 
 
 def perspective_map(size: int, degrees: float, azimuth_degrees: float) -> tuple[np.ndarray, np.ndarray]:

@@ -29,8 +29,19 @@ def _states(n=48, seed=0):
     return np.column_stack([rng.uniform(-0.85, 0.85, (n, 2)), rng.uniform(-math.pi, math.pi, n)])
 
 
+_CACHE: dict = {}
+
+
+def _renderer(cfg) -> Renderer:
+    """Renderers are built once per distinct render section (building one takes about a second)."""
+    key = repr(cfg.render.model_dump())
+    if key not in _CACHE:
+        _CACHE[key] = Renderer.from_config(cfg)
+    return _CACHE[key]
+
+
 def _render(cfg, seed=1, n=48):
-    return Renderer.from_config(cfg).render(_states(n), np.random.default_rng(seed))
+    return _renderer(cfg).render(_states(n), np.random.default_rng(seed))
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +63,7 @@ def test_each_effect_alone_is_seeded_and_changes_the_image(name, paper_images):
 def test_each_effect_switches_off_alone(name):
     hard = _cfg("hard", {"tilt": True})
     off = _cfg("hard", {"tilt": True, name: False})
-    r_on, r_off = Renderer.from_config(hard), Renderer.from_config(off)
+    r_on, r_off = _renderer(hard), _renderer(off)
     stage = "marked_vehicle" if name in ("marking", "motion_blur") else name
     assert stage in r_on.effect_names
     if stage == "marked_vehicle":
@@ -65,13 +76,13 @@ def test_each_effect_switches_off_alone(name):
 def test_every_effect_off_is_the_paper_preset_byte_for_byte(paper_images):
     for difficulty in ("realistic", "hard"):
         cfg = _cfg(difficulty, {name: False for name in NEW})
-        assert Renderer.from_config(cfg).effect_names == Renderer.from_config(_cfg()).effect_names
+        assert _renderer(cfg).effect_names == _renderer(_cfg()).effect_names
         assert np.array_equal(_render(cfg), paper_images)
-        assert np.array_equal(Renderer.from_config(cfg).render(_states()), Renderer.from_config(_cfg()).render(_states()))
+        assert np.array_equal(_renderer(cfg).render(_states()), _renderer(_cfg()).render(_states()))
 
 
 def test_batch_equals_its_pieces_on_hard():
-    r = Renderer.from_config(_cfg("hard", {"tilt": True}))
+    r = _renderer(_cfg("hard", {"tilt": True}))
     st = _states(40)
     whole = r.render(st, np.random.default_rng(5))
     rng = np.random.default_rng(5)
@@ -102,7 +113,7 @@ def test_resolve_merges_presets_and_overrides():
 )
 def test_bad_effect_overrides_are_one_line_each(effects, message):
     with pytest.raises(ConfigError, match=message):
-        Renderer.from_config(_cfg("realistic", effects))
+        Renderer.from_config(_cfg("realistic", effects))  # fails in resolve, before any drawing
 
 
 def test_jpeg_mosaic_equals_per_image_encoding(paper_images):

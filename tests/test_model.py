@@ -179,6 +179,7 @@ def _saved(tmp_path):
     return tmp_path
 
 
+@pytest.mark.filterwarnings("ignore:Detected pickle protocol")
 def test_loading_rejects_a_pickled_object(tmp_path):
     d = _saved(tmp_path)
     state = torch.load(d / "model.pt", weights_only=True)

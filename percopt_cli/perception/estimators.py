@@ -138,6 +138,10 @@ def json_short(v) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+SMALL_BATCH = 16
+"""Batches of at most this many images run on one torch thread (:meth:`NetworkEstimator.estimate`)."""
+
+
 class NetworkEstimator:
     """The trained network ``p_hat``: camera images -> positions, metres.
 
@@ -198,8 +202,19 @@ class NetworkEstimator:
             )
         n = images.shape[0]
         pixels = np.empty((n, 2), dtype=np.float64)
-        with torch.inference_mode():
-            for i in range(0, n, self.batch_size):
-                x = torch.from_numpy(np.ascontiguousarray(images[i:i + self.batch_size])).to(self.device)
-                pixels[i:i + x.shape[0]] = self.model(x)["pixel"].cpu().numpy()
+        # A few images are too little work to share between threads: one thread avoids the
+        # synchronization, which on a busy machine costs 100x the computation
+        # (docs/performance-train.md). It also makes the result independent of --threads.
+        threads = torch.get_num_threads()
+        single = self.device == "cpu" and n <= SMALL_BATCH and threads != 1
+        if single:
+            torch.set_num_threads(1)
+        try:
+            with torch.inference_mode():
+                for i in range(0, n, self.batch_size):
+                    x = torch.from_numpy(np.ascontiguousarray(images[i:i + self.batch_size])).to(self.device)
+                    pixels[i:i + x.shape[0]] = self.model(x)["pixel"].cpu().numpy()
+        finally:
+            if single:
+                torch.set_num_threads(threads)
         return self._camera.pixel_to_world(pixels)
