@@ -90,3 +90,22 @@ def test_the_simulator_builds_it_for_perception_kind_centroid(cfg):
     c.perception.kind = "centroid"
     est = make_estimator(c)
     assert isinstance(est, CentroidEstimator) and est.vehicle_color == tuple(cfg.render.vehicle_color)
+
+
+def test_compare_evaluates_the_baseline_on_the_dataset_images(tiny_dataset):
+    from percopt_cli.dataset import open_dataset
+    from percopt_cli.perception.compare import comparison_rows, evaluate_centroid, evaluation_indices, format_table
+
+    ds = open_dataset(tiny_dataset)
+    test, cal = evaluation_indices({}, ds)  # a model of another dataset: every image counts
+    assert np.array_equal(test, np.arange(ds.n))
+    base = evaluate_centroid(ds, test, cal, delta=0.05, batch_size=64)
+    images, states, _ = ds.read(test)
+    direct = np.linalg.norm(CentroidEstimator(camera=ds.camera).estimate(images) - states[:, :2], axis=1)
+    assert np.allclose(base.errors_m, direct, rtol=0, atol=1e-12)
+    assert base.metrics["p99_px"] < 0.1 and base.not_found == 0  # paper images
+    k = math.ceil((ds.n + 1) * 0.95)
+    assert base.eps_hat["eps_hat_m"] == np.sort(direct)[k - 1]
+    rows = comparison_rows({"mean_px": 1.0, "p99_px": 2.0, "max_px": 3.0}, {"eps_hat_px": 2.5}, 100.0, base)
+    assert rows[0]["p99_ratio_centroid_over_network"] == pytest.approx(base.metrics["p99_px"] / 2.0)
+    assert len(format_table(rows)) == 4

@@ -114,7 +114,7 @@ def test_evaluate_on_a_fresh_dataset_writes_the_error_map(model, data):
     dest = data / "eval1"
     result = invoke("evaluate", out, "--data", data / "d1", "--out", dest)
     assert result.exit_code == 0, result.stderr
-    assert sorted(p.name for p in dest.iterdir()) == ["error_map.png", "evaluation.json"]
+    assert sorted(p.name for p in dest.iterdir()) == ["error_map.png", "error_map_centroid.png", "evaluation.json"]
     assert (dest / "error_map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     ev = json.loads((dest / "evaluation.json").read_text())
     assert ev["subset"] == "all images" and ev["metrics"]["n"] == 300

@@ -57,23 +57,41 @@ def main(
 
     same = meta.get("dataset", {}).get("manifest_hash") == ds.manifest_hash
     total = len(meta["split"]["test"]) if same and "split" in meta else ds.n
+    import time
+
+    from ..perception.compare import comparison_rows, evaluate_centroid, evaluation_indices, format_table
+
+    t_net = time.perf_counter()
     with progress_bar("evaluate", total, unit="img", enabled=not as_json) as advance:
         ev = evaluate(model, meta, ds, delta=delta, batch_size=batch_size, progress=advance)
+    t_net = time.perf_counter() - t_net
+    # the classical baseline on the same images (docs/perception-difficulty.md)
+    test_idx, cal_idx = evaluation_indices(meta, ds)
+    n_net = test_idx.size + (0 if cal_idx is test_idx else cal_idx.size)
+    with progress_bar("centroid baseline", test_idx.size, unit="img", enabled=not as_json) as advance:
+        base = evaluate_centroid(ds, test_idx, cal_idx, ev.eps_hat["delta"], progress=advance)
+    comparison = comparison_rows(ev.metrics, ev.eps_hat, n_net / t_net if t_net > 0 else None, base)
     record = {"model": str(model_dir), "data": str(data), "dataset_manifest_hash": ds.manifest_hash, **ev.to_dict()}
+    record["baseline"] = base.to_dict()
+    record["comparison"] = comparison
     if out is not None:
         with atomic_dir(out, force=force) as tmp:
             (tmp / "evaluation.json").write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
             error_map_figure(tmp / "error_map.png", ev.positions, ev.errors_m, ds.camera,
                              title=f"{Path(model_dir).name} on {Path(data).name}: error over the road")
+            error_map_figure(tmp / "error_map_centroid.png", base.positions, base.errors_m, ds.camera,
+                             title=f"centroid baseline on {Path(data).name}: error over the road")
     if as_json:
         typer.echo(json.dumps(record, indent=1))
         return
     console.print(f"{model_dir} on {data}: {ev.subset}")
     _print_metrics("errors", ev.metrics)
     print_eps(ev.eps_hat)
+    for line in format_table(comparison):
+        console.print(line, highlight=False)
     if ev.model_eps_hat_m is not None and ev.model_eps_coverage is not None:
         console.print(
             f"the model's stored eps_hat {ev.model_eps_hat_m:.6g} m covers {ev.model_eps_coverage:.2%} of these images"
         )
     if out is not None:
-        console.print(f"wrote {out}/evaluation.json and {out}/error_map.png")
+        console.print(f"wrote {out}/evaluation.json, {out}/error_map.png and {out}/error_map_centroid.png")

@@ -218,3 +218,6 @@ class NetworkEstimator:
             if single:
                 torch.set_num_threads(threads)
         return self._camera.pixel_to_world(pixels)
+
+
+from .centroid import CentroidEstimator  # noqa: E402,F401  (perception.kind: centroid)
