@@ -689,6 +689,13 @@ def _line_table(node: yaml.Node, prefix: tuple = (), table: dict | None = None) 
     return table
 
 
+def _num(value: Any) -> str:
+    """A number as a user wrote it: 0 rather than 0.0."""
+    if isinstance(value, float) and value.is_integer() and abs(value) < 1e15:
+        return str(int(value))
+    return _short(value)
+
+
 def _short(value: Any) -> str:
     text = json.dumps(value, default=str) if not isinstance(value, str) else value
     return text if len(text) <= 60 else text[:57] + "..."
@@ -720,7 +727,7 @@ def format_validation_error(
             ctx = err.get("ctx", {})
             op = {"greater_than": ">", "greater_than_equal": ">=", "less_than": "<", "less_than_equal": "<="}[typ]
             limit = next(iter(ctx.values())) if ctx else "?"
-            msg = f"must be {op} {limit} (got {_short(err.get('input'))})"
+            msg = f"must be {op} {_num(limit)} (got {_num(err.get('input'))})"
         elif "input" in err and typ not in ("model_type", "dict_type"):
             msg = f"{msg} (got {_short(err['input'])})"
         place = ""

@@ -176,7 +176,7 @@ def test_invalid_points_are_listed_before_anything_runs(tmp_path):
     res = cli(str(p), "--out", str(tmp_path / "o"))
     assert res.exit_code == 2
     assert res.stderr.splitlines() == [
-        f"error: {p}: point 1 (simulation.tau=0): simulation.tau: must be > 0.0 (got 0.0)",
+        f"error: {p}: point 1 (simulation.tau=0): simulation.tau: must be > 0 (got 0)",
         f"error: {p}: 1 of 2 points make the base config invalid; narrow the axes",
     ]
     assert list(tmp_path.iterdir()) == [p]

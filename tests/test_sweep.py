@@ -171,7 +171,7 @@ def test_bad_set_in_the_sweep_file_names_the_sweep_file(tmp_path):
     p = write_sweep(tmp_path, "set: {simulation.tau: -2}\naxes: {controller.eta: [0.1]}\n")
     with pytest.raises(ConfigError) as exc:
         sweep.load_sweep(p)
-    assert exc.value.problems == (f"{p}:2: set: simulation.tau: must be > 0.0 (got -2)",)
+    assert exc.value.problems == (f"{p}:2: set: simulation.tau: must be > 0 (got -2)",)
 
 
 def test_repeated_points_are_refused(tmp_path):
