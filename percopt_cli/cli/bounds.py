@@ -90,6 +90,10 @@ def plot_overlay(target: Path, report: BoundReport, z_norm: np.ndarray, tau: flo
     for name, v in report.variants.items():
         if v.bound is not None:
             ax.plot(k * tau, v.bound[: k.size], color=colors[name], lw=1.6, label=f"{name} bound")
+    uncertified = [name for name, v in report.variants.items() if v.bound is None]
+    if uncertified:
+        ax.text(0.99, 0.02, "no bound from " + ", ".join(uncertified) + " (certifies nothing: see the table)",
+                transform=ax.transAxes, ha="right", va="bottom", fontsize=8, color="tab:red")
     ax.set_yscale("log")
     ax.set_xlabel("t = k tau [s]")
     ax.set_ylabel("|z_k|")
