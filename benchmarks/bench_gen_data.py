@@ -1,14 +1,19 @@
 """Speed of `percopt gen-data` against a naive per-image cv2 renderer and a plain memory copy.
 
-Usage: python benchmarks/bench_gen_data.py [N] [WORKERS] [NAIVE_N] [DIR]
+Usage: python benchmarks/bench_gen_data.py [N] [WORKERS] [NAIVE_N] [REPEATS] [DIR ...]
   N        images written by percopt (default 94,500, the paper's dataset)
   WORKERS  worker processes (default 2)
   NAIVE_N  images drawn by the naive baseline; its rate is extrapolated to N (default 3,000)
-  DIR      where to write (default: the system temp dir); also timed: writing the same
-           number of bytes there with plain f.write (the file-system limit)
+  REPEATS  repetitions of every timing, interleaved; medians are reported (default 3)
+  DIR      where to write (default: a temporary folder inside the repository; give several,
+           e.g. `. /tmp`, to compare file systems); also timed there: writing the same number
+           of bytes with plain f.write (the file-system limit). Every timed write starts
+           after os.sync(), so no run pays for the dirty pages of the one before.
 
-Prints images/s for each, the ratios, the numpy copy rate of the same bytes (the memory
-bandwidth limit) and the load average seen. Default randomization (paper preset) throughout.
+Config: configs/paper.yaml (render.difficulty: paper, the default randomization of the
+paper preset: brightness, contrast, noise, 2 distractors). Prints images/s for each, the
+ratios, the numpy copy rate of the same bytes (the memory-bandwidth limit) and the load
+average around every measurement (the machine is shared: read the ratios, not the rates).
 """
 
 from __future__ import annotations
@@ -69,64 +74,89 @@ def naive_images(cfg, states: np.ndarray, rng: np.random.Generator) -> np.ndarra
     return out
 
 
+def _load() -> str:
+    a, b, c = os.getloadavg()
+    return f"load {a:.2f} {b:.2f} {c:.2f}"
+
+
 def main() -> None:
-    n = int(sys.argv[1]) if len(sys.argv) > 1 else 94_500
-    workers = int(sys.argv[2]) if len(sys.argv) > 2 else 2
-    naive_n = int(sys.argv[3]) if len(sys.argv) > 3 else 3_000
-    cfg = load_config(ROOT / "configs" / "roundabout.yaml")
-    print(f"load average before: {os.getloadavg()}  cores: {os.cpu_count()}")
-    where = sys.argv[4] if len(sys.argv) > 4 else None
-    tmp = Path(tempfile.mkdtemp(prefix="bench-gen-data-", dir=where))
-    try:
-        nbytes = n * cfg.camera.size * cfg.camera.size * 3
-        block = np.ones(1 << 26, np.uint8)
-        t = time.perf_counter()
-        with open(tmp / "plain.bin", "wb") as f:
-            for _ in range(nbytes // block.size):
-                f.write(block.data)
-            f.write(block[: nbytes % block.size].data)
-        t_w = time.perf_counter() - t
-        (tmp / "plain.bin").unlink()
-        print(f"plain f.write of {nbytes / 1e9:.2f} GB into {tmp.parent}: {t_w:.2f} s = {nbytes / 1e9 / t_w:.2f} GB/s")
-        t = time.perf_counter()
-        m = write_dataset(cfg, tmp / "data", n=n, workers=workers)
-        t_pc = time.perf_counter() - t
-        print(f"percopt gen-data: {n:,} images ({nbytes / 1e9:.2f} GB) on disk in {t_pc:.2f} s "
-              f"= {n / t_pc:,.0f} images/s  (workers={workers}, {len(m.shards)} shards, SHA-256 included)")
-        shutil.rmtree(tmp / "data")
+    args = sys.argv[1:]
+    n = int(args[0]) if len(args) > 0 else 94_500
+    workers = int(args[1]) if len(args) > 1 else 2
+    naive_n = int(args[2]) if len(args) > 2 else 3_000
+    repeats = int(args[3]) if len(args) > 3 else 3
+    dirs = [Path(d) for d in args[4:]] or [ROOT]
+    cfg = load_config(ROOT / "configs" / "paper.yaml")
+    assert cfg.render.difficulty == "paper", "bench_gen_data measures the paper preset"
+    print(f"{_load()} before; cores: {os.cpu_count()}; config configs/paper.yaml (difficulty: paper, "
+          f"randomize {cfg.render.randomize.model_dump()})")
+    nbytes = n * cfg.camera.size * cfg.camera.size * 3
+    r = Renderer.from_config(cfg)
+    box = sampling_box(r.scene, r.camera, r.vehicle_margin())
 
-        r = Renderer.from_config(cfg)
-        box = sampling_box(r.scene, r.camera, r.vehicle_margin())
-        k = min(n, naive_n)
-        st = sample_states(r.scene, box, cfg.dataset.r_tr, k, np.random.default_rng(0))
+    # Naive baseline (one process), extrapolated to n.
+    k = min(n, naive_n)
+    st = sample_states(r.scene, box, cfg.dataset.r_tr, k, np.random.default_rng(0))
+    t_naive = []
+    for _ in range(repeats):
         t = time.perf_counter()
-        imgs = naive_images(cfg, st, np.random.default_rng(1))
-        np.save(tmp / "naive.npy", imgs)
-        t_naive = (time.perf_counter() - t) * n / k
-        print(f"naive cv2 loop:  {k / (t_naive * k / n):,.0f} images/s, {n:,} images in {t_naive:.1f} s "
-              f"(extrapolated from {k:,}, one process)")
-        print(f"ratio end to end: {t_naive / t_pc:.1f}x  (target >= 10x; percopt with {workers} workers)")
+        naive_images(cfg, st, np.random.default_rng(1))
+        t_naive.append((time.perf_counter() - t) * n / k)
+    naive = float(np.median(t_naive))
+    print(f"naive cv2 loop: {n / naive:,.0f} images/s -> {n:,} images in {naive:.1f} s "
+          f"(median of {repeats}, extrapolated from {k:,}, in memory, one process; {_load()})")
 
-        # In-memory rendering (one process) against a plain copy of the same bytes.
-        m_n = min(n, 20_000)
-        st = sample_states(r.scene, box, cfg.dataset.r_tr, m_n, np.random.default_rng(2))
-        out = np.ones((m_n,) + r.image_shape, np.uint8)
-        src = np.full_like(out, 7)
-        best_r = best_c = math.inf
-        for _ in range(3):
-            t = time.perf_counter()
-            r.render(st, np.random.default_rng(3), out=out)
-            best_r = min(best_r, time.perf_counter() - t)
-            t = time.perf_counter()
-            np.copyto(out, src)
-            best_c = min(best_c, time.perf_counter() - t)
-        gb = out.nbytes / 1e9
-        print(f"in-memory render (1 process): {m_n / best_r:,.0f} images/s = {gb / best_r:.2f} GB/s")
-        print(f"numpy copy of the same bytes: {m_n / best_c:,.0f} images/s = {gb / best_c:.2f} GB/s")
-        print(f"render / copy: {best_c / best_r:.0%}  (target >= 40%)")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    print(f"load average after: {os.getloadavg()}")
+    # End to end, per directory: plain write and percopt interleaved.
+    for where in dirs:
+        tmp = Path(tempfile.mkdtemp(prefix=".bench-gen-data-", dir=where))
+        try:
+            block = np.ones(1 << 26, np.uint8)
+            t_w, t_pc = [], []
+            for _ in range(repeats):
+                os.sync()  # every run starts with no dirty pages left by the one before
+                t = time.perf_counter()
+                with open(tmp / "plain.bin", "wb") as f:
+                    for _ in range(nbytes // block.size):
+                        f.write(block.data)
+                    f.write(block[: nbytes % block.size].data)
+                t_w.append(time.perf_counter() - t)
+                (tmp / "plain.bin").unlink()
+                os.sync()
+                t = time.perf_counter()
+                m = write_dataset(cfg, tmp / "data", n=n, workers=workers)
+                t_pc.append(time.perf_counter() - t)
+                shutil.rmtree(tmp / "data")
+            w, pc = float(np.median(t_w)), float(np.median(t_pc))
+            print(f"[{where.resolve()}] plain f.write of {nbytes / 1e9:.2f} GB: {w:.2f} s = {nbytes / 1e9 / w:.2f} GB/s "
+                  f"(runs {', '.join(f'{x:.2f}' for x in t_w)} s)")
+            print(f"[{where.resolve()}] percopt gen-data: {n:,} images on disk in {pc:.2f} s = {n / pc:,.0f} images/s "
+                  f"(runs {', '.join(f'{x:.2f}' for x in t_pc)} s; workers={workers}, {len(m.shards)} shards, "
+                  f"SHA-256 included; target <= 3 s)")
+            print(f"[{where.resolve()}] ratio end to end vs naive: {naive / pc:.1f}x (target >= 10x); "
+                  f"percopt / plain write: {w / pc:.0%}; {_load()}")
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    # In-memory rendering (one process) against a plain copy of the same bytes, interleaved.
+    m_n = min(n, 20_000)
+    st = sample_states(r.scene, box, cfg.dataset.r_tr, m_n, np.random.default_rng(2))
+    out = np.ones((m_n,) + r.image_shape, np.uint8)
+    src = np.full_like(out, 7)
+    t_r, t_c = [], []
+    for _ in range(max(5, repeats)):
+        t = time.perf_counter()
+        r.render(st, np.random.default_rng(3), out=out)
+        t_r.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        np.copyto(out, src)
+        t_c.append(time.perf_counter() - t)
+    ratios = [c / x for c, x in zip(t_c, t_r, strict=True)]
+    tr, tc = float(np.median(t_r)), float(np.median(t_c))
+    gb = out.nbytes / 1e9
+    print(f"in-memory render (1 process): {m_n / tr:,.0f} images/s = {gb / tr:.2f} GB/s (median of {len(t_r)})")
+    print(f"numpy copy of the same bytes: {m_n / tc:,.0f} images/s = {gb / tc:.2f} GB/s")
+    print(f"render / copy: median {np.median(ratios):.0%} (runs {', '.join(f'{x:.0%}' for x in ratios)}; "
+          f"target >= 40%; {_load()})")
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ import math
 import multiprocessing as mp
 import signal
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -292,12 +293,21 @@ def _write_shard(job: tuple[int, int, int]) -> dict[str, Any]:
     plan, r = st.plan, st.renderer
     names = shard_names(i)
     states = np.empty((count, 3), np.float32)
+    cells = np.empty(count, np.int32)
     h_img = hashlib.sha256()
-    buf = np.empty((4 * r.block,) + r.image_shape, np.uint8)
-    with open(st.outdir / names["images"], "wb") as f:
+    # Two buffers: one thread writes and hashes one (both release the GIL) while this one
+    # renders into the other; a buffer is reused only once its write has finished.
+    bufs = [np.empty((4 * r.block,) + r.image_shape, np.uint8) for _ in range(2)]
+    pending: list[Future[None] | None] = [None, None]
+    turn = 0
+
+    def put(data: memoryview) -> None:
+        f.write(data)
+        h_img.update(data)
+
+    with open(st.outdir / names["images"], "wb") as f, ThreadPoolExecutor(1) as io_thread:
         header = _npy_header((count,) + r.image_shape, np.uint8)
-        f.write(header)
-        h_img.update(header)
+        put(memoryview(header))
         c0 = start // plan.chunk_size
         c1 = (start + count - 1) // plan.chunk_size
         for c in range(c0, c1 + 1):
@@ -309,16 +319,24 @@ def _write_shard(job: tuple[int, int, int]) -> dict[str, Any]:
             r.skip(img_rng, lo - cs)
             part = chunk[lo - cs:hi - cs]
             states[lo - start:hi - start] = part
-            for s in range(0, part.shape[0], buf.shape[0]):
-                e = min(part.shape[0], s + buf.shape[0])
-                view = buf[: e - s]
+            step = bufs[0].shape[0]
+            for s in range(0, part.shape[0], step):
+                e = min(part.shape[0], s + step)
+                done = pending[turn]
+                if done is not None:
+                    done.result()
+                view = bufs[turn][: e - s]
                 r.render(part[s:e].astype(np.float64), img_rng, out=view)
-                f.write(view.data)
-                h_img.update(view.data)
+                pending[turn] = io_thread.submit(put, view.data)
+                turn = 1 - turn
+                # labels while the thread writes and hashes (row by row: the same as all at once)
+                cells[lo - start + s:lo - start + e] = st.cells.label(part[s:e].astype(np.float64)[:, :2])
                 _report(e - s)
-    cells = st.cells.label(states.astype(np.float64)[:, :2])
+        for done in pending:
+            if done is not None:
+                done.result()  # in submission order: the thread runs them one after another
     digests = {"images": h_img.hexdigest()}
-    for key, arr in (("states", states), ("cells", cells.astype(np.int32))):
+    for key, arr in (("states", states), ("cells", cells)):
         data = _npy_bytes(arr)
         (st.outdir / names[key]).write_bytes(data)
         digests[key] = hashlib.sha256(data).hexdigest()

@@ -116,10 +116,10 @@ def test_manifest_hash_and_round_trip(tiny_dataset):
 
 def test_check_compatible_names_the_differing_field(tiny_dataset):
     ds = open_dataset(tiny_dataset)
-    cfg = load_config(ROOT / "configs" / "roundabout.yaml", ["dataset.shard_size=128", "dataset.chunk_size=64"])
+    cfg = load_config(ROOT / "configs" / "paper.yaml", ["dataset.shard_size=128", "dataset.chunk_size=64"])
     check_compatible(ds.manifest, cfg)  # same config: fine
-    ds.check_compatible(load_config(ROOT / "configs" / "roundabout.yaml", ["train.lr=0.1"]))
-    other = load_config(ROOT / "configs" / "roundabout.yaml", ["camera.size=96"])
+    ds.check_compatible(load_config(ROOT / "configs" / "paper.yaml", ["train.lr=0.1"]))
+    other = load_config(ROOT / "configs" / "paper.yaml", ["camera.size=96"])
     with pytest.raises(DataError) as exc:
         ds.check_compatible(other)
     assert exc.value.problems == (
