@@ -319,16 +319,36 @@ class CellTable:
         return int(self.index.shape[0])
 
     def label(self, points: np.ndarray) -> np.ndarray:
-        """Class ``(N,)`` int32 of each position: the road cell nearest to it."""
+        """Class ``(N,)`` int32 of each position: the road cell whose centre is nearest.
+
+        A point strictly inside a class cell is nearest to that cell's own centre (the
+        centres form a regular grid), so it is labelled by a table look-up; every other
+        point (off the classes, outside the grid, or within 1e-9 of a cell edge, where a
+        tie is possible) is labelled by a brute-force nearest search, whose ties resolve to
+        the lowest class index. Both give the brute-force answer.
+        """
         p = np.atleast_2d(np.asarray(points, dtype=np.float64))
         out = np.empty(p.shape[0], np.int32)
-        # Squared distances in blocks (no square root, bounded temporaries). Ties
-        # (equidistant centres) resolve to the lowest class index: deterministic.
+        table = np.full((self.ny, self.nx), -1, np.int32)
+        table[self.index[:, 1], self.index[:, 0]] = np.arange(self.n_classes, dtype=np.int32)
+        gx = (p[:, 0] - self.origin[0]) / self.cell_size[0]
+        gy = (self.origin[1] - p[:, 1]) / self.cell_size[1]
+        ix, iy = np.floor(gx), np.floor(gy)
+        eps = 1e-9
+        inner = ((gx - ix > eps) & (gx - ix < 1 - eps) & (gy - iy > eps) & (gy - iy < 1 - eps)
+                 & (ix >= 0) & (ix < self.nx) & (iy >= 0) & (iy < self.ny))
+        cls = np.full(p.shape[0], -1, np.int32)
+        cls[inner] = table[iy[inner].astype(np.intp), ix[inner].astype(np.intp)]
+        fast = cls >= 0
+        out[fast] = cls[fast]
+        rest = np.flatnonzero(~fast)
+        # Squared distances in blocks (no square root, bounded temporaries).
         step = max(1, (1 << 21) // max(1, self.centres.shape[0]))
-        for s in range(0, p.shape[0], step):
-            diff = p[s:s + step, None, :] - self.centres[None]
+        for s in range(0, rest.size, step):
+            q = p[rest[s:s + step]]
+            diff = q[:, None, :] - self.centres[None]
             d2 = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]
-            out[s:s + step] = np.argmin(d2, axis=1)
+            out[rest[s:s + step]] = np.argmin(d2, axis=1)
         return out
 
     def to_dict(self) -> dict:

@@ -117,3 +117,18 @@ def test_wrap_angle():
     w = wrap_angle(th)
     assert np.all((w > -math.pi) & (w <= math.pi))
     np.testing.assert_allclose(np.cos(w), np.cos(th), atol=1e-12)
+
+
+def test_cell_label_lookup_equals_brute_force_nearest_centre(cfg):
+    scene, cam = Scene.from_config(cfg.scene), Camera.from_config(cfg.camera)
+    table = road_cells(scene, cam, cfg.dataset.cells)
+    rng = np.random.default_rng(3)
+    near_road = rng.uniform(-1, 1, (20000, 2))
+    near_road = near_road[scene.road_distance(near_road) <= 0.05]
+    # Cell edges and corners (ties) and points outside the grid take the brute-force path.
+    a_min, b_max = table.origin
+    edges = np.stack(np.meshgrid(a_min + np.arange(table.nx + 1) * table.cell_size[0],
+                                 b_max - np.arange(table.ny + 1) * table.cell_size[1]), -1).reshape(-1, 2)
+    pts = np.concatenate([near_road, edges, table.centres, rng.uniform(-1.5, 1.5, (2000, 2))])
+    d2 = ((pts[:, None, :] - table.centres[None]) ** 2).sum(-1)
+    np.testing.assert_array_equal(table.label(pts), np.argmin(d2, axis=1))
