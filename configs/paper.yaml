@@ -94,6 +94,8 @@ model:
   head: heatmap
   width: 16
   depth: [1, 1, 1]
+  stem: conv
+  stem_stride: 2
   heading: false
 
 train:

@@ -70,7 +70,10 @@ camera:
   extent: 2.0
 
 render:
-  difficulty: paper
+  # realistic: red distractors, occlusion, shadows, white balance, motion blur, sensor noise
+  # and JPEG (docs/perception-difficulty.md) -- a colour threshold fails, the network does
+  # not. configs/paper.yaml has the paper's easy images (difficulty: paper).
+  difficulty: realistic
   vehicle_size: 0.1
   vehicle_color: [220, 30, 30]
   texture_seed: 7

@@ -275,7 +275,9 @@ class RenderConfig(Section):
     """How q(x) draws a state: vehicle appearance, background and randomization."""
 
     difficulty: Literal["paper", "realistic", "hard"] = Field(
-        "paper", description="Preset of image effects; 'paper' reproduces the paper's easy images."
+        "realistic",
+        description="Preset of image effects: 'realistic' (the default: perception that needs a network), 'hard', "
+        "or 'paper' (the paper's easy images; configs/paper.yaml).",
     )
     vehicle_size: float = Field(0.1, gt=0, description="Side of the red square vehicle, metres.")
     vehicle_color: tuple[int, int, int] = Field((220, 30, 30), description="Vehicle colour, RGB 0-255.")

@@ -61,6 +61,7 @@ __all__ = [
     "jpeg",
     "white_balance",
     "sensor_noise",
+    "sensor_noise_split",
     "apply_shadows",
     "SquareCoverage",
 ]
@@ -457,9 +458,21 @@ def sensor_noise(images: np.ndarray, z16: np.ndarray, read: float, shot: float) 
 
     The variance ``read^2 + shot x`` is the usual Poisson-Gaussian model of a photodiode
     (shot noise proportional to the signal, read noise constant). ``z16 (n, H, W, 3)``
-    int16 are standard normal samples times 16 (|z| <= 4); ``sigma`` is tabulated per
-    grey level in 1/16 grey levels, so ``sigma z = (16 sigma)(16 z) / 256`` in integer
-    arithmetic (OpenCV, saturating, one pass each).
+    int16 are standard normal samples times 16 (|z| <= 4); see :func:`sensor_noise_split`,
+    which this calls with ``z16`` split into its positive and negative parts.
+    """
+    z = np.asarray(z16)
+    sensor_noise_split(images, np.clip(z, 0, 255).astype(np.uint8), np.clip(-z, 0, 255).astype(np.uint8), read, shot)
+
+
+def sensor_noise_split(images: np.ndarray, zpos: np.ndarray, zneg: np.ndarray, read: float, shot: float) -> None:
+    """:func:`sensor_noise` with ``16 z`` given as ``zpos = max(16 z, 0)``, ``zneg = max(-16 z, 0)`` (uint8).
+
+    ``sigma`` is tabulated per grey level in 1/16 grey levels (``cv2.LUT``), so ``|sigma z|
+    = (16 sigma)(16 |z|) / 256``; then ``x <- (x + round(sigma zpos)) - round(sigma zneg)``
+    with saturating uint8 arithmetic: five OpenCV passes over the whole chunk, all in
+    uint8 (only one of the two parts is non-zero per sample, so this is exactly
+    ``clip(x + round(sigma z), 0, 255)``).
     """
     import cv2
 
@@ -468,8 +481,10 @@ def sensor_noise(images: np.ndarray, z16: np.ndarray, read: float, shot: float) 
     lut = np.clip(np.rint(16.0 * sigma), 0, 255).astype(np.uint8)
     flat = images.reshape(n, -1)
     sig = cv2.LUT(flat, lut)
-    noise = cv2.multiply(sig, z16.reshape(n, -1), scale=1.0 / 256.0, dtype=cv2.CV_16S)
-    cv2.add(flat, noise, dst=flat, dtype=cv2.CV_8U)
+    up = cv2.multiply(sig, zpos.reshape(n, -1), scale=1.0 / 256.0)
+    down = cv2.multiply(sig, zneg.reshape(n, -1), scale=1.0 / 256.0)
+    cv2.add(flat, up, dst=flat)
+    cv2.subtract(flat, down, dst=flat)
 
 
 def jpeg(images: np.ndarray, quality: int) -> np.ndarray:
@@ -499,9 +514,13 @@ def jpeg(images: np.ndarray, quality: int) -> np.ndarray:
     ok, buf = cv2.imencode(".jpg", flat, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:  # pragma: no cover - OpenCV built without JPEG
         raise RuntimeError("OpenCV could not encode JPEG")
-    dec = cv2.imdecode(buf, cv2.IMREAD_COLOR)[16:].reshape(n, hh, ww, 3)
-    body = np.ascontiguousarray(dec[:, :h, :w])
-    return cv2.cvtColor(body.reshape(n * h, w, 3), cv2.COLOR_BGR2RGB).reshape(n, h, w, 3)
+    # decode straight to RGB; no EXIF orientation pass (the buffer has none): the same bytes, cheaper
+    flags = getattr(cv2, "IMREAD_COLOR_RGB", None)
+    if flags is None:  # pragma: no cover - OpenCV < 4.10
+        dec = cv2.imdecode(buf, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)[..., ::-1]
+    else:
+        dec = cv2.imdecode(buf, flags | cv2.IMREAD_IGNORE_ORIENTATION)
+    return np.ascontiguousarray(dec[16:].reshape(n, hh, ww, 3)[:, :h, :w])
 
 
 def perspective_map(size: int, degrees: float, azimuth_degrees: float) -> tuple[np.ndarray, np.ndarray]:
@@ -919,14 +938,18 @@ class SensorNoise(_Fx):
         rng = np.random.default_rng(np.random.SeedSequence([r.config.texture_seed, 41]))
         self.nbytes = int(np.prod(r.image_shape))
         size = max(1 << 21, 4 * self.nbytes)
-        self.bank = np.rint(16.0 * np.clip(rng.standard_normal(size), -4, 4)).astype(np.int16)
-        self.windows = np.lib.stride_tricks.sliding_window_view(self.bank, self.nbytes)
+        z16 = np.rint(16.0 * np.clip(rng.standard_normal(size), -4, 4)).astype(np.int16)
+        # the bank split once into its positive and negative parts (uint8: saturating uint8 passes only)
+        self.pos = np.maximum(z16, 0).astype(np.uint8)
+        self.neg = np.maximum(-z16, 0).astype(np.uint8)
+        self.win_pos = np.lib.stride_tricks.sliding_window_view(self.pos, self.nbytes)
+        self.win_neg = np.lib.stride_tricks.sliding_window_view(self.neg, self.nbytes)
         self.span = size - self.nbytes + 1
 
     def apply(self, frame) -> None:
         off = (frame.draws[self.name][:, 0] * self.span).astype(np.int64)
-        z = self.windows[off].reshape(frame.images.shape)
-        sensor_noise(frame.images, z, float(self.p["read"]), float(self.p["shot"]))
+        sensor_noise_split(frame.images, self.win_pos[off], self.win_neg[off], float(self.p["read"]),
+                           float(self.p["shot"]))
 
 
 class Jpeg(_Fx):

@@ -1,4 +1,8 @@
-"""Shared fixtures: the default experiment file and small configs built from it."""
+"""Shared fixtures: the paper's experiment file (configs/paper.yaml) and small configs built from it.
+
+configs/roundabout.yaml (the default experiment) renders at ``realistic``; the renderer,
+dataset and estimator tests run on the paper's easy images, configs/paper.yaml (the same
+experiment at ``render.difficulty: paper``), which ``CONFIG`` names."""
 
 from __future__ import annotations
 
@@ -9,12 +13,13 @@ import pytest
 from percopt_cli.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG = ROOT / "configs" / "roundabout.yaml"
+CONFIG = ROOT / "configs" / "paper.yaml"
+DEFAULT_CONFIG = ROOT / "configs" / "roundabout.yaml"
 
 
 @pytest.fixture
 def config_path() -> Path:
-    """The paper's experiment file, configs/roundabout.yaml."""
+    """The paper's experiment file, configs/paper.yaml (the paper's easy images)."""
     return CONFIG
 
 

@@ -159,6 +159,22 @@ def test_sensor_noise_variance_follows_the_signal():
         assert abs(d[i].mean()) < 0.15
 
 
+def test_sensor_noise_in_uint8_passes_equals_the_integer_formula(paper_images):
+    # x + round(sigma(x) z) in int64 numpy, sigma tabulated in 1/16 grey levels, z in 1/16: the
+    # five saturating uint8 OpenCV passes must give exactly this, clipped to [0, 255]
+    rng = np.random.default_rng(3)
+    x = paper_images[:8].copy()
+    x[0, :8] = 0  # both saturation ends
+    x[1, :8] = 255
+    z = np.rint(16 * np.clip(rng.standard_normal(x.shape), -4, 4)).astype(np.int16)
+    read, shot = 3.0, 0.4
+    lut = np.clip(np.rint(16.0 * np.sqrt(read * read + shot * np.arange(256))), 0, 255).astype(np.int64)
+    ref = np.clip(x.astype(np.int64) + np.rint(lut[x] * z.astype(np.int64) / 256.0).astype(np.int64), 0, 255)
+    fx.sensor_noise(x, z, read, shot)
+    assert np.array_equal(x, ref)
+    assert (ref != paper_images[:8]).mean() > 0.5  # the noise is there
+
+
 def test_square_coverage_keeps_area_and_centroid_under_motion_blur():
     cov = fx.SquareCoverage(3.2)
     rng = np.random.default_rng(0)

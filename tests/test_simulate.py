@@ -184,7 +184,7 @@ class _CentroidFromImages:
 
 def test_image_estimator_sees_the_rendered_true_state():
     pytest.importorskip("percopt_cli.render")
-    cfg = load_config(None, ["simulation.horizon=15"])
+    cfg = load_config(None, ["simulation.horizon=15", "render.difficulty=paper"])  # the paper's easy images
     est = _CentroidFromImages(cfg)
     tr = simulate(cfg, est, episodes=2, keep_images=1, keep_dense=False)
     assert est.shapes[0] == (2, cfg.camera.size, cfg.camera.size, 3) and len(est.shapes) == tr.samples

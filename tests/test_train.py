@@ -32,7 +32,7 @@ def _one_torch_thread():
 
 
 TINY = ["model.preset=tiny", "train.batch_size=32", "train.lr=0.02", "train.split=[0.1, 0.25, 0.15]",
-        "train.delta=0.05"]
+        "train.delta=0.05", "render.difficulty=paper"]  # the paper's easy images (the default is realistic)
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +40,7 @@ def tiny_data(tmp_path_factory):
     """A tiny generated dataset (gen-data's writer): 800 images of 64x64."""
     from percopt_cli.dataset import open_dataset, write_dataset
 
-    cfg = load_config(None, ["dataset.n=800", "dataset.chunk_size=256", "dataset.workers=1"])
+    cfg = load_config(None, ["dataset.n=800", "dataset.chunk_size=256", "dataset.workers=1", "render.difficulty=paper"])
     path = tmp_path_factory.mktemp("data") / "tiny"
     write_dataset(cfg, path, n=800, workers=1, force=False)
     return open_dataset(path)
