@@ -722,6 +722,15 @@ class LocalPoolExecutor:
         self.pool = None
 
 
+def _preload() -> None:
+    """Import what a point needs once per worker, before timing starts (the pool's forkserver
+    preloads the same modules), so no point pays the imports."""
+    import importlib
+
+    for name in ("percopt_cli.sweep", "percopt_cli.simulate", "percopt_cli.bounds"):
+        importlib.import_module(name)
+
+
 class DaskExecutor:
     """A Dask ``LocalCluster`` started here (``local:N``) or an existing scheduler (``tcp://``).
 
@@ -739,9 +748,15 @@ class DaskExecutor:
         self.spec = spec
         self.cluster = None
         if spec.kind == "dask-local":
-            self.cluster = LocalCluster(n_workers=spec.workers, threads_per_worker=1, processes=True,
-                                        dashboard_address=None)
+            import dask
+
+            # The worker's statistical profiler samples every running thread's stack every
+            # 10 ms while holding the GIL: for CPU-bound Python points that is pure overhead.
+            with dask.config.set({"distributed.worker.profile.enabled": False}), _env(_ONE_THREAD):
+                self.cluster = LocalCluster(n_workers=spec.workers, threads_per_worker=1, processes=True,
+                                            dashboard_address=None)
             self.client = Client(self.cluster)
+            self.client.run(_preload)
             return
         try:
             self.client = Client(spec.address, timeout=connect_timeout)
@@ -758,6 +773,7 @@ class DaskExecutor:
                 f"--scheduler {spec.address}: the scheduler has no workers after {connect_timeout:g} s; "
                 "start some with `dask worker ADDRESS` in an environment where percopt is installed"
             ) from None
+        self.client.run(_preload)
 
     def run(self, fn: PointFn, tasks: list[dict[str, Any]]) -> Iterator[dict[str, Any]]:
         from distributed import as_completed

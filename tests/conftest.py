@@ -38,3 +38,14 @@ def tiny_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("data") / "tiny"
     write_dataset(cfg, out, n=300, workers=1)
     return out
+
+
+@pytest.fixture
+def one_torch_thread():
+    """One torch thread per test process: the suite runs under xdist on a shared 2-core machine."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

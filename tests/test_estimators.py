@@ -13,14 +13,7 @@ from percopt_cli.errors import ModelError
 from percopt_cli.perception.estimators import ExactEstimator, NetworkEstimator, NoisyEstimator
 from percopt_cli.perception.model import Architecture, build_model, save_model_dir
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One torch thread per test process: the suite runs under xdist on a shared 2-core machine."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_exact_estimator_returns_the_position():

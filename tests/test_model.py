@@ -23,14 +23,7 @@ from percopt_cli.perception.model import (
     save_model_dir,
 )
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One torch thread per test process: the suite runs under xdist on a shared 2-core machine."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _meta():

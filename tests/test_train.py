@@ -21,14 +21,7 @@ from percopt_cli.perception.train import (
     train,
 )
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    """One torch thread per test process: the suite runs under xdist on a shared 2-core machine."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 TINY = ["model.preset=tiny", "train.batch_size=32", "train.lr=0.02", "train.split=[0.1, 0.25, 0.15]",
