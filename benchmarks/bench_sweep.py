@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -56,7 +57,8 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=100, help="samples per episode (default scene: 600)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--no-dask", action="store_true")
-    ap.add_argument("--repeat", type=int, default=2, help="interleaved repeats; the best run of each is kept")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="interleaved repeats; each repeat's ratios are paired, their medians reported")
     args = ap.parse_args()
 
     print(f"bench_sweep: {args.points} points x {args.episodes} episodes x {args.horizon} samples, "
@@ -71,6 +73,7 @@ def main() -> None:
             runs.append(("dask LocalCluster", sweep.SchedulerSpec("dask-local", args.workers)))
         results: dict[str, tuple[float, float, float, bytes]] = {}
         csvs = set()
+        per_rep: dict[str, list[float]] = {name: [] for name, _ in runs}
         for rep in range(args.repeat):
             for name, spec in runs:
                 start, run, busy, csv = timed(plan, tmp / name.replace(" ", "_"), spec)
@@ -78,6 +81,7 @@ def main() -> None:
                 print(f"  [{rep}] {name:18s} start {start:6.2f} s   run {run:8.2f} s   "
                       f"{run / args.points * 1e3:8.1f} ms/point   points' own time {busy:8.2f} s   "
                       f"load {os.getloadavg()[0]:.2f}")
+                per_rep[name].append(run)
                 if name not in results or run < results[name][1]:
                     results[name] = (start, run, busy, csv)
         seq, pool = results["sequential"][1], results["local pool"][1]
@@ -101,6 +105,16 @@ def main() -> None:
             print(f"dask scheduling overhead beyond the pool's: {extra:+.1f} ms per point = "
                   f"{extra / per_point * 100:+.1f}% of a point's {per_point:.0f} ms (target < 10%; "
                   "robust to the machine's load, unlike the wall-clock ratio)")
+        # Ratios of runs taken side by side in the same repeat, then their median: robust to
+        # load that changes between repeats, which the best-of figures above are not.
+        ratios = [s / p for s, p in zip(per_rep["sequential"], per_rep["local pool"])]
+        print(f"median over {args.repeat} paired repeats: local pool vs sequential "
+              f"{statistics.median(ratios):.2f}x faster (each: {', '.join(f'{r:.2f}' for r in ratios)})")
+        if "dask LocalCluster" in per_rep:
+            over = [(d - p) / p * 100 for d, p in zip(per_rep["dask LocalCluster"], per_rep["local pool"])]
+            print(f"median over {args.repeat} paired repeats: dask LocalCluster overhead vs the pool "
+                  f"{statistics.median(over):+.1f}% per point (each: {', '.join(f'{o:+.1f}%' for o in over)}; "
+                  "target < 10%)")
         same = len(csvs) == 1
         print(f"results.csv identical across executors: {same}")
     print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
