@@ -10,8 +10,8 @@ import typer
 
 from ..atomic import atomic_file
 from ..errors import ArgumentError
-from .common import console, err_console, handle_errors
-from .simulate import print_statuses, summary_table
+from .common import err_console, handle_errors
+from .simulate import finish
 
 RunDirArg = Annotated[Path, typer.Argument(help="Run directory written by percopt simulate (or its run.mcap).",
                                            show_default=False)]
@@ -40,7 +40,7 @@ def main(run_dir: RunDirArg, salvage: SalvageOpt = False) -> None:
     the summary table. Exit 0 when every episode ended ok, 1 otherwise, 2 when the file
     is missing, not MCAP, truncated or corrupt (unless --salvage)."""
     from ..logging_mcap import read_run
-    from ..report import diverged, summarize, write_figures
+    from ..report import summarize, write_figures
 
     run_dir = Path(run_dir)
     if run_dir.is_file() and run_dir.suffix == ".mcap":
@@ -68,11 +68,6 @@ def main(run_dir: RunDirArg, salvage: SalvageOpt = False) -> None:
     except OSError as exc:
         raise ArgumentError(f"{out}: cannot write the report there ({exc.strerror or exc})") from None
     run = log.run
-    console.print(summary_table(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
-                                         f"{run.perception.samples - 1} samples (percopt {log.version})"))
-    typer.echo(f"wrote {out}/summary.json, trajectory.png, error.png")
-    bad = diverged(summary)
-    if bad:
-        print_statuses(summary)
-        err_console.print(f"verdict: {bad} episode(s) did not end ok", markup=False)
-        raise typer.Exit(1)
+    finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
+                    f"{run.perception.samples - 1} samples (percopt {log.version})",
+           f"wrote {out}/summary.json, trajectory.png, error.png")

@@ -85,6 +85,19 @@ def print_statuses(summary: dict) -> None:
             err_console.print(f"{label}: {len(bad) - 10} more episodes did not end ok", markup=False)
 
 
+def finish(summary: dict, title: str, wrote: str) -> None:
+    """Print the summary table and what was written; exit 1 when an episode did not end ok."""
+    from ..report import diverged
+
+    console.print(summary_table(summary, title))
+    typer.echo(wrote)
+    bad = diverged(summary)
+    if bad:
+        print_statuses(summary)
+        err_console.print(f"verdict: {bad} episode(s) did not end ok (see summary.json)", markup=False)
+        raise typer.Exit(1)
+
+
 @handle_errors
 def main(
     config: ConfigArg,
@@ -104,7 +117,7 @@ def main(
     """
     from .. import simulate as sim
     from ..logging_mcap import write_run
-    from ..report import diverged, summarize, write_figures
+    from ..report import summarize, write_figures
 
     overrides = list(set_ or [])
     if episodes is not None:
@@ -132,11 +145,6 @@ def main(
             write_run(tmp / "run.mcap", run, cfg, model_hash=model_hash(model), progress=advance)
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
         write_figures(run, cfg, tmp)
-    console.print(summary_table(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
-                                         f"{run.perception.samples - 1} samples of tau = {cfg.simulation.tau} s"))
-    typer.echo(f"wrote {out}/run.mcap, summary.json, trajectory.png, error.png")
-    bad = diverged(summary)
-    if bad:
-        print_statuses(summary)
-        err_console.print(f"verdict: {bad} episode(s) did not end ok (see summary.json)", markup=False)
-        raise typer.Exit(1)
+    finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
+                    f"{run.perception.samples - 1} samples of tau = {cfg.simulation.tau} s",
+           f"wrote {out}/run.mcap, summary.json, trajectory.png, error.png")
