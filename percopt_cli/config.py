@@ -733,7 +733,9 @@ def format_validation_error(
         elif "input" in err and typ not in ("model_type", "dict_type"):
             msg = f"{msg} (got {_short(err['input'])})"
         place = ""
-        if overridden and any(loc[: len(o)] == o for o in overridden):
+        # An error at or below an overridden path, or on a section an override changed
+        # (a model-level check of that section), is the override's.
+        if overridden and any(loc[: len(o)] == o or (loc and o[: len(loc)] == loc) for o in overridden):
             place = "--set: "
         elif source is not None:
             line = None

@@ -106,3 +106,9 @@ def test_config_show_and_schema_commands():
     assert res.exit_code == 0 and "camera" in schema["properties"]
     res = runner.invoke(app, ["config", "show", "nope.yaml"])
     assert res.exit_code == 2 and res.stderr.strip() == "error: nope.yaml: config file not found"
+
+
+def test_a_section_check_broken_by_a_set_is_named_as_the_set():
+    with pytest.raises(ConfigError) as exc:
+        load_config(CONFIG, ["controller.Uc.lower=[1, 0]", "controller.Uc.upper=[0, 1]"])
+    assert exc.value.problems == ("--set: controller.Uc: U_c is empty: lower > upper in components [0]",)
