@@ -75,7 +75,10 @@ def main() -> None:
         csvs = set()
         per_rep: dict[str, list[float]] = {name: [] for name, _ in runs}
         for rep in range(args.repeat):
-            for name, spec in runs:
+            # Alternate the order of the parallel executors between repeats: whichever runs
+            # last in a repeat was measured slower, whatever it was.
+            order = runs if rep % 2 == 0 else [runs[0]] + runs[1:][::-1]
+            for name, spec in order:
                 start, run, busy, csv = timed(plan, tmp / name.replace(" ", "_"), spec)
                 csvs.add(csv)
                 print(f"  [{rep}] {name:18s} start {start:6.2f} s   run {run:8.2f} s   "

@@ -752,7 +752,12 @@ class DaskExecutor:
 
             # The worker's statistical profiler samples every running thread's stack every
             # 10 ms while holding the GIL: for CPU-bound Python points that is pure overhead.
-            with dask.config.set({"distributed.worker.profile.enabled": False}), _env(_ONE_THREAD):
+            # The event loop's tick and the monitors wake it up less often too.
+            quiet = {"distributed.worker.profile.enabled": False,
+                     "distributed.admin.tick.interval": "1s",
+                     "distributed.admin.system-monitor.interval": "5s",
+                     "distributed.worker.memory.monitor-interval": "1s"}
+            with dask.config.set(quiet), _env(_ONE_THREAD):
                 self.cluster = LocalCluster(n_workers=spec.workers, threads_per_worker=1, processes=True,
                                             dashboard_address=None)
             self.client = Client(self.cluster)
