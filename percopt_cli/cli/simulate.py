@@ -133,6 +133,7 @@ def main(
     if model is not None and not model.is_dir():
         raise ArgumentError(f"--model {model}: no such directory")
     set_threads(threads)
+    sim.validate_setup(cfg)  # bad input is reported before any progress bar is drawn
     estimator = sim.make_estimator(cfg, model_dir=model)
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
