@@ -112,3 +112,23 @@ def test_a_section_check_broken_by_a_set_is_named_as_the_set():
     with pytest.raises(ConfigError) as exc:
         load_config(CONFIG, ["controller.Uc.lower=[1, 0]", "controller.Uc.upper=[0, 1]"])
     assert exc.value.problems == ("--set: controller.Uc: U_c is empty: lower > upper in components [0]",)
+
+
+def test_every_config_field_is_documented():
+    import typing
+
+    from pydantic import BaseModel
+
+    missing = []
+
+    def walk(model: type[BaseModel], prefix: str) -> None:
+        for name, field in model.model_fields.items():
+            if not field.description:
+                missing.append(prefix + name)
+            for t in typing.get_args(field.annotation) or (field.annotation,):
+                for tt in typing.get_args(t) or (t,):
+                    if isinstance(tt, type) and issubclass(tt, BaseModel):
+                        walk(tt, f"{prefix}{name}.")
+
+    walk(ExperimentConfig, "")
+    assert not missing, f"config fields without a description: {missing}"
