@@ -238,17 +238,23 @@ def test_truncated_file_says_how_many_samples_can_be_salvaged(tmp_path):
     assert log.run.perception.status == ("truncated",) * 3
 
 
+def _damaged_read_error(tmp_path, data: bytearray) -> str:
+    """Write damaged bytes to a file, read it back, and return the DataError's one line."""
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(DataError) as exc:
+        read_run(bad)
+    (msg,) = exc.value.problems
+    return msg
+
+
 def test_corrupt_chunk_is_reported_with_the_salvage_count(tmp_path, written):
     path, _, _ = written
     data = bytearray(path.read_bytes())
     # Flip a byte in the middle of the data section (inside a compressed chunk).
     i = len(data) // 3
     data[i] ^= 0xFF
-    bad = tmp_path / "bad.mcap"
-    bad.write_bytes(bytes(data))
-    with pytest.raises(DataError) as exc:
-        read_run(bad)
-    msg = exc.value.problems[0]
+    msg = _damaged_read_error(tmp_path, data)
     assert "corrupt" in msg and "samples (both loops) could be salvaged" in msg
 
 
@@ -297,11 +303,7 @@ def test_flipped_byte_outside_chunks_fails_the_data_section_crc(tmp_path, writte
     i = data.rfind(needle)
     assert i > data.find(needle) >= 0
     data[i] ^= 0x01
-    bad = tmp_path / "bad.mcap"
-    bad.write_bytes(bytes(data))
-    with pytest.raises(DataError) as exc:
-        read_run(bad)
-    msg = exc.value.problems[0]
+    msg = _damaged_read_error(tmp_path, data)
     assert "crc validation failed" in msg and f"{K1} of {K1} samples" in msg
 
 
