@@ -142,6 +142,9 @@ def main() -> None:
     st = sample_states(r.scene, box, cfg.dataset.r_tr, m_n, np.random.default_rng(2))
     out = np.ones((m_n,) + r.image_shape, np.uint8)
     src = np.full_like(out, 7)
+    t = time.perf_counter()
+    r.render(st[:8], np.random.default_rng(3))  # numba import + compiled-kernel load, once per process
+    print(f"one-time kernel load (numba import, cached kernels): {time.perf_counter() - t:.2f} s (not counted below)")
     t_r, t_c = [], []
     for _ in range(max(5, repeats)):
         t = time.perf_counter()

@@ -16,7 +16,7 @@ shadows        long cast shadows of a low sun                                   
 tilt           a slightly tilted camera (fixed perspective warp)                optics
 white_balance  exposure and white-balance shifts per image                      light
 sensor_noise   signal-dependent (shot + read) noise, saturating                 sensor
-jpeg           JPEG compression at a chosen quality (libjpeg via OpenCV)        codec
+jpeg           JPEG's lossy path, libjpeg-turbo's arithmetic, in numba          codec
 ============== ================================================================ =========
 
 They run inside :class:`percopt_cli.render.Renderer`'s pipeline with the effects of the
@@ -37,6 +37,16 @@ the label stays the true state.
 
 Every function here is batched on the leading axis and works on ``uint8`` images
 ``(n, H, W, 3)`` in place or returns new arrays; nothing prints.
+
+Speed: each effect's per-object decisions (places, headings, colours, which mask) are
+numpy on ``(n,)`` or ``(n, k)`` arrays; its pixel work is one compiled call per block
+(:mod:`percopt_cli.fx_kernels`, numba, imported when an effect is built) that loops over
+the images and the pixels they touch, with no block-sized temporary. The kernels repeat
+the numpy formulation operation for operation (float32 blends, float64 where numpy
+promoted, round-half-even), so the images are byte for byte those of the numpy code they
+replaced (kept in tests/fx_reference.py and compared on random and real images).
+:func:`stamp` and :func:`smeared_coverage` remain the numpy statement of the blends the
+kernels perform.
 """
 
 from __future__ import annotations
@@ -249,6 +259,20 @@ def resolve(difficulty: str, overrides: dict[str, Any] | None = None) -> Resolve
 
 
 # --------------------------------------------------------------------------- pure functions
+def _kernels():
+    """:mod:`percopt_cli.fx_kernels`, imported on first use (numba is not loaded for config-only commands)."""
+    from . import fx_kernels
+
+    return fx_kernels
+
+
+def _c_flat(images: np.ndarray) -> np.ndarray:
+    """``images (n, ...)`` as a C-contiguous ``(n, B)`` view (the kernels write through it)."""
+    if not images.flags.c_contiguous:
+        raise ValueError("images must be C-contiguous")
+    return images.reshape(images.shape[0], -1)
+
+
 
 
 def _jitter(colour: np.ndarray, gain: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -376,6 +400,11 @@ class SquareCoverage:
                 acc += np.bincount(bins.ravel(), (wx * wy).ravel() * w_pt, minlength=acc.size)
         self.table = np.clip(acc.reshape(-1, p, p), 0.0, 1.0).astype(np.float32)
 
+    def heading_bin(self, theta: np.ndarray) -> np.ndarray:
+        """Nearest of the ``angles`` tabulated headings per quarter turn, ``(n,)`` int64."""
+        ang = np.mod(np.asarray(theta, dtype=np.float64), 0.5 * math.pi) * (self.a / (0.5 * math.pi))
+        return np.rint(ang).astype(np.int64) % self.a
+
     def lookup(self, pixels: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``alpha (n, P, P)`` and the patch origin ``row0, col0 (n,)`` for centres ``pixels (n, 2)``."""
         q = self.q
@@ -385,8 +414,7 @@ class SquareCoverage:
         qu, qv = np.minimum(fu.astype(np.int64), q - 1), np.minimum(fv.astype(np.int64), q - 1)
         wu = (fu - qu).astype(np.float32)[:, None, None]
         wv = (fv - qv).astype(np.float32)[:, None, None]
-        ang = np.mod(np.asarray(theta, dtype=np.float64), 0.5 * math.pi) * (self.a / (0.5 * math.pi))
-        ai = np.rint(ang).astype(np.int64) % self.a
+        ai = self.heading_bin(theta)
         base = (qu * (q + 1) + qv) * self.a + ai
         t = self.table
         du, dv = (q + 1) * self.a, self.a
@@ -425,32 +453,35 @@ def smeared_coverage(cov: SquareCoverage, pixels: np.ndarray, theta: np.ndarray,
 def white_balance(images: np.ndarray, gains: np.ndarray, lo: int = 0, hi: int = 255) -> None:
     """Per-image, per-channel gains ``x <- clip(round(g_c x), lo, hi)`` in place (one lookup table per image).
 
+    The gain is rounded to float32 and the product ``f32(x) g`` rounded half to even, as
+    the per-image lookup table this replaced (``cv2.LUT``) did; one compiled pass over the
+    block (:func:`percopt_cli.fx_kernels.white_balance`).
+
     Parameters
     ----------
-    images : (n, H, W, 3) uint8; gains : (n, 3) exposure x white-balance gains.
+    images : (n, H, W, 3) uint8, C-contiguous; gains : (n, 3) exposure x white-balance gains.
     """
-    import cv2
-
-    lut = np.clip(np.rint(np.arange(256, dtype=np.float32)[None, :, None] * gains[:, None, :].astype(np.float32)),
-                  lo, hi).astype(np.uint8)
-    for i in range(images.shape[0]):  # one C call per image: cheaper than any numpy pass over the block
-        cv2.LUT(images[i], lut[i][:, None, :], dst=images[i])
+    if images.shape[0] == 0:
+        return
+    _kernels().white_balance(_c_flat(images), np.ascontiguousarray(gains, dtype=np.float32), np.float32(lo),
+                             np.float32(hi))
 
 
 def apply_shadows(images: np.ndarray, masks: np.ndarray, lo: int = 0) -> None:
     """Darken images in place by multiplicative masks: ``x <- max(round(x m / 255), lo)``.
 
+    ``round(x m / 255)`` is OpenCV's ``multiply(scale=1/255)`` on uint8 (``x m`` is exact in
+    float32 and never a half away from a multiple of 255; :func:`percopt_cli.fx_kernels.shadows`).
+
     Parameters
     ----------
-    images : (n, H, W, 3) uint8; masks : (n, H, W, 3) uint8, 255 meaning no shade.
+    images : (n, H, W, 3) uint8, C-contiguous; masks : (n, H, W, 3) uint8, 255 meaning no shade.
     """
-    import cv2
-
     n = images.shape[0]
-    flat = images.reshape(n, -1)
-    cv2.multiply(flat, masks.reshape(n, -1), dst=flat, scale=1.0 / 255.0)
-    if lo:
-        cv2.max(flat, lo, dst=flat)
+    if n == 0:
+        return
+    m = np.ascontiguousarray(masks, dtype=np.uint8).reshape(n, -1)
+    _kernels().shadows(_c_flat(images), m, np.arange(n, dtype=np.int64), -1, np.float32(lo))
 
 
 def sensor_noise(images: np.ndarray, z16: np.ndarray, read: float, shot: float) -> None:
@@ -468,23 +499,50 @@ def sensor_noise(images: np.ndarray, z16: np.ndarray, read: float, shot: float) 
 def sensor_noise_split(images: np.ndarray, zpos: np.ndarray, zneg: np.ndarray, read: float, shot: float) -> None:
     """:func:`sensor_noise` with ``16 z`` given as ``zpos = max(16 z, 0)``, ``zneg = max(-16 z, 0)`` (uint8).
 
-    ``sigma`` is tabulated per grey level in 1/16 grey levels (``cv2.LUT``), so ``|sigma z|
-    = (16 sigma)(16 |z|) / 256``; then ``x <- (x + round(sigma zpos)) - round(sigma zneg)``
-    with saturating uint8 arithmetic: five OpenCV passes over the whole chunk, all in
-    uint8 (only one of the two parts is non-zero per sample, so this is exactly
-    ``clip(x + round(sigma z), 0, 255)``).
+    ``sigma`` is tabulated per grey level in 1/16 grey levels, so ``|sigma z| = (16
+    sigma)(16 |z|) / 256``; then ``x <- (x + round(sigma zpos)) - round(sigma zneg)`` with
+    saturating uint8 arithmetic and rounding half to even (only one of the two parts is
+    non-zero per sample, so this is exactly ``clip(x + round(sigma z), 0, 255)``): one
+    compiled pass (:func:`percopt_cli.fx_kernels.sensor_noise`), the same bytes as the five
+    OpenCV uint8 passes it replaced.
     """
-    import cv2
-
     n = images.shape[0]
+    if n == 0:
+        return
+    nb = images[0].size
+    pos = np.ascontiguousarray(zpos, dtype=np.uint8).reshape(-1)
+    neg = np.ascontiguousarray(zneg, dtype=np.uint8).reshape(-1)
+    _noise_kernel(read, shot)(_c_flat(images), pos, neg, np.arange(n, dtype=np.int64) * nb)
+
+
+def _noise_kernel(read: float, shot: float):
+    """The compiled sensor-noise pass for ``(read, shot)``: ``f(images (n, B), pos, neg, offset)``.
+
+    ``16 sigma(x)``, rounded and clipped to [0, 255], is a table over the 256 grey levels
+    (float64, as before the kernels). The kernel computes it per sample in float32
+    (``rint(sqrt(256 read^2 + 256 shot x))``, vectorized), which is used only where it
+    equals the table at every grey level (checked here, in numpy's float32: the same IEEE
+    operations); otherwise the table itself is read per sample (slower, the same bytes).
+    """
+    k = _kernels()
+    fast = _noise_fast(read, shot)
+    if fast is not None:
+        return lambda images, pos, neg, off: k.sensor_noise(images, pos, neg, off, *fast)
+    lut = _sigma_table(read, shot)
+    return lambda images, pos, neg, off: k.sensor_noise_lut(images, pos, neg, off, lut)
+
+
+def _sigma_table(read: float, shot: float) -> np.ndarray:
+    """``16 sigma(x)`` per grey level, rounded and clipped to [0, 255] (float64 arithmetic), ``(256,)`` float32."""
     sigma = np.sqrt(read * read + shot * np.arange(256, dtype=np.float64))
-    lut = np.clip(np.rint(16.0 * sigma), 0, 255).astype(np.uint8)
-    flat = images.reshape(n, -1)
-    sig = cv2.LUT(flat, lut)
-    up = cv2.multiply(sig, zpos.reshape(n, -1), scale=1.0 / 256.0)
-    down = cv2.multiply(sig, zneg.reshape(n, -1), scale=1.0 / 256.0)
-    cv2.add(flat, up, dst=flat)
-    cv2.subtract(flat, down, dst=flat)
+    return np.clip(np.rint(16.0 * sigma), 0, 255).astype(np.float32)
+
+
+def _noise_fast(read: float, shot: float) -> tuple[np.float32, np.float32] | None:
+    """``(256 read^2, 256 shot)`` in float32 if ``min(rint(sqrt(a2 + b x)), 255)`` is the table at every x, else None."""
+    a2, b = np.float32(256.0 * read * read), np.float32(256.0 * shot)
+    fast = np.minimum(np.rint(np.sqrt(a2 + b * np.arange(256, dtype=np.float32))), np.float32(255.0))
+    return (a2, b) if np.array_equal(fast, _sigma_table(read, shot)) else None
 
 
 def jpeg(images: np.ndarray, quality: int) -> np.ndarray:
@@ -643,70 +701,66 @@ class RedObjects(_Fx):
         self.brakes = np.stack(lights)
         self.r_car = self.p_car / 2.0
         self.r_roof = self.p_roof / 2.0
-
-    def _places(self, u: np.ndarray, frame, radius: float, near: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Object centres (integer pixels) from uniforms ``u (m, 2)``, kept off the vehicle."""
-        h, w = frame.images.shape[1:3]
-        veh = frame.pixels
-        cu, cv = u[:, 0] * w, u[:, 1] * h
-        keep = self.r.vehicle_reach + radius * 0.75 + 0.5
-        d = np.hypot(cu - veh[:, 0], cv - veh[:, 1])
-        ang = np.arctan2(cv - veh[:, 1], cu - veh[:, 0])
-        want = np.maximum(d, keep)
-        if near is not None:
-            want = np.where(near, keep + 2.0 * u[:, 0], want)
-            ang = np.where(near, 2 * math.pi * u[:, 1], ang)
-        cu = veh[:, 0] + want * np.cos(ang)
-        cv = veh[:, 1] + want * np.sin(ang)
-        return np.rint(cu).astype(np.int64), np.rint(cv).astype(np.int64)
+        # one column per object slot, in drawing order: cars, roofs, dark cars with brake lights
+        kinds = np.repeat(np.arange(3), self.k)
+        self.col_kind = kinds.astype(np.int64)
+        self.col_j = np.concatenate([np.arange(k) for k in self.k]).astype(np.int64)
+        size = np.array([self.p_car, self.p_roof, self.p_car])[kinds]
+        self.col_radius = size / 2.0
+        self.col_half = (size // 2).astype(np.int64)
+        # body colours by kind and colour index (dark cars: one colour), and the second colour
+        # (the roof's ridge, the brake lights; unused for red cars)
+        self.palette = np.stack([RED_CAR, ROOF, np.repeat(DARK_CAR[None], 3, axis=0)])
+        self.palette2 = np.stack([RED_CAR, ROOF * 0.7, np.repeat(BRAKE[None], 3, axis=0)])
+        # the banks with each coverage value spread over the three channels (the kernel's rows)
+        self._banks3 = tuple(np.ascontiguousarray(np.repeat(b, 3, axis=2))
+                             for b in (self.cars, self.roofs, self.ridges, self.brakes))
+        self._k = _kernels()
 
     def apply(self, frame) -> None:
+        """Place the block's objects in numpy (one list, image by image), stamp them in one kernel call.
+
+        The same numbers as drawing kind by kind and slot by slot (elementwise operations
+        on the same values), and per image the objects are stamped in the same order.
+        """
+        kk = int(self.col_kind.size)
+        if kk == 0:
+            return
         u = frame.draws[self.name]
+        n = u.shape[0]
         lo, hi = self._lohi()
-        counts = [np.minimum((u[:, i] * (k + 1)).astype(np.int64), k) for i, k in enumerate(self.k)]
+        h, w = frame.images.shape[1:3]
+        counts = np.stack([np.minimum((u[:, i] * (k + 1)).astype(np.int64), k) for i, k in enumerate(self.k)], axis=1)
+        on = counts[:, self.col_kind] > self.col_j[None, :]
         near = u[:, 3] < self.p["near"]
-        c = 4
-        kinds = (("car", self.cars, self.p_car), ("roof", self.roofs, self.p_roof), ("brake", self.brakes, self.p_car))
-        for kind_i, (kind, bank, p) in enumerate(kinds):
-            for j in range(self.k[kind_i]):
-                uu = u[:, c:c + 4]
-                c += 4
-                first_car = kind == "car" and j == 0
-                on = np.nonzero((counts[kind_i] > j) | (near if first_car else False))[0]
-                if on.size == 0:
-                    continue
-                place_near = near[on] if first_car else None
-                # frame.pixels of the selected images
-                sub = _Sub(frame, on)
-                cu, cv = self._places(uu[on, :2], sub, p / 2.0, place_near)
-                ai = np.minimum((uu[on, 2] * self.ANGLES).astype(np.int64), self.ANGLES - 1)
-                ci = np.minimum((uu[on, 3] * 3).astype(np.int64), 2)
-                g, o = frame.gain[on, None], frame.offset[on, None]
-                half = p // 2
-                if kind == "car":
-                    col = np.clip(_jitter(RED_CAR[ci], g, o), lo, hi)
-                    stamp(frame.images, on, cv - half, cu - half, bank[ai], col, lo=lo, hi=hi)
-                elif kind == "roof":
-                    col = np.clip(_jitter(ROOF[ci], g, o), lo, hi)
-                    ridge = np.clip(_jitter(ROOF[ci] * 0.7, g, o), lo, hi)
-                    extra = self.ridges[ai][..., None] * (ridge - col)[:, None, None, :]
-                    stamp(frame.images, on, cv - half, cu - half, bank[ai], col, extra=extra.astype(np.float32),
-                          lo=lo, hi=hi)
-                else:
-                    body = np.clip(_jitter(DARK_CAR[None], g, o), lo, hi)
-                    light = np.clip(_jitter(BRAKE[None], g, o), lo, hi)
-                    extra = self.brakes[ai][..., None] * (light - body)[:, None, None, :]
-                    stamp(frame.images, on, cv - half, cu - half, self.cars[ai], body, extra=extra.astype(np.float32),
-                          lo=lo, hi=hi)
-
-
-class _Sub:
-    """The rows ``idx`` of a frame (pixels, theta, images' shape) for placement."""
-
-    def __init__(self, frame, idx: np.ndarray) -> None:
-        self.images = frame.images
-        self.pixels = frame.pixels[idx]
-        self.theta = frame.theta[idx]
+        if self.k[0]:  # the first red car: with probability `near`, right beside the vehicle
+            on[:, 0] |= near
+        img, col_i = np.nonzero(on)  # image-major: each image's objects in drawing order
+        if img.size == 0:
+            return
+        obj = u[:, 4:4 + 4 * kk].reshape(n, kk, 4)[img, col_i]  # (m, 4)
+        veh = frame.pixels[img]
+        cu, cv = obj[:, 0] * w, obj[:, 1] * h
+        keep = self.r.vehicle_reach + self.col_radius * 0.75 + 0.5
+        kp = keep[col_i]
+        d = np.hypot(cu - veh[:, 0], cv - veh[:, 1])
+        ang = np.arctan2(cv - veh[:, 1], cu - veh[:, 0])
+        want = np.maximum(d, kp)
+        if self.k[0]:
+            by = (col_i == 0) & near[img]
+            want = np.where(by, kp + 2.0 * obj[:, 0], want)
+            ang = np.where(by, 2 * math.pi * obj[:, 1], ang)
+        pu = np.rint(veh[:, 0] + want * np.cos(ang)).astype(np.int64)
+        pv = np.rint(veh[:, 1] + want * np.sin(ang)).astype(np.int64)
+        ai = np.minimum((obj[:, 2] * self.ANGLES).astype(np.int64), self.ANGLES - 1)
+        ci = np.minimum((obj[:, 3] * 3).astype(np.int64), 2)
+        kind = self.col_kind[col_i]
+        g, o = frame.gain[img, None], frame.offset[img, None]
+        col = np.clip(_jitter(self.palette[kind, ci], g, o), lo, hi)
+        second = np.clip(_jitter(self.palette2[kind, ci], g, o), lo, hi)
+        half = self.col_half[col_i]
+        self._k.red_objects(frame.images, img, kind, pv - half, pu - half, ai, col.astype(np.float32), second - col,
+                            *self._banks3, np.float32(lo), np.float32(hi))
 
 
 class MarkedVehicle(_Fx):
@@ -732,39 +786,43 @@ class MarkedVehicle(_Fx):
         self.draws = 1 if mb else 0
         self.pad = int(math.ceil(self.max_px / 2)) + 1
         self.colour = np.asarray(r.config.vehicle_color, dtype=np.float64)
+        if self.mark is not None and (self.mark.q, self.mark.a) != (self.body.q, self.body.a):
+            raise AssertionError("marked vehicle: the mark and body tables must share their bins")  # pragma: no cover
+        # smeared_coverage's tap offsets along the heading and the weight of each tap
+        self._taps = np.linspace(-0.5, 0.5, 5) if self.max_px > 0 else np.array([0.0])
+        self._tap_weight = np.float32(1.0 / len(self._taps))
+        self._k = _kernels()
 
     def apply(self, frame) -> None:
+        """One kernel call: per image the smeared body and mark coverage (:func:`smeared_coverage`'s
+        sums, in float32 in the same order) and the stamp, with no block-sized temporary."""
         n = frame.n
+        if n == 0:
+            return
         lo, hi = self._lohi()
         if frame.clean or not self.draws:
             length = np.zeros(n)
         else:
             length = frame.draws[self.name][:, 0] * self.max_px
-        taps = 5 if self.max_px > 0 else 1
-        a_body, row0, col0 = smeared_coverage(self.body, frame.pixels, frame.theta, length, taps, self.pad)
+        ts = self._taps
+        theta = frame.theta
+        d = np.stack([np.cos(theta), -np.sin(theta)], axis=-1)
+        ai = self.body.heading_bin(theta)
         red = np.clip(_jitter(self.colour[None], frame.gain[:, None], frame.offset[:, None]), lo, hi)
-        extra = None
+        body, mark = self.body, self.mark if self.mark is not None else self.body
         if self.mark is not None:
-            # the same origin: pad the smaller square's patch to the body's
-            extra_pad = self.pad + (self.body.patch - self.mark.patch) // 2
-            a_mark, r1, c1 = smeared_coverage(self.mark, frame.pixels, frame.theta, length, taps, extra_pad)
-            big = a_body.shape[1]
-            if a_mark.shape[1] != big or np.any(r1 != row0) or np.any(c1 != col0):
-                a_mark = _align(a_mark, r1 - row0, c1 - col0, big)
             white = np.clip(_jitter(WHITE[None], frame.gain[:, None], frame.offset[:, None]), lo, hi)
-            extra = (a_mark[..., None] * (white - red)[:, None, None, :]).astype(np.float32)
-        stamp(frame.images, np.arange(n), row0, col0, a_body, red, extra=extra, lo=lo, hi=hi)
-
-
-def _align(a: np.ndarray, dr: np.ndarray, dc: np.ndarray, size: int) -> np.ndarray:
-    """Patches ``a (n, p, p)`` with origin offsets ``(dr, dc)`` placed into ``(n, size, size)`` patches."""
-    n, p, _ = a.shape
-    out = np.zeros((n, size + 2 * p, size + 2 * p), a.dtype)
-    k = np.arange(p)
-    rr = (dr + p)[:, None, None] + k[None, :, None]
-    cc = (dc + p)[:, None, None] + k[None, None, :]
-    out[np.arange(n)[:, None, None], rr, cc] = a
-    return out[:, p:p + size, p:p + size]
+            diff = white - red
+            mpad = self.pad + (body.patch - mark.patch) // 2
+        else:
+            diff, mpad = np.zeros_like(red), self.pad
+        # the mark's patch origin relative to the body's (the same for every image)
+        mdr = (mark.k_min - mpad) - (body.k_min - self.pad)
+        self._k.marked_vehicle(frame.images, np.ascontiguousarray(frame.pixels, dtype=np.float64), d,
+                               np.ascontiguousarray(length, dtype=np.float64), ai, ts, self._tap_weight,
+                               body.table, body.q, body.a, body.k_min, self.pad, mark.table, mark.k_min, mpad,
+                               self.mark is not None, mdr, mdr, red.astype(np.float32), diff, np.float32(lo),
+                               np.float32(hi))
 
 
 class Occlusion(_Fx):
@@ -793,6 +851,10 @@ class Occlusion(_Fx):
                                for rad in self.radii])  # (R, Q [v], Q [u], P, P)
         tex = rng.standard_normal((len(self.radii), self.p_tree, self.p_tree, 1)).astype(np.float32)
         self.tree_tex = 10.0 * tex  # leaf texture, grey levels
+        p = self.p_tree
+        self._tree_bank = np.ascontiguousarray(self.trees.reshape(-1, p, p))  # (R Q Q, P, P)
+        self._tex = np.ascontiguousarray(self.tree_tex[..., 0])  # (R, P, P)
+        self._k = _kernels()
 
     def apply(self, frame) -> None:
         u = frame.draws[self.name]
@@ -815,32 +877,22 @@ class Occlusion(_Fx):
             fu = np.clip(((cu - icu + 0.5) * q).astype(np.int64), 0, q - 1)
             fv = np.clip(((cv - icv + 0.5) * q).astype(np.int64), 0, q - 1)
             p = self.p_tree
-            alpha = self.trees[ri, fv, fu]
             g, o = frame.gain[idx, None], frame.offset[idx, None]
-            col = _jitter(CANOPY[None], g, o)[:, None, None, :] + self.tree_tex[ri] * (1.0 - 0.5 * (u[idx, 4] > 0.5))[:, None, None, None]
-            col = np.clip(col, lo, hi).astype(np.float32)
-            stamp(frame.images, idx, icv - p // 2, icu - p // 2, alpha, col, lo=lo, hi=hi)
+            # the canopy colour per pixel, clip(jitter + texture * strength), is formed in the kernel
+            self._k.trees(frame.images, idx, icv - p // 2, icu - p // 2, self._tree_bank, (ri * q + fv) * q + fu,
+                          ri, self._tex, _jitter(CANOPY[None], g, o), 1.0 - 0.5 * (u[idx, 4] > 0.5),
+                          np.float32(lo), np.float32(hi), float(lo), float(hi))
         idx = np.nonzero(bridge)[0]
         if idx.size:
-            h, w = frame.images.shape[1:3]
             width = s * (1.2 + 0.6 * u[idx, 3])
             nrm = np.stack([np.cos(ang[idx]), np.sin(ang[idx])], axis=-1)
             centre = frame.pixels[idx] + (width / 2 + edge[idx])[:, None] * nrm
-            vv, uu = np.mgrid[0:h, 0:w].astype(np.float32)
-            d = (uu[None] - centre[:, 0, None, None]) * nrm[:, 0, None, None] + \
-                (vv[None] - centre[:, 1, None, None]) * nrm[:, 1, None, None]
-            half = (width / 2)[:, None, None].astype(np.float32)
-            alpha = np.clip(half + 0.5 - np.abs(d), 0.0, 1.0)
-            rail = np.clip(np.abs(d) - (half - 1.0) + 0.5, 0.0, 1.0)[..., None]
             g, o = frame.gain[idx, None], frame.offset[idx, None]
-            conc = _jitter(CONCRETE[None], g, o)[:, None, None, :]
-            rl = _jitter(RAIL[None], g, o)[:, None, None, :]
-            col = (conc + rail * (rl - conc)).astype(np.float32)
-            x = frame.images[idx].astype(np.float32)
-            x += alpha[..., None] * (col - x)
-            np.clip(x, lo, hi, out=x)
-            x += 0.5
-            frame.images[idx] = x.astype(np.uint8)
+            # per pixel: d = (u - centre) . nrm, coverage and rail weight from |d| (see the kernel)
+            self._k.bridges(frame.images, idx, np.ascontiguousarray(centre[:, 0]), np.ascontiguousarray(centre[:, 1]),
+                            np.ascontiguousarray(nrm[:, 0]), np.ascontiguousarray(nrm[:, 1]),
+                            (width / 2).astype(np.float32), _jitter(CONCRETE[None], g, o), _jitter(RAIL[None], g, o),
+                            np.float32(lo), np.float32(hi))
 
 
 class Shadows(_Fx):
@@ -883,12 +935,14 @@ class Shadows(_Fx):
             cov = cv2.GaussianBlur(cov, (0, 0), 0.6)
             masks[b] = np.rint(255.0 * (1.0 - float(self.p["strength"]) * cov)).astype(np.uint8)[..., None]
         self.masks = masks
+        self._flat_masks = masks.reshape(self.BANK + 1, -1)
+        self._k = _kernels()
 
     def apply(self, frame) -> None:
         u = frame.draws[self.name]
         k = np.minimum((u[:, 1] * self.BANK).astype(np.int64), self.BANK - 1)
         k[u[:, 0] >= self.p["probability"]] = self.BANK  # the identity mask: x * 255 / 255 = x exactly
-        apply_shadows(frame.images, self.masks[k], lo=self._lohi()[0])
+        self._k.shadows(_c_flat(frame.images), self._flat_masks, k, self.BANK, np.float32(self._lohi()[0]))
 
 
 class WhiteBalance(_Fx):
@@ -896,6 +950,10 @@ class WhiteBalance(_Fx):
 
     name = "white_balance"
     draws = 3
+
+    def __init__(self, r, cfg) -> None:
+        super().__init__(r, cfg)
+        _kernels()  # numba and the kernels loaded with the renderer, not at the first image
 
     def apply(self, frame) -> None:
         u = frame.draws[self.name]
@@ -945,20 +1003,37 @@ class SensorNoise(_Fx):
         self.win_pos = np.lib.stride_tricks.sliding_window_view(self.pos, self.nbytes)
         self.win_neg = np.lib.stride_tricks.sliding_window_view(self.neg, self.nbytes)
         self.span = size - self.nbytes + 1
+        self.z8 = z16.astype(np.int8)  # |16 z| <= 64: the bank as one signed stream for the kernel
+        read, shot = float(self.p["read"]), float(self.p["shot"])
+        self._k = _kernels()
+        self._fast = _noise_fast(read, shot)
+        self._split = _noise_kernel(read, shot)
 
     def apply(self, frame) -> None:
         off = (frame.draws[self.name][:, 0] * self.span).astype(np.int64)
-        sensor_noise_split(frame.images, self.win_pos[off], self.win_neg[off], float(self.p["read"]),
-                           float(self.p["shot"]))
+        if self._fast is not None:
+            self._k.sensor_noise_signed(_c_flat(frame.images), self.z8, off, *self._fast)
+        else:  # the float32 sigma is not the table's at some grey level: read the table
+            self._split(_c_flat(frame.images), self.pos, self.neg, off)
 
 
 class Jpeg(_Fx):
-    """JPEG compression artefacts at ``quality`` (deterministic; see :func:`jpeg`)."""
+    """JPEG compression artefacts at ``quality``: :func:`percopt_cli.codec.jpeg_roundtrip`, deterministic.
+
+    libjpeg-turbo's lossy path in numba, byte for byte what OpenCV's encode/decode of each
+    image gives; :func:`jpeg` (libjpeg itself, on a mosaic) is kept as the reference.
+    """
 
     name = "jpeg"
 
     def apply(self, frame) -> None:
-        frame.images[...] = jpeg(frame.images, int(self.p["quality"]))
+        from . import codec  # imports numba: only when images are compressed
+
+        images = frame.images
+        if images.flags.c_contiguous:
+            codec.jpeg_roundtrip(images, int(self.p["quality"]), out=images)
+        else:
+            images[...] = codec.jpeg_roundtrip(images, int(self.p["quality"]))
 
 
 EFFECTS: dict[str, type] = {

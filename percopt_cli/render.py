@@ -5,7 +5,13 @@ with a red square vehicle at the position ``(a, b)`` rotated by the heading ``th
 :class:`Renderer` draws the static background once per scene and then composites, for a
 batch of states ``(N, 3)``, the vehicle and the per-image randomization.
 
-How each image is drawn (one pass over memory per block of images):
+How each image is drawn. The effects below are *fused*: for a block of images each one
+computes its per-image parameters with vectorized numpy (``prepare``), and one compiled
+call (:func:`percopt_cli.kernels.draw_fused`) then builds every image in a small scratch
+buffer that stays in the core's cache -- background, distractors, vehicle, noise -- and
+writes it to the output once, with streaming stores when the block is large. The effects
+that are not fused (blur, and the realistic effects of :mod:`percopt_cli.effects`) run on
+the whole block between fused runs, in the preset's order.
 
 1. *background* -- a copy of one of ``LEVELS**2`` pre-jittered backgrounds (brightness
    offset x contrast gain drawn per image, quantized to ``LEVELS`` values each);
@@ -53,7 +59,8 @@ LEVELS = 15  # brightness and contrast levels each (odd, so unit gain / zero off
 OFFSET_BINS = 16  # sub-pixel offsets of the vehicle coverage table, per axis
 ANGLE_BINS = 32  # headings of the vehicle coverage table per quarter turn
 NOISE_BANK_BYTES = 1 << 20
-BLOCK_BYTES = 8 << 20  # images drawn together (fewer numpy calls per image; stays in the cache)
+BLOCK_BYTES = 8 << 20  # images prepared together (fewer numpy calls per image)
+STREAM_BYTES = 2 << 20  # final passes over blocks at least this large use streaming stores (kernels.py)
 BANK_BYTES_MAX = 48 << 20  # memory for the pre-jittered backgrounds
 
 # Scene palette (RGB). Every colour has redness R - (G + B)/2 = -12 (distractors: <= -12),
@@ -132,6 +139,19 @@ def redness_centroid(
 # --------------------------------------------------------------------------- frame and effects
 
 
+_KERNELS: Any = None
+
+
+def _kernels() -> Any:
+    """:mod:`percopt_cli.kernels`, imported on first use (it imports numba)."""
+    global _KERNELS
+    if _KERNELS is None:
+        from . import kernels
+
+        _KERNELS = kernels
+    return _KERNELS
+
+
 @dataclass
 class Frame:
     """One block of images being drawn; effects read and modify it in place.
@@ -163,56 +183,73 @@ class Frame:
         return int(self.images.shape[0])
 
 
-def _shift_patches(alpha: np.ndarray, dr: np.ndarray, dc: np.ndarray) -> np.ndarray:
-    """``alpha (m, P, P)`` re-read from an origin moved by ``(dr, dc)`` pixels (zeros outside)."""
-    m, p, _ = alpha.shape
-    padded = np.zeros((m, 3 * p, 3 * p), alpha.dtype)
-    padded[:, p:2 * p, p:2 * p] = alpha
-    k = np.arange(p)
-    rows = np.clip(p + dr[:, None] + k[None, :], 0, 3 * p - 1)
-    cols = np.clip(p + dc[:, None] + k[None, :], 0, 3 * p - 1)
-    return padded[np.arange(m)[:, None, None], rows[:, :, None], cols[:, None, :]]
-
-
-def composite_patches(
-    images: np.ndarray, img: np.ndarray, row0: np.ndarray, col0: np.ndarray, alpha: np.ndarray, colour: np.ndarray
-) -> None:
-    """Blend ``colour`` into square patches: ``x = x + alpha (colour - x)``, rounded, in place.
-
-    Parameters
-    ----------
-    images : (n, H, W, 3) uint8, C-contiguous.
-    img : (m,) image index of each patch; row0, col0 : (m,) top-left pixel of each patch
-        (anywhere: the parts outside the image are dropped).
-    alpha : (m, P, P) float32 coverage; colour : (m, 3) float32.
-    """
-    n, h, w, _ = images.shape
-    p = alpha.shape[1]
-    r0 = np.clip(row0, 0, h - p)
-    c0 = np.clip(col0, 0, w - p)
-    moved = (r0 != row0) | (c0 != col0)
-    if moved.any():
-        alpha = alpha.copy()
-        alpha[moved] = _shift_patches(alpha[moved], (r0 - row0)[moved], (c0 - col0)[moved])
-    s0, s1, s2, s3 = images.strides
-    win = np.lib.stride_tricks.as_strided(images, shape=(n, h, w - p + 1, p, 3), strides=(s0, s1, s2, s2, s3))
-    rows = r0[:, None] + np.arange(p)[None, :]
-    key = (img[:, None], rows, c0[:, None])
-    x = win[key].astype(np.float32)  # (m, P, P, 3)
-    x += alpha[..., None] * (colour[:, None, None, :] - x)
-    x += 0.5
-    win[key] = x.astype(np.uint8)
-
-
 class Effect:
-    """An image effect: ``draws`` uniforms per image, ``apply(frame)`` in place."""
+    """An image effect: ``draws`` uniforms per image, ``apply(frame)`` in place.
+
+    A *fused* effect is drawn by :func:`percopt_cli.kernels.draw_fused`: ``prepare(frame)``
+    computes the block's per-image parameters (vectorized numpy, no pixels touched) as the
+    kernel's arguments for the effect's ``slot``, and the renderer draws a run of
+    consecutive fused effects with one kernel call, image by image, so each image is built
+    in the cache and written once. ``apply`` draws the effect alone the same way.
+    """
 
     name: ClassVar[str] = ""
     draws: int = 0
     randomizes: bool = True  # skipped on clean images (rng=None)
+    slot: ClassVar[str | None] = None  # fused effects: 'bg', 'discs', 'vehicle' or 'noise'
 
-    def apply(self, frame: Frame) -> None:  # pragma: no cover - interface
+    def apply(self, frame: Frame) -> None:
+        if self.slot is None:  # pragma: no cover - interface
+            raise NotImplementedError
+        draw_fused(frame, [self])
+
+    def prepare(self, frame: Frame) -> dict[str, Any]:  # pragma: no cover - interface
         raise NotImplementedError
+
+
+#: kernel argument order of :func:`percopt_cli.kernels.draw_fused`, by slot (fixed drawing order)
+_SLOTS: dict[str, tuple[str, ...]] = {
+    "bg": ("bank", "level"),
+    "discs": ("d_u", "d_k", "d_palette", "d_gain", "d_offset", "d_pixels", "d_keepout", "d_rmin", "d_rmax",
+              "d_margin", "dist", "half"),
+    "vehicle": ("table", "base", "du", "dv", "wu", "wv", "row0", "col0", "colour"),
+    "noise": ("noise_bank", "noise_off"),
+}
+_I, _F = np.zeros(1, np.int64), np.zeros(1, np.float32)
+_ABSENT: dict[str, Any] = {
+    "bank": np.zeros((1, 1), np.uint8), "level": _I,
+    "d_u": np.zeros((1, 1)), "d_k": 0, "d_palette": np.zeros((1, 3)), "d_gain": np.zeros(1), "d_offset": np.zeros(1),
+    "d_pixels": np.zeros((1, 2)), "d_keepout": 0.0, "d_rmin": 0.0, "d_rmax": 0.0, "d_margin": 0.0,
+    "dist": np.zeros((1, 1), np.float32), "half": 0,
+    "table": np.zeros((1, 1), np.float32), "base": _I, "du": 0, "dv": 0, "wu": _F, "wv": _F,
+    "row0": _I, "col0": _I, "colour": np.zeros((1, 3), np.float32),
+    "noise_bank": np.zeros(1, np.uint8), "noise_off": _I,
+}
+
+
+def _slot(eff: Any) -> str | None:
+    """The fused-kernel slot of an effect (None: it draws itself; effects.py's effects have none)."""
+    return getattr(eff, "slot", None)
+
+
+def draw_fused(frame: Frame, run: list[Effect], last: bool = False) -> None:
+    """Draw consecutive fused effects (slots in :data:`_SLOTS` order) on a frame with one kernel call.
+
+    ``last``: nothing reads the images after this run (it ends the pipeline), so a large
+    block is written with streaming stores, which bypass the cache; an effect that
+    follows would otherwise have to fetch the block back from memory.
+    """
+    order = list(_SLOTS)
+    args: list[Any] = []
+    given = {eff.slot: eff.prepare(frame) for eff in run}
+    if [order.index(s) for s in given] != sorted(order.index(s) for s in given):  # pragma: no cover
+        raise AssertionError(f"fused effects out of order: {list(given)}")
+    for slot, names in _SLOTS.items():
+        prep = given.get(slot)
+        args.append(prep is not None)
+        args.extend(prep[k] if prep is not None else _ABSENT[k] for k in names)
+    scratch = np.empty(frame.images.shape[1:], np.uint8)
+    _kernels().draw_fused(frame.images, scratch, last and frame.images.nbytes >= STREAM_BYTES, *args)
 
 
 class Background(Effect):
@@ -220,6 +257,7 @@ class Background(Effect):
 
     name = "background"
     randomizes = False
+    slot = "bg"
 
     def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
         self.r = r
@@ -236,22 +274,23 @@ class Background(Effect):
         for i, (g, o) in enumerate(zip(self.gains, self.offsets, strict=True)):
             self.bank[i] = np.clip(np.rint(_jitter(bg, g, o)), m, 255 - m)
         self.identity = (LEVELS // 2) * LEVELS + LEVELS // 2
+        self.rows = self.bank.reshape(LEVELS * LEVELS, -1)
+        self.clean_rows = r.background.reshape(1, -1)
 
-    def apply(self, frame: Frame) -> None:
+    def prepare(self, frame: Frame) -> dict[str, Any]:
         if frame.clean:
-            frame.images[...] = self.r.background
-            level = np.full(frame.n, -1)
+            frame.level = np.full(frame.n, -1)
             frame.gain, frame.offset = np.ones(frame.n), np.zeros(frame.n)
+            return {"bank": self.clean_rows, "level": np.zeros(frame.n, np.int64)}
+        if self.draws:
+            u = frame.draws[self.name]
+            q = np.minimum((u * LEVELS).astype(np.int64), LEVELS - 1)
+            level = q[:, 0] * LEVELS + q[:, 1]
         else:
-            if self.draws:
-                u = frame.draws[self.name]
-                q = np.minimum((u * LEVELS).astype(np.int64), LEVELS - 1)
-                level = q[:, 0] * LEVELS + q[:, 1]
-            else:
-                level = np.full(frame.n, self.identity)
-            np.take(self.bank, level, axis=0, out=frame.images, mode="clip")  # 'clip': unbuffered
-            frame.gain, frame.offset = self.gains[level], self.offsets[level]
+            level = np.full(frame.n, self.identity)
+        frame.gain, frame.offset = self.gains[level], self.offsets[level]
         frame.level = level
+        return {"bank": self.rows, "level": level}
 
 
 class Distractors(Effect):
@@ -259,6 +298,7 @@ class Distractors(Effect):
 
     name = "distractors"
     R_MIN, R_MAX = 1.0, 2.5
+    slot = "discs"
 
     def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
         self.r = r
@@ -269,25 +309,20 @@ class Distractors(Effect):
         self.dist = np.hypot(k[:, None], k[None, :]).astype(np.float32)  # (P, P) from the patch centre
         self.keepout = r.vehicle_reach + self.R_MAX + 1.0
 
-    def apply(self, frame: Frame) -> None:
-        u = frame.draws[self.name]
-        h, w = frame.images.shape[1:3]
-        count = np.minimum((u[:, 0] * (self.k + 1)).astype(np.int64), self.k)
-        palette = DISTRACTOR_COLOURS
-        for j in range(self.k):
-            du, dv, dr, dc = (u[:, 1 + 4 * j + i] for i in range(4))
-            cu = (du * w).astype(np.int64)
-            cv = (dv * h).astype(np.int64)
-            far = np.hypot(cu - frame.pixels[:, 0], cv - frame.pixels[:, 1]) > self.keepout
-            on = np.nonzero((count > j) & far)[0]
-            if on.size == 0:
-                continue
-            radius = (self.R_MIN + (self.R_MAX - self.R_MIN) * dr[on]).astype(np.float32)
-            colour = palette[np.minimum((dc[on] * len(palette)).astype(np.int64), len(palette) - 1)]
-            colour = _jitter(colour, frame.gain[on, None], frame.offset[on, None])
-            colour = np.clip(colour, self.r.margin, 255 - self.r.margin).astype(np.float32)
-            alpha = np.clip(radius[:, None, None] + 0.5 - self.dist[None], 0.0, 1.0)
-            composite_patches(frame.images, on, cv[on] - self.half, cu[on] - self.half, alpha, colour)
+    def prepare(self, frame: Frame) -> dict[str, Any]:
+        """The kernel's arguments; it turns each image's uniforms into blobs (:func:`kernels._blobs`).
+
+        Per image: ``count = min(floor(u0 (k + 1)), k)`` blobs; blob ``j`` from ``u[1 + 4 j:
+        5 + 4 j] = (du, dv, dr, dc)``: centre pixel ``(floor(dv H), floor(du W))``, drawn only
+        if farther than ``keepout`` px from the vehicle centre, radius ``R_MIN + (R_MAX -
+        R_MIN) dr`` (float32), colour ``DISTRACTOR_COLOURS[floor(6 dc)]`` with the image's
+        contrast and brightness, clipped to ``[m, 255 - m]``, float32.
+        """
+        return {"d_u": np.ascontiguousarray(frame.draws[self.name]), "d_k": self.k,
+                "d_palette": DISTRACTOR_COLOURS, "d_gain": frame.gain, "d_offset": frame.offset,
+                "d_pixels": np.ascontiguousarray(frame.pixels, dtype=np.float64),
+                "d_keepout": float(self.keepout), "d_rmin": self.R_MIN, "d_rmax": self.R_MAX,
+                "d_margin": float(self.r.margin), "dist": self.dist, "half": self.half}
 
 
 class Vehicle(Effect):
@@ -295,20 +330,22 @@ class Vehicle(Effect):
 
     name = "vehicle"
     randomizes = False
+    slot = "vehicle"
 
     def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
         self.r = r
         self.colour = np.asarray(r.config.vehicle_color, dtype=np.float64)
 
-    def apply(self, frame: Frame) -> None:
+    def prepare(self, frame: Frame) -> dict[str, Any]:
         r = self.r
-        alpha, rows, cols = r.vehicle_coverage(frame.pixels, frame.theta)
-        n = alpha.shape[0]
+        base, wu, wv, row0, col0, du, dv = r._coverage_lookup(frame.pixels, frame.theta)
+        n = base.shape[0]
         if frame.clean:
             colour = np.broadcast_to(self.colour, (n, 3))
         else:
             colour = np.clip(_jitter(self.colour, frame.gain[:, None], frame.offset[:, None]), r.margin, 255 - r.margin)
-        composite_patches(frame.images, np.arange(n), rows[:, 0], cols[:, 0], alpha, colour.astype(np.float32))
+        return {"table": r._table, "base": base, "du": du, "dv": dv, "wu": wu, "wv": wv, "row0": row0,
+                "col0": col0, "colour": np.ascontiguousarray(colour, dtype=np.float32)}
 
 
 class Blur(Effect):
@@ -342,6 +379,7 @@ class Noise(Effect):
 
     name = "noise"
     draws = 1
+    slot = "noise"
 
     def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
         self.r = r
@@ -351,13 +389,10 @@ class Noise(Effect):
         m = r.margin
         noise = np.clip(np.rint(rng.standard_normal(size, dtype=np.float32) * cfg.noise), -m, m)
         self.bank = noise.astype(np.int8).view(np.uint8)  # two's complement: uint8 addition wraps exactly
-        self.windows = np.lib.stride_tricks.sliding_window_view(self.bank, self.nbytes)
         self.span = size - self.nbytes + 1
 
-    def apply(self, frame: Frame) -> None:
-        off = (frame.draws[self.name][:, 0] * self.span).astype(np.int64)
-        flat = frame.images.reshape(frame.n, -1)
-        np.add(flat, self.windows[off], out=flat)
+    def prepare(self, frame: Frame) -> dict[str, Any]:
+        return {"noise_bank": self.bank, "noise_off": (frame.draws[self.name][:, 0] * self.span).astype(np.int64)}
 
 
 EFFECTS: dict[str, type[Effect]] = {
@@ -523,29 +558,39 @@ class Renderer:
             tables[iu * (q + 1) * ANGLE_BINS:(iu + 1) * (q + 1) * ANGLE_BINS] = acc.reshape(-1, p * p)
         self._table = np.clip(tables, 0.0, 1.0).astype(np.float32)
 
+    def _coverage_lookup(self, pixels: np.ndarray, theta: np.ndarray):
+        """Table rows and bilinear weights of the coverage of each vehicle, and its patch's top-left pixel.
+
+        Returns ``base (n,)`` (row of the table at the lower sub-pixel bins), ``wu, wv (n,)``
+        float32 (weights of the upper bins), ``row0, col0 (n,)`` and the row steps ``du, dv``
+        of the next ``u`` and ``v`` bins.
+        """
+        q = OFFSET_BINS
+        u, v = pixels[:, 0], pixels[:, 1]
+        iu, iv = np.floor(u), np.floor(v)
+        fu, fv = (u - iu) * q, (v - iv) * q
+        qu, qv = np.minimum(fu.astype(np.int64), q - 1), np.minimum(fv.astype(np.int64), q - 1)
+        wu, wv = (fu - qu).astype(np.float32), (fv - qv).astype(np.float32)
+        ang = np.mod(np.asarray(theta, dtype=np.float64), 0.5 * math.pi) * (ANGLE_BINS / (0.5 * math.pi))
+        ai = np.rint(ang).astype(np.int64) % ANGLE_BINS
+        base = (qu * (q + 1) + qv) * ANGLE_BINS + ai
+        return base, wu, wv, iv.astype(np.int64) + self.k_min, iu.astype(np.int64) + self.k_min, (q + 1) * ANGLE_BINS, ANGLE_BINS
+
     def vehicle_coverage(self, pixels: np.ndarray, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Coverage ``alpha (n, P, P)`` and the patch's pixel ``rows (n, P)``, ``cols (n, P)``.
 
         ``alpha = (1_S * T)`` sampled at the patch's pixel centres, for the square ``S``
         of side ``side_px`` centred at ``pixels`` and rotated by ``theta``; bilinear in the
-        sub-pixel offset, nearest of ANGLE_BINS in ``theta mod pi/2``.
+        sub-pixel offset, nearest of ANGLE_BINS in ``theta mod pi/2``. (The renderer draws
+        the same coverage in :func:`percopt_cli.kernels.blend_coverage`.)
         """
-        q, p = OFFSET_BINS, self.patch
-        u, v = pixels[:, 0], pixels[:, 1]
-        iu, iv = np.floor(u), np.floor(v)
-        fu, fv = (u - iu) * q, (v - iv) * q
-        qu, qv = np.minimum(fu.astype(np.int64), q - 1), np.minimum(fv.astype(np.int64), q - 1)
-        wu, wv = (fu - qu).astype(np.float32)[:, None], (fv - qv).astype(np.float32)[:, None]
-        ang = np.mod(np.asarray(theta, dtype=np.float64), 0.5 * math.pi) * (ANGLE_BINS / (0.5 * math.pi))
-        ai = np.rint(ang).astype(np.int64) % ANGLE_BINS
-        base = (qu * (q + 1) + qv) * ANGLE_BINS + ai
+        p = self.patch
+        base, wu, wv, row0, col0, du, dv = self._coverage_lookup(pixels, theta)
+        wu, wv = wu[:, None], wv[:, None]
         t = self._table
-        du, dv = (q + 1) * ANGLE_BINS, ANGLE_BINS
         alpha = (t[base] * (1 - wv) + t[base + dv] * wv) * (1 - wu) + (t[base + du] * (1 - wv) + t[base + du + dv] * wv) * wu
-        k = np.arange(p) + self.k_min
-        rows = iv.astype(np.int64)[:, None] + k[None, :]
-        cols = iu.astype(np.int64)[:, None] + k[None, :]
-        return alpha.reshape(-1, p, p), rows, cols
+        k = np.arange(p)
+        return alpha.reshape(-1, p, p), row0[:, None] + k[None, :], col0[:, None] + k[None, :]
 
     # ----------------------------------------------------------------- rendering
 
@@ -586,10 +631,17 @@ class Renderer:
                     draws[eff.name] = u[:, c:c + eff.draws]
                     c += eff.draws
             frame = Frame(images=out[s:e], pixels=pixels[s:e], theta=theta[s:e], draws=draws)
-            for eff in self.effects:
-                if eff.randomizes and frame.clean:
-                    continue
-                eff.apply(frame)
+            effects = [eff for eff in self.effects if not (eff.randomizes and frame.clean)]
+            i = 0
+            while i < len(effects):  # runs of consecutive fused effects: one kernel call each
+                j = i + 1
+                if _slot(effects[i]) is not None:
+                    while j < len(effects) and _slot(effects[j]) is not None:
+                        j += 1
+                    draw_fused(frame, effects[i:j], last=j == len(effects))
+                else:
+                    effects[i].apply(frame)
+                i = j
         return out
 
     def skip(self, rng: np.random.Generator, n: int) -> None:

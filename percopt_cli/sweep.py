@@ -731,6 +731,11 @@ def _preload() -> None:
         importlib.import_module(name)
 
 
+#: Finished Dask futures are forgotten on the cluster in batches of this many (one message per
+#: batch): the rows are a few kB each, and releasing them one by one cost a message per point.
+_RELEASE_BATCH = 32
+
+
 class DaskExecutor:
     """A Dask ``LocalCluster`` started here (``local:N``) or an existing scheduler (``tcp://``).
 
@@ -760,7 +765,7 @@ class DaskExecutor:
             with dask.config.set(quiet), _env(_ONE_THREAD):
                 self.cluster = LocalCluster(n_workers=spec.workers, threads_per_worker=1, processes=True,
                                             dashboard_address=None)
-            self.client = Client(self.cluster)
+            self.client = Client(self.cluster, direct_to_workers=True)
             self.client.run(_preload)
             return
         try:
@@ -783,21 +788,35 @@ class DaskExecutor:
     def run(self, fn: PointFn, tasks: list[dict[str, Any]]) -> Iterator[dict[str, Any]]:
         from distributed import as_completed
 
-        futures = [self.client.submit(fn, t, key=f"percopt-point-{t['index']}-{t['hash'][:16]}", pure=False)
-                   for t in tasks]
-        by_key = {f.key: t for f, t in zip(futures, tasks)}
+        keys = [f"percopt-point-{t['index']}-{t['hash'][:16]}" for t in tasks]
+        by_key = dict(zip(keys, tasks))
+        # One graph update for all the points (client.map), not one scheduler message per
+        # point; the scheduler still queues them and hands them to the workers one by one.
+        futures = self.client.map(fn, tasks, key=keys, pure=False)
+        finished: list[Any] = []
         try:
-            for fut in as_completed(futures):
-                try:
-                    row = fut.result()
-                except Exception as exc:  # noqa: BLE001 - a lost worker (KilledWorker) is a failed row
+            # with_results: the client's event loop fetches each row as its task finishes,
+            # instead of a blocking round trip from this thread per future (fut.result()).
+            for fut, result in as_completed(futures, with_results=True, raise_errors=False):
+                if fut.status == "finished":
+                    row = result
+                else:  # an exception in the point function, a lost worker (KilledWorker), ...
+                    exc = result[1] if isinstance(result, tuple) and len(result) == 3 else result
                     row = _error_row(by_key[fut.key], f"{type(exc).__name__}: {exc}")
-                fut.release()
+                finished.append(fut)
+                if len(finished) >= _RELEASE_BATCH:
+                    self._forget(finished)
+                    finished = []
                 yield row
         finally:
-            for f in futures:
-                with contextlib.suppress(Exception):
-                    f.cancel()
+            # Cancels what has not run (interrupted) and forgets the rest: one message in all.
+            self._forget(futures)
+
+    def _forget(self, futures: list[Any]) -> None:
+        """Drop the futures' results on the cluster in one message (``client.cancel`` of a
+        finished future forgets it); per-future ``release()`` costs a message per point."""
+        with contextlib.suppress(Exception):
+            self.client.cancel(futures)
 
     def close(self, abort: bool = False) -> None:
         with contextlib.suppress(Exception):

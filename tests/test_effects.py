@@ -209,3 +209,123 @@ def test_stamp_matches_a_float_blend_and_drops_parts_outside():
     assert np.array_equal(images[0, 2:7, 3:8], np.broadcast_to(np.array([150, 50, 100], np.uint8), (5, 5, 3)))
     assert np.array_equal(images[1, 0:3, 13:16, 0], np.full((3, 3), 150))  # the visible corner only
     assert (images[1, 3:, :, 0] == 100).all() and (images[1, :, :13, 0] == 100).all()
+
+
+# --------------------------------------------------------------------------- the kernels against the numpy code
+
+
+def _random_frame(r, eff, n=300, seed=0, spread=4.0):
+    """A frame of random images for one effect: noise images, vehicle positions up to ``spread`` px
+    outside the image (patches cut by the border), random headings, background jitter and draws."""
+    from percopt_cli.render import Frame
+
+    rng = np.random.default_rng(seed)
+    size = r.camera.size
+    images = rng.integers(0, 256, (n,) + r.image_shape, dtype=np.uint8)
+    images[: n // 3] = r.background  # and some real scenes
+    pixels = rng.uniform(-spread, size + spread, (n, 2))
+    pixels[n // 2:] = rng.uniform(size * 0.2, size * 0.8, (n - n // 2, 2))
+    frame = Frame(images=images, pixels=pixels, theta=rng.uniform(-2 * math.pi, 2 * math.pi, n),
+                  draws={eff.name: rng.random((n, eff.draws))})
+    bg = next(e for e in r.effects if e.name == "background")
+    level = rng.integers(0, len(bg.gains), n)
+    frame.gain, frame.offset = bg.gains[level], bg.offsets[level]
+    return frame
+
+
+def _copy(frame):
+    from dataclasses import replace
+
+    return replace(frame, images=frame.images.copy())
+
+
+KERNEL_CASES = [
+    ("realistic", {"tilt": True}),
+    ("hard", {"tilt": {"degrees": 6.0, "azimuth_degrees": -100.0}}),
+    ("hard", {"red_objects": {"cars": 5, "roofs": 3, "brake_lights": 3, "near": 0.5},
+              "occlusion": {"trees": 0.5, "bridges": 0.4, "cover": 0.5}, "motion_blur": {"max_px": 6.0},
+              "marking": {"size": 0.7}, "shadows": {"probability": 0.9, "strength": 0.8, "length_px": 30.0},
+              "white_balance": {"exposure": 1.0, "balance": 0.5}, "sensor_noise": {"read": 7.0, "shot": 2.5}}),
+    ("realistic", {"motion_blur": False, "marking": {"size": 0.3}}),
+    ("realistic", {"marking": False}),
+    # a (read, shot) whose float32 sigma misses the float64 table at some grey level: the table path
+    ("realistic", {"sensor_noise": {"read": 4.685413206095355, "shot": 1.6172707164631817}}),
+]
+
+
+@pytest.mark.parametrize(("difficulty", "effects"), KERNEL_CASES)
+def test_kernels_draw_the_bytes_of_the_numpy_effects(difficulty, effects):
+    import fx_reference as ref
+
+    r = _renderer(_cfg(difficulty, effects))
+    m0 = r.margin
+    for margin in (m0, 0):  # the clip range with the paper's noise, and without it
+        r.margin = margin
+        try:
+            for i, eff in enumerate(e for e in r.effects if e.name in ref.APPLY):
+                for clean in (False, True):
+                    if clean and eff.randomizes:
+                        continue
+                    frame = _random_frame(r, eff, seed=i + 10 * margin)
+                    if clean:
+                        frame.draws = None
+                        frame.gain, frame.offset = np.ones(frame.n), np.zeros(frame.n)
+                    old, new = _copy(frame), _copy(frame)
+                    ref.APPLY[eff.name](eff, old)
+                    eff.apply(new)
+                    diff = old.images != new.images
+                    assert not diff.any(), f"{eff.name} (margin {margin}, clean {clean}): {diff.sum()} bytes differ"
+                    assert not np.array_equal(new.images, frame.images), f"{eff.name} changed nothing"
+        finally:
+            r.margin = m0
+
+
+def test_the_sensor_noise_table_path_is_taken_and_exact(paper_images):
+    import fx_reference as ref
+
+    read, shot = 4.685413206095355, 1.6172707164631817
+    assert fx._noise_fast(read, shot) is None  # so this exercises the slower, exact table path
+    assert fx._noise_fast(3.0, 0.4) is not None  # the presets take the vectorized one
+    rng = np.random.default_rng(4)
+    x = np.concatenate([paper_images, rng.integers(0, 256, paper_images.shape, dtype=np.uint8)])
+    z = np.rint(16 * np.clip(rng.standard_normal(x.shape), -4, 4)).astype(np.int16)
+    zp, zn = np.maximum(z, 0).astype(np.uint8), np.maximum(-z, 0).astype(np.uint8)
+    for r, s in ((read, shot), (3.0, 0.4), (0.0, 0.0), (32.0, 4.0)):
+        a, b = x.copy(), x.copy()
+        fx.sensor_noise_split(a, zp, zn, r, s)
+        ref.sensor_noise_split(b, zp, zn, r, s)
+        assert np.array_equal(a, b), (r, s)
+
+
+def test_shadows_kernel_is_opencv_multiply_on_every_pair():
+    import cv2
+
+    pairs = np.arange(6 * 64 * 64 * 3) % 65536  # every (x, m) pair, in six 64 x 64 RGB images
+    xs, ms = (pairs // 256).astype(np.uint8), (pairs % 256).astype(np.uint8)
+    want = cv2.multiply(xs.reshape(1, -1), ms.reshape(1, -1), scale=1.0 / 255.0).reshape(6, 64, 64, 3)
+    masks = ms.reshape(6, 64, 64, 3)
+    for lo in (0, 9):
+        x = xs.reshape(6, 64, 64, 3).copy()
+        fx.apply_shadows(x, masks, lo=lo)
+        assert np.array_equal(x, np.maximum(want, lo))
+
+
+def test_white_balance_kernel_equals_the_per_image_tables():
+    import fx_reference as ref
+
+    rng = np.random.default_rng(5)
+    x = rng.integers(0, 256, (200, 64, 64, 3), dtype=np.uint8)
+    x[0] = np.arange(256, dtype=np.uint8).repeat(48).reshape(64, 64, 3)  # every grey level, every channel
+    gains = rng.uniform(0.3, 2.5, (200, 3))
+    gains[1] = 1.0
+    gains[2] = [0.5, 1.5, 2.0]  # exact halves: rounding to even
+    for lo, hi in ((0, 255), (11, 244)):
+        a, b = x.copy(), x.copy()
+        fx.white_balance(a, gains, lo, hi)
+        ref.white_balance(b, gains, lo, hi)
+        assert np.array_equal(a, b)
+    odd = rng.integers(0, 256, (5, 7, 9, 3), dtype=np.uint8)  # not a multiple of the vector step
+    a, b = odd.copy(), odd.copy()
+    fx.white_balance(a, gains[:5], 0, 255)
+    ref.white_balance(b, gains[:5], 0, 255)
+    assert np.array_equal(a, b)

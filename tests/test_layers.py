@@ -9,7 +9,7 @@ PKG = Path(__file__).resolve().parents[1] / "percopt_cli"
 
 # Layer of each top-level module (lower number = higher layer); cli/ is last.
 LAYERS = [
-    {"errors", "__init__"},  # errors is imported by config and atomic, the rest of the top layer
+    {"errors", "__init__", "kernels", "fx_kernels", "codec"},  # errors is imported by config and atomic, the rest of the top layer; kernels, fx_kernels, codec import nothing
     {"config", "atomic"},
     {"scene", "plant", "costs", "effects"},
     {"render", "controller", "optimum", "bounds"},

@@ -1,0 +1,562 @@
+"""JPEG's lossy path, with libjpeg-turbo's integer arithmetic, as one compiled loop over a block of images.
+
+:func:`jpeg_roundtrip` returns, for each RGB image, what ``cv2.imdecode(cv2.imencode(".jpg",
+image, [IMWRITE_JPEG_QUALITY, q]))`` returns (baseline JPEG, 4:2:0, OpenCV's defaults, which
+are libjpeg-turbo's): the lossless Huffman stage is skipped and everything else is done as
+libjpeg-turbo does it, integer operation for integer operation:
+
+1. JFIF RGB -> YCbCr in 16-bit fixed point (``jccolor.c``: ``FIX(0.29900) = 19595`` ...,
+   ``ONE_HALF`` for Y and ``ONE_HALF - 1`` for the chroma);
+2. the right edge replicated to whole MCUs and the bottom row to whole row groups, chroma
+   downsampled 2 x 2 by the box average with the alternating bias 1, 2, 1, 2 ... of
+   ``jcsample.c`` ``h2v2_downsample``, the last chroma row replicated to the iMCU height
+   (``jcprepct.c``);
+3. per 8 x 8 block: level shift by 128, the islow integer forward DCT (``jfdctint.c``,
+   ``CONST_BITS = 13``, ``PASS1_BITS = 2``; outputs scaled by 8), quantization by
+   ``8 q`` with libjpeg-turbo's reciprocal multiply (``jcdctmgr.c`` ``compute_reciprocal``
+   and ``quantize``: ``(|x| + c) f >> r``, the sign restored), where ``q`` is the Annex K
+   table scaled by the IJG quality (``jcparam.c``: ``5000 / Q`` below 50, ``200 - 2 Q``
+   above, ``(t s + 50) / 100`` clamped to 1..255, baseline);
+4. dequantization and the islow integer inverse DCT (``jidctint.c``), clamped to 0..255
+   (the saturating packs of libjpeg-turbo's SIMD path; the C table differs only for
+   outputs beyond -384..383, which real images do not produce);
+5. chroma upsampled by the "fancy" triangle filter (``jdsample.c`` ``h2v2_fancy_upsample``:
+   ``(3 a + b)`` column sums, ``(3 s + s' + 8) >> 4`` and ``+ 7`` alternately, edges and the
+   bottom row replicated by the context pointers of ``jdmainct.c``), or by replication when
+   the chroma is at most two samples wide (``jdsample.c`` uses ``h2v2_upsample`` then); the
+   merged upsampler (``jdmerge.c``) is not used because ``do_fancy_upsampling`` is on;
+6. YCbCr -> RGB with ``jdcolor.c``'s tables (``FIX(1.40200)`` ..., arithmetic shifts).
+
+The result is byte for byte OpenCV's (libjpeg-turbo 3.1.2, AVX2 SIMD) on every image, size
+and quality tested (tests/test_codec.py), about 3.7x faster than the mosaic encode/decode of
+:func:`percopt_cli.effects.jpeg` on the renderer's 64 x 64 blocks of 682 (16 against 60 µs
+per image; benchmarks/bench_codec.py, docs/performance-perception.md). Each image is processed alone, so the result does not
+depend on the batch.
+
+Layout of the kernel: the DCT passes run over 8 blocks at a time, one block per lane of an
+``int32`` vector (``ws[64 * 8]``: coefficient position major, block minor), so the 8-point
+butterflies are plain vertical integer operations that LLVM vectorizes; the samples live in
+uint8 planes (luma; Cb then Cr side by side) whose rows hold whole groups of 8 blocks. Sums
+are cast back to ``int32`` before each shift (numba would otherwise widen them to ``int64``
+and run 4 lanes instead of 8).
+
+numba is imported at the top of this module; :class:`percopt_cli.effects.Jpeg` imports the
+module only when it first compresses images, so the CLI's other commands do not pay for it.
+Kernels are cached on disk (``cache=True``).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from numba import njit
+
+__all__ = ["jpeg_roundtrip", "quant_tables", "reciprocals", "LUMA_TABLE", "CHROMA_TABLE"]
+
+LUMA_TABLE = np.array([
+    16, 11, 10, 16, 24, 40, 51, 61,
+    12, 12, 14, 19, 26, 58, 60, 55,
+    14, 13, 16, 24, 40, 57, 69, 56,
+    14, 17, 22, 29, 51, 87, 80, 62,
+    18, 22, 37, 56, 68, 109, 103, 77,
+    24, 35, 55, 64, 81, 104, 113, 92,
+    49, 64, 78, 87, 103, 121, 120, 101,
+    72, 92, 95, 98, 112, 100, 103, 99,
+], np.int32)
+"""JPEG Annex K.1 luminance quantization table, natural (row-major) order."""
+
+CHROMA_TABLE = np.array([
+    17, 18, 24, 47, 99, 99, 99, 99,
+    18, 21, 26, 66, 99, 99, 99, 99,
+    24, 26, 56, 99, 99, 99, 99, 99,
+    47, 66, 99, 99, 99, 99, 99, 99,
+    99, 99, 99, 99, 99, 99, 99, 99,
+    99, 99, 99, 99, 99, 99, 99, 99,
+    99, 99, 99, 99, 99, 99, 99, 99,
+    99, 99, 99, 99, 99, 99, 99, 99,
+], np.int32)
+"""JPEG Annex K.2 chrominance quantization table, natural order."""
+
+
+def quant_tables(quality: int) -> np.ndarray:
+    """The luma and chroma quantization tables ``(2, 64)`` int32 of IJG ``quality`` (1..100), baseline.
+
+    ``jcparam.c``: ``s = 5000 / Q`` for ``Q < 50``, else ``200 - 2 Q``; each entry
+    ``(t s + 50) / 100`` (integer division) clamped to ``1..255`` (``force_baseline``).
+    """
+    q = _quality(quality)
+    scale = 5000 // q if q < 50 else 200 - 2 * q
+    tables = np.stack([LUMA_TABLE, CHROMA_TABLE]).astype(np.int64)
+    return np.clip((tables * scale + 50) // 100, 1, 255).astype(np.int32)
+
+
+def _quality(quality) -> int:
+    """``quality`` as an int in 1..100, else ValueError."""
+    if isinstance(quality, bool) or not isinstance(quality, (int, np.integer)) or not 1 <= quality <= 100:
+        raise ValueError(f"JPEG quality must be an integer in 1..100 (got {quality!r})")
+    return int(quality)
+
+
+def reciprocals(tables: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """libjpeg-turbo's division-free quantizer for the divisors ``8 q``: ``(recip, corr, shift)`` int32.
+
+    ``jcdctmgr.c`` ``compute_reciprocal`` (16-bit ``DCTELEM``): ``b`` = index of the top bit
+    of ``d = 8 q``, ``r = 16 + b``, ``f = 2^r // d``; ``c = d // 2``; if ``2^r % d == 0``
+    then ``f //= 2`` and ``r -= 1``, elif the remainder is at most ``d // 2`` then
+    ``c += 1``, else ``f += 1``. The quantized value of ``x`` is ``sign(x) ((|x| + c) f >> r)``.
+    """
+    d = (np.asarray(tables, np.int64) << 3).ravel()
+    recip = np.empty_like(d)
+    corr = np.empty_like(d)
+    shift = np.empty_like(d)
+    for i, div in enumerate(d.tolist()):
+        r = 16 + div.bit_length() - 1
+        fq, fr = divmod(1 << r, div)
+        c = div // 2
+        if fr == 0:
+            fq >>= 1
+            r -= 1
+        elif fr <= div // 2:
+            c += 1
+        else:
+            fq += 1
+        recip[i], corr[i], shift[i] = fq, c, r
+    shape = np.shape(tables)
+    return (recip.reshape(shape).astype(np.int32), corr.reshape(shape).astype(np.int32),
+            shift.reshape(shape).astype(np.int32))
+
+
+def jpeg_roundtrip(images: np.ndarray, quality: int, out: np.ndarray | None = None) -> np.ndarray:
+    """JPEG-compress and decompress each image as libjpeg-turbo does (baseline, 4:2:0, IJG ``quality``).
+
+    Parameters
+    ----------
+    images : ndarray, shape (n, H, W, 3), uint8
+        RGB images, any ``H, W >= 1``.
+    quality : int
+        IJG quality 1..100 (``cv2.IMWRITE_JPEG_QUALITY``).
+    out : ndarray, shape (n, H, W, 3), uint8, optional
+        Where to write the result; may be ``images`` itself (each image is read whole
+        before its output is written).
+
+    Returns
+    -------
+    ndarray, shape (n, H, W, 3), uint8
+        ``decode(encode(x))`` per image, equal byte for byte to OpenCV's
+        ``cv2.imdecode(cv2.imencode(".jpg", x_bgr, [cv2.IMWRITE_JPEG_QUALITY, quality]))``
+        in RGB order.
+
+    Notes
+    -----
+    The lossy path only: Huffman coding is lossless, so it is skipped. See the module
+    docstring for the steps and the libjpeg-turbo sources each one follows.
+    """
+    images = np.asarray(images)
+    if images.dtype != np.uint8 or images.ndim != 4 or images.shape[3] != 3:
+        raise ValueError(f"jpeg_roundtrip needs uint8 images (n, H, W, 3); got {images.dtype} {images.shape}")
+    n, h, w, _ = images.shape
+    if h < 1 or w < 1:
+        raise ValueError(f"jpeg_roundtrip needs images at least 1 x 1; got {h} x {w}")
+    quality = _quality(quality)
+    if out is None:
+        out = np.empty_like(images)
+    elif out.shape != images.shape or out.dtype != np.uint8 or not out.flags.c_contiguous:
+        raise ValueError(f"out must be a C-contiguous uint8 array of shape {images.shape}")
+    if n == 0:
+        return out
+    src = images if images.flags.c_contiguous else np.ascontiguousarray(images)
+    _roundtrip(src.reshape(n, h * w * 3), out.reshape(n, h * w * 3), h, w, *_lane_tables(quality))
+    return out
+
+
+@functools.cache
+def _lane_tables(quality: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(q, recip, corr, shift)``, each ``(2, 512)`` int32: every entry repeated 8 times, one per kernel lane."""
+    tables = quant_tables(quality)
+    return tuple(np.ascontiguousarray(np.repeat(t, 8, axis=1)) for t in (tables, *reciprocals(tables)))
+
+
+# --------------------------------------------------------------------------------------
+# compiled kernels
+
+# jfdctint.c / jidctint.c constants (CONST_BITS = 13)
+F0298 = 2446
+F0390 = 3196
+F0541 = 4433
+F0765 = 6270
+F0899 = 7373
+F1175 = 9633
+F1501 = 12299
+F1847 = 15137
+F1961 = 16069
+F2053 = 16819
+F2562 = 20995
+F3072 = 25172
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _fdct8(d0, d1, d2, d3, d4, d5, d6, d7):  # pragma: no cover - compiled
+    """One 8-point pass of jfdctint.c ``jpeg_fdct_islow``, before descaling.
+
+    Returns the outputs 0..7 in natural order: 0 and 4 unscaled (``tmp10 +- tmp11``), the
+    others scaled by ``2^13`` (CONST_BITS), all exact int32 sums.
+    """
+    tmp0 = np.int32(d0 + d7)
+    tmp7 = np.int32(d0 - d7)
+    tmp1 = np.int32(d1 + d6)
+    tmp6 = np.int32(d1 - d6)
+    tmp2 = np.int32(d2 + d5)
+    tmp5 = np.int32(d2 - d5)
+    tmp3 = np.int32(d3 + d4)
+    tmp4 = np.int32(d3 - d4)
+    tmp10 = np.int32(tmp0 + tmp3)
+    tmp13 = np.int32(tmp0 - tmp3)
+    tmp11 = np.int32(tmp1 + tmp2)
+    tmp12 = np.int32(tmp1 - tmp2)
+    z1 = np.int32((tmp12 + tmp13) * F0541)
+    o2 = np.int32(z1 + tmp13 * F0765)
+    o6 = np.int32(z1 - tmp12 * F1847)
+    z1 = np.int32(tmp4 + tmp7)
+    z2 = np.int32(tmp5 + tmp6)
+    z3 = np.int32(tmp4 + tmp6)
+    z4 = np.int32(tmp5 + tmp7)
+    z5 = np.int32((z3 + z4) * F1175)
+    z1 = np.int32(z1 * -F0899)
+    z2 = np.int32(z2 * -F2562)
+    z3 = np.int32(z3 * -F1961 + z5)
+    z4 = np.int32(z4 * -F0390 + z5)
+    o7 = np.int32(tmp4 * F0298 + z1 + z3)
+    o5 = np.int32(tmp5 * F2053 + z2 + z4)
+    o3 = np.int32(tmp6 * F3072 + z2 + z3)
+    o1 = np.int32(tmp7 * F1501 + z1 + z4)
+    return np.int32(tmp10 + tmp11), o1, o2, o3, np.int32(tmp10 - tmp11), o5, o6, o7
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _idct8(i0, i1, i2, i3, i4, i5, i6, i7):  # pragma: no cover - compiled
+    """One 8-point pass of jidctint.c ``jpeg_idct_islow``, before descaling (outputs 0..7, scaled by 2^13)."""
+    z1 = np.int32((i2 + i6) * F0541)
+    tmp2 = np.int32(z1 - i6 * F1847)
+    tmp3 = np.int32(z1 + i2 * F0765)
+    tmp0 = np.int32((i0 + i4) << 13)
+    tmp1 = np.int32((i0 - i4) << 13)
+    tmp10 = np.int32(tmp0 + tmp3)
+    tmp13 = np.int32(tmp0 - tmp3)
+    tmp11 = np.int32(tmp1 + tmp2)
+    tmp12 = np.int32(tmp1 - tmp2)
+    z1 = np.int32(i7 + i1)
+    z2 = np.int32(i5 + i3)
+    z3 = np.int32(i7 + i3)
+    z4 = np.int32(i5 + i1)
+    z5 = np.int32((z3 + z4) * F1175)
+    z4 = np.int32(z4 * -F0390 + z5)
+    z3 = np.int32(z3 * -F1961 + z5)
+    z1 = np.int32(z1 * -F0899)
+    z2 = np.int32(z2 * -F2562)
+    t3 = np.int32(i1 * F1501 + z1 + z4)
+    t2 = np.int32(i3 * F3072 + z2 + z3)
+    t1 = np.int32(i5 * F2053 + z2 + z4)
+    t0 = np.int32(i7 * F0298 + z1 + z3)
+    return (np.int32(tmp10 + t3), np.int32(tmp11 + t2), np.int32(tmp12 + t1), np.int32(tmp13 + t0),
+            np.int32(tmp13 - t0), np.int32(tmp12 - t1), np.int32(tmp11 - t2), np.int32(tmp10 - t3))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _out(x):  # pragma: no cover - compiled
+    """Final IDCT output: ``DESCALE(x, 18) + 128`` clamped to 0..255 (the saturating packs of the SIMD path)."""
+    return np.int32(min(max((np.int32(x + 131072) >> 18) + 128, 0), 255))
+
+
+@njit(cache=True, nogil=True)
+def _block_row(plane, pw, y0, x0, qt, recip, corr, shift, ws):  # pragma: no cover - compiled
+    """Code and decode the 8 blocks ``plane[y0:y0 + 8, x0:x0 + 64]`` in place (flat uint8 ``plane``, rows of ``pw``).
+
+    ``ws[(8 u + v) * 8 + j]`` holds coefficient ``(u, v)`` of block ``j``: the 8-point passes
+    are vertical int32 operations over the 8 lanes. The quantizer tables come repeated 8
+    times (one entry per lane). (Measured and not kept, each slower here: fusing the
+    transposes into the first and last passes, fusing the column passes with the
+    quantization, int16 or int8 work arrays, 16 lanes, 64-bit byte transposes.)
+    """
+    # gather (8 x 8 transposes: block j's sample (r, c) to ws[(8 r + c) * 8 + j]), level shift
+    for r in range(8):
+        row = plane[(y0 + r) * pw + x0:]
+        b = r * 64
+        for c in range(8):
+            for j in range(8):
+                ws[b + c * 8 + j] = _i32(row[8 * j + c]) - 128
+    # forward DCT, pass 1: rows, PASS1_BITS = 2 up, CONST_BITS - PASS1_BITS = 11 down
+    for r in range(8):
+        b = r * 64
+        for j in range(8):
+            o0, o1, o2, o3, o4, o5, o6, o7 = _fdct8(
+                ws[b + j], ws[b + 8 + j], ws[b + 16 + j], ws[b + 24 + j],
+                ws[b + 32 + j], ws[b + 40 + j], ws[b + 48 + j], ws[b + 56 + j])
+            ws[b + j] = np.int32(o0 << 2)
+            ws[b + 8 + j] = np.int32(o1 + 1024) >> 11
+            ws[b + 16 + j] = np.int32(o2 + 1024) >> 11
+            ws[b + 24 + j] = np.int32(o3 + 1024) >> 11
+            ws[b + 32 + j] = np.int32(o4 << 2)
+            ws[b + 40 + j] = np.int32(o5 + 1024) >> 11
+            ws[b + 48 + j] = np.int32(o6 + 1024) >> 11
+            ws[b + 56 + j] = np.int32(o7 + 1024) >> 11
+    # pass 2: columns, PASS1_BITS = 2 down for outputs 0 and 4, CONST_BITS + PASS1_BITS = 15 for the rest
+    for c in range(8):
+        b = c * 8
+        for j in range(8):
+            o0, o1, o2, o3, o4, o5, o6, o7 = _fdct8(
+                ws[b + j], ws[b + 64 + j], ws[b + 128 + j], ws[b + 192 + j],
+                ws[b + 256 + j], ws[b + 320 + j], ws[b + 384 + j], ws[b + 448 + j])
+            ws[b + j] = np.int32(o0 + 2) >> 2
+            ws[b + 64 + j] = np.int32(o1 + 16384) >> 15
+            ws[b + 128 + j] = np.int32(o2 + 16384) >> 15
+            ws[b + 192 + j] = np.int32(o3 + 16384) >> 15
+            ws[b + 256 + j] = np.int32(o4 + 2) >> 2
+            ws[b + 320 + j] = np.int32(o5 + 16384) >> 15
+            ws[b + 384 + j] = np.int32(o6 + 16384) >> 15
+            ws[b + 448 + j] = np.int32(o7 + 16384) >> 15
+    # quantization (jcdctmgr.c quantize: reciprocal multiply, sign restored), then dequantization
+    # (the tables come repeated 8 times, one entry per lane: vector operands, no broadcasts)
+    for k in range(512):
+        x = ws[k]
+        a = _i32(_i32(_i32(abs(x) + corr[k]) * recip[k]) >> (shift[k] & 31))
+        ws[k] = _i32((a if x >= 0 else _i32(-a)) * qt[k])
+    # inverse DCT, pass 1: columns, CONST_BITS - PASS1_BITS = 11 down
+    for c in range(8):
+        b = c * 8
+        for j in range(8):
+            o0, o1, o2, o3, o4, o5, o6, o7 = _idct8(
+                ws[b + j], ws[b + 64 + j], ws[b + 128 + j], ws[b + 192 + j],
+                ws[b + 256 + j], ws[b + 320 + j], ws[b + 384 + j], ws[b + 448 + j])
+            ws[b + j] = np.int32(o0 + 1024) >> 11
+            ws[b + 64 + j] = np.int32(o1 + 1024) >> 11
+            ws[b + 128 + j] = np.int32(o2 + 1024) >> 11
+            ws[b + 192 + j] = np.int32(o3 + 1024) >> 11
+            ws[b + 256 + j] = np.int32(o4 + 1024) >> 11
+            ws[b + 320 + j] = np.int32(o5 + 1024) >> 11
+            ws[b + 384 + j] = np.int32(o6 + 1024) >> 11
+            ws[b + 448 + j] = np.int32(o7 + 1024) >> 11
+    # pass 2: rows, CONST_BITS + PASS1_BITS + 3 = 18 down, + 128, clamped
+    for r in range(8):
+        b = r * 64
+        for j in range(8):
+            o0, o1, o2, o3, o4, o5, o6, o7 = _idct8(
+                ws[b + j], ws[b + 8 + j], ws[b + 16 + j], ws[b + 24 + j],
+                ws[b + 32 + j], ws[b + 40 + j], ws[b + 48 + j], ws[b + 56 + j])
+            ws[b + j] = _out(o0)
+            ws[b + 8 + j] = _out(o1)
+            ws[b + 16 + j] = _out(o2)
+            ws[b + 24 + j] = _out(o3)
+            ws[b + 32 + j] = _out(o4)
+            ws[b + 40 + j] = _out(o5)
+            ws[b + 48 + j] = _out(o6)
+            ws[b + 56 + j] = _out(o7)
+    # scatter back into the plane
+    for r in range(8):
+        row = plane[(y0 + r) * pw + x0:]
+        b = r * 64
+        for c in range(8):
+            for j in range(8):
+                row[8 * j + c] = np.uint8(ws[b + c * 8 + j])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _i32(x):  # pragma: no cover - compiled
+    """Truncate to int32 (numba widens int32 arithmetic to int64; the casts keep LLVM's vectors in int32)."""
+    return np.int32(x)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ycc_y(r, g, b):  # pragma: no cover - compiled
+    """jccolor.c Y: ``(FIX(0.29900) R + FIX(0.58700) G + FIX(0.11400) B + ONE_HALF) >> 16``."""
+    return _i32(_i32(_i32(_i32(19595 * r) + _i32(38470 * g)) + _i32(_i32(7471 * b) + 32768)) >> 16)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ycc_cb(r, g, b):  # pragma: no cover - compiled
+    """jccolor.c Cb: ``(-FIX(0.16874) R - FIX(0.33126) G + FIX(0.5) B + (128 << 16) + ONE_HALF - 1) >> 16``."""
+    return _i32(_i32(_i32(_i32(-11059 * r) - _i32(21709 * g)) + _i32(_i32(b << 15) + 8421375)) >> 16)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ycc_cr(r, g, b):  # pragma: no cover - compiled
+    """jccolor.c Cr: ``(FIX(0.5) R - FIX(0.41869) G - FIX(0.08131) B + (128 << 16) + ONE_HALF - 1) >> 16``."""
+    return _i32(_i32(_i32(_i32(r << 15) - _i32(27439 * g)) - _i32(_i32(5329 * b) - 8421375)) >> 16)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sat(x):  # pragma: no cover - compiled
+    """``x`` clamped to 0..255 as uint8 (jdmaster.c's sample_range_limit)."""
+    return np.uint8(_i32(min(max(x, 0), 255)))
+
+
+# The loops below index row views (``plane[start:]``) with loop counters only: numba's
+# negative-index wraparound then folds away and LLVM vectorizes them; an index computed from
+# a function argument (``plane[p + x]``) keeps the wraparound test and runs scalar, 5x slower.
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _rgb_ycc_row(px, w, sw, ly, cb, cr):  # pragma: no cover - compiled
+    """RGB -> YCbCr (jccolor.c ``rgb_ycc_convert``) of one row ``px[:3 w]``: Y into ``ly``, Cb, Cr into ``cb``, ``cr``.
+
+    The right edge is replicated to ``sw`` samples (jcsample.c ``expand_right_edge``).
+    """
+    for x in range(w):
+        r = _i32(px[3 * x])
+        g = _i32(px[3 * x + 1])
+        b = _i32(px[3 * x + 2])
+        ly[x] = np.uint8(_ycc_y(r, g, b))
+        cb[x] = _ycc_cb(r, g, b)
+        cr[x] = _ycc_cr(r, g, b)
+    for x in range(w, sw):
+        ly[x] = ly[w - 1]
+        cb[x] = cb[w - 1]
+        cr[x] = cr[w - 1]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _downsample_row(c0, c1, out, n):  # pragma: no cover - compiled
+    """jcsample.c ``h2v2_downsample``: ``out[x] = (c0[2x] + c0[2x+1] + c1[2x] + c1[2x+1] + bias) >> 2``, bias 1, 2, 1, 2 ..."""
+    for x in range(n):
+        out[x] = np.uint8(_i32(c0[2 * x] + c0[2 * x + 1] + c1[2 * x] + c1[2 * x + 1] + 1 + (x & 1)) >> 2)
+
+
+@njit(cache=True, nogil=True)
+def _encode_planes(img, h, w, lum, lw, ph, chrm, cw, crx, ch, b0, r0, b1, r1):  # pragma: no cover - compiled
+    """Colour conversion and downsampling of one flat image into the sample planes.
+
+    Luma into ``lum`` (rows of ``lw``, ``ph`` rows), Cb into ``chrm`` columns ``0:crx`` and
+    Cr into ``crx:2 crx`` (rows of ``cw``, ``ch`` rows), uint8, two image rows at a time
+    (``b0, r0, b1, r1``: int32 chroma rows of ``2 crx``). A missing last odd row repeats the
+    one above (jcprepct.c pads the row group), the last luma row is repeated to whole blocks
+    and the last chroma row to the iMCU height (jcprepct.c ``expand_bottom_edge``).
+    """
+    sw = 2 * crx
+    hc = (h + 1) // 2
+    for cy in range(hc):
+        y0 = 2 * cy
+        _rgb_ycc_row(img[3 * w * y0:], w, sw, lum[y0 * lw:], b0, r0)
+        if y0 + 1 < h:
+            _rgb_ycc_row(img[3 * w * (y0 + 1):], w, sw, lum[(y0 + 1) * lw:], b1, r1)
+            _downsample_row(b0, b1, chrm[cy * cw:], crx)
+            _downsample_row(r0, r1, chrm[cy * cw + crx:], crx)
+        else:
+            _downsample_row(b0, b0, chrm[cy * cw:], crx)
+            _downsample_row(r0, r0, chrm[cy * cw + crx:], crx)
+    last = lum[(h - 1) * lw:h * lw]
+    for y in range(h, ph):
+        lum[y * lw:(y + 1) * lw] = last
+    lastc = chrm[(hc - 1) * cw:hc * cw]
+    for cy in range(hc, ch):
+        chrm[cy * cw:(cy + 1) * cw] = lastc
+
+
+@njit(cache=True, nogil=True)
+def _blocks(plane, pw, nby, nbx, qt, recip, corr, shift, ws):  # pragma: no cover - compiled
+    """:func:`_block_row` over the ``nby x nbx`` blocks of ``plane``, 8 blocks at a time."""
+    for by in range(nby):
+        for bx in range(0, nbx, 8):
+            _block_row(plane, pw, 8 * by, 8 * bx, qt, recip, corr, shift, ws)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _fancy_row(c0, c1, cs, u, wc):  # pragma: no cover - compiled
+    """jdsample.c ``h2v2_fancy_upsample`` of one output row: ``u[:2 wc]`` from the nearer chroma row ``c0`` and the next-nearer ``c1``.
+
+    Column sums ``s = 3 c0 + c1`` into ``cs[1:wc + 1]``, each edge repeated once beyond it
+    (the edge columns are their own neighbours); outputs ``(3 s + s_left + 8) >> 4`` and
+    ``(3 s + s_right + 7) >> 4``.
+    """
+    for x in range(wc):
+        cs[x + 1] = _i32(3 * _i32(c0[x]) + c1[x])
+    cs[0] = cs[1]
+    cs[wc + 1] = cs[wc]
+    for x in range(wc):
+        t = _i32(3 * cs[x + 1])
+        u[2 * x] = _i32(_i32(t + cs[x] + 8) >> 4)
+        u[2 * x + 1] = _i32(_i32(t + cs[x + 2] + 7) >> 4)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _upsample(chrm, cw, crx, y, hc, wc, cs, ub, ur):  # pragma: no cover - compiled
+    """Cb and Cr of output row ``y`` into ``ub``, ``ur`` (jdsample.c; jdmainct.c's context rows).
+
+    :func:`_fancy_row` when ``wc > 2``, with the chroma row above (even ``y``) or below (odd
+    ``y``) as the next-nearer one, the first and last rows their own neighbours; otherwise
+    ``h2v2_upsample``, plain replication (libjpeg-turbo's choice for chroma at most 2 wide).
+    """
+    ci = y >> 1
+    if wc > 2:
+        nb = min(max(ci - 1 if (y & 1) == 0 else ci + 1, 0), hc - 1)
+        _fancy_row(chrm[ci * cw:], chrm[nb * cw:], cs, ub, wc)
+        _fancy_row(chrm[ci * cw + crx:], chrm[nb * cw + crx:], cs, ur, wc)
+    else:
+        b0 = chrm[ci * cw:]
+        r0 = chrm[ci * cw + crx:]
+        for x in range(wc):
+            ub[2 * x] = b0[x]
+            ub[2 * x + 1] = b0[x]
+            ur[2 * x] = r0[x]
+            ur[2 * x + 1] = r0[x]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ycc_rgb(o, ly, ub, ur, w):  # pragma: no cover - compiled
+    """YCbCr -> RGB (jdcolor.c ``ycc_rgb_convert``) of one row: ``o[:3 w]`` from ``ly[:w]``, ``ub``, ``ur``."""
+    for x in range(w):
+        yy = _i32(ly[x])
+        cb = _i32(ub[x] - 128)
+        cr = _i32(ur[x] - 128)
+        o[3 * x] = _sat(_i32(yy + _i32(_i32(_i32(91881 * cr) + 32768) >> 16)))
+        o[3 * x + 1] = _sat(_i32(yy + _i32(_i32(_i32(_i32(-22554 * cb) - _i32(46802 * cr)) + 32768) >> 16)))
+        o[3 * x + 2] = _sat(_i32(yy + _i32(_i32(_i32(116130 * cb) + 32768) >> 16)))
+
+
+@njit(cache=True, nogil=True)
+def _upsample_planes(chrm, cw, crx, h, w, cs, ub, ur):  # pragma: no cover - compiled
+    """:func:`_upsample` of every output row: full-resolution Cb, Cr into ``ub``, ``ur`` (rows of ``2 wc``)."""
+    hc = (h + 1) // 2
+    wc = (w + 1) // 2
+    for y in range(h):
+        _upsample(chrm, cw, crx, y, hc, wc, cs, ub[2 * wc * y:], ur[2 * wc * y:])
+
+
+@njit(cache=True, nogil=True)
+def _ycc_rgb_planes(lum, lw, ub, ur, h, w, o):  # pragma: no cover - compiled
+    """:func:`_ycc_rgb` of every row into the flat RGB image ``o``."""
+    uw = 2 * ((w + 1) // 2)
+    for y in range(h):
+        _ycc_rgb(o[3 * w * y:], lum[y * lw:], ub[uw * y:], ur[uw * y:], w)
+
+
+@njit(cache=True, nogil=True)
+def _roundtrip(images, out, h, w, tables, recip, corr, shift):  # pragma: no cover - compiled
+    """The whole lossy path of each image of ``images (n, H * W * 3)`` uint8 into ``out`` (same shape)."""
+    n = images.shape[0]
+    wc = (w + 1) // 2  # chroma samples across (downsampled_width)
+    nby = (h + 7) // 8  # luma blocks
+    nbx = (w + 7) // 8
+    cby = (h + 15) // 16  # chroma blocks (one per MCU)
+    cbx = (w + 15) // 16
+    sw = 16 * cbx  # full-resolution rows: whole MCUs across
+    lw = max(64 * ((nbx + 7) // 8), sw)  # luma plane row: whole groups of 8 blocks
+    crx = 8 * cbx  # chroma plane row: Cb samples, then Cr samples from crx, whole groups of 8 blocks
+    cw = 64 * ((2 * cbx + 7) // 8)
+    lum = np.zeros(8 * nby * lw, np.uint8)
+    chrm = np.zeros(8 * cby * cw, np.uint8)
+    b0 = np.empty(sw, np.int32)  # full-resolution chroma of two image rows
+    r0 = np.empty(sw, np.int32)
+    b1 = np.empty(sw, np.int32)
+    r1 = np.empty(sw, np.int32)
+    ws = np.empty(512, np.int32)
+    cs = np.empty(wc + 2, np.int32)  # column sums of the fancy upsampler, one sample of margin each side
+    ub = np.empty(h * 2 * wc, np.int32)  # upsampled chroma planes
+    ur = np.empty(h * 2 * wc, np.int32)
+    for i in range(n):
+        img = images[i]
+        o = out[i]
+        _encode_planes(img, h, w, lum, lw, 8 * nby, chrm, cw, crx, 8 * cby, b0, r0, b1, r1)
+        _blocks(lum, lw, nby, nbx, tables[0], recip[0], corr[0], shift[0], ws)
+        _blocks(chrm, cw, cby, 2 * cbx, tables[1], recip[1], corr[1], shift[1], ws)
+        _upsample_planes(chrm, cw, crx, h, w, cs, ub, ur)
+        _ycc_rgb_planes(lum, lw, ub, ur, h, w, o)

@@ -1,0 +1,470 @@
+"""Compiled per-image loops of the ``realistic`` / ``hard`` effects of :mod:`percopt_cli.effects` (numba).
+
+Each effect's pixel work for a block of images is one call here: a loop over the images
+and, inside, over the pixels each one touches, in compiled code (``nogil``, no block-sized
+temporary). The small per-object decisions (where a red car parks, which tree, which
+shadow mask) stay in numpy in effects.py, on ``(n,)`` or ``(n, k)`` arrays; the kernels
+only blend. Their arithmetic is numpy's on the same dtypes, operation for operation
+(float32 blends with float32 constants, float64 where numpy promoted, round-half-even,
+saturating uint8), so the images are the same bytes as the numpy implementation that
+preceded them (tests/fx_reference.py, checked by tests/test_effects.py). No ``fastmath``
+(it would let LLVM reorder or fuse the float operations) and no ``parallel``.
+
+numba is imported here, and this module is imported only when an effect is built, so
+commands that draw no image do not pay for it. Kernels are cached on disk
+(``cache=True``): the first use on a machine compiles them (seconds), later processes
+load them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = [
+    "red_objects",
+    "marked_vehicle",
+    "trees",
+    "bridges",
+    "shadows",
+    "white_balance",
+    "sensor_noise",
+    "sensor_noise_lut",
+    "sensor_noise_signed",
+]
+
+_F0 = np.float32(0.0)
+_F1 = np.float32(1.0)
+_HALF = np.float32(0.5)
+_F255 = np.float32(255.0)
+_INV256 = np.float32(1.0 / 256.0)
+_INV255 = np.float32(1.0 / 255.0)
+_CH = 64  # bytes per vectorized step of the whole-image loops
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _rows3(im, r0, c0, a3, e3, has_extra, col3, d3, lo, hi):  # pragma: no cover - compiled
+    """The blend of :func:`_stamp3` on an in-image window at ``(r0, c0)``, row by row.
+
+    Each row's ``3 P`` bytes are one contiguous, vectorizable loop: the coverage is already
+    spread over the channels (``a3, e3 (P, 3 P)``) and the colours are ``3 P`` patterns.
+    """
+    w = im.shape[1]
+    p = a3.shape[0]
+    n3 = 3 * p
+    flat = im.reshape(im.shape[0] * w * 3)
+    for y in range(p):
+        base = ((r0 + y) * w + c0) * 3
+        row = flat[base:base + n3]
+        ar = a3[y]
+        if has_extra:
+            er = e3[y]
+            for k in range(n3):
+                v = np.float32(row[k])
+                v = v + ar[k] * (col3[k] - v)
+                v = v + np.float32(np.float64(er[k]) * d3[k])
+                row[k] = np.uint8(np.int32(min(max(v, lo), hi) + _HALF))
+        else:
+            for k in range(n3):
+                v = np.float32(row[k])
+                v = v + ar[k] * (col3[k] - v)
+                row[k] = np.uint8(np.int32(min(max(v, lo), hi) + _HALF))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _stamp3(im, row0, col0, a3, e3, has_extra, colour, diff, lo, hi, ta, te, col3, d3):  # pragma: no cover - compiled
+    """:func:`percopt_cli.effects.stamp` of one patch with top-left ``(row0, col0)``, in float32 as stamp.
+
+    ``x <- clip(x + a (col - x) + f32(e diff), lo, hi)``, rounded, with the coverage spread
+    over the channels: ``a3, e3 (P, 3 P)``, each value three times (banks are built so once).
+    As stamp, the window is moved inside the image (``clip(row0, 0, H - P)``) and every
+    window pixel is blended (those with zero coverage are only clipped); a patch cut by the
+    border is first re-read from the moved origin into the work arrays ``ta, te`` (zeros
+    outside). ``col3, d3`` are work arrays for the colour patterns (all at least ``3 P`` wide).
+    """
+    h, w = im.shape[0], im.shape[1]
+    p = a3.shape[0]
+    n3 = 3 * p
+    r0 = min(max(row0, 0), h - p)
+    c0 = min(max(col0, 0), w - p)
+    dr = r0 - row0
+    dk = 3 * (c0 - col0)
+    for k in range(n3):
+        col3[k] = colour[k % 3]
+        d3[k] = diff[k % 3]
+    if dr == 0 and dk == 0:
+        _rows3(im, r0, c0, a3, e3, has_extra, col3, d3, lo, hi)
+        return
+    sa = ta[:p, :n3]
+    se = te[:p, :n3]
+    for y in range(p):
+        sy = y + dr
+        for k in range(n3):
+            sk = k + dk
+            if sy >= 0 and sy < p and sk >= 0 and sk < n3:
+                sa[y, k] = a3[sy, sk]
+                se[y, k] = e3[sy, sk]
+            else:
+                sa[y, k] = _F0
+                se[y, k] = _F0
+    _rows3(im, r0, c0, sa, se, has_extra, col3, d3, lo, hi)
+
+
+@njit(cache=True, nogil=True)
+def red_objects(images, img, kind, row0, col0, ai, colour, diff, cars, roofs, ridges, brakes,
+                lo, hi):  # pragma: no cover - compiled
+    """Stamp the red objects of a block, in list order (image by image, each image's objects in order).
+
+    Parameters
+    ----------
+    images : (n, H, W, 3) uint8, in place.
+    img : (m,) image of each object; kind : (m,) 0 red car, 1 roof, 2 dark car with brake lights.
+    row0, col0 : (m,) int64 top-left pixel of each object's patch; ai : (m,) heading bin.
+    colour : (m, 3) float32 body colour; diff : (m, 3) float64 ridge / light colour minus the
+        body's (roofs and brake lights).
+    cars, ridges / roofs, brakes : coverage banks ``(A, P, 3 P)`` float32, each value spread
+        over the three channels (cars and brakes share a size).
+    lo, hi : float32 clip range.
+    """
+    pmax = max(cars.shape[1], roofs.shape[1])
+    ta = np.empty((pmax, 3 * pmax), np.float32)
+    te = np.empty((pmax, 3 * pmax), np.float32)
+    col3 = np.empty(3 * pmax, np.float32)
+    d3 = np.empty(3 * pmax, np.float64)
+    for j in range(img.shape[0]):
+        im = images[img[j]]
+        b = ai[j]
+        kd = kind[j]
+        if kd == 0:
+            _stamp3(im, row0[j], col0[j], cars[b], cars[b], False, colour[j], diff[j], lo, hi, ta, te, col3, d3)
+        elif kd == 1:
+            _stamp3(im, row0[j], col0[j], roofs[b], ridges[b], True, colour[j], diff[j], lo, hi, ta, te, col3, d3)
+        else:
+            _stamp3(im, row0[j], col0[j], cars[b], brakes[b], True, colour[j], diff[j], lo, hi, ta, te, col3, d3)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _splat(buf, table, q, na, kmin, pu, pv, ai, org_r, org_c):  # pragma: no cover - compiled
+    """``buf += SquareCoverage.lookup`` at the centre ``(pu, pv)``, placed relative to ``(org_r, org_c)``."""
+    p = table.shape[1]
+    iu = np.floor(pu)
+    iv = np.floor(pv)
+    fu = (pu - iu) * q
+    fv = (pv - iv) * q
+    qu = min(np.int64(fu), q - 1)
+    qv = min(np.int64(fv), q - 1)
+    wu = np.float32(fu - qu)
+    wv = np.float32(fv - qv)
+    owu = _F1 - wu
+    owv = _F1 - wv
+    base = (qu * (q + 1) + qv) * na + ai
+    du = (q + 1) * na
+    dv = na
+    t00 = table[base]
+    t01 = table[base + dv]
+    t10 = table[base + du]
+    t11 = table[base + du + dv]
+    orr = np.int64(iv) + kmin - org_r
+    occ = np.int64(iu) + kmin - org_c
+    for y in range(p):
+        r00 = t00[y]
+        r01 = t01[y]
+        r10 = t10[y]
+        r11 = t11[y]
+        dst = buf[orr + y, occ:occ + p]
+        for x in range(p):
+            dst[x] += (r00[x] * owv + r01[x] * wv) * owu + (r10[x] * owv + r11[x] * wv) * wu
+
+
+@njit(cache=True, nogil=True)
+def marked_vehicle(images, pixels, d, length, ai, ts, scale, body, q, na, kmin, pad, mark, mkmin, mpad, has_mark,
+                   mdr, mdc, red, diff, lo, hi):  # pragma: no cover - compiled
+    """The vehicle of :class:`percopt_cli.effects.MarkedVehicle`: smeared body and roof mark, blended.
+
+    Per image: the body coverage summed over the taps ``pixels + (t L) d`` (``t`` in
+    ``ts``) and times ``scale`` (= 1 / taps), likewise the mark (its own table, origin
+    ``(mdr, mdc)`` from the body's), then the stamp ``x + A_body (red - x) + f32(A_mark diff)``.
+
+    Parameters
+    ----------
+    pixels, d : (n, 2) float64 centre and heading direction ``(cos theta, -sin theta)``;
+    length : (n,) smear length; ai : (n,) heading bin; ts : (T,) tap offsets.
+    body, mark : coverage tables ``(rows, P, P)`` float32 (``SquareCoverage.table``), with the
+        shared ``q`` (offsets) and ``na`` (headings), their ``kmin`` and pads.
+    red : (n, 3) float32 colour; diff : (n, 3) float64 white minus red.
+    """
+    n = images.shape[0]
+    pb = body.shape[1]
+    big = pb + 2 * pad
+    pm = mark.shape[1]
+    bigm = pm + 2 * mpad
+    buf = np.zeros((big, big), np.float32)
+    mbuf = np.zeros((bigm, bigm), np.float32)
+    al = np.zeros((big, 3 * big), np.float32)  # the coverage spread over the channels
+    xl = np.zeros((big, 3 * big), np.float32)
+    ta = np.empty((big, 3 * big), np.float32)
+    te = np.empty((big, 3 * big), np.float32)
+    col3 = np.empty(3 * big, np.float32)
+    d3 = np.empty(3 * big, np.float64)
+    for i in range(n):
+        pu0 = pixels[i, 0]
+        pv0 = pixels[i, 1]
+        row0 = np.int64(np.floor(pv0)) + kmin - pad
+        col0 = np.int64(np.floor(pu0)) + kmin - pad
+        buf[:, :] = _F0
+        for t in ts:
+            s = t * length[i]
+            _splat(buf, body, q, na, kmin, pu0 + s * d[i, 0], pv0 + s * d[i, 1], ai[i], row0, col0)
+        for y in range(big):
+            for x in range(big):
+                v = buf[y, x] * scale
+                al[y, 3 * x] = v
+                al[y, 3 * x + 1] = v
+                al[y, 3 * x + 2] = v
+        if has_mark:
+            mrow0 = np.int64(np.floor(pv0)) + mkmin - mpad
+            mcol0 = np.int64(np.floor(pu0)) + mkmin - mpad
+            mbuf[:, :] = _F0
+            for t in ts:
+                s = t * length[i]
+                _splat(mbuf, mark, q, na, mkmin, pu0 + s * d[i, 0], pv0 + s * d[i, 1], ai[i], mrow0, mcol0)
+            for y in range(big):
+                sy = y - mdr
+                for x in range(big):
+                    sx = x - mdc
+                    v = _F0
+                    if sy >= 0 and sy < bigm and sx >= 0 and sx < bigm:
+                        v = mbuf[sy, sx] * scale
+                    xl[y, 3 * x] = v
+                    xl[y, 3 * x + 1] = v
+                    xl[y, 3 * x + 2] = v
+        _stamp3(images[i], row0, col0, al, xl, has_mark, red[i], diff[i], lo, hi, ta, te, col3, d3)
+
+
+@njit(cache=True, nogil=True)
+def trees(images, img, row0, col0, bank, bi, ri, tex, jit, fac, lo, hi, lo64, hi64):  # pragma: no cover - compiled
+    """Tree canopies of :class:`percopt_cli.effects.Occlusion`: stamps with a per-pixel colour.
+
+    The colour of patch pixel ``(y, x)`` is ``f32(clip(jit + f64(tex[ri, y, x]) fac, lo, hi))``
+    (leaf texture over the jittered canopy colour), shifted with the coverage where the
+    window is moved inside the image, as stamp does.
+
+    Parameters
+    ----------
+    img, row0, col0 : (m,) image and top-left pixel of each canopy; bank : (K, P, P) float32
+    coverages, bi : (m,) the one of each canopy; ri : (m,) its texture in tex (R, P, P) float32;
+    jit : (m, 3) float64 canopy colour; fac : (m,) float64 texture strength; lo, hi (float32)
+    and lo64, hi64 (float64): the clip range.
+    """
+    h, w = images.shape[1], images.shape[2]
+    m = img.shape[0]
+    p = bank.shape[1]
+    for j in range(m):
+        im = images[img[j]]
+        r0 = min(max(row0[j], 0), h - p)
+        c0 = min(max(col0[j], 0), w - p)
+        al = bank[bi[j]]
+        tx = tex[ri[j]]
+        f = fac[j]
+        for y in range(p):
+            sy = r0 + y - row0[j]
+            for x in range(p):
+                sx = c0 + x - col0[j]
+                inside = sy >= 0 and sy < p and sx >= 0 and sx < p
+                a = _F0
+                t = 0.0
+                if inside:
+                    a = al[sy, sx]
+                    t = np.float64(tx[sy, sx]) * f
+                for ch in range(3):
+                    col = _F0
+                    if inside:
+                        col = np.float32(min(max(jit[j, ch] + t, lo64), hi64))
+                    v = np.float32(im[r0 + y, c0 + x, ch])
+                    v = v + a * (col - v)
+                    v = min(max(v, lo), hi)
+                    im[r0 + y, c0 + x, ch] = np.uint8(v + _HALF)
+
+
+@njit(cache=True, nogil=True)
+def bridges(images, img, cu, cv, n0, n1, half, conc, rail, lo, hi):  # pragma: no cover - compiled
+    """Bridges of :class:`percopt_cli.effects.Occlusion`: a band across the whole image with dark rails.
+
+    Per pixel ``d = (u - cu) n0 + (v - cv) n1`` (float64), coverage ``clip(f32(half + 0.5) -
+    |d|, 0, 1)``, rail weight ``clip(|d| - f32(half - 1) + 0.5, 0, 1)``, colour ``f32(conc + rail
+    (rail_colour - conc))`` and ``x <- f32(x + alpha f32(col - x))``, clipped and rounded: numpy's
+    promotions of the float32 grid and float64 geometry, operation for operation. Where the
+    coverage is zero this leaves ``x`` clipped to ``[lo, hi]``, so per row only the pixels
+    within a pixel of the band (``|d| < half + 0.5``, an interval of ``u``) are computed.
+
+    Parameters
+    ----------
+    img : (m,) images; cu, cv, n0, n1 : (m,) float64 band centre and normal; half : (m,) float32
+    half width; conc, rail : (m, 3) float64 jittered colours; lo, hi : float32.
+    """
+    h, w = images.shape[1], images.shape[2]
+    lo8 = np.uint8(np.int32(lo))
+    hi8 = np.uint8(np.int32(hi))
+    for j in range(img.shape[0]):
+        im = images[img[j]]
+        hp = np.float64(half[j] + _HALF)
+        hr = np.float64(half[j] - _F1)
+        clip = lo8 > 0 or hi8 < 255
+        for y in range(h):
+            dv = (np.float64(np.float32(y)) - cv[j]) * n1[j]
+            # |d| < hp on an interval of u (the band's row), widened by 2 px against rounding
+            if abs(n0[j]) > 1e-9:
+                ua = cu[j] + (-hp - dv) / n0[j]
+                ub = cu[j] + (hp - dv) / n0[j]
+                x0 = min(max(int(np.floor(min(ua, ub))) - 2, 0), w)
+                x1 = max(min(int(np.ceil(max(ua, ub))) + 3, w), x0)
+            elif abs(dv) < hp + 1e-6:
+                x0, x1 = 0, w
+            else:
+                x0, x1 = 0, 0
+            if clip:  # off the band: only clipped
+                row = im[y].reshape(w * 3)
+                left = row[:3 * x0]
+                for q in range(left.shape[0]):
+                    left[q] = min(max(left[q], lo8), hi8)
+                right = row[3 * x1:]
+                for q in range(right.shape[0]):
+                    right[q] = min(max(right[q], lo8), hi8)
+            for x in range(x0, x1):
+                dd = (np.float64(np.float32(x)) - cu[j]) * n0[j] + dv
+                ad = abs(dd)
+                a = min(max(hp - ad, 0.0), 1.0)
+                rl = min(max(ad - hr + 0.5, 0.0), 1.0)
+                for ch in range(3):
+                    col = np.float32(conc[j, ch] + rl * (rail[j, ch] - conc[j, ch]))
+                    xv = np.float32(im[y, x, ch])
+                    xv = np.float32(np.float64(xv) + a * np.float64(col - xv))
+                    xv = min(max(xv, lo), hi)
+                    im[y, x, ch] = np.uint8(xv + _HALF)
+
+
+@njit(cache=True, nogil=True)
+def shadows(images, masks, k, identity, lo):  # pragma: no cover - compiled
+    """``x <- max(rint(f32(x) f32(m) / 255), lo)`` in place, ``m = masks[k[i]]``; the mask ``identity`` is all 255.
+
+    The product ``x m`` is exact in float32 and ``x m / 255`` never a half (255 is odd), so
+    this is ``round(x m / 255)``, exactly OpenCV's ``multiply(scale=1/255)`` on uint8 (tested
+    on all 65,536 pairs). images : (n, B) uint8; masks : (K, B) uint8; k : (n,) int64;
+    lo : float32.
+    """
+    n, nb = images.shape
+    full = nb - nb % _CH
+    lo8 = np.uint8(np.int32(lo))
+    for i in range(n):
+        x = images[i]
+        if k[i] == identity:  # x 255 / 255 = x: only the clip (in uint8: lo is an integer)
+            if lo8 > 0:
+                for j in range(nb):
+                    x[j] = max(x[j], lo8)
+            continue
+        m = masks[k[i]]
+        for s in range(0, full, _CH):
+            xs = x[s:s + _CH]
+            ms = m[s:s + _CH]
+            for j in range(_CH):
+                v = np.rint(np.float32(xs[j]) * np.float32(ms[j]) * _INV255)
+                xs[j] = np.uint8(np.int32(max(v, lo)))
+        for j in range(full, nb):
+            v = np.rint(np.float32(x[j]) * np.float32(m[j]) * _INV255)
+            x[j] = np.uint8(np.int32(max(v, lo)))
+
+
+@njit(cache=True, nogil=True)
+def white_balance(images, gains, lo, hi):  # pragma: no cover - compiled
+    """``x <- clip(rint(f32(x) g_c), lo, hi)`` per image and channel, in place (the old per-image LUT's values).
+
+    images : (n, B) uint8 with B a multiple of 3 (RGB interleaved); gains : (n, 3) float32;
+    lo, hi : float32. The pixels are taken 16 at a time (48 bytes, the gains repeated, one
+    view per step) so that LLVM vectorizes the loop.
+    """
+    n, nb = images.shape
+    g = np.empty(48, np.float32)
+    full = nb - nb % 48
+    for i in range(n):
+        x = images[i]
+        for c in range(48):
+            g[c] = gains[i, c % 3]
+        for s in range(0, full, 48):
+            xs = x[s:s + 48]
+            for c in range(48):
+                v = min(max(np.rint(np.float32(xs[c]) * g[c]), lo), hi)
+                xs[c] = np.uint8(np.int32(v))
+        for j in range(full, nb):
+            v = min(max(np.rint(np.float32(x[j]) * g[j % 3]), lo), hi)
+            x[j] = np.uint8(np.int32(v))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _noise_px(v, f, zp, zn):  # pragma: no cover - compiled
+    """One sample of :func:`sensor_noise`: float32 grey ``v``, ``f = 16 sigma``, noise parts ``zp, zn``."""
+    up = np.rint(f * np.float32(zp) * _INV256)
+    dn = np.rint(f * np.float32(zn) * _INV256)
+    y = min(v + up, _F255)
+    return np.uint8(np.int32(max(y - dn, _F0)))
+
+
+@njit(cache=True, nogil=True)
+def sensor_noise(images, pos, neg, offset, a2, b):  # pragma: no cover - compiled
+    """``x <- sat(sat(x + round(s zp / 256)) - round(s zn / 256))`` in place, ``s = min(rint(sqrt(a2 + b x)), 255)``.
+
+    The five saturating uint8 OpenCV passes of the old implementation in one loop (round
+    half to even, as OpenCV's; ``s zp / 256`` is exact in float32). ``s`` is ``16 sigma(x)``
+    computed in float32 with ``a2 = 256 read^2``, ``b = 256 shot`` (exact scalings): the
+    caller checks it equals the float64 table for all 256 grey levels, else calls
+    :func:`sensor_noise_lut`. images : (n, B) uint8; pos, neg : the noise bank's parts
+    (uint8, image ``i`` reads from ``offset[i]``).
+    """
+    n, nb = images.shape
+    full = nb - nb % _CH
+    for i in range(n):
+        x = images[i]
+        o = offset[i]
+        for s in range(0, full, _CH):
+            xs = x[s:s + _CH]
+            zp = pos[o + s:o + s + _CH]
+            zn = neg[o + s:o + s + _CH]
+            for j in range(_CH):
+                v = np.float32(xs[j])
+                f = min(np.rint(np.sqrt(a2 + b * v)), _F255)
+                xs[j] = _noise_px(v, f, zp[j], zn[j])
+        for j in range(full, nb):
+            v = np.float32(x[j])
+            f = min(np.rint(np.sqrt(a2 + b * v)), _F255)
+            x[j] = _noise_px(v, f, pos[o + j], neg[o + j])
+
+
+@njit(cache=True, nogil=True)
+def sensor_noise_signed(images, z8, offset, a2, b):  # pragma: no cover - compiled
+    """:func:`sensor_noise` with the bank as one signed part ``z8 = 16 z`` (int8, ``|16 z| <= 64``).
+
+    ``x <- clip(x + rint(s z8 / 256), 0, 255)``: the same bytes as the two saturating
+    steps, since only one of ``max(16 z, 0)``, ``max(-16 z, 0)`` is non-zero and rounding
+    half to even is odd-symmetric; one input stream and one rounding fewer.
+    """
+    n, nb = images.shape
+    for i in range(n):
+        x = images[i]
+        o = offset[i]
+        zs = z8[o:o + nb]
+        for j in range(nb):
+            v = np.float32(x[j])
+            f = min(np.rint(np.sqrt(a2 + b * v)), _F255)
+            y = np.int32(v + np.rint(f * np.float32(zs[j]) * _INV256))  # an integer: exact
+            x[j] = np.uint8(min(max(y, 0), 255))
+
+
+@njit(cache=True, nogil=True)
+def sensor_noise_lut(images, pos, neg, offset, lut):  # pragma: no cover - compiled
+    """:func:`sensor_noise` with ``s = lut[x]`` (float32 table ``(256,)``): exact for any table, slower."""
+    n, nb = images.shape
+    for i in range(n):
+        x = images[i]
+        o = offset[i]
+        for j in range(nb):
+            v = x[j]
+            x[j] = _noise_px(np.float32(v), lut[v], pos[o + j], neg[o + j])
