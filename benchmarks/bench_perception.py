@@ -2,6 +2,7 @@
 
 Usage: python benchmarks/bench_perception.py [--n 5000] [--presets paper,realistic,hard]
            [--model PRESET=MODEL_DIR ...] [--naive-n 600] [--config configs/roundabout.yaml] [--threads 1]
+           [--repeat 3] [--gen-n 40000] [--workers 2]
 
 For each preset it renders N held-out images (states from the training distribution
 X_tr, a seed no dataset uses) and prints, on those same images:
@@ -10,7 +11,12 @@ X_tr, a seed no dataset uses) and prints, on those same images:
   per-image cv2 loops in the same process: the gen-data benchmark's loop
   (benchmarks/bench_gen_data.py, paper effects only) and that loop plus the preset's
   effects done per image with cv2 (cv2.LUT, cv2.multiply, cv2.imencode/imdecode), and
-  the ratios;
+  the ratios; percopt in memory in this process (``Renderer.render``), in memory in
+  WORKERS processes at once (gen-data's configuration: each renders N images after its
+  kernels are loaded, timed from a barrier to the last one's end) and end to end as
+  ``percopt gen-data`` does it (GEN_N images on disk, SHA-256 included, WORKERS
+  processes, start-up included: the gen-data benchmark's comparison); medians of REPEAT
+  interleaved runs;
 * the centroid baseline's error (mean, p99, max; pixels), eps_hat (split conformal,
   first half calibration, second half test, delta 0.01) and images/s;
 * the same for the network when ``--model PRESET=DIR`` names a model trained on that
@@ -73,6 +79,51 @@ def naive_effects(images: np.ndarray, params: dict, rng: np.random.Generator) ->
     return out
 
 
+def _runs(seconds: list[float], n: int) -> str:
+    return ", ".join(f"{n / x:,.0f}" for x in seconds)
+
+
+def _parallel_render(r: Renderer, states: np.ndarray, workers: int) -> float:
+    """Seconds for ``workers`` forked processes to render ``states`` each, at once (from a barrier)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    bar, q = ctx.Barrier(workers), ctx.Queue()
+
+    def work() -> None:
+        out = np.empty((states.shape[0],) + r.image_shape, np.uint8)
+        r.render(states[:64], np.random.default_rng(0), out=out[:64])  # first touch of the output, kernels warm
+        bar.wait()
+        t = time.perf_counter()
+        r.render(states, np.random.default_rng(1), out=out)
+        q.put((t, time.perf_counter()))
+
+    procs = [ctx.Process(target=work) for _ in range(workers)]
+    for p in procs:
+        p.start()
+    spans = [q.get() for _ in procs]
+    for p in procs:
+        p.join()
+    return max(e for _, e in spans) - min(s for s, _ in spans)
+
+
+def _gen_data(cfg, n: int, workers: int) -> float:
+    """Seconds for ``write_dataset`` of n images (what ``percopt gen-data`` runs) into a temporary folder."""
+    import shutil
+    import tempfile
+
+    from percopt_cli.dataset import write_dataset
+
+    tmp = Path(tempfile.mkdtemp(prefix=".bench-perception-", dir=ROOT))
+    try:
+        os.sync()
+        t = time.perf_counter()
+        write_dataset(cfg, tmp / "data", n=n, workers=workers)
+        return time.perf_counter() - t
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def stats(err_px: np.ndarray, seconds: float) -> dict:
     half = err_px.size // 2
     eps = conformal_bound(err_px[:half], 0.01)["eps_hat_m"]  # pixels in, pixels out
@@ -89,6 +140,9 @@ def main() -> None:
     ap.add_argument("--naive-n", type=int, default=600)
     ap.add_argument("--config", default=str(ROOT / "configs" / "roundabout.yaml"))
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--gen-n", type=int, default=40_000, help="images for the end-to-end gen-data run (0: skip)")
+    ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     models = dict(m.split("=", 1) for m in args.model)
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
@@ -100,22 +154,40 @@ def main() -> None:
         rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 990_001]))
         box = sampling_box(r.scene, r.camera, r.vehicle_margin())
         st = sample_states(r.scene, box, cfg.dataset.r_tr, args.n, rng)
-        r.render(st[:64], np.random.default_rng(0))  # warm-up
-        t = time.perf_counter()
-        images = r.render(st, np.random.default_rng(1))
-        t_render = time.perf_counter() - t
+        r.render(st[:64], np.random.default_rng(0))  # warm-up: numba import and the cached kernels
         k = min(args.naive_n, args.n)
-        t = time.perf_counter()
-        naive = naive_images(cfg, st[:k], np.random.default_rng(2))
-        t_naive = time.perf_counter() - t
-        t = time.perf_counter()
-        naive_effects(naive, r.effect_params, np.random.default_rng(3))
-        t_naive_fx = t_naive + time.perf_counter() - t
+        t_r, t_nv, t_fx, t_gen, t_par = [], [], [], [], []
+        for _ in range(max(1, args.repeat)):
+            t = time.perf_counter()
+            images = r.render(st, np.random.default_rng(1))
+            t_r.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            naive = naive_images(cfg, st[:k], np.random.default_rng(2))
+            t_nv.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            naive_effects(naive, r.effect_params, np.random.default_rng(3))
+            t_fx.append(t_nv[-1] + time.perf_counter() - t)
+            if args.workers > 1:
+                t_par.append(_parallel_render(r, st, args.workers))
+            if args.gen_n > 0:
+                t_gen.append(_gen_data(cfg, args.gen_n, args.workers))
+        t_render, t_naive, t_naive_fx = (float(np.median(v)) for v in (t_r, t_nv, t_fx))
         ips = args.n / t_render
         print(f"\n[{preset}] effects: {', '.join(r.effect_names)}")
-        print(f"  render: percopt {ips:,.0f} img/s | naive gen-data loop {k / t_naive:,.0f} img/s "
+        print(f"  render in memory, 1 process: percopt {ips:,.0f} img/s | naive gen-data loop {k / t_naive:,.0f} img/s "
               f"(ratio {ips * t_naive / k:.1f}x) | naive loop + these effects per image {k / t_naive_fx:,.0f} img/s "
-              f"(ratio {ips * t_naive_fx / k:.1f}x)")
+              f"(ratio {ips * t_naive_fx / k:.1f}x)  [medians of {len(t_r)}; {_runs(t_r, args.n)} img/s]")
+        if t_par:
+            m = args.workers * args.n
+            g = float(np.median(t_par))
+            print(f"  render in memory, {args.workers} processes at once: {m / g:,.0f} img/s = "
+                  f"{m / g * t_naive / k:.1f}x the naive gen-data loop, {m / g * t_naive_fx / k:.1f}x the naive loop "
+                  f"+ effects  [runs {_runs(t_par, m)} img/s]")
+        if t_gen:
+            g = float(np.median(t_gen))
+            print(f"  gen-data end to end ({args.gen_n:,} images on disk, {args.workers} workers, SHA-256): "
+                  f"{args.gen_n / g:,.0f} img/s = {args.gen_n / g * t_naive / k:.1f}x the naive gen-data loop, "
+                  f"{args.gen_n / g * t_naive_fx / k:.1f}x the naive loop + effects  [runs {_runs(t_gen, args.gen_n)} img/s]")
         mpp = r.camera.metres_per_pixel
         est = CentroidEstimator.from_config(cfg)
         t = time.perf_counter()

@@ -470,6 +470,10 @@ def write_dataset(
     resolved["dataset"]["n"] = n
     resolved["dataset"].pop("workers", None)  # how many processes drew the data is not part of it
 
+    # Load the compiled drawing kernels here, once: forked workers inherit them instead of
+    # each loading them from numba's cache (a throwaway generator: the data do not change).
+    renderer.render(np.array([[0.5 * (box[0] + box[1]), 0.5 * (box[2] + box[3]), 0.0]]), np.random.default_rng(0))
+
     global _STATE
     with atomic_dir(out, force=force) as tmp:
         _STATE = _State(plan=plan, renderer=renderer, cells=cells, outdir=tmp, seeds=seeds)

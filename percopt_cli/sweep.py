@@ -765,6 +765,9 @@ class DaskExecutor:
             with dask.config.set(quiet), _env(_ONE_THREAD):
                 self.cluster = LocalCluster(n_workers=spec.workers, threads_per_worker=1, processes=True,
                                             dashboard_address=None)
+            # direct_to_workers: the client fetches each row from the worker that holds it,
+            # instead of asking the scheduler to fetch and relay it (two messages fewer per
+            # point in this process; measured about 1-2% of the run on 2 cores).
             self.client = Client(self.cluster, direct_to_workers=True)
             self.client.run(_preload)
             return
@@ -788,6 +791,13 @@ class DaskExecutor:
     def run(self, fn: PointFn, tasks: list[dict[str, Any]]) -> Iterator[dict[str, Any]]:
         from distributed import as_completed
 
+        # On 2 cores every message the scheduler, the client and the workers' event loops
+        # handle takes CPU from the points. Per point this loop used to do a submit, a
+        # blocking fut.result(), a fut.release() and, at the end, a blocking fut.cancel():
+        # the main process's event loop spent 0.35-0.47 s of CPU per 64 points, the workers'
+        # loops 0.26-0.29 s, and the points were preempted 1400 times (measured with psutil
+        # and getrusage). As below: 0.18-0.25 s, 0.16-0.23 s, 870 times, and a run 2-7%
+        # shorter than the old loop's in the same paired repeats.
         keys = [f"percopt-point-{t['index']}-{t['hash'][:16]}" for t in tasks]
         by_key = dict(zip(keys, tasks))
         # One graph update for all the points (client.map), not one scheduler message per
