@@ -73,6 +73,9 @@ __all__ = [
     "sensor_noise",
     "sensor_noise_split",
     "apply_shadows",
+    "photometric",
+    "draw_photometric",
+    "PHOTO_SLOTS",
     "SquareCoverage",
 ]
 
@@ -273,6 +276,57 @@ def _c_flat(images: np.ndarray) -> np.ndarray:
     return images.reshape(images.shape[0], -1)
 
 
+#: argument order of :func:`percopt_cli.fx_kernels.photometric`, by photometric slot (fixed order:
+#: the pipeline order of :data:`ORDER`; ``noise`` is render.py's paper noise)
+PHOTO_SLOTS: dict[str, tuple[str, ...]] = {
+    "shadows": ("masks", "sh_k", "sh_identity", "sh_lo"),
+    "white_balance": ("gains", "wb_lo", "wb_hi"),
+    "noise": ("noise_bank", "noise_off"),
+    "sensor_noise": ("z8", "sn_off", "sn_a2", "sn_b", "sn_lut", "sn_table"),
+}
+_I64 = np.zeros(1, np.int64)
+_PHOTO_ABSENT: dict[str, Any] = {
+    "masks": np.zeros((1, 1), np.uint8), "sh_k": _I64, "sh_identity": -1, "sh_lo": np.float32(0),
+    "gains": np.zeros((1, 3), np.float32), "wb_lo": np.float32(0), "wb_hi": np.float32(255),
+    "noise_bank": np.zeros(1, np.uint8), "noise_off": _I64,
+    "z8": np.zeros(1, np.int8), "sn_off": _I64, "sn_a2": np.float32(0), "sn_b": np.float32(0),
+    "sn_lut": np.zeros(256, np.float32), "sn_table": False,
+}
+
+
+def photometric(images: np.ndarray, given: dict[str, dict[str, Any]]) -> None:
+    """Apply the photometric stages ``given`` (slot -> the kernel's arguments) to a block in one pass.
+
+    ``images (n, H, W, 3)`` uint8, C-contiguous, in place. The slots are those of
+    :data:`PHOTO_SLOTS`, in that order; each image is read and written once
+    (:func:`percopt_cli.fx_kernels.photometric`), with the same bytes as applying the
+    stages one after the other.
+    """
+    order = list(PHOTO_SLOTS)
+    if [order.index(k) for k in given] != sorted(order.index(k) for k in given):  # pragma: no cover
+        raise AssertionError(f"photometric effects out of order: {list(given)}")
+    if images.shape[0] == 0:
+        return
+    args: list[Any] = []
+    for slot, names in PHOTO_SLOTS.items():
+        prep = given.get(slot)
+        args.append(prep is not None)
+        args.extend(prep[k] if prep is not None else _PHOTO_ABSENT[k] for k in names)
+    _kernels().photometric(_c_flat(images), *args)
+
+
+def photo_slot(eff: Any) -> str | None:
+    """The photometric slot of an effect (None: it is not a per-pixel photometric stage)."""
+    return getattr(eff, "photo_slot", None)
+
+
+def draw_photometric(frame, run: list) -> None:
+    """Draw consecutive photometric effects (each with a :func:`photo_slot`) on a frame in one pass.
+
+    Each effect's ``prepare(frame)`` gives its per-image parameters (numpy on ``(n,)``
+    arrays, no pixel touched); :func:`photometric` then applies them image by image.
+    """
+    photometric(frame.images, {eff.photo_slot: eff.prepare(frame) for eff in run})
 
 
 def _jitter(colour: np.ndarray, gain: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -455,23 +509,22 @@ def white_balance(images: np.ndarray, gains: np.ndarray, lo: int = 0, hi: int = 
 
     The gain is rounded to float32 and the product ``f32(x) g`` rounded half to even, as
     the per-image lookup table this replaced (``cv2.LUT``) did; one compiled pass over the
-    block (:func:`percopt_cli.fx_kernels.white_balance`).
+    block (the white-balance stage of :func:`percopt_cli.fx_kernels.photometric`).
 
     Parameters
     ----------
     images : (n, H, W, 3) uint8, C-contiguous; gains : (n, 3) exposure x white-balance gains.
     """
-    if images.shape[0] == 0:
-        return
-    _kernels().white_balance(_c_flat(images), np.ascontiguousarray(gains, dtype=np.float32), np.float32(lo),
-                             np.float32(hi))
+    photometric(images, {"white_balance": {"gains": np.ascontiguousarray(gains, dtype=np.float32),
+                                           "wb_lo": np.float32(lo), "wb_hi": np.float32(hi)}})
 
 
 def apply_shadows(images: np.ndarray, masks: np.ndarray, lo: int = 0) -> None:
     """Darken images in place by multiplicative masks: ``x <- max(round(x m / 255), lo)``.
 
     ``round(x m / 255)`` is OpenCV's ``multiply(scale=1/255)`` on uint8 (``x m`` is exact in
-    float32 and never a half away from a multiple of 255; :func:`percopt_cli.fx_kernels.shadows`).
+    float32 and never a half away from a multiple of 255; the shadows stage of
+    :func:`percopt_cli.fx_kernels.photometric`).
 
     Parameters
     ----------
@@ -481,7 +534,8 @@ def apply_shadows(images: np.ndarray, masks: np.ndarray, lo: int = 0) -> None:
     if n == 0:
         return
     m = np.ascontiguousarray(masks, dtype=np.uint8).reshape(n, -1)
-    _kernels().shadows(_c_flat(images), m, np.arange(n, dtype=np.int64), -1, np.float32(lo))
+    photometric(images, {"shadows": {"masks": m, "sh_k": np.arange(n, dtype=np.int64), "sh_identity": -1,
+                                     "sh_lo": np.float32(lo)}})
 
 
 def sensor_noise(images: np.ndarray, z16: np.ndarray, read: float, shot: float) -> None:
@@ -906,6 +960,7 @@ class Shadows(_Fx):
     name = "shadows"
     draws = 2
     BANK = 32
+    photo_slot = "shadows"
 
     def __init__(self, r, cfg) -> None:
         super().__init__(r, cfg)
@@ -936,13 +991,17 @@ class Shadows(_Fx):
             masks[b] = np.rint(255.0 * (1.0 - float(self.p["strength"]) * cov)).astype(np.uint8)[..., None]
         self.masks = masks
         self._flat_masks = masks.reshape(self.BANK + 1, -1)
-        self._k = _kernels()
+        _kernels()  # numba and the kernels loaded with the renderer, not at the first image
 
-    def apply(self, frame) -> None:
+    def prepare(self, frame) -> dict[str, Any]:
+        """The shadows stage's arguments of :func:`photometric`: which mask each image takes."""
         u = frame.draws[self.name]
         k = np.minimum((u[:, 1] * self.BANK).astype(np.int64), self.BANK - 1)
         k[u[:, 0] >= self.p["probability"]] = self.BANK  # the identity mask: x * 255 / 255 = x exactly
-        self._k.shadows(_c_flat(frame.images), self._flat_masks, k, self.BANK, np.float32(self._lohi()[0]))
+        return {"masks": self._flat_masks, "sh_k": k, "sh_identity": self.BANK, "sh_lo": np.float32(self._lohi()[0])}
+
+    def apply(self, frame) -> None:
+        draw_photometric(frame, [self])
 
 
 class WhiteBalance(_Fx):
@@ -950,18 +1009,23 @@ class WhiteBalance(_Fx):
 
     name = "white_balance"
     draws = 3
+    photo_slot = "white_balance"
 
     def __init__(self, r, cfg) -> None:
         super().__init__(r, cfg)
         _kernels()  # numba and the kernels loaded with the renderer, not at the first image
 
-    def apply(self, frame) -> None:
+    def prepare(self, frame) -> dict[str, Any]:
+        """The white-balance stage's arguments of :func:`photometric`: per-image channel gains (float32)."""
         u = frame.draws[self.name]
         e = 2.0 ** (self.p["exposure"] * (2 * u[:, 0] - 1))
         b = self.p["balance"]
         gains = np.stack([e * (1 + b * (2 * u[:, 1] - 1)), e, e * (1 + b * (2 * u[:, 2] - 1))], axis=-1)
         lo, hi = self._lohi()
-        white_balance(frame.images, gains, lo, hi)
+        return {"gains": gains.astype(np.float32), "wb_lo": np.float32(lo), "wb_hi": np.float32(hi)}
+
+    def apply(self, frame) -> None:
+        draw_photometric(frame, [self])
 
 
 class Tilt(_Fx):
@@ -990,6 +1054,7 @@ class SensorNoise(_Fx):
 
     name = "sensor_noise"
     draws = 1
+    photo_slot = "sensor_noise"
 
     def __init__(self, r, cfg) -> None:
         super().__init__(r, cfg)
@@ -997,7 +1062,7 @@ class SensorNoise(_Fx):
         self.nbytes = int(np.prod(r.image_shape))
         size = max(1 << 21, 4 * self.nbytes)
         z16 = np.rint(16.0 * np.clip(rng.standard_normal(size), -4, 4)).astype(np.int16)
-        # the bank split once into its positive and negative parts (uint8: saturating uint8 passes only)
+        # the bank split into its positive and negative parts (the numpy reference's form, tests/fx_reference.py)
         self.pos = np.maximum(z16, 0).astype(np.uint8)
         self.neg = np.maximum(-z16, 0).astype(np.uint8)
         self.win_pos = np.lib.stride_tricks.sliding_window_view(self.pos, self.nbytes)
@@ -1005,16 +1070,19 @@ class SensorNoise(_Fx):
         self.span = size - self.nbytes + 1
         self.z8 = z16.astype(np.int8)  # |16 z| <= 64: the bank as one signed stream for the kernel
         read, shot = float(self.p["read"]), float(self.p["shot"])
-        self._k = _kernels()
-        self._fast = _noise_fast(read, shot)
-        self._split = _noise_kernel(read, shot)
+        _kernels()  # numba and the kernels loaded with the renderer, not at the first image
+        fast = _noise_fast(read, shot)
+        # the float32 sigma formula where it is the float64 table at every grey level, else the table
+        self._sigma = {"sn_a2": fast[0] if fast else np.float32(0), "sn_b": fast[1] if fast else np.float32(0),
+                       "sn_lut": _sigma_table(read, shot), "sn_table": fast is None}
+
+    def prepare(self, frame) -> dict[str, Any]:
+        """The sensor-noise stage's arguments of :func:`photometric`: each image's window of the bank."""
+        off = (frame.draws[self.name][:, 0] * self.span).astype(np.int64)
+        return {"z8": self.z8, "sn_off": off, **self._sigma}
 
     def apply(self, frame) -> None:
-        off = (frame.draws[self.name][:, 0] * self.span).astype(np.int64)
-        if self._fast is not None:
-            self._k.sensor_noise_signed(_c_flat(frame.images), self.z8, off, *self._fast)
-        else:  # the float32 sigma is not the table's at some grey level: read the table
-            self._split(_c_flat(frame.images), self.pos, self.neg, off)
+        draw_photometric(frame, [self])
 
 
 class Jpeg(_Fx):

@@ -19,18 +19,16 @@ load them.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import literally, njit
 
 __all__ = [
     "red_objects",
     "marked_vehicle",
     "trees",
     "bridges",
-    "shadows",
-    "white_balance",
+    "photometric",
     "sensor_noise",
     "sensor_noise_lut",
-    "sensor_noise_signed",
 ]
 
 _F0 = np.float32(0.0)
@@ -343,62 +341,6 @@ def bridges(images, img, cu, cv, n0, n1, half, conc, rail, lo, hi):  # pragma: n
                     im[y, x, ch] = np.uint8(xv + _HALF)
 
 
-@njit(cache=True, nogil=True)
-def shadows(images, masks, k, identity, lo):  # pragma: no cover - compiled
-    """``x <- max(rint(f32(x) f32(m) / 255), lo)`` in place, ``m = masks[k[i]]``; the mask ``identity`` is all 255.
-
-    The product ``x m`` is exact in float32 and ``x m / 255`` never a half (255 is odd), so
-    this is ``round(x m / 255)``, exactly OpenCV's ``multiply(scale=1/255)`` on uint8 (tested
-    on all 65,536 pairs). images : (n, B) uint8; masks : (K, B) uint8; k : (n,) int64;
-    lo : float32.
-    """
-    n, nb = images.shape
-    full = nb - nb % _CH
-    lo8 = np.uint8(np.int32(lo))
-    for i in range(n):
-        x = images[i]
-        if k[i] == identity:  # x 255 / 255 = x: only the clip (in uint8: lo is an integer)
-            if lo8 > 0:
-                for j in range(nb):
-                    x[j] = max(x[j], lo8)
-            continue
-        m = masks[k[i]]
-        for s in range(0, full, _CH):
-            xs = x[s:s + _CH]
-            ms = m[s:s + _CH]
-            for j in range(_CH):
-                v = np.rint(np.float32(xs[j]) * np.float32(ms[j]) * _INV255)
-                xs[j] = np.uint8(np.int32(max(v, lo)))
-        for j in range(full, nb):
-            v = np.rint(np.float32(x[j]) * np.float32(m[j]) * _INV255)
-            x[j] = np.uint8(np.int32(max(v, lo)))
-
-
-@njit(cache=True, nogil=True)
-def white_balance(images, gains, lo, hi):  # pragma: no cover - compiled
-    """``x <- clip(rint(f32(x) g_c), lo, hi)`` per image and channel, in place (the old per-image LUT's values).
-
-    images : (n, B) uint8 with B a multiple of 3 (RGB interleaved); gains : (n, 3) float32;
-    lo, hi : float32. The pixels are taken 16 at a time (48 bytes, the gains repeated, one
-    view per step) so that LLVM vectorizes the loop.
-    """
-    n, nb = images.shape
-    g = np.empty(48, np.float32)
-    full = nb - nb % 48
-    for i in range(n):
-        x = images[i]
-        for c in range(48):
-            g[c] = gains[i, c % 3]
-        for s in range(0, full, 48):
-            xs = x[s:s + 48]
-            for c in range(48):
-                v = min(max(np.rint(np.float32(xs[c]) * g[c]), lo), hi)
-                xs[c] = np.uint8(np.int32(v))
-        for j in range(full, nb):
-            v = min(max(np.rint(np.float32(x[j]) * g[j % 3]), lo), hi)
-            x[j] = np.uint8(np.int32(v))
-
-
 @njit(cache=True, nogil=True, inline="always")
 def _noise_px(v, f, zp, zn):  # pragma: no cover - compiled
     """One sample of :func:`sensor_noise`: float32 grey ``v``, ``f = 16 sigma``, noise parts ``zp, zn``."""
@@ -439,26 +381,6 @@ def sensor_noise(images, pos, neg, offset, a2, b):  # pragma: no cover - compile
 
 
 @njit(cache=True, nogil=True)
-def sensor_noise_signed(images, z8, offset, a2, b):  # pragma: no cover - compiled
-    """:func:`sensor_noise` with the bank as one signed part ``z8 = 16 z`` (int8, ``|16 z| <= 64``).
-
-    ``x <- clip(x + rint(s z8 / 256), 0, 255)``: the same bytes as the two saturating
-    steps, since only one of ``max(16 z, 0)``, ``max(-16 z, 0)`` is non-zero and rounding
-    half to even is odd-symmetric; one input stream and one rounding fewer.
-    """
-    n, nb = images.shape
-    for i in range(n):
-        x = images[i]
-        o = offset[i]
-        zs = z8[o:o + nb]
-        for j in range(nb):
-            v = np.float32(x[j])
-            f = min(np.rint(np.sqrt(a2 + b * v)), _F255)
-            y = np.int32(v + np.rint(f * np.float32(zs[j]) * _INV256))  # an integer: exact
-            x[j] = np.uint8(min(max(y, 0), 255))
-
-
-@njit(cache=True, nogil=True)
 def sensor_noise_lut(images, pos, neg, offset, lut):  # pragma: no cover - compiled
     """:func:`sensor_noise` with ``s = lut[x]`` (float32 table ``(256,)``): exact for any table, slower."""
     n, nb = images.shape
@@ -468,3 +390,136 @@ def sensor_noise_lut(images, pos, neg, offset, lut):  # pragma: no cover - compi
         for j in range(nb):
             v = x[j]
             x[j] = _noise_px(np.float32(v), lut[v], pos[o + j], neg[o + j])
+
+
+
+_PC = 192  # bytes (64 RGB pixels) per chunk of the photometric pass: a multiple of 3 and of 64
+
+
+@njit(cache=True, nogil=True)
+def _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, shade, clip, wb, noise):  # pragma: no cover - compiled
+    """Shadows, white balance and the paper's noise on one image ``x`` (uint8, in place), in that order.
+
+    ``shade``, ``clip``, ``wb`` and ``noise`` are compiled as constants (``literally``): each
+    combination is its own vectorized loop, without branches. The image is taken ``_PC``
+    bytes at a time; every intermediate is an integer in [0, 255], exact in float32, so
+    this is each effect's uint8 formula applied in turn:
+
+    * shade: ``x <- max(rint(f32(x) f32(m) / 255), lo)`` (``x m`` is exact and ``x m / 255``
+      never a half: OpenCV's ``multiply(scale=1/255)``); clip: ``x <- max(x, lo)`` (the
+      same for the all-255 mask, without reading it);
+    * wb: ``x <- clip(rint(f32(x) g_c), lo, hi)``, ``c = chan[j]`` the channel (a uint8 index
+      selecting one of three float32 scalars rather than a float32 array: LLVM then keeps
+      the loop at the width of its byte streams, 16 lanes);
+    * noise: ``x <- x + nz`` in uint8, wrapping (the paper's bank is two's-complement int8).
+    """
+    literally(shade)
+    literally(clip)
+    literally(wb)
+    literally(noise)
+    nb = x.shape[0]
+    for s in range(0, nb, _PC):
+        xs = x[s:s + _PC]
+        ms = m[s:s + _PC]
+        ns = nz[s:s + _PC]
+        for j in range(xs.shape[0]):
+            t = np.float32(xs[j])
+            if shade:
+                t = max(np.rint(t * np.float32(ms[j]) * _INV255), sh_lo)
+            if clip:
+                t = max(t, sh_lo)
+            if wb:
+                c = chan[j]
+                g = g0 if c == 0 else (g1 if c == 1 else g2)
+                t = min(max(np.rint(t * g), wb_lo), wb_hi)
+            if noise:
+                xs[j] = np.uint8(np.uint8(t) + ns[j])
+            else:
+                xs[j] = np.uint8(t)
+
+
+@njit(cache=True, nogil=True)
+def photometric(images,
+                has_sh, masks, sh_k, sh_identity, sh_lo,
+                has_wb, gains, wb_lo, wb_hi,
+                has_noise, noise_bank, noise_off,
+                has_sn, z8, sn_off, sn_a2, sn_b, sn_lut, sn_table):  # pragma: no cover - compiled
+    """The per-pixel effects ``shadows -> white_balance -> noise -> sensor_noise``, image by image, in place.
+
+    images : (n, B) uint8, RGB interleaved. Each image is read from memory once: its chunks
+    of ``_PC`` bytes go through :func:`_light` (the stages among shadows, white balance and
+    noise that are on for it), and then, while the image is in the L1 cache, the sensor
+    noise pass. Per stage:
+
+    * shadows (``has_sh``): mask ``masks[sh_k[i]]`` (``(K, B)`` uint8), ``sh_lo`` float32;
+      the mask ``sh_identity`` (all 255) only clips (nothing when ``sh_lo`` is 0);
+    * white balance (``has_wb``): ``gains[i]`` (float32 ``(n, 3)``), ``wb_lo, wb_hi`` float32;
+    * noise (``has_noise``, render.py's paper noise): ``noise_bank[o:o + B]``, ``o = noise_off[i]``;
+    * sensor noise (``has_sn``): ``x <- clip(x + rint(s z / 256), 0, 255)``, ``z = z8[o + k]``
+      (``16 z``, int8), ``o = sn_off[i]``, ``s = 16 sigma(x) = min(rint(sqrt(a2 + b x)),
+      255)`` in float32, or ``sn_lut[x]`` (float32 ``(256,)``) when ``sn_table`` (the
+      caller found the float32 formula off the float64 table at some grey level). ``s z /
+      256`` is exact and rounding half to even odd-symmetric, so this equals the two
+      saturating steps of :func:`sensor_noise` on the bank's positive and negative parts.
+
+    The images are visited in the order of ``sn_off`` (with sensor noise): neighbouring
+    windows of its bank overlap, so the bank comes from the cache. Each effect alone is this
+    kernel with its flag only (percopt_cli.effects); the renderer calls it once for a run of
+    consecutive ones, so the image is loaded and stored once instead of once per effect.
+    """
+    n, nb = images.shape
+    chan = np.empty(_PC, np.uint8)
+    for c in range(_PC):
+        chan[c] = c % 3
+    lo8 = np.uint8(np.int32(sh_lo))
+    # Images in the order of their sensor-noise windows: consecutive windows of the 2 MB bank
+    # then overlap (682 windows of 12 kB per block), so the bank is read from the cache, not
+    # from memory (every image is independent: the order changes no byte).
+    order = np.argsort(sn_off) if has_sn else np.arange(n)
+    for i in order:
+        x = images[i]
+        shade = has_sh and sh_k[i] != sh_identity
+        clip = has_sh and not shade and lo8 > 0  # the identity mask: only the clip
+        m = masks[sh_k[i] if shade else 0]  # (absent stages: whatever rows the caller passed; not read)
+        g0 = gains[i, 0] if has_wb else _F1
+        g1 = gains[i, 1] if has_wb else _F1
+        g2 = gains[i, 2] if has_wb else _F1
+        o = noise_off[i] if has_noise else 0
+        nz = noise_bank[o:o + nb]
+        # one compiled loop per combination of stages (constants in _light); 0: no stage
+        code = (4 if shade else (8 if clip else 0)) + (2 if has_wb else 0) + (1 if has_noise else 0)
+        if code == 7:
+            _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, True, False, True, True)
+        elif code == 11:
+            _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, False, True, True, True)
+        elif code == 3:
+            _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, False, False, True, True)
+        elif code == 6:
+            _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, True, False, True, False)
+        elif code == 10:
+            _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, False, True, True, False)
+        elif code == 2:
+            _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, False, False, True, False)
+        elif code == 5:
+            _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, True, False, False, True)
+        elif code == 9:
+            _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, False, True, False, True)
+        elif code == 1:
+            _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, False, False, False, True)
+        elif code == 4:
+            _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, True, False, False, False)
+        elif code == 8:
+            _light(x, m, nz, chan, g0, g1, g2, sh_lo, wb_lo, wb_hi, False, True, False, False)
+        if has_sn:
+            zs = z8[sn_off[i]:sn_off[i] + nb]
+            if sn_table:
+                for j in range(nb):
+                    v = x[j]
+                    y = np.int32(np.float32(v) + np.rint(sn_lut[v] * np.float32(zs[j]) * _INV256))
+                    x[j] = np.uint8(min(max(y, 0), 255))
+            else:
+                for j in range(nb):
+                    v = np.float32(x[j])
+                    f = min(np.rint(np.sqrt(sn_a2 + sn_b * v)), _F255)
+                    y = np.int32(v + np.rint(f * np.float32(zs[j]) * _INV256))  # an integer: exact
+                    x[j] = np.uint8(min(max(y, 0), 255))

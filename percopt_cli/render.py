@@ -11,7 +11,9 @@ call (:func:`percopt_cli.kernels.draw_fused`) then builds every image in a small
 buffer that stays in the core's cache -- background, distractors, vehicle, noise -- and
 writes it to the output once, with streaming stores when the block is large. The effects
 that are not fused (blur, and the realistic effects of :mod:`percopt_cli.effects`) run on
-the whole block between fused runs, in the preset's order.
+the whole block between fused runs, in the preset's order; a run of consecutive per-pixel
+photometric effects (shadows, white balance, this noise, sensor noise) is one compiled
+pass too (:func:`percopt_cli.effects.draw_photometric`), each image read and written once.
 
 1. *background* -- a copy of one of ``LEVELS**2`` pre-jittered backgrounds (brightness
    offset x contrast gain drawn per image, quantized to ``LEVELS`` values each);
@@ -191,6 +193,8 @@ class Effect:
     kernel's arguments for the effect's ``slot``, and the renderer draws a run of
     consecutive fused effects with one kernel call, image by image, so each image is built
     in the cache and written once. ``apply`` draws the effect alone the same way.
+    A *photometric* effect (``photo_slot``: shadows, white balance, noise, sensor noise)
+    is drawn likewise by :func:`percopt_cli.effects.draw_photometric` (:func:`_runs`).
     """
 
     name: ClassVar[str] = ""
@@ -250,6 +254,46 @@ def draw_fused(frame: Frame, run: list[Effect], last: bool = False) -> None:
         args.extend(prep[k] if prep is not None else _ABSENT[k] for k in names)
     scratch = np.empty(frame.images.shape[1:], np.uint8)
     _kernels().draw_fused(frame.images, scratch, last and frame.images.nbytes >= STREAM_BYTES, *args)
+
+
+def _runs(effects: list[Effect]) -> list[tuple[str, list[Effect], bool]]:
+    """The pipeline cut into runs drawn by one call each: ``(kind, effects, last)``.
+
+    ``kind`` is ``"fused"`` (consecutive effects with a :data:`_SLOTS` slot: one
+    :func:`draw_fused` call), ``"photo"`` (consecutive per-pixel photometric effects: one
+    :func:`percopt_cli.effects.draw_photometric` call) or ``"apply"`` (one effect drawing
+    itself). An effect with both slots (``noise``) joins the run it follows; at the start
+    of a run it is photometric if the next effect is only photometric. ``last``: the run
+    ends the pipeline.
+    """
+    runs: list[tuple[str, list[Effect], bool]] = []
+    i = 0
+    while i < len(effects):
+        e, nxt = effects[i], effects[i + 1] if i + 1 < len(effects) else None
+        if _slot(e) is not None and not (_fx.photo_slot(e) is not None and nxt is not None
+                                         and _fx.photo_slot(nxt) is not None and _slot(nxt) is None):
+            kind, member = "fused", _slot
+        elif _fx.photo_slot(e) is not None:
+            kind, member = "photo", _fx.photo_slot
+        else:
+            kind, member = "apply", None
+        j = i + 1
+        if member is not None:
+            while j < len(effects) and member(effects[j]) is not None:
+                j += 1
+        runs.append((kind, effects[i:j], j == len(effects)))
+        i = j
+    return runs
+
+
+def _draw_run(frame: Frame, kind: str, run: list[Effect], last: bool) -> None:
+    """Draw one run of :func:`_runs` on a frame."""
+    if kind == "fused":
+        draw_fused(frame, run, last=last)
+    elif kind == "photo":
+        _fx.draw_photometric(frame, run)
+    else:
+        run[0].apply(frame)
 
 
 class Background(Effect):
@@ -375,11 +419,18 @@ class Blur(Effect):
 
 
 class Noise(Effect):
-    """Additive Gaussian sensor noise of std ``render.randomize.noise`` grey levels (bank + random offset)."""
+    """Additive Gaussian sensor noise of std ``render.randomize.noise`` grey levels (bank + random offset).
+
+    Both a fused paper effect (slot ``noise`` of :func:`draw_fused`: after the vehicle, as
+    in ``paper``) and a photometric one (slot ``noise`` of :func:`percopt_cli.effects.photometric`:
+    between white balance and sensor noise, as in ``realistic``), with the same arguments
+    and the same bytes; ``apply`` draws it with :func:`draw_fused`.
+    """
 
     name = "noise"
     draws = 1
     slot = "noise"
+    photo_slot = "noise"
 
     def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
         self.r = r
@@ -632,16 +683,8 @@ class Renderer:
                     c += eff.draws
             frame = Frame(images=out[s:e], pixels=pixels[s:e], theta=theta[s:e], draws=draws)
             effects = [eff for eff in self.effects if not (eff.randomizes and frame.clean)]
-            i = 0
-            while i < len(effects):  # runs of consecutive fused effects: one kernel call each
-                j = i + 1
-                if _slot(effects[i]) is not None:
-                    while j < len(effects) and _slot(effects[j]) is not None:
-                        j += 1
-                    draw_fused(frame, effects[i:j], last=j == len(effects))
-                else:
-                    effects[i].apply(frame)
-                i = j
+            for kind, run, last in _runs(effects):
+                _draw_run(frame, kind, run, last)
         return out
 
     def skip(self, rng: np.random.Generator, n: int) -> None:
