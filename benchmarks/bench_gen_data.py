@@ -144,7 +144,8 @@ def main() -> None:
     src = np.full_like(out, 7)
     t = time.perf_counter()
     r.render(st[:8], np.random.default_rng(3))  # numba import + compiled-kernel load, once per process
-    print(f"one-time kernel load (numba import, cached kernels): {time.perf_counter() - t:.2f} s (not counted below)")
+    print(f"kernel load before timing (numba import, cached kernels; ~0 when the gen-data runs above loaded them): "
+          f"{time.perf_counter() - t:.2f} s (not counted below)")
     t_r, t_c = [], []
     for _ in range(max(5, repeats)):
         t = time.perf_counter()
