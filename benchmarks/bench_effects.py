@@ -47,10 +47,7 @@ def run_pipeline(r: Renderer, old: bool, n: int, block: int, seed: int = 0) -> t
     for s in range(0, n, block):
         e = min(n, s + block)
         u = g.random((e - s, r.n_draws))
-        draws, c = {}, 0
-        for eff in r.effects:
-            draws[eff.name] = u[:, c:c + eff.draws]
-            c += eff.draws
+        draws = r.split_draws(u)
         frame = Frame(images=out[s:e], pixels=pixels[s:e], theta=theta[s:e], draws=draws)
         for eff in r.effects:
             t0 = time.perf_counter()
@@ -67,10 +64,7 @@ def time_alone(r: Renderer, block: int, calls: int) -> dict[bool, dict[str, floa
     rng = np.random.default_rng(7)
     st = np.column_stack([rng.uniform(-0.85, 0.85, (block, 2)), rng.uniform(-math.pi, math.pi, block)])
     u = rng.random((block, r.n_draws))
-    draws, c = {}, 0
-    for eff in r.effects:
-        draws[eff.name] = u[:, c:c + eff.draws]
-        c += eff.draws
+    draws = r.split_draws(u)
     images = np.empty((block,) + r.image_shape, np.uint8)
     frame = Frame(images=images, pixels=r.camera.world_to_pixel(st[:, :2]), theta=st[:, 2], draws=draws)
     before = {}

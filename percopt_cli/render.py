@@ -676,16 +676,20 @@ class Renderer:
             e = min(n, s + self.block)
             draws = None
             if rng is not None:
-                u = rng.random((e - s, self.n_draws))
-                draws, c = {}, 0
-                for eff in self.effects:
-                    draws[eff.name] = u[:, c:c + eff.draws]
-                    c += eff.draws
+                draws = self.split_draws(rng.random((e - s, self.n_draws)))
             frame = Frame(images=out[s:e], pixels=pixels[s:e], theta=theta[s:e], draws=draws)
             effects = [eff for eff in self.effects if not (eff.randomizes and frame.clean)]
             for kind, run, last in _runs(effects):
                 _draw_run(frame, kind, run, last)
         return out
+
+    def split_draws(self, u: np.ndarray) -> dict[str, np.ndarray]:
+        """Each effect's columns of a block's uniforms ``u (n, n_draws)``, by effect name (views)."""
+        draws, c = {}, 0
+        for eff in self.effects:
+            draws[eff.name] = u[:, c:c + eff.draws]
+            c += eff.draws
+        return draws
 
     def skip(self, rng: np.random.Generator, n: int) -> None:
         """Advance ``rng`` exactly as rendering ``n`` images would."""

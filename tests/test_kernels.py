@@ -43,10 +43,7 @@ def _reference(r: Renderer, states: np.ndarray, rng: np.random.Generator | None)
     draws = None
     if rng is not None:
         u = rng.random((n, r.n_draws))
-        draws, c = {}, 0
-        for eff in r.effects:
-            draws[eff.name] = u[:, c:c + eff.draws]
-            c += eff.draws
+        draws = r.split_draws(u)
     frame = Frame(images=out, pixels=r.camera.world_to_pixel(states[:, :2]), theta=states[:, 2], draws=draws)
     for eff in r.effects:
         if eff.randomizes and frame.clean:

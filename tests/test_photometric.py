@@ -44,10 +44,7 @@ def _one_by_one(r: R.Renderer, states: np.ndarray, seed: int) -> np.ndarray:
     assert n <= r.block
     out = np.empty((n,) + r.image_shape, np.uint8)
     u = np.random.default_rng(seed).random((n, r.n_draws))
-    draws, c = {}, 0
-    for eff in r.effects:
-        draws[eff.name] = u[:, c:c + eff.draws]
-        c += eff.draws
+    draws = r.split_draws(u)
     frame = R.Frame(images=out, pixels=r.camera.world_to_pixel(states[:, :2]), theta=states[:, 2], draws=draws)
     for eff in r.effects:
         eff.apply(frame)
