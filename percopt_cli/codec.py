@@ -50,7 +50,9 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
 
 __all__ = ["jpeg_roundtrip", "quant_tables", "reciprocals", "LUMA_TABLE", "CHROMA_TABLE"]
 
@@ -195,6 +197,26 @@ F2562 = 20995
 F3072 = 25172
 
 
+@intrinsic
+def _transpose8(typingctx, dst, src):  # pragma: no cover - compiled
+    """Store at address ``dst`` the 8 x 8 byte transpose of the 64 bytes at address ``src``: ``dst[8 c + j] = src[8 j + c]``.
+
+    One LLVM ``shufflevector`` of a 64-byte vector (x86 with AVX-512 VBMI: one ``vpermb``;
+    other targets: whatever shuffles LLVM lowers it to, the same bytes). ``dst`` and
+    ``src`` do not overlap.
+    """
+    sig = types.void(types.intp, types.intp)
+
+    def codegen(context, builder, signature, args):
+        d, s = args
+        vec = ir.VectorType(ir.IntType(8), 64)
+        x = builder.load(builder.inttoptr(s, vec.as_pointer()), align=1)
+        mask = ir.Constant(ir.VectorType(ir.IntType(32), 64), [8 * (p % 8) + p // 8 for p in range(64)])
+        builder.store(builder.shuffle_vector(x, x, mask), builder.inttoptr(d, vec.as_pointer()), align=1)
+
+    return sig, codegen
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _fdct8(d0, d1, d2, d3, d4, d5, d6, d7):  # pragma: no cover - compiled
     """One 8-point pass of jfdctint.c ``jpeg_fdct_islow``, before descaling.
@@ -269,7 +291,7 @@ def _out(x):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _block_row(plane, pw, y0, x0, qt, recip, corr, shift, ws):  # pragma: no cover - compiled
+def _block_row(plane, pw, y0, x0, qt, recip, corr, shift, ws, tb):  # pragma: no cover - compiled
     """Code and decode the 8 blocks ``plane[y0:y0 + 8, x0:x0 + 64]`` in place (flat uint8 ``plane``, rows of ``pw``).
 
     ``ws[(8 u + v) * 8 + j]`` holds coefficient ``(u, v)`` of block ``j``: the 8-point passes
@@ -278,13 +300,14 @@ def _block_row(plane, pw, y0, x0, qt, recip, corr, shift, ws):  # pragma: no cov
     transposes into the first and last passes, fusing the column passes with the
     quantization, int16 or int8 work arrays, 16 lanes, 64-bit byte transposes.)
     """
-    # gather (8 x 8 transposes: block j's sample (r, c) to ws[(8 r + c) * 8 + j]), level shift
+    # gather: block j's sample (r, c) to tb[(8 r + c) * 8 + j] (one 8 x 8 byte transpose per
+    # plane row), then the level shift into ws
+    src = plane.ctypes.data + y0 * pw + x0
+    dst = tb.ctypes.data
     for r in range(8):
-        row = plane[(y0 + r) * pw + x0:]
-        b = r * 64
-        for c in range(8):
-            for j in range(8):
-                ws[b + c * 8 + j] = _i32(row[8 * j + c]) - 128
+        _transpose8(dst + 64 * r, src + pw * r)
+    for k in range(512):
+        ws[k] = _i32(tb[k]) - 128
     # forward DCT, pass 1: rows, PASS1_BITS = 2 up, CONST_BITS - PASS1_BITS = 11 down
     for r in range(8):
         b = r * 64
@@ -351,13 +374,11 @@ def _block_row(plane, pw, y0, x0, qt, recip, corr, shift, ws):  # pragma: no cov
             ws[b + 40 + j] = _out(o5)
             ws[b + 48 + j] = _out(o6)
             ws[b + 56 + j] = _out(o7)
-    # scatter back into the plane
+    # scatter back into the plane (the transpose is its own inverse)
+    for k in range(512):
+        tb[k] = np.uint8(ws[k])
     for r in range(8):
-        row = plane[(y0 + r) * pw + x0:]
-        b = r * 64
-        for c in range(8):
-            for j in range(8):
-                row[8 * j + c] = np.uint8(ws[b + c * 8 + j])
+        _transpose8(src + pw * r, dst + 64 * r)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -366,83 +387,99 @@ def _i32(x):  # pragma: no cover - compiled
     return np.int32(x)
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _ycc_y(r, g, b):  # pragma: no cover - compiled
-    """jccolor.c Y: ``(FIX(0.29900) R + FIX(0.58700) G + FIX(0.11400) B + ONE_HALF) >> 16``."""
-    return _i32(_i32(_i32(_i32(19595 * r) + _i32(38470 * g)) + _i32(_i32(7471 * b) + 32768)) >> 16)
+# RGB -> YCbCr in float32, exactly. jccolor.c's conversion is a sum of products of 8-bit
+# samples and 16-bit fixed-point constants, then an arithmetic shift by 16. With the
+# constants divided by 2^16 (a power of two: exact), every product and every partial sum
+# below, in the order written (numba does not reassociate floating point), is an integer
+# of magnitude below 2^24 divided by 2^16, which float32 holds exactly; the sums are never
+# negative, so truncation is the shift. The float32 form is therefore the integer formula
+# bit for bit (tests/test_codec.py checks all 2^24 colours) and avoids 32-bit integer
+# multiplies, which x86 runs at half the rate of float ones (1.6 against 2.1 us per
+# 64 x 64 image).
+
+# jccolor.c's constants over 2^16 (exact in float32): FIX(0.29900) / 2^16 ...
+_K_YR = np.float32(19595.0 / 65536.0)
+_K_YG = np.float32(38470.0 / 65536.0)
+_K_YB = np.float32(7471.0 / 65536.0)
+_K_HALF = np.float32(0.5)  # ONE_HALF / 2^16 and FIX(0.5) / 2^16
+_K_C0 = np.float32(8421375.0 / 65536.0)  # ((128 << 16) + ONE_HALF - 1) / 2^16
+_K_CBR = np.float32(11059.0 / 65536.0)
+_K_CBG = np.float32(21709.0 / 65536.0)
+_K_CRG = np.float32(27439.0 / 65536.0)
+_K_CRB = np.float32(5329.0 / 65536.0)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _ycc_cb(r, g, b):  # pragma: no cover - compiled
-    """jccolor.c Cb: ``(-FIX(0.16874) R - FIX(0.33126) G + FIX(0.5) B + (128 << 16) + ONE_HALF - 1) >> 16``."""
-    return _i32(_i32(_i32(_i32(-11059 * r) - _i32(21709 * g)) + _i32(_i32(b << 15) + 8421375)) >> 16)
+def _ycc_flat(img, rp, gp, bp, yf, cbf, crf, npx):  # pragma: no cover - compiled
+    """RGB -> YCbCr (jccolor.c ``rgb_ycc_convert``) of ``npx`` interleaved pixels ``img`` into the planes ``yf, cbf, crf``.
 
-
-@njit(cache=True, nogil=True, inline="always")
-def _ycc_cr(r, g, b):  # pragma: no cover - compiled
-    """jccolor.c Cr: ``(FIX(0.5) R - FIX(0.41869) G - FIX(0.08131) B + (128 << 16) + ONE_HALF - 1) >> 16``."""
-    return _i32(_i32(_i32(_i32(r << 15) - _i32(27439 * g)) - _i32(_i32(5329 * b) - 8421375)) >> 16)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _sat(x):  # pragma: no cover - compiled
-    """``x`` clamped to 0..255 as uint8 (jdmaster.c's sample_range_limit)."""
-    return np.uint8(_i32(min(max(x, 0), 255)))
-
-
-# The loops below index row views (``plane[start:]``) with loop counters only: numba's
-# negative-index wraparound then folds away and LLVM vectorizes them; an index computed from
-# a function argument (``plane[p + x]``) keeps the wraparound test and runs scalar, 5x slower.
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _rgb_ycc_row(px, w, sw, ly, cb, cr):  # pragma: no cover - compiled
-    """RGB -> YCbCr (jccolor.c ``rgb_ycc_convert``) of one row ``px[:3 w]``: Y into ``ly``, Cb, Cr into ``cb``, ``cr``.
-
-    The right edge is replicated to ``sw`` samples (jcsample.c ``expand_right_edge``).
+    ``Y = (19595 R + 38470 G + 7471 B + 32768) >> 16``, ``Cb = (-11059 R - 21709 G + 32768 B
+    + 8421375) >> 16``, ``Cr = (32768 R - 27439 G - 5329 B + 8421375) >> 16`` (``FIX(0.29900)``
+    ..., ``(128 << 16) + ONE_HALF - 1`` for the chroma). The three sums lie in [0, 2^24) and
+    so do their partial sums in this order; computed with the constants divided by 2^16
+    (exact: a power of two), each partial sum is that integer divided by 2^16, exact in
+    float32, and truncation is the floor. The pixels are first split into the planes
+    ``rp, gp, bp`` (one byte shuffle loop), so the arithmetic loop reads contiguous bytes.
     """
-    for x in range(w):
-        r = _i32(px[3 * x])
-        g = _i32(px[3 * x + 1])
-        b = _i32(px[3 * x + 2])
-        ly[x] = np.uint8(_ycc_y(r, g, b))
-        cb[x] = _ycc_cb(r, g, b)
-        cr[x] = _ycc_cr(r, g, b)
-    for x in range(w, sw):
-        ly[x] = ly[w - 1]
-        cb[x] = cb[w - 1]
-        cr[x] = cr[w - 1]
+    for i in range(npx):
+        rp[i] = img[3 * i]
+        gp[i] = img[3 * i + 1]
+        bp[i] = img[3 * i + 2]
+    for i in range(npx):
+        r = np.float32(rp[i])
+        g = np.float32(gp[i])
+        b = np.float32(bp[i])
+        yf[i] = np.uint8(np.int32((_K_YR * r + _K_YG * g) + (_K_YB * b + _K_HALF)))
+        cbf[i] = np.uint8(np.int32(((_K_C0 - _K_CBR * r) - _K_CBG * g) + _K_HALF * b))
+        crf[i] = np.uint8(np.int32(((_K_C0 + _K_HALF * r) - _K_CRG * g) - _K_CRB * b))
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _downsample_row(c0, c1, out, n):  # pragma: no cover - compiled
-    """jcsample.c ``h2v2_downsample``: ``out[x] = (c0[2x] + c0[2x+1] + c1[2x] + c1[2x+1] + bias) >> 2``, bias 1, 2, 1, 2 ..."""
-    for x in range(n):
-        out[x] = np.uint8(_i32(c0[2 * x] + c0[2 * x + 1] + c1[2 * x] + c1[2 * x + 1] + 1 + (x & 1)) >> 2)
+def _downsample_row(c0, c1, out, w, n):  # pragma: no cover - compiled
+    """jcsample.c ``h2v2_downsample`` of one row pair: ``out[x] = (c0[2x] + c0[2x+1] + c1[2x] + c1[2x+1] + bias) >> 2``.
+
+    Bias 1, 2, 1, 2 ...; ``n`` outputs from rows of ``w`` samples, the columns beyond ``w - 1``
+    replicating the last one (jcsample.c ``expand_right_edge``).
+    """
+    m = w // 2  # outputs whose two columns lie inside the row
+    for x in range(m):
+        s = _i32(_i32(_i32(c0[2 * x]) + _i32(c0[2 * x + 1])) + _i32(_i32(c1[2 * x]) + _i32(c1[2 * x + 1])))
+        out[x] = np.uint8(_i32(_i32(s + _i32(1 + (_i32(x) & 1))) >> 2))
+    for x in range(m, n):
+        a, b = min(2 * x, w - 1), min(2 * x + 1, w - 1)
+        out[x] = np.uint8(_i32(_i32(_i32(c0[a]) + c0[b] + c1[a] + c1[b] + 1 + (x & 1)) >> 2))
 
 
 @njit(cache=True, nogil=True)
-def _encode_planes(img, h, w, lum, lw, ph, chrm, cw, crx, ch, b0, r0, b1, r1):  # pragma: no cover - compiled
+def _encode_planes(img, h, w, lum, lw, ph, chrm, cw, crx, ch, rgb, yf, cbf, crf):  # pragma: no cover - compiled
     """Colour conversion and downsampling of one flat image into the sample planes.
 
-    Luma into ``lum`` (rows of ``lw``, ``ph`` rows), Cb into ``chrm`` columns ``0:crx`` and
-    Cr into ``crx:2 crx`` (rows of ``cw``, ``ch`` rows), uint8, two image rows at a time
-    (``b0, r0, b1, r1``: int32 chroma rows of ``2 crx``). A missing last odd row repeats the
+    The whole image is converted at once into the full-resolution planes ``yf, cbf, crf``
+    (``h * w`` each); then luma goes into ``lum`` (rows of ``lw``, ``ph`` rows, the right
+    edge replicated to whole MCUs) and the downsampled Cb into ``chrm`` columns ``0:crx``, Cr
+    into ``crx:2 crx`` (rows of ``cw``, ``ch`` rows). A missing last odd row repeats the
     one above (jcprepct.c pads the row group), the last luma row is repeated to whole blocks
     and the last chroma row to the iMCU height (jcprepct.c ``expand_bottom_edge``).
     """
+    npx = h * w
     sw = 2 * crx
+    if lw == w:  # the luma plane is the image's rows (then sw == w): Y straight into it
+        _ycc_flat(img, rgb[:npx], rgb[npx:], rgb[2 * npx:], lum, cbf, crf, npx)
+    else:
+        _ycc_flat(img, rgb[:npx], rgb[npx:], rgb[2 * npx:], yf, cbf, crf, npx)
+        for y in range(h):
+            row = lum[y * lw:]
+            src = yf[y * w:]
+            for x in range(w):
+                row[x] = src[x]
+            for x in range(w, sw):
+                row[x] = src[w - 1]
     hc = (h + 1) // 2
     for cy in range(hc):
-        y0 = 2 * cy
-        _rgb_ycc_row(img[3 * w * y0:], w, sw, lum[y0 * lw:], b0, r0)
-        if y0 + 1 < h:
-            _rgb_ycc_row(img[3 * w * (y0 + 1):], w, sw, lum[(y0 + 1) * lw:], b1, r1)
-            _downsample_row(b0, b1, chrm[cy * cw:], crx)
-            _downsample_row(r0, r1, chrm[cy * cw + crx:], crx)
-        else:
-            _downsample_row(b0, b0, chrm[cy * cw:], crx)
-            _downsample_row(r0, r0, chrm[cy * cw + crx:], crx)
+        y0 = 2 * cy * w
+        y1 = min(2 * cy + 1, h - 1) * w
+        _downsample_row(cbf[y0:], cbf[y1:], chrm[cy * cw:], w, crx)
+        _downsample_row(crf[y0:], crf[y1:], chrm[cy * cw + crx:], w, crx)
     last = lum[(h - 1) * lw:h * lw]
     for y in range(h, ph):
         lum[y * lw:(y + 1) * lw] = last
@@ -452,11 +489,17 @@ def _encode_planes(img, h, w, lum, lw, ph, chrm, cw, crx, ch, b0, r0, b1, r1):  
 
 
 @njit(cache=True, nogil=True)
-def _blocks(plane, pw, nby, nbx, qt, recip, corr, shift, ws):  # pragma: no cover - compiled
+def _blocks(plane, pw, nby, nbx, qt, recip, corr, shift, ws, tb):  # pragma: no cover - compiled
     """:func:`_block_row` over the ``nby x nbx`` blocks of ``plane``, 8 blocks at a time."""
     for by in range(nby):
         for bx in range(0, nbx, 8):
-            _block_row(plane, pw, 8 * by, 8 * bx, qt, recip, corr, shift, ws)
+            _block_row(plane, pw, 8 * by, 8 * bx, qt, recip, corr, shift, ws, tb)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _sat(x):  # pragma: no cover - compiled
+    """``x`` clamped to 0..255 as uint8 (jdmaster.c's sample_range_limit)."""
+    return np.uint8(_i32(min(max(x, 0), 255)))
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -544,19 +587,20 @@ def _roundtrip(images, out, h, w, tables, recip, corr, shift):  # pragma: no cov
     cw = 64 * ((2 * cbx + 7) // 8)
     lum = np.zeros(8 * nby * lw, np.uint8)
     chrm = np.zeros(8 * cby * cw, np.uint8)
-    b0 = np.empty(sw, np.int32)  # full-resolution chroma of two image rows
-    r0 = np.empty(sw, np.int32)
-    b1 = np.empty(sw, np.int32)
-    r1 = np.empty(sw, np.int32)
+    yf = np.empty(h * w, np.uint8)  # full-resolution planes
+    cbf = np.empty(h * w, np.uint8)
+    crf = np.empty(h * w, np.uint8)
     ws = np.empty(512, np.int32)
+    tb = np.empty(512, np.uint8)  # the 8 blocks' samples, transposed
+    rgb = np.empty(3 * h * w, np.uint8)  # the image's R, G, B planes
     cs = np.empty(wc + 2, np.int32)  # column sums of the fancy upsampler, one sample of margin each side
     ub = np.empty(h * 2 * wc, np.int32)  # upsampled chroma planes
     ur = np.empty(h * 2 * wc, np.int32)
     for i in range(n):
         img = images[i]
         o = out[i]
-        _encode_planes(img, h, w, lum, lw, 8 * nby, chrm, cw, crx, 8 * cby, b0, r0, b1, r1)
-        _blocks(lum, lw, nby, nbx, tables[0], recip[0], corr[0], shift[0], ws)
-        _blocks(chrm, cw, cby, 2 * cbx, tables[1], recip[1], corr[1], shift[1], ws)
+        _encode_planes(img, h, w, lum, lw, 8 * nby, chrm, cw, crx, 8 * cby, rgb, yf, cbf, crf)
+        _blocks(lum, lw, nby, nbx, tables[0], recip[0], corr[0], shift[0], ws, tb)
+        _blocks(chrm, cw, cby, 2 * cbx, tables[1], recip[1], corr[1], shift[1], ws, tb)
         _upsample_planes(chrm, cw, crx, h, w, cs, ub, ur)
         _ycc_rgb_planes(lum, lw, ub, ur, h, w, o)

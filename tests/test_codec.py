@@ -74,6 +74,27 @@ def test_non_contiguous_input_and_empty_batch():
     assert codec.jpeg_roundtrip(images[:0], 60).shape == (0, 16, 16, 3)
 
 
+def test_float_colour_conversion_is_jccolor_for_every_colour():
+    # codec._ycc_flat computes jccolor.c's fixed-point sums in float32 (exact below 2^24): check
+    # the compiled loop on all 2^24 RGB colours against the integer formulas written out
+    from numba import njit
+
+    @njit
+    def convert(img, planes, out):  # pragma: no cover - compiled
+        n = out.shape[1]
+        codec._ycc_flat(img, planes[0], planes[1], planes[2], out[0], out[1], out[2], n)
+
+    v = np.arange(1 << 24, dtype=np.int32)  # every sum below fits in int32
+    r, g, b = v >> 16, (v >> 8) & 255, v & 255
+    img = np.stack([r, g, b], axis=1).astype(np.uint8).ravel()
+    planes = np.empty((3, 1 << 24), np.uint8)
+    out = np.empty((3, 1 << 24), np.uint8)
+    convert(img, planes, out)
+    assert np.array_equal(out[0], (19595 * r + 38470 * g + 7471 * b + 32768) >> 16)
+    assert np.array_equal(out[1], (-11059 * r - 21709 * g + 32768 * b + 8421375) >> 16)
+    assert np.array_equal(out[2], (32768 * r - 27439 * g - 5329 * b + 8421375) >> 16)
+
+
 def test_lower_quality_larger_error():
     images = _images(6, 32, 32, seed=11)
     err = [np.abs(codec.jpeg_roundtrip(images, q).astype(int) - images).mean() for q in (100, 90, 60, 20, 5)]
