@@ -3,18 +3,22 @@
 :func:`jpeg_roundtrip` returns, for each RGB image, what ``cv2.imdecode(cv2.imencode(".jpg",
 image, [IMWRITE_JPEG_QUALITY, q]))`` returns (baseline JPEG, 4:2:0, OpenCV's defaults, which
 are libjpeg-turbo's): the lossless Huffman stage is skipped and everything else is done as
-libjpeg-turbo does it, integer operation for integer operation:
+libjpeg-turbo does it, with the same integer results at every step (two steps compute
+them in float32 where that is exact and faster; each says why it is exact):
 
 1. JFIF RGB -> YCbCr in 16-bit fixed point (``jccolor.c``: ``FIX(0.29900) = 19595`` ...,
-   ``ONE_HALF`` for Y and ``ONE_HALF - 1`` for the chroma);
+   ``ONE_HALF`` for Y and ``ONE_HALF - 1`` for the chroma; every sum is below 2^24, so it is
+   computed exactly in float32);
 2. the right edge replicated to whole MCUs and the bottom row to whole row groups, chroma
    downsampled 2 x 2 by the box average with the alternating bias 1, 2, 1, 2 ... of
    ``jcsample.c`` ``h2v2_downsample``, the last chroma row replicated to the iMCU height
    (``jcprepct.c``);
 3. per 8 x 8 block: level shift by 128, the islow integer forward DCT (``jfdctint.c``,
    ``CONST_BITS = 13``, ``PASS1_BITS = 2``; outputs scaled by 8), quantization by
-   ``8 q`` with libjpeg-turbo's reciprocal multiply (``jcdctmgr.c`` ``compute_reciprocal``
-   and ``quantize``: ``(|x| + c) f >> r``, the sign restored), where ``q`` is the Annex K
+   ``8 q`` rounded as libjpeg-turbo's reciprocal multiply rounds (``jcdctmgr.c``
+   ``compute_reciprocal`` and ``quantize``: ``(|x| + c) f >> r = (|x| + 4 q) // 8 q``, the
+   sign restored; computed as a float32 multiply by ``1 / 8 q``, exact for every 16-bit
+   ``x`` and every ``q``, see :func:`_lane_tables`), where ``q`` is the Annex K
    table scaled by the IJG quality (``jcparam.c``: ``5000 / Q`` below 50, ``200 - 2 Q``
    above, ``(t s + 50) / 100`` clamped to 1..255, baseline);
 4. dequantization and the islow integer inverse DCT (``jidctint.c``), clamped to 0..255
@@ -28,17 +32,21 @@ libjpeg-turbo does it, integer operation for integer operation:
 6. YCbCr -> RGB with ``jdcolor.c``'s tables (``FIX(1.40200)`` ..., arithmetic shifts).
 
 The result is byte for byte OpenCV's (libjpeg-turbo 3.1.2, AVX2 SIMD) on every image, size
-and quality tested (tests/test_codec.py), about 3.7x faster than the mosaic encode/decode of
-:func:`percopt_cli.effects.jpeg` on the renderer's 64 x 64 blocks of 682 (16 against 60 µs
-per image; benchmarks/bench_codec.py, docs/performance-perception.md). Each image is processed alone, so the result does not
-depend on the batch.
+and quality tested (tests/test_codec.py), about 4.5x faster than the mosaic encode/decode of
+:func:`percopt_cli.effects.jpeg` on the renderer's 64 x 64 blocks of 682 (about 13 against
+59 µs per image; benchmarks/bench_codec.py, docs/performance-perception.md). Each image is
+processed alone, so the result does not depend on the batch.
 
 Layout of the kernel: the DCT passes run over 8 blocks at a time, one block per lane of an
 ``int32`` vector (``ws[64 * 8]``: coefficient position major, block minor), so the 8-point
 butterflies are plain vertical integer operations that LLVM vectorizes; the samples live in
-uint8 planes (luma; Cb then Cr side by side) whose rows hold whole groups of 8 blocks. Sums
-are cast back to ``int32`` before each shift (numba would otherwise widen them to ``int64``
-and run 4 lanes instead of 8).
+uint8 planes (luma; Cb then Cr side by side) whose rows hold whole groups of 8 blocks; a
+block row is gathered and scattered by one 64-byte shuffle per plane row
+(:func:`_transpose8`). Colour conversion and upsampling run over whole planes at once
+rather than row by row (a row loop of 32 or 64 samples costs as much in set-up as in
+work). Sums are cast back to ``int32`` before each shift (numba would otherwise widen them
+to ``int64`` and run 4 lanes instead of 8), and loops index views with loop counters only
+(an index such as ``plane[m - cw]`` keeps numba's negative-index test and runs scalar).
 
 numba is imported at the top of this module; :class:`percopt_cli.effects.Jpeg` imports the
 module only when it first compresses images, so the CLI's other commands do not pay for it.
@@ -173,10 +181,21 @@ def jpeg_roundtrip(images: np.ndarray, quality: int, out: np.ndarray | None = No
 
 
 @functools.cache
-def _lane_tables(quality: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``(q, recip, corr, shift)``, each ``(2, 512)`` int32: every entry repeated 8 times, one per kernel lane."""
-    tables = quant_tables(quality)
-    return tuple(np.ascontiguousarray(np.repeat(t, 8, axis=1)) for t in (tables, *reciprocals(tables)))
+def _lane_tables(quality: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The quantizer of :func:`_block_row`: ``(q, bias, rcp)``, each ``(2, 512)`` float32, every entry repeated 8 times (one per lane).
+
+    For the divisor ``d = 8 q`` of each coefficient: ``bias = d / 2 + 1/2`` and ``rcp =
+    fl32(1 / d)``. For every integer ``0 <= a < 2^15`` (the DCT outputs of 8-bit samples fit
+    in 16 bits), ``floor((a + bias) rcp) = (a + d // 2) // d`` in float32 arithmetic: the
+    value is ``a / d + 1 / (2 d)`` within a relative error of ``2^-23``, which stays inside
+    the ``1 / (2 d)`` margin on either side of an integer (checked for every ``a`` and ``q``
+    in tests/test_codec.py). That is libjpeg-turbo's reciprocal quantizer (:func:`reciprocals`:
+    the same rounded division) without 32-bit integer multiplies.
+    """
+    tables = quant_tables(quality).astype(np.float64)
+    d = 8.0 * tables
+    return tuple(np.ascontiguousarray(np.repeat(t.astype(np.float32), 8, axis=1))
+                 for t in (tables, d / 2 + 0.5, 1.0 / d))
 
 
 # --------------------------------------------------------------------------------------
@@ -291,7 +310,7 @@ def _out(x):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _block_row(plane, pw, y0, x0, qt, recip, corr, shift, ws, tb):  # pragma: no cover - compiled
+def _block_row(plane, pw, y0, x0, qt, bias, rcp, ws, tb):  # pragma: no cover - compiled
     """Code and decode the 8 blocks ``plane[y0:y0 + 8, x0:x0 + 64]`` in place (flat uint8 ``plane``, rows of ``pw``).
 
     ``ws[(8 u + v) * 8 + j]`` holds coefficient ``(u, v)`` of block ``j``: the 8-point passes
@@ -338,12 +357,13 @@ def _block_row(plane, pw, y0, x0, qt, recip, corr, shift, ws, tb):  # pragma: no
             ws[b + 320 + j] = np.int32(o5 + 16384) >> 15
             ws[b + 384 + j] = np.int32(o6 + 16384) >> 15
             ws[b + 448 + j] = np.int32(o7 + 16384) >> 15
-    # quantization (jcdctmgr.c quantize: reciprocal multiply, sign restored), then dequantization
-    # (the tables come repeated 8 times, one entry per lane: vector operands, no broadcasts)
+    # quantization (jcdctmgr.c quantize: the rounded division of |x| by 8 q, sign restored; in
+    # float32, see _lane_tables), then dequantization (times q: an integer below 2^24, exact);
+    # the tables come repeated 8 times, one entry per lane: vector operands, no broadcasts
     for k in range(512):
         x = ws[k]
-        a = _i32(_i32(_i32(abs(x) + corr[k]) * recip[k]) >> (shift[k] & 31))
-        ws[k] = _i32((a if x >= 0 else _i32(-a)) * qt[k])
+        t = np.int32(np.floor((np.float32(abs(x)) + bias[k]) * rcp[k]) * qt[k])
+        ws[k] = t if x >= 0 else _i32(-t)
     # inverse DCT, pass 1: columns, CONST_BITS - PASS1_BITS = 11 down
     for c in range(8):
         b = c * 8
@@ -489,11 +509,11 @@ def _encode_planes(img, h, w, lum, lw, ph, chrm, cw, crx, ch, rgb, yf, cbf, crf)
 
 
 @njit(cache=True, nogil=True)
-def _blocks(plane, pw, nby, nbx, qt, recip, corr, shift, ws, tb):  # pragma: no cover - compiled
+def _blocks(plane, pw, nby, nbx, qt, bias, rcp, ws, tb):  # pragma: no cover - compiled
     """:func:`_block_row` over the ``nby x nbx`` blocks of ``plane``, 8 blocks at a time."""
     for by in range(nby):
         for bx in range(0, nbx, 8):
-            _block_row(plane, pw, 8 * by, 8 * bx, qt, recip, corr, shift, ws, tb)
+            _block_row(plane, pw, 8 * by, 8 * bx, qt, bias, rcp, ws, tb)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -502,45 +522,63 @@ def _sat(x):  # pragma: no cover - compiled
     return np.uint8(_i32(min(max(x, 0), 255)))
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _fancy_row(c0, c1, cs, u, wc):  # pragma: no cover - compiled
-    """jdsample.c ``h2v2_fancy_upsample`` of one output row: ``u[:2 wc]`` from the nearer chroma row ``c0`` and the next-nearer ``c1``.
+@njit(cache=True, nogil=True)
+def _upsample_planes(chrm, cw, crx, h, w, se, so, ue, uo):  # pragma: no cover - compiled
+    """Chroma upsampled 2 x 2 (jdsample.c; jdmainct.c's context rows) for the even output rows into ``ue``, the odd into ``uo``.
 
-    Column sums ``s = 3 c0 + c1`` into ``cs[1:wc + 1]``, each edge repeated once beyond it
-    (the edge columns are their own neighbours); outputs ``(3 s + s_left + 8) >> 4`` and
-    ``(3 s + s_right + 7) >> 4``.
+    Chroma row ``ci`` (``chrm``, rows of ``cw``: Cb at ``0:crx``, Cr at ``crx:2 crx``) gives
+    output rows ``2 ci`` and ``2 ci + 1``; its upsampled Cb is ``u[2 ci cw:][:2 wc]`` and Cr
+    ``u[2 ci cw + 2 crx:][:2 wc]``, ``u`` = ``ue`` or ``uo`` (int32, ``2 hc cw`` each).
+
+    ``h2v2_fancy_upsample`` when the chroma is more than 2 samples wide: the column sums
+    ``s = 3 c + n`` with the next-nearer row ``n`` the one above for even output rows and
+    below for odd ones (the first and last rows their own neighbours), then ``(3 s + s_left
+    + 8) >> 4`` and ``(3 s + s_right + 7) >> 4``, the edge columns their own neighbours.
+    Both steps run over the whole plane at once (``se``, ``so``: the sums, one sample of
+    margin each end), Cb and Cr and the padding columns alike, and then the four edge
+    outputs of each row are redone; four flat loops instead of four per output row.
+    Otherwise ``h2v2_upsample``, plain replication (libjpeg-turbo's choice for chroma at
+    most 2 wide).
     """
-    for x in range(wc):
-        cs[x + 1] = _i32(3 * _i32(c0[x]) + c1[x])
-    cs[0] = cs[1]
-    cs[wc + 1] = cs[wc]
-    for x in range(wc):
-        t = _i32(3 * cs[x + 1])
-        u[2 * x] = _i32(_i32(t + cs[x] + 8) >> 4)
-        u[2 * x + 1] = _i32(_i32(t + cs[x + 2] + 7) >> 4)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _upsample(chrm, cw, crx, y, hc, wc, cs, ub, ur):  # pragma: no cover - compiled
-    """Cb and Cr of output row ``y`` into ``ub``, ``ur`` (jdsample.c; jdmainct.c's context rows).
-
-    :func:`_fancy_row` when ``wc > 2``, with the chroma row above (even ``y``) or below (odd
-    ``y``) as the next-nearer one, the first and last rows their own neighbours; otherwise
-    ``h2v2_upsample``, plain replication (libjpeg-turbo's choice for chroma at most 2 wide).
-    """
-    ci = y >> 1
-    if wc > 2:
-        nb = min(max(ci - 1 if (y & 1) == 0 else ci + 1, 0), hc - 1)
-        _fancy_row(chrm[ci * cw:], chrm[nb * cw:], cs, ub, wc)
-        _fancy_row(chrm[ci * cw + crx:], chrm[nb * cw + crx:], cs, ur, wc)
-    else:
-        b0 = chrm[ci * cw:]
-        r0 = chrm[ci * cw + crx:]
-        for x in range(wc):
-            ub[2 * x] = b0[x]
-            ub[2 * x + 1] = b0[x]
-            ur[2 * x] = r0[x]
-            ur[2 * x + 1] = r0[x]
+    hc = (h + 1) // 2
+    wc = (w + 1) // 2
+    nm = hc * cw
+    if wc <= 2:
+        for m in range(nm):
+            ue[2 * m] = chrm[m]
+            ue[2 * m + 1] = chrm[m]
+            uo[2 * m] = chrm[m]
+            uo[2 * m + 1] = chrm[m]
+        return
+    # (views and loop-counter indices only: numba's negative-index test then folds away and
+    # LLVM vectorizes; an index such as ``m - cw`` keeps the test and runs scalar)
+    first, rest, last = chrm[:cw], chrm[cw:nm], chrm[nm - cw:nm]
+    se1, so1 = se[1:], so[1:]
+    for m in range(cw):  # the first row is its own upper neighbour, the last its own lower one
+        se1[m] = _i32(4 * _i32(first[m]))
+    below = se1[cw:]
+    for m in range(nm - cw):
+        below[m] = _i32(3 * _i32(rest[m]) + chrm[m])
+    for m in range(nm - cw):
+        so1[m] = _i32(3 * _i32(chrm[m]) + rest[m])
+    tail = so1[nm - cw:]
+    for m in range(cw):
+        tail[m] = _i32(4 * _i32(last[m]))
+    for m in range(nm):
+        t = _i32(3 * se1[m])
+        ue[2 * m] = _i32(_i32(t + se[m] + 8) >> 4)
+        ue[2 * m + 1] = _i32(_i32(t + se[m + 2] + 7) >> 4)
+    for m in range(nm):
+        t = _i32(3 * so1[m])
+        uo[2 * m] = _i32(_i32(t + so[m] + 8) >> 4)
+        uo[2 * m + 1] = _i32(_i32(t + so[m + 2] + 7) >> 4)
+    for ci in range(hc):  # the edge columns: their own neighbours
+        for m0 in (ci * cw, ci * cw + crx):
+            m1 = m0 + wc - 1
+            ue[2 * m0] = _i32(_i32(4 * se[1 + m0] + 8) >> 4)
+            uo[2 * m0] = _i32(_i32(4 * so[1 + m0] + 8) >> 4)
+            ue[2 * m1 + 1] = _i32(_i32(4 * se[1 + m1] + 7) >> 4)
+            uo[2 * m1 + 1] = _i32(_i32(4 * so[1 + m1] + 7) >> 4)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -556,27 +594,18 @@ def _ycc_rgb(o, ly, ub, ur, w):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _upsample_planes(chrm, cw, crx, h, w, cs, ub, ur):  # pragma: no cover - compiled
-    """:func:`_upsample` of every output row: full-resolution Cb, Cr into ``ub``, ``ur`` (rows of ``2 wc``)."""
-    hc = (h + 1) // 2
-    wc = (w + 1) // 2
+def _ycc_rgb_planes(lum, lw, ue, uo, cw, crx, h, w, o):  # pragma: no cover - compiled
+    """:func:`_ycc_rgb` of every row into the flat RGB image ``o`` (chroma of :func:`_upsample_planes`)."""
     for y in range(h):
-        _upsample(chrm, cw, crx, y, hc, wc, cs, ub[2 * wc * y:], ur[2 * wc * y:])
+        u = ue if (y & 1) == 0 else uo
+        c = 2 * (y >> 1) * cw
+        _ycc_rgb(o[3 * w * y:], lum[y * lw:], u[c:], u[c + 2 * crx:], w)
 
 
 @njit(cache=True, nogil=True)
-def _ycc_rgb_planes(lum, lw, ub, ur, h, w, o):  # pragma: no cover - compiled
-    """:func:`_ycc_rgb` of every row into the flat RGB image ``o``."""
-    uw = 2 * ((w + 1) // 2)
-    for y in range(h):
-        _ycc_rgb(o[3 * w * y:], lum[y * lw:], ub[uw * y:], ur[uw * y:], w)
-
-
-@njit(cache=True, nogil=True)
-def _roundtrip(images, out, h, w, tables, recip, corr, shift):  # pragma: no cover - compiled
+def _roundtrip(images, out, h, w, tables, bias, rcp):  # pragma: no cover - compiled
     """The whole lossy path of each image of ``images (n, H * W * 3)`` uint8 into ``out`` (same shape)."""
     n = images.shape[0]
-    wc = (w + 1) // 2  # chroma samples across (downsampled_width)
     nby = (h + 7) // 8  # luma blocks
     nbx = (w + 7) // 8
     cby = (h + 15) // 16  # chroma blocks (one per MCU)
@@ -593,14 +622,16 @@ def _roundtrip(images, out, h, w, tables, recip, corr, shift):  # pragma: no cov
     ws = np.empty(512, np.int32)
     tb = np.empty(512, np.uint8)  # the 8 blocks' samples, transposed
     rgb = np.empty(3 * h * w, np.uint8)  # the image's R, G, B planes
-    cs = np.empty(wc + 2, np.int32)  # column sums of the fancy upsampler, one sample of margin each side
-    ub = np.empty(h * 2 * wc, np.int32)  # upsampled chroma planes
-    ur = np.empty(h * 2 * wc, np.int32)
+    hc = (h + 1) // 2
+    se = np.zeros(hc * cw + 2, np.int32)  # column sums of the fancy upsampler (one sample of margin each end)
+    so = np.zeros(hc * cw + 2, np.int32)
+    ue = np.empty(2 * hc * cw, np.int32)  # upsampled chroma of the even and the odd output rows
+    uo = np.empty(2 * hc * cw, np.int32)
     for i in range(n):
         img = images[i]
         o = out[i]
         _encode_planes(img, h, w, lum, lw, 8 * nby, chrm, cw, crx, 8 * cby, rgb, yf, cbf, crf)
-        _blocks(lum, lw, nby, nbx, tables[0], recip[0], corr[0], shift[0], ws, tb)
-        _blocks(chrm, cw, cby, 2 * cbx, tables[1], recip[1], corr[1], shift[1], ws, tb)
-        _upsample_planes(chrm, cw, crx, h, w, cs, ub, ur)
-        _ycc_rgb_planes(lum, lw, ub, ur, h, w, o)
+        _blocks(lum, lw, nby, nbx, tables[0], bias[0], rcp[0], ws, tb)
+        _blocks(chrm, cw, cby, 2 * cbx, tables[1], bias[1], rcp[1], ws, tb)
+        _upsample_planes(chrm, cw, crx, h, w, se, so, ue, uo)
+        _ycc_rgb_planes(lum, lw, ue, uo, cw, crx, h, w, o)

@@ -122,6 +122,25 @@ def test_reciprocal_quantizer_equals_rounded_division():
         assert np.array_equal(got, (x + d // 2) // d), quality
 
 
+def test_float_quantizer_equals_rounded_division():
+    # the kernel's quantizer floor((a + d / 2 + 1/2) fl32(1 / d)) in float32 is (a + d // 2) // d
+    # for every DCT output magnitude a < 2^15 and every divisor d = 8 q, q = 1..255
+    a = np.arange(0, 1 << 15, dtype=np.int64)[:, None]
+    q = np.arange(1, 256, dtype=np.int64)[None, :]
+    d = 8 * q
+    bias = (d / 2 + 0.5).astype(np.float32)
+    rcp = (1.0 / d).astype(np.float32)
+    got = np.floor((a.astype(np.float32) + bias) * rcp)
+    assert got.dtype == np.float32
+    assert np.array_equal(got.astype(np.int64), (a + d // 2) // d)
+    # and the kernel's tables are those numbers, repeated once per lane
+    qt, b, r = codec._lane_tables(37)
+    tables = codec.quant_tables(37)
+    assert np.array_equal(qt[:, ::8], tables.astype(np.float32))
+    assert np.array_equal(b[:, ::8], (4.0 * tables + 0.5).astype(np.float32))
+    assert np.array_equal(r[:, ::8], (1.0 / (8.0 * tables)).astype(np.float32))
+
+
 @pytest.mark.parametrize("quality", [0, 101, -5, 2.5, True, "50"])
 def test_quality_out_of_range(quality):
     with pytest.raises(ValueError, match=r"JPEG quality must be an integer in 1\.\.100"):
