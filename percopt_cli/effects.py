@@ -300,7 +300,9 @@ def photometric(images: np.ndarray, given: dict[str, dict[str, Any]]) -> None:
     ``images (n, H, W, 3)`` uint8, C-contiguous, in place. The slots are those of
     :data:`PHOTO_SLOTS`, in that order; each image is read and written once
     (:func:`percopt_cli.fx_kernels.photometric`), with the same bytes as applying the
-    stages one after the other.
+    stages one after the other. Where the CPU has AVX-512 VBMI the pass is
+    :func:`percopt_cli.fx_kernels.photometric_vbmi` (integer steps and byte tables on 64-byte
+    vectors, the same bytes, about twice as fast).
     """
     order = list(PHOTO_SLOTS)
     if [order.index(k) for k in given] != sorted(order.index(k) for k in given):  # pragma: no cover
@@ -312,7 +314,8 @@ def photometric(images: np.ndarray, given: dict[str, dict[str, Any]]) -> None:
         prep = given.get(slot)
         args.append(prep is not None)
         args.extend(prep[k] if prep is not None else _PHOTO_ABSENT[k] for k in names)
-    _kernels().photometric(_c_flat(images), *args)
+    k = _kernels()
+    (k.photometric_vbmi if k.VBMI else k.photometric)(_c_flat(images), *args)
 
 
 def photo_slot(eff: Any) -> str | None:
@@ -766,6 +769,9 @@ class RedObjects(_Fx):
         # (the roof's ridge, the brake lights; unused for red cars)
         self.palette = np.stack([RED_CAR, ROOF, np.repeat(DARK_CAR[None], 3, axis=0)])
         self.palette2 = np.stack([RED_CAR, ROOF * 0.7, np.repeat(BRAKE[None], 3, axis=0)])
+        # both colours of (kind, colour index) in one row: 3 kind + ci -> (body RGB, second RGB)
+        self._colours = np.concatenate([self.palette, self.palette2], axis=2).reshape(9, 6)
+        self._kv = np.array(self.k, np.int64)
         # the banks with each coverage value spread over the three channels (the kernel's rows)
         self._banks3 = tuple(np.ascontiguousarray(np.repeat(b, 3, axis=2))
                              for b in (self.cars, self.roofs, self.ridges, self.brakes))
@@ -784,7 +790,7 @@ class RedObjects(_Fx):
         n = u.shape[0]
         lo, hi = self._lohi()
         h, w = frame.images.shape[1:3]
-        counts = np.stack([np.minimum((u[:, i] * (k + 1)).astype(np.int64), k) for i, k in enumerate(self.k)], axis=1)
+        counts = np.minimum((u[:, :3] * (self._kv + 1)).astype(np.int64), self._kv)  # (n, 3): per kind
         on = counts[:, self.col_kind] > self.col_j[None, :]
         near = u[:, 3] < self.p["near"]
         if self.k[0]:  # the first red car: with probability `near`, right beside the vehicle
@@ -810,8 +816,8 @@ class RedObjects(_Fx):
         ci = np.minimum((obj[:, 3] * 3).astype(np.int64), 2)
         kind = self.col_kind[col_i]
         g, o = frame.gain[img, None], frame.offset[img, None]
-        col = np.clip(_jitter(self.palette[kind, ci], g, o), lo, hi)
-        second = np.clip(_jitter(self.palette2[kind, ci], g, o), lo, hi)
+        both = np.clip(_jitter(self._colours[3 * kind + ci], g, o), lo, hi)  # (m, 6): body, second colour
+        col, second = both[:, :3], both[:, 3:]
         half = self.col_half[col_i]
         self._k.red_objects(frame.images, img, kind, pv - half, pu - half, ai, col.astype(np.float32), second - col,
                             *self._banks3, np.float32(lo), np.float32(hi))

@@ -8,7 +8,10 @@ only blend. Their arithmetic is numpy's on the same dtypes, operation for operat
 (float32 blends with float32 constants, float64 where numpy promoted, round-half-even,
 saturating uint8), so the images are the same bytes as the numpy implementation that
 preceded them (tests/fx_reference.py, checked by tests/test_effects.py). No ``fastmath``
-(it would let LLVM reorder or fuse the float operations) and no ``parallel``.
+(it would let LLVM reorder or fuse the float operations) and no ``parallel``. The one
+exception, :func:`photometric_vbmi`, replaces the photometric pass's float32 steps by integer
+formulas and byte tables that equal them on every input (proved in its steps' docstrings,
+checked exhaustively by tests/test_photometric.py).
 
 numba is imported here, and this module is imported only when an effect is built, so
 commands that draw no image do not pay for it. Kernels are cached on disk
@@ -19,7 +22,10 @@ load them.
 from __future__ import annotations
 
 import numpy as np
-from numba import literally, njit
+from llvmlite import ir
+from numba import literally, njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 __all__ = [
     "red_objects",
@@ -27,6 +33,8 @@ __all__ = [
     "trees",
     "bridges",
     "photometric",
+    "photometric_vbmi",
+    "VBMI",
     "sensor_noise",
     "sensor_noise_lut",
 ]
@@ -108,6 +116,35 @@ def _stamp3(im, row0, col0, a3, e3, has_extra, colour, diff, lo, hi, ta, te, col
     _rows3(im, r0, c0, sa, se, has_extra, col3, d3, lo, hi)
 
 
+@intrinsic
+def _prefetch1(typingctx, a, off):
+    """Prefetch the cache line of ``a[off]`` (1-D; a hint: no effect on any value)."""
+    sig = types.void(a, off)
+
+    def codegen(context, builder, signature, args):
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]),
+                                            "llvm.prefetch.p0")
+        data = context.make_array(signature.args[0])(context, builder, args[0]).data
+        ptr = builder.bitcast(builder.gep(data, [args[1]]), i8p)
+        builder.call(fn, [ptr, ir.Constant(i32, 1), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _prefetch_window(flat, img, h, w, row0, col0, p):  # pragma: no cover - compiled
+    """Prefetch the ``p x p`` pixel window at ``(row0, col0)`` of image ``img`` (moved inside it, as stamp)."""
+    r0 = min(max(row0, 0), h - p)
+    c0 = min(max(col0, 0), w - p)
+    for y in range(p):
+        o = ((img * h + r0 + y) * w + c0) * 3
+        _prefetch1(flat, o)
+        _prefetch1(flat, o + 3 * p - 1)
+
+
 @njit(cache=True, nogil=True)
 def red_objects(images, img, kind, row0, col0, ai, colour, diff, cars, roofs, ridges, brakes,
                 lo, hi):  # pragma: no cover - compiled
@@ -129,7 +166,13 @@ def red_objects(images, img, kind, row0, col0, ai, colour, diff, cars, roofs, ri
     te = np.empty((pmax, 3 * pmax), np.float32)
     col3 = np.empty(3 * pmax, np.float32)
     d3 = np.empty(3 * pmax, np.float64)
-    for j in range(img.shape[0]):
+    h, w = images.shape[1], images.shape[2]
+    flat = images.reshape(images.size)
+    m = img.shape[0]
+    for j in range(m):
+        if j + 1 < m:  # the next object's window, from memory while this one is drawn
+            _prefetch_window(flat, img[j + 1], h, w, row0[j + 1], col0[j + 1],
+                             roofs.shape[1] if kind[j + 1] == 1 else cars.shape[1])
         im = images[img[j]]
         b = ai[j]
         kd = kind[j]
@@ -162,16 +205,15 @@ def _splat(buf, table, q, na, kmin, pu, pv, ai, org_r, org_c):  # pragma: no cov
     t01 = table[base + dv]
     t10 = table[base + du]
     t11 = table[base + du + dv]
-    orr = np.int64(iv) + kmin - org_r
-    occ = np.int64(iu) + kmin - org_c
+    # the patch's origin in buf is in [1, 2 pad - 1] (pad >= ceil(max smear / 2) + 1, the tap
+    # within half a smear of the centre): unsigned indices, so numba adds no negative-index
+    # wraparound to each access
+    orr = np.uint64(np.int64(iv) + kmin - org_r)
+    occ = np.uint64(np.int64(iu) + kmin - org_c)
     for y in range(p):
-        r00 = t00[y]
-        r01 = t01[y]
-        r10 = t10[y]
-        r11 = t11[y]
-        dst = buf[orr + y, occ:occ + p]
         for x in range(p):
-            dst[x] += (r00[x] * owv + r01[x] * wv) * owu + (r10[x] * owv + r11[x] * wv) * wu
+            v = (t00[y, x] * owv + t01[y, x] * wv) * owu + (t10[y, x] * owv + t11[y, x] * wv) * wu
+            buf[orr + np.uint64(y), occ + np.uint64(x)] += v
 
 
 @njit(cache=True, nogil=True)
@@ -204,11 +246,16 @@ def marked_vehicle(images, pixels, d, length, ai, ts, scale, body, q, na, kmin, 
     te = np.empty((big, 3 * big), np.float32)
     col3 = np.empty(3 * big, np.float32)
     d3 = np.empty(3 * big, np.float64)
+    h, w = images.shape[1], images.shape[2]
+    flat = images.reshape(images.size)
     for i in range(n):
         pu0 = pixels[i, 0]
         pv0 = pixels[i, 1]
         row0 = np.int64(np.floor(pv0)) + kmin - pad
         col0 = np.int64(np.floor(pu0)) + kmin - pad
+        if i + 1 < n:  # the next image's window, from memory while this one is drawn
+            _prefetch_window(flat, i + 1, h, w, np.int64(np.floor(pixels[i + 1, 1])) + kmin - pad,
+                             np.int64(np.floor(pixels[i + 1, 0])) + kmin - pad, big)
         buf[:, :] = _F0
         for t in ts:
             s = t * length[i]
@@ -303,8 +350,15 @@ def bridges(images, img, cu, cv, n0, n1, half, conc, rail, lo, hi):  # pragma: n
     h, w = images.shape[1], images.shape[2]
     lo8 = np.uint8(np.int32(lo))
     hi8 = np.uint8(np.int32(hi))
+    a3 = np.empty(3 * w)  # per byte of a row: coverage, rail weight, concrete colour, rail - concrete
+    r3 = np.empty(3 * w)
+    c3 = np.empty(3 * w)
+    d3 = np.empty(3 * w)
     for j in range(img.shape[0]):
         im = images[img[j]]
+        for k in range(3 * w):
+            c3[k] = conc[j, k % 3]
+            d3[k] = rail[j, k % 3] - conc[j, k % 3]
         hp = np.float64(half[j] + _HALF)
         hr = np.float64(half[j] - _F1)
         clip = lo8 > 0 or hi8 < 255
@@ -328,17 +382,24 @@ def bridges(images, img, cu, cv, n0, n1, half, conc, rail, lo, hi):  # pragma: n
                 right = row[3 * x1:]
                 for q in range(right.shape[0]):
                     right[q] = min(max(right[q], lo8), hi8)
+            # per pixel of [x0, x1) its coverage and rail weight, spread over the channels; then the
+            # blend byte by byte over the row's 3 (x1 - x0) contiguous bytes (a vectorized loop)
             for x in range(x0, x1):
                 dd = (np.float64(np.float32(x)) - cu[j]) * n0[j] + dv
                 ad = abs(dd)
                 a = min(max(hp - ad, 0.0), 1.0)
                 rl = min(max(ad - hr + 0.5, 0.0), 1.0)
+                k = 3 * (x - x0)
                 for ch in range(3):
-                    col = np.float32(conc[j, ch] + rl * (rail[j, ch] - conc[j, ch]))
-                    xv = np.float32(im[y, x, ch])
-                    xv = np.float32(np.float64(xv) + a * np.float64(col - xv))
-                    xv = min(max(xv, lo), hi)
-                    im[y, x, ch] = np.uint8(xv + _HALF)
+                    a3[k + ch] = a
+                    r3[k + ch] = rl
+            band = im[y].reshape(w * 3)[3 * x0:3 * x1]
+            for k in range(band.shape[0]):
+                col = np.float32(c3[k] + r3[k] * d3[k])
+                xv = np.float32(band[k])
+                xv = np.float32(np.float64(xv) + a3[k] * np.float64(col - xv))
+                xv = min(max(xv, lo), hi)
+                band[k] = np.uint8(xv + _HALF)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -523,3 +584,295 @@ def photometric(images,
                     f = min(np.rint(np.sqrt(sn_a2 + sn_b * v)), _F255)
                     y = np.int32(v + np.rint(f * np.float32(zs[j]) * _INV256))  # an integer: exact
                     x[j] = np.uint8(min(max(y, 0), 255))
+
+
+# --------------------------------------------------------------------------- the photometric pass on byte vectors
+# The same pass as :func:`photometric`, in integer arithmetic on 64-byte vectors (AVX-512 VBMI:
+# Intel Ice Lake and later, AMD Zen 4 and later). Every stage is a function of small integers,
+# so it can be exact without float32: shadows and sensor noise become 16-bit integer formulas
+# (equal to the float32 ones for every input, tests/test_photometric.py checks all of them),
+# white balance and the sensor-noise sigma become 256-entry byte tables, looked up 64 bytes
+# at a time with ``vpermi2b`` (two 128-entry lookups and a select on the index's top bit).
+# The vector steps are written directly as LLVM IR (numba ``intrinsic``s below): numba would
+# compute the integer steps in 64-bit lanes, and no compiler turns a byte table into
+# ``vpermi2b``. Each step documents its formula; the scalar tail of :func:`photometric_vbmi`
+# is the same formulas in plain code.
+
+_V = 64  # bytes per vector
+_I8 = ir.IntType(8)
+_I16 = ir.IntType(16)
+_I64 = ir.IntType(64)
+_B = ir.VectorType(_I8, _V)  # 64 bytes
+_W = ir.VectorType(_I16, _V // 2)  # the same 64 bytes as 32 little-endian 16-bit words
+
+
+def _target_has(feature: str) -> bool:
+    """Whether numba compiles for a CPU with ``feature`` (an LLVM feature name, e.g. ``avx512vbmi``)."""
+    from numba.core.registry import cpu_target
+
+    return "+" + feature in cpu_target.target_context.codegen().magic_tuple()[2].split(",")
+
+
+VBMI = _target_has("avx512vbmi") and _target_has("avx512bw")
+"""Whether :func:`photometric_vbmi` can be compiled here (else :func:`photometric` is used)."""
+
+
+def _ir_ptr(context, builder, aryty, ary, off, vty):
+    """``&ary[off]`` (a 1-D array) as a pointer to the vector type ``vty`` (loads and stores use align 1)."""
+    data = context.make_array(aryty)(context, builder, ary).data
+    return builder.bitcast(builder.gep(data, [off]), vty.as_pointer())
+
+
+def _ir_splat(vty, value):
+    """The constant vector of type ``vty`` with every element ``value``."""
+    return ir.Constant(vty, [value] * vty.count)
+
+
+def _ir_bsplat(builder, scalar):
+    """A uint8 scalar broadcast to 64 bytes."""
+    v = builder.insert_element(ir.Constant(_B, None), scalar, ir.Constant(ir.IntType(32), 0))
+    return builder.shuffle_vector(v, ir.Constant(_B, None), ir.Constant(ir.VectorType(ir.IntType(32), _V), None))
+
+
+def _ir_lookup(builder, idx, tab):
+    """``tab[idx]`` per byte: ``idx`` 64 bytes, ``tab`` an ``i8*`` to 256 bytes. Two ``vpermi2b`` (each a
+    lookup in 128 entries by the index's low 7 bits) and a select on the top bit."""
+    fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_B, [_B, _B, _B]),
+                                        "llvm.x86.avx512.vpermi2var.qi.512")
+    q = [builder.load(builder.bitcast(builder.gep(tab, [ir.Constant(_I64, 64 * k)]), _B.as_pointer()), align=1)
+         for k in range(4)]
+    low = builder.call(fn, [q[0], idx, q[1]])
+    high = builder.call(fn, [q[2], idx, q[3]])
+    return builder.select(builder.icmp_signed("<", idx, ir.Constant(_B, None)), high, low)
+
+
+def _ir_split(builder, b):
+    """The 64 bytes ``b`` as two ``(32,)`` uint16 word vectors: the even bytes and the odd bytes."""
+    w = builder.bitcast(b, _W)
+    return builder.and_(w, _ir_splat(_W, 0xFF)), builder.lshr(w, _ir_splat(_W, 8))
+
+
+def _ir_join(builder, even, odd):
+    """The inverse of :func:`_ir_split` (the low byte of each word)."""
+    w = builder.or_(builder.and_(even, _ir_splat(_W, 0xFF)), builder.shl(odd, _ir_splat(_W, 8)))
+    return builder.bitcast(w, _B)
+
+
+def _require_vbmi():
+    if not VBMI:  # pragma: no cover - AVX-512 VBMI machines run the tests
+        from numba.core.errors import TypingError
+
+        raise TypingError("the byte-vector photometric steps need AVX-512 VBMI (use photometric)")
+
+
+@intrinsic
+def _shade3(typingctx, x, xo, m, mo, lo):
+    """Shadows on the 192 bytes at ``x[xo:]`` (mask ``m[mo:]``), in place: ``x <- max((x m + 127) // 255, lo)``.
+
+    ``x m + 127 <= 65152`` in 16-bit words, and ``(x m + 127) // 255`` is ``rint(x m / 255)``
+    (``x m / 255`` is never a half: ``255`` is odd), the float32 ``rint(f32(x) f32(m) / 255)``
+    of :func:`_light` at every ``(x, m)`` (checked exhaustively by the tests). LLVM turns the
+    division by the constant into a multiply-high and a shift.
+    """
+    _require_vbmi()
+    sig = types.void(x, xo, m, mo, lo)
+
+    def codegen(context, builder, signature, args):
+        xa, xoff, ma, moff, low = args
+        lov = _ir_bsplat(builder, low)
+        for k in range(3):
+            off = ir.Constant(_I64, _V * k)
+            px = _ir_ptr(context, builder, signature.args[0], xa, builder.add(xoff, off), _B)
+            pm = _ir_ptr(context, builder, signature.args[2], ma, builder.add(moff, off), _B)
+            q = []
+            for xv, mv in zip(_ir_split(builder, builder.load(px, align=1)), _ir_split(builder, builder.load(pm, align=1))):
+                v = builder.add(builder.mul(xv, mv), _ir_splat(_W, 127))
+                q.append(builder.udiv(v, _ir_splat(_W, 255)))
+            r = _ir_join(builder, *q)
+            builder.store(builder.select(builder.icmp_unsigned("<", r, lov), lov, r), px, align=1)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def _clip3(typingctx, x, xo, lo):
+    """``x <- max(x, lo)`` on the 192 bytes at ``x[xo:]`` (the identity shadow mask)."""
+    _require_vbmi()
+    sig = types.void(x, xo, lo)
+
+    def codegen(context, builder, signature, args):
+        xa, xoff, low = args
+        lov = _ir_bsplat(builder, low)
+        for k in range(3):
+            px = _ir_ptr(context, builder, signature.args[0], xa, builder.add(xoff, ir.Constant(_I64, _V * k)), _B)
+            v = builder.load(px, align=1)
+            builder.store(builder.select(builder.icmp_unsigned("<", v, lov), lov, v), px, align=1)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def _balance3(typingctx, x, xo, tabs):
+    """White balance on the 192 bytes (64 RGB pixels) at ``x[xo:]``: ``x[xo + i] <- tabs[256 (i % 3) + x[xo + i]]``.
+
+    ``xo`` is a multiple of 192 from the image's start, so byte ``xo + i`` is of channel ``i % 3``.
+
+    ``tabs (768,)`` uint8: each channel's table ``clip(rint(f32(t) g_c), lo, hi)``, ``t`` in
+    [0, 255], built per image by :func:`photometric_vbmi` with :func:`_light`'s formula: the
+    lookup is that formula. Per vector, the three channels' lookups and two selects by the
+    (constant) channel of each byte.
+    """
+    _require_vbmi()
+    sig = types.void(x, xo, tabs)
+
+    def codegen(context, builder, signature, args):
+        xa, xoff, ta = args
+        tab = context.make_array(signature.args[2])(context, builder, ta).data
+        chan = [builder.gep(tab, [ir.Constant(_I64, 256 * c)]) for c in range(3)]
+        for k in range(3):
+            px = _ir_ptr(context, builder, signature.args[0], xa, builder.add(xoff, ir.Constant(_I64, _V * k)), _B)
+            v = builder.load(px, align=1)
+            r0, r1, r2 = (_ir_lookup(builder, v, chan[c]) for c in range(3))
+            c = [(_V * k + i) % 3 for i in range(_V)]
+            r = builder.select(ir.Constant(ir.VectorType(ir.IntType(1), _V), [ci == 1 for ci in c]), r1, r0)
+            r = builder.select(ir.Constant(ir.VectorType(ir.IntType(1), _V), [ci == 2 for ci in c]), r2, r)
+            builder.store(r, px, align=1)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def _add3(typingctx, x, xo, nz, no):
+    """``x <- x + nz`` (uint8, wrapping: the paper noise) on the 192 bytes at ``x[xo:]``, ``nz[no:]``."""
+    _require_vbmi()
+    sig = types.void(x, xo, nz, no)
+
+    def codegen(context, builder, signature, args):
+        xa, xoff, na, noff = args
+        for k in range(3):
+            off = ir.Constant(_I64, _V * k)
+            px = _ir_ptr(context, builder, signature.args[0], xa, builder.add(xoff, off), _B)
+            pn = _ir_ptr(context, builder, signature.args[2], na, builder.add(noff, off), _B)
+            builder.store(builder.add(builder.load(px, align=1), builder.load(pn, align=1)), px, align=1)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def _sensor3(typingctx, x, xo, z, zo, sig16):
+    """Sensor noise on the 192 bytes at ``x[xo:]``: ``x <- clip(x + rnd(s z / 256), 0, 255)``, ``s = sig16[x]``.
+
+    ``z = z[zo + k]`` int8 (``16 z``), ``sig16 (256,)`` uint8 the ``16 sigma`` table. ``p = s z``
+    is exact in a 16-bit word (``|p| <= 255 * 128``) and ``rnd(p / 256) = (p + 127 + ((p >> 8) &
+    1)) >> 8`` (arithmetic shifts) is its rounding half to even: with ``p = 256 q + r``, ``0 <= r
+    < 256``, it is ``q`` for ``r < 128``, ``q + 1`` for ``r > 128`` and ``q + (q & 1)`` for ``r =
+    128``, as float32 ``rint(f32(s) f32(z) / 256)`` (all ``(s, z)`` are checked by the tests).
+    The result ``-128 <= r <= 127`` is a signed byte; ``clip(x + r, 0, 255)`` is the signed
+    saturating add of ``x - 128`` (``x ^ 0x80``) and ``r``, plus 128.
+    """
+    _require_vbmi()
+    sig = types.void(x, xo, z, zo, sig16)
+
+    def codegen(context, builder, signature, args):
+        xa, xoff, za, zoff, sa = args
+        stab = context.make_array(signature.args[4])(context, builder, sa).data
+        sadd = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_B, [_B, _B]), "llvm.sadd.sat.v64i8")
+        eight = _ir_splat(_W, 8)
+        for k in range(3):
+            off = ir.Constant(_I64, _V * k)
+            px = _ir_ptr(context, builder, signature.args[0], xa, builder.add(xoff, off), _B)
+            pz = _ir_ptr(context, builder, signature.args[2], za, builder.add(zoff, off), _W)
+            v = builder.load(px, align=1)
+            s_even, s_odd = _ir_split(builder, _ir_lookup(builder, v, stab))
+            zw = builder.load(pz, align=1)
+            z_even = builder.ashr(builder.shl(zw, eight), eight)  # the bytes sign-extended
+            z_odd = builder.ashr(zw, eight)
+            r = []
+            for s_, z_ in ((s_even, z_even), (s_odd, z_odd)):
+                p = builder.mul(s_, z_)
+                t = builder.add(builder.add(p, _ir_splat(_W, 127)), builder.and_(builder.lshr(p, eight), _ir_splat(_W, 1)))
+                r.append(builder.ashr(t, eight))
+            flip = _ir_splat(_B, 0x80)
+            y = builder.call(sadd, [builder.xor(v, flip), _ir_join(builder, *r)])
+            builder.store(builder.xor(y, flip), px, align=1)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+_P3 = 3 * _V  # bytes per step of photometric_vbmi: 64 RGB pixels, three vectors
+
+
+@njit(cache=True, nogil=True)
+def photometric_vbmi(images,
+                     has_sh, masks, sh_k, sh_identity, sh_lo,
+                     has_wb, gains, wb_lo, wb_hi,
+                     has_noise, noise_bank, noise_off,
+                     has_sn, z8, sn_off, sn_a2, sn_b, sn_lut, sn_table):  # pragma: no cover - compiled
+    """:func:`photometric` (the same arguments and bytes) in integer arithmetic on 64-byte vectors (AVX-512 VBMI).
+
+    Each image is taken 192 bytes (64 RGB pixels) at a time through the stages that are on
+    (the vector steps above, each exact: see their docstrings); the last ``B % 192`` bytes go
+    through the same formulas one at a time. Per stage:
+
+    * shadows: ``max((x m + 127) // 255, lo)`` (:func:`_shade3`), or ``max(x, lo)`` for the
+      identity mask, ``lo = sh_lo`` (an integer in [0, 255], as every clip bound here);
+    * white balance: per image the three tables ``clip(rint(f32(t) g_c), wb_lo, wb_hi)`` of the
+      256 grey levels, :func:`_light`'s float32 formula, looked up (:func:`_balance3`);
+    * noise: the uint8 wrapping add;
+    * sensor noise: the ``16 sigma`` table of the 256 grey levels (``sn_lut`` when ``sn_table``,
+      else :func:`photometric`'s float32 formula, evaluated once per grey level: the same value
+      per sample) and :func:`_sensor3`'s integer rounding.
+    """
+    n, nb = images.shape
+    full = nb - nb % _P3
+    lo8 = np.uint8(np.int32(sh_lo))
+    sig16 = np.empty(256, np.uint8)
+    for v in range(256):
+        if sn_table:
+            sig16[v] = np.uint8(sn_lut[v])
+        else:
+            sig16[v] = np.uint8(min(np.rint(np.sqrt(sn_a2 + sn_b * np.float32(v))), _F255))
+    tabs = np.empty(768, np.uint8)
+    order = np.argsort(sn_off) if has_sn else np.arange(n)  # see photometric: the bank from the cache
+    for i in order:
+        x = images[i]
+        shade = has_sh and sh_k[i] != sh_identity
+        clip = has_sh and not shade and lo8 > 0
+        m = masks[sh_k[i] if shade else 0]
+        if has_wb:
+            for c in range(3):
+                g = gains[i, c]
+                for t in range(256):
+                    tabs[256 * c + t] = np.uint8(min(max(np.rint(np.float32(t) * g), wb_lo), wb_hi))
+        no = noise_off[i] if has_noise else 0
+        zo = sn_off[i] if has_sn else 0
+        for k in range(0, full, _P3):
+            if shade:
+                _shade3(x, k, m, k, lo8)
+            elif clip:
+                _clip3(x, k, lo8)
+            if has_wb:
+                _balance3(x, k, tabs)
+            if has_noise:
+                _add3(x, k, noise_bank, no + k)
+            if has_sn:
+                _sensor3(x, k, z8, zo + k, sig16)
+        for k in range(full, nb):  # the same formulas, one byte at a time
+            t = np.int64(x[k])
+            if shade:
+                t = max((t * np.int64(m[k]) + 127) // 255, np.int64(lo8))
+            elif clip:
+                t = max(t, np.int64(lo8))
+            if has_wb:
+                t = np.int64(tabs[256 * (k % 3) + t])
+            if has_noise:
+                t = (t + np.int64(noise_bank[no + k])) & 255
+            if has_sn:
+                p = np.int64(sig16[t]) * np.int64(z8[zo + k])
+                t = min(max(t + ((p + 127 + ((p >> 8) & 1)) >> 8), 0), 255)
+            x[k] = np.uint8(t)

@@ -213,8 +213,8 @@ def draw_fused(images, scratch, stream,
     vehicle (:func:`_coverage`),
     its noise (``+ noise_bank[o:o + B]`` in uint8, wrapping: the bank is two's complement
     int8), and then written once to ``images (n, H, W, 3)`` -- by streaming stores when
-    ``stream`` (an output larger than the cache, not read back at once). One pass over the
-    output instead of one per effect.
+    ``stream`` (an output larger than the cache: whatever reads it next fetches it from
+    memory anyway). One pass over the output instead of one per effect.
     """
     n, h, w = images.shape[0], images.shape[1], images.shape[2]
     nb = h * w * 3

@@ -62,7 +62,7 @@ OFFSET_BINS = 16  # sub-pixel offsets of the vehicle coverage table, per axis
 ANGLE_BINS = 32  # headings of the vehicle coverage table per quarter turn
 NOISE_BANK_BYTES = 1 << 20
 BLOCK_BYTES = 8 << 20  # images prepared together (fewer numpy calls per image)
-STREAM_BYTES = 2 << 20  # final passes over blocks at least this large use streaming stores (kernels.py)
+STREAM_BYTES = 2 << 20  # fused passes over blocks at least this large (past L2) use streaming stores (kernels.py)
 BANK_BYTES_MAX = 48 << 20  # memory for the pre-jittered backgrounds
 
 # Scene palette (RGB). Every colour has redness R - (G + B)/2 = -12 (distractors: <= -12),
@@ -236,12 +236,14 @@ def _slot(eff: Any) -> str | None:
     return getattr(eff, "slot", None)
 
 
-def draw_fused(frame: Frame, run: list[Effect], last: bool = False) -> None:
+def draw_fused(frame: Frame, run: list[Effect]) -> None:
     """Draw consecutive fused effects (slots in :data:`_SLOTS` order) on a frame with one kernel call.
 
-    ``last``: nothing reads the images after this run (it ends the pipeline), so a large
-    block is written with streaming stores, which bypass the cache; an effect that
-    follows would otherwise have to fetch the block back from memory.
+    A block of at least :data:`STREAM_BYTES` is written with streaming stores, which
+    bypass the cache: it is larger than the core's cache, so whatever reads it next (the
+    effects that follow, or the caller) fetches it from memory either way, and a streaming
+    store saves reading each line before writing it. (Measured on the realistic and hard
+    pipelines, where other effects follow: about 1 us per image faster than cached stores.)
     """
     order = list(_SLOTS)
     args: list[Any] = []
@@ -253,20 +255,19 @@ def draw_fused(frame: Frame, run: list[Effect], last: bool = False) -> None:
         args.append(prep is not None)
         args.extend(prep[k] if prep is not None else _ABSENT[k] for k in names)
     scratch = np.empty(frame.images.shape[1:], np.uint8)
-    _kernels().draw_fused(frame.images, scratch, last and frame.images.nbytes >= STREAM_BYTES, *args)
+    _kernels().draw_fused(frame.images, scratch, frame.images.nbytes >= STREAM_BYTES, *args)
 
 
-def _runs(effects: list[Effect]) -> list[tuple[str, list[Effect], bool]]:
-    """The pipeline cut into runs drawn by one call each: ``(kind, effects, last)``.
+def _runs(effects: list[Effect]) -> list[tuple[str, list[Effect]]]:
+    """The pipeline cut into runs drawn by one call each: ``(kind, effects)``.
 
     ``kind`` is ``"fused"`` (consecutive effects with a :data:`_SLOTS` slot: one
     :func:`draw_fused` call), ``"photo"`` (consecutive per-pixel photometric effects: one
     :func:`percopt_cli.effects.draw_photometric` call) or ``"apply"`` (one effect drawing
     itself). An effect with both slots (``noise``) joins the run it follows; at the start
-    of a run it is photometric if the next effect is only photometric. ``last``: the run
-    ends the pipeline.
+    of a run it is photometric if the next effect is only photometric.
     """
-    runs: list[tuple[str, list[Effect], bool]] = []
+    runs: list[tuple[str, list[Effect]]] = []
     i = 0
     while i < len(effects):
         e, nxt = effects[i], effects[i + 1] if i + 1 < len(effects) else None
@@ -281,15 +282,15 @@ def _runs(effects: list[Effect]) -> list[tuple[str, list[Effect], bool]]:
         if member is not None:
             while j < len(effects) and member(effects[j]) is not None:
                 j += 1
-        runs.append((kind, effects[i:j], j == len(effects)))
+        runs.append((kind, effects[i:j]))
         i = j
     return runs
 
 
-def _draw_run(frame: Frame, kind: str, run: list[Effect], last: bool) -> None:
+def _draw_run(frame: Frame, kind: str, run: list[Effect]) -> None:
     """Draw one run of :func:`_runs` on a frame."""
     if kind == "fused":
-        draw_fused(frame, run, last=last)
+        draw_fused(frame, run)
     elif kind == "photo":
         _fx.draw_photometric(frame, run)
     else:
@@ -679,8 +680,8 @@ class Renderer:
                 draws = self.split_draws(rng.random((e - s, self.n_draws)))
             frame = Frame(images=out[s:e], pixels=pixels[s:e], theta=theta[s:e], draws=draws)
             effects = [eff for eff in self.effects if not (eff.randomizes and frame.clean)]
-            for kind, run, last in _runs(effects):
-                _draw_run(frame, kind, run, last)
+            for kind, run in _runs(effects):
+                _draw_run(frame, kind, run)
         return out
 
     def split_draws(self, u: np.ndarray) -> dict[str, np.ndarray]:
