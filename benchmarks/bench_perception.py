@@ -11,7 +11,9 @@ X_tr, a seed no dataset uses) and prints, on those same images:
   per-image cv2 loops in the same process: the gen-data benchmark's loop
   (benchmarks/bench_gen_data.py, paper effects only) and that loop plus the preset's
   effects done per image with cv2 (cv2.LUT, cv2.multiply, cv2.imencode/imdecode), and
-  the ratios; percopt in memory in this process (``Renderer.render``), in memory in
+  the ratios; percopt in memory in this process (``Renderer.render`` into an output
+  buffer that is reused, as gen-data renders, and into a new array each time: the
+  difference is the kernel zeroing the fresh pages of a 61 MB array), in memory in
   WORKERS processes at once (gen-data's configuration: each renders N images after its
   kernels are loaded, timed from a barrier to the last one's end) and end to end as
   ``percopt gen-data`` does it (GEN_N images on disk, SHA-256 included, WORKERS
@@ -155,12 +157,19 @@ def main() -> None:
         box = sampling_box(r.scene, r.camera, r.vehicle_margin())
         st = sample_states(r.scene, box, cfg.dataset.r_tr, args.n, rng)
         r.render(st[:64], np.random.default_rng(0))  # warm-up: numba import and the cached kernels
+        images = np.empty((args.n,) + r.image_shape, np.uint8)
+        images.fill(0)  # the reused buffer's pages, touched once
         k = min(args.naive_n, args.n)
-        t_r, t_nv, t_fx, t_gen, t_par = [], [], [], [], []
+        t_r, t_new, t_nv, t_fx, t_gen, t_par = [], [], [], [], [], []
         for _ in range(max(1, args.repeat)):
             t = time.perf_counter()
-            images = r.render(st, np.random.default_rng(1))
+            r.render(st, np.random.default_rng(1), out=images)
             t_r.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            fresh = r.render(st, np.random.default_rng(1))
+            t_new.append(time.perf_counter() - t)
+            assert np.array_equal(fresh, images)
+            del fresh
             t = time.perf_counter()
             naive = naive_images(cfg, st[:k], np.random.default_rng(2))
             t_nv.append(time.perf_counter() - t)
@@ -177,6 +186,9 @@ def main() -> None:
         print(f"  render in memory, 1 process: percopt {ips:,.0f} img/s | naive gen-data loop {k / t_naive:,.0f} img/s "
               f"(ratio {ips * t_naive / k:.1f}x) | naive loop + these effects per image {k / t_naive_fx:,.0f} img/s "
               f"(ratio {ips * t_naive_fx / k:.1f}x)  [medians of {len(t_r)}; {_runs(t_r, args.n)} img/s]")
+        ips_new = args.n / float(np.median(t_new))
+        print(f"  the same into a new array each time: {ips_new:,.0f} img/s = {ips_new * t_naive / k:.1f}x the naive "
+              f"gen-data loop, {ips_new * t_naive_fx / k:.1f}x the naive loop + effects  [{_runs(t_new, args.n)} img/s]")
         if t_par:
             m = args.workers * args.n
             g = float(np.median(t_par))

@@ -285,6 +285,17 @@ def _chunk_rngs(seed: np.random.SeedSequence) -> tuple[np.random.Generator, np.r
     return np.random.Generator(np.random.PCG64(s_pos)), np.random.Generator(np.random.PCG64(s_img))
 
 
+_BUFFERS: dict[tuple[int, ...], list[np.ndarray]] = {}
+
+
+def _buffers(shape: tuple[int, ...]) -> list[np.ndarray]:
+    """This process's two render buffers of ``shape`` (uint8), made once."""
+    if shape not in _BUFFERS:
+        _BUFFERS.clear()
+        _BUFFERS[shape] = [np.empty(shape, np.uint8) for _ in range(2)]
+    return _BUFFERS[shape]
+
+
 def _write_shard(job: tuple[int, int, int]) -> dict[str, Any]:
     """Draw and write shard ``i`` (images ``start .. start+count``); returns its manifest entry."""
     st = _STATE
@@ -296,8 +307,10 @@ def _write_shard(job: tuple[int, int, int]) -> dict[str, Any]:
     cells = np.empty(count, np.int32)
     h_img = hashlib.sha256()
     # Two buffers: one thread writes and hashes one (both release the GIL) while this one
-    # renders into the other; a buffer is reused only once its write has finished.
-    bufs = [np.empty((4 * r.block,) + r.image_shape, np.uint8) for _ in range(2)]
+    # renders into the other; a buffer is reused only once its write has finished. They are
+    # kept for the process's next shard: a fresh 64 MB array costs the kernel ~1 us per
+    # image to zero its pages on first touch.
+    bufs = _buffers((4 * r.block,) + r.image_shape)
     pending: list[Future[None] | None] = [None, None]
     turn = 0
 
@@ -481,6 +494,7 @@ def write_dataset(
             shards = _run_jobs(plan.shards(), workers, progress)
         finally:
             _STATE = None
+            _BUFFERS.clear()  # (drawn in this process when workers == 1)
         shards.sort(key=lambda s: s["index"])
         manifest = DatasetManifest(
             format_version=FORMAT_VERSION,
