@@ -18,7 +18,9 @@ X_tr, a seed no dataset uses) and prints, on those same images:
   kernels are loaded, timed from a barrier to the last one's end) and end to end as
   ``percopt gen-data`` does it (GEN_N images on disk, SHA-256 included, WORKERS
   processes, start-up included: the gen-data benchmark's comparison); medians of REPEAT
-  interleaved runs;
+  interleaved runs (the forked runs after the one-process ones: a fork makes the parent's
+  buffer copy-on-write; the gen-data runs last, each between two ``sync``s: the kernel's
+  flush of its writes would slow whatever runs next);
 * the centroid baseline's error (mean, p99, max; pixels), eps_hat (split conformal,
   first half calibration, second half test, delta 0.01) and images/s;
 * the same for the network when ``--model PRESET=DIR`` names a model trained on that
@@ -124,6 +126,7 @@ def _gen_data(cfg, n: int, workers: int) -> float:
         return time.perf_counter() - t
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+        os.sync()  # the flush done before anything else is timed
 
 
 def stats(err_px: np.ndarray, seconds: float) -> dict:
@@ -176,10 +179,13 @@ def main() -> None:
             t = time.perf_counter()
             naive_effects(naive, r.effect_params, np.random.default_rng(3))
             t_fx.append(t_nv[-1] + time.perf_counter() - t)
-            if args.workers > 1:
-                t_par.append(_parallel_render(r, st, args.workers))
-            if args.gen_n > 0:
-                t_gen.append(_gen_data(cfg, args.gen_n, args.workers))
+        # the forked runs after every one-process figure: after a fork the parent's pages are
+        # copy-on-write, and its next write to each page of the reused buffer faults (~3 us
+        # per image); gen-data last: its 1.2 GB of writes keep the kernel busy flushing
+        for _ in range(max(1, args.repeat) if args.workers > 1 else 0):
+            t_par.append(_parallel_render(r, st, args.workers))
+        for _ in range(max(1, args.repeat) if args.gen_n > 0 else 0):
+            t_gen.append(_gen_data(cfg, args.gen_n, args.workers))
         t_render, t_naive, t_naive_fx = (float(np.median(v)) for v in (t_r, t_nv, t_fx))
         ips = args.n / t_render
         print(f"\n[{preset}] effects: {', '.join(r.effect_names)}")
