@@ -1,6 +1,6 @@
 """Speed of `percopt gen-data` against a naive per-image cv2 renderer and a plain memory copy.
 
-Usage: python benchmarks/bench_gen_data.py [N] [WORKERS] [NAIVE_N] [REPEATS] [DIR ...]
+Usage: python benchmarks/bench_gen_data.py [N] [WORKERS] [NAIVE_N] [REPEATS] [DIR ...] [--difficulty=NAME]
   N        images written by percopt (default 94,500, the paper's dataset)
   WORKERS  worker processes (default 2)
   NAIVE_N  images drawn by the naive baseline; its rate is extrapolated to N (default 3,000)
@@ -11,7 +11,9 @@ Usage: python benchmarks/bench_gen_data.py [N] [WORKERS] [NAIVE_N] [REPEATS] [DI
            after os.sync(), so no run pays for the dirty pages of the one before.
 
 Config: configs/paper.yaml (render.difficulty: paper, the default randomization of the
-paper preset: brightness, contrast, noise, 2 distractors). Prints images/s for each, the
+paper preset: brightness, contrast, noise, 2 distractors); ``--difficulty=realistic`` (or
+``hard``) anywhere on the line renders that preset instead (the naive loop stays the
+paper one: the perception benchmark's baseline). Prints images/s for each, the
 ratios, the numpy copy rate of the same bytes (the memory-bandwidth limit) and the load
 average around every measurement (the machine is shared: read the ratios, not the rates).
 """
@@ -80,15 +82,15 @@ def _load() -> str:
 
 
 def main() -> None:
-    args = sys.argv[1:]
+    args = [a for a in sys.argv[1:] if not a.startswith("--difficulty=")]
+    difficulty = next((a.split("=", 1)[1] for a in sys.argv[1:] if a.startswith("--difficulty=")), "paper")
     n = int(args[0]) if len(args) > 0 else 94_500
     workers = int(args[1]) if len(args) > 1 else 2
     naive_n = int(args[2]) if len(args) > 2 else 3_000
     repeats = int(args[3]) if len(args) > 3 else 3
     dirs = [Path(d) for d in args[4:]] or [ROOT]
-    cfg = load_config(ROOT / "configs" / "paper.yaml")
-    assert cfg.render.difficulty == "paper", "bench_gen_data measures the paper preset"
-    print(f"{_load()} before; cores: {os.cpu_count()}; config configs/paper.yaml (difficulty: paper, "
+    cfg = load_config(ROOT / "configs" / "paper.yaml", [f"render.difficulty={difficulty}"])
+    print(f"{_load()} before; cores: {os.cpu_count()}; config configs/paper.yaml (difficulty: {difficulty}, "
           f"randomize {cfg.render.randomize.model_dump()})")
     nbytes = n * cfg.camera.size * cfg.camera.size * 3
     r = Renderer.from_config(cfg)
