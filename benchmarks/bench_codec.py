@@ -32,9 +32,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from percopt_cli import effects  # noqa: E402
-from percopt_cli.config import load_config  # noqa: E402
-from percopt_cli.render import Renderer  # noqa: E402
+from percopt_cli.core.config import load_config  # noqa: E402
+from percopt_cli.imaging import effects  # noqa: E402
+from percopt_cli.imaging.render import Renderer  # noqa: E402
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -73,7 +73,7 @@ def main() -> None:
           f"blocks of {args.block}, quality {args.quality}")
 
     t0 = time.perf_counter()
-    from percopt_cli import codec
+    from percopt_cli.imaging import codec
 
     codec.jpeg_roundtrip(images[:2], args.quality)
     print(f"codec import + compile/cache load: {time.perf_counter() - t0:.2f} s (not counted below)")

@@ -32,8 +32,8 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 import fx_reference as ref  # noqa: E402  (tests/: the numpy implementation)
 
-from percopt_cli.config import load_config  # noqa: E402
-from percopt_cli.render import Frame, Renderer  # noqa: E402
+from percopt_cli.core.config import load_config  # noqa: E402
+from percopt_cli.imaging.render import Frame, Renderer  # noqa: E402
 
 
 def run_pipeline(r: Renderer, old: bool, n: int, block: int, seed: int = 0) -> tuple[dict[str, float], np.ndarray]:

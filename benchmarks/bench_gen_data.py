@@ -33,9 +33,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from percopt_cli.config import load_config  # noqa: E402
-from percopt_cli.dataset import sample_states, sampling_box, write_dataset  # noqa: E402
-from percopt_cli.render import Renderer  # noqa: E402
+from percopt_cli.core.config import load_config  # noqa: E402
+from percopt_cli.imaging.render import Renderer  # noqa: E402
+from percopt_cli.io.dataset import write_dataset  # noqa: E402
+from percopt_cli.world.sampling import sample_states, sampling_box  # noqa: E402
 
 
 def naive_images(cfg, states: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 Runs the closed loop once (``perception: exact``, default scene) and logs it twice in one
 process: a naive baseline (one JSON record of lists per episode, sample and loop, every
-episode, the obvious way) and ``percopt_cli.logging_mcap.write_run`` (Foxglove topics for
+episode, the obvious way) and ``percopt_cli.io.runlog.write_run`` (Foxglove topics for
 ``simulation.log_episodes`` episodes plus one packed record per sample for all of them).
 Prints sample-steps/s (episodes x samples per second), the ratio, file sizes, the read
 time and the load average.
@@ -21,9 +21,9 @@ from pathlib import Path
 
 from mcap.writer import Writer
 
-from percopt_cli.config import load_config
-from percopt_cli.logging_mcap import read_run, write_run
-from percopt_cli.simulate import make_estimator, run_experiment
+from percopt_cli.core.config import load_config
+from percopt_cli.io.runlog import read_run, write_run
+from percopt_cli.runs.simulate import make_estimator, run_experiment
 
 
 def naive(path: Path, run) -> None:

@@ -46,11 +46,11 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_gen_data import naive_images  # noqa: E402
 
-from percopt_cli.config import load_config  # noqa: E402
-from percopt_cli.dataset import sample_states, sampling_box  # noqa: E402
+from percopt_cli.core.config import load_config  # noqa: E402
+from percopt_cli.imaging.render import Renderer  # noqa: E402
 from percopt_cli.perception.centroid import CentroidEstimator  # noqa: E402
 from percopt_cli.perception.metrics import conformal_bound  # noqa: E402
-from percopt_cli.render import Renderer  # noqa: E402
+from percopt_cli.world.sampling import sample_states, sampling_box  # noqa: E402
 
 
 def naive_effects(images: np.ndarray, params: dict, rng: np.random.Generator) -> np.ndarray:
@@ -116,7 +116,7 @@ def _gen_data(cfg, n: int, workers: int) -> float:
     import shutil
     import tempfile
 
-    from percopt_cli.dataset import write_dataset
+    from percopt_cli.io.dataset import write_dataset
 
     tmp = Path(tempfile.mkdtemp(prefix=".bench-perception-", dir=ROOT))
     try:

@@ -30,9 +30,9 @@ from scipy.optimize import minimize
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from percopt_cli.config import DiscObstacle, EnclosureObstacle, load_config  # noqa: E402
+from percopt_cli.core.config import DiscObstacle, EnclosureObstacle, load_config  # noqa: E402
 from percopt_cli.perception.estimators import ExactEstimator  # noqa: E402
-from percopt_cli.simulate import RunResult, initial_conditions, make_estimator, simulate, streams  # noqa: E402
+from percopt_cli.runs.simulate import RunResult, initial_conditions, make_estimator, simulate, streams  # noqa: E402
 
 # --------------------------------------------------------------------------- the naive reference
 
@@ -202,17 +202,14 @@ def main() -> None:
     tr = simulate(ncfg, est, x0=x0_all[:N] if N <= len(x0_all) else None, episodes=N, keep_dense=False)
     t_loop = time.perf_counter() - t0
     t_log = 0.0
-    try:
-        from percopt_cli import logging_mcap
-    except ImportError:
-        logging_mcap = None
-    if logging_mcap is not None and hasattr(logging_mcap, "write_run"):
-        # The oracle twin is logged alongside, as `percopt simulate` does (its loop time is not counted).
-        oracle = simulate(ncfg, ExactEstimator(), x0=tr.x0, label="oracle", keep_dense=False)
-        with tempfile.TemporaryDirectory() as d:
-            t1 = time.perf_counter()
-            logging_mcap.write_run(Path(d) / "run.mcap", RunResult(tr, oracle, {}, ncfg.seed), ncfg)
-            t_log = time.perf_counter() - t1
+    from percopt_cli.io import runlog
+
+    # The oracle twin is logged alongside, as `percopt simulate` does (its loop time is not counted).
+    oracle = simulate(ncfg, ExactEstimator(), x0=tr.x0, label="oracle", keep_dense=False)
+    with tempfile.TemporaryDirectory() as d:
+        t1 = time.perf_counter()
+        runlog.write_run(Path(d) / "run.mcap", RunResult(tr, oracle, {}, ncfg.seed), ncfg)
+        t_log = time.perf_counter() - t1
     total = t_loop + t_log
     print(f"network N={N}: loop {t_loop:.2f} s + logging {t_log:.2f} s -> {N * S / total:.0f} sample-steps/s "
           f"(target >= 3000)  load {os.getloadavg()[0]:.2f}")

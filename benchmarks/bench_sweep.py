@@ -24,7 +24,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from percopt_cli import sweep  # noqa: E402
+from percopt_cli.runs import sweep  # noqa: E402
 
 
 def make_plan(tmp: Path, points: int, episodes: int, horizon: int) -> sweep.SweepPlan:

@@ -25,7 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from percopt_cli.config import load_config  # noqa: E402
+from percopt_cli.core.config import load_config  # noqa: E402
 
 
 def _load() -> str:
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from percopt_cli.dataset import open_dataset, write_dataset
+    from percopt_cli.io.dataset import open_dataset, write_dataset
     from percopt_cli.perception.estimators import NetworkEstimator
     from percopt_cli.perception.train import parse_budget, train
 

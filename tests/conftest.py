@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from percopt_cli.config import load_config
+from percopt_cli.core.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "paper.yaml"
@@ -32,7 +32,7 @@ def small_cfg():
 @pytest.fixture(scope="session")
 def tiny_dataset(tmp_path_factory):
     """A 300-image dataset of the default experiment (written once per session); returns its directory."""
-    from percopt_cli.dataset import write_dataset
+    from percopt_cli.io.dataset import write_dataset
 
     cfg = load_config(CONFIG, ["dataset.shard_size=128", "dataset.chunk_size=64"])
     out = tmp_path_factory.mktemp("data") / "tiny"

@@ -1,7 +1,7 @@
 """The numpy implementation of effects.py's effects before the numba kernels (frozen reference).
 
 tests/test_effects.py checks that each compiled effect draws exactly these bytes (or, where
-documented, within one grey level). Copied verbatim from percopt_cli/effects.py as it was
+documented, within one grey level). Copied verbatim from percopt_cli/imaging/effects.py as it was
 before the kernels (only ``self.`` methods became functions taking the effect as ``self``,
 and ``cov.lookup`` became :func:`lookup`).
 """
@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from percopt_cli.effects import BRAKE, CANOPY, CONCRETE, DARK_CAR, RAIL, RED_CAR, ROOF, WHITE
+from percopt_cli.imaging.effects import BRAKE, CANOPY, CONCRETE, DARK_CAR, RAIL, RED_CAR, ROOF, WHITE
 
 __all__ = ["red_objects", "marked_vehicle", "occlusion", "shadows", "white_balance_fx", "tilt", "sensor_noise_fx",
            "stamp", "smeared_coverage", "lookup", "white_balance", "apply_shadows", "sensor_noise_split", "warp",

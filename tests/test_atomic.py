@@ -10,8 +10,8 @@ import time
 
 import pytest
 
-from percopt_cli.atomic import PARTIAL_TAG, atomic_dir, atomic_file, check_output_path
-from percopt_cli.errors import ArgumentError
+from percopt_cli.core.atomic import PARTIAL_TAG, atomic_dir, atomic_file, check_output_path
+from percopt_cli.core.errors import ArgumentError
 
 
 def test_atomic_dir_appears_only_when_the_block_succeeds(tmp_path):
@@ -72,7 +72,7 @@ def test_sigterm_removes_the_partial_directory(tmp_path):
         f"""
         import time
         from pathlib import Path
-        from percopt_cli.atomic import atomic_dir
+        from percopt_cli.core.atomic import atomic_dir
         with atomic_dir(Path({str(tmp_path / 'out')!r})) as tmp:
             (tmp / "started").write_text("1")
             time.sleep(30)

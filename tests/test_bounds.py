@@ -11,9 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from percopt_cli import bounds as bd
-from percopt_cli.config import load_config
-from percopt_cli.errors import ConfigError, ModelError
+from percopt_cli.control import bounds as bd
+from percopt_cli.core.config import load_config
+from percopt_cli.core.errors import ConfigError, ModelError
 
 BASE = dict(d1=1.0, d2=1.0, d3=2.0, mu=1.0, l_u=0.0, l_x=1.0, l_hu=1.0, sigma_w=0.0, drift=0.05, eps=0.02, z0=1.0)
 SETTINGS = settings(max_examples=60, derandomize=True, deadline=None)

@@ -29,7 +29,7 @@ from hypothesis import strategies as st
 from scipy.linalg import expm, solve_continuous_lyapunov
 from scipy.optimize import lsq_linear
 
-from percopt_cli.bounds import BoundInputs, compute_report
+from percopt_cli.control.bounds import BoundInputs, compute_report
 
 REFS = ("ramp", "jump", "sine")
 PERCEPTION = ("bias", "random")
@@ -74,7 +74,7 @@ def simulate_loop(seed: int, ref: str, perception: str, disturbance: bool, m: in
     # Pick tau and eta where the corrected M1 is Schur (percopt's closed forms; the test then
     # checks that they were right: the report must certify).
     probe = BoundInputs.from_mapping({**consts, "drift": 0.0, "eps": 0.0, "z0": 1.0}, tau=1.0, eta=0.1)
-    from percopt_cli.bounds import eta_max_schur, tau_min_schur
+    from percopt_cli.control.bounds import eta_max_schur, tau_min_schur
 
     tau = tau_factor * tau_min_schur("corrected", probe)
     probe = BoundInputs.from_mapping({**consts, "drift": 0.0, "eps": 0.0, "z0": 1.0}, tau=tau, eta=0.1)
@@ -217,8 +217,8 @@ def test_z0_is_the_first_sample_of_the_bound_sequence_scale():
 @pytest.mark.parametrize("seed", [3, 11])
 def test_exact_constants_match_percopt_derivation(seed):
     """percopt's --derive for an lti config gives the same constants as this file's derivation."""
-    from percopt_cli.bounds import derive_constants
-    from percopt_cli.config import load_config
+    from percopt_cli.control.bounds import derive_constants
+    from percopt_cli.core.config import load_config
 
     rng = np.random.default_rng(seed)
     F, B = random_plant(rng, 2, 2)

@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from percopt_cli.config import load_config
+from percopt_cli.core.config import load_config
+from percopt_cli.imaging.render import Renderer
 from percopt_cli.perception.centroid import CentroidEstimator
-from percopt_cli.render import Renderer
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +84,7 @@ def test_batched_like_one_by_one_and_missing_vehicle_gives_the_centre(cfg):
 
 
 def test_the_simulator_builds_it_for_perception_kind_centroid(cfg):
-    from percopt_cli.simulate import make_estimator
+    from percopt_cli.runs.simulate import make_estimator
 
     c = cfg.model_copy(deep=True)
     c.perception.kind = "centroid"
@@ -93,7 +93,7 @@ def test_the_simulator_builds_it_for_perception_kind_centroid(cfg):
 
 
 def test_compare_evaluates_the_baseline_on_the_dataset_images(tiny_dataset):
-    from percopt_cli.dataset import open_dataset
+    from percopt_cli.io.dataset import open_dataset
     from percopt_cli.perception.compare import comparison_rows, evaluate_centroid, evaluation_indices, format_table
 
     ds = open_dataset(tiny_dataset)

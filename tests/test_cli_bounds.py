@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from percopt_cli.cli import bounds as cli_bounds
 from percopt_cli.cli.main import app
-from percopt_cli.errors import DataError
+from percopt_cli.core.errors import DataError
 
 runner = CliRunner()
 CONSTANTS = {"d1": 1.0, "d2": 1.0, "d3": 2.0, "mu": 1.0, "l_u": 0.0, "l_x": 1.0, "l_hu": 1.0,
@@ -122,7 +122,7 @@ def test_log_overlay_reports_violations_and_writes_figure(tmp_path, monkeypatch)
 
 def test_end_to_end_with_a_simulated_lti_run(tmp_path):
     """simulate an exact-constant LTI loop, then check it with --derive --log: no violation."""
-    pytest.importorskip("percopt_cli.logging_mcap")
+    pytest.importorskip("percopt_cli.io.runlog")
     cfg = {"plant": {"kind": "lti", "A": [[-1.5, 0.2], [-0.1, -2.0]], "B": [[1.0, 0.2], [0.0, 1.2]]},
            "cost": {"barrier": False}, "controller": {"eta": 0.3, "u0": [0.1, 0.1]},
            "simulation": {"tau": 1.5, "horizon": 20, "episodes": 2, "log_images": False},

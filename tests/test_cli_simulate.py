@@ -7,12 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_logging_mcap import synthetic_run
+from test_runlog import synthetic_run
 from typer.testing import CliRunner
 
 from percopt_cli.cli.main import app
-from percopt_cli.logging_mcap import read_run
-from percopt_cli.report import summarize
+from percopt_cli.io.runlog import read_run
+from percopt_cli.runs.report import summarize
 
 CONFIG = Path(__file__).parents[1] / "configs" / "roundabout.yaml"
 TINY = ["--set", "simulation.horizon=12", "--set", "simulation.log_episodes=1", "--episodes", "2"]
@@ -120,7 +120,7 @@ def test_missing_config_is_exit_2(tmp_path):
 
 
 def test_a_diverged_episode_is_exit_1_with_outputs_written(tmp_path, monkeypatch):
-    import percopt_cli.simulate as sim
+    import percopt_cli.runs.simulate as sim
 
     run, cfg = synthetic_run()
     monkeypatch.setattr(sim, "run_experiment", lambda *a, **k: run)
@@ -158,7 +158,7 @@ def test_report_refuses_missing_non_mcap_and_truncated_files(run_dir, tmp_path):
 
 
 def test_report_salvage_redraws_from_the_readable_part(tmp_path):
-    from percopt_cli.logging_mcap import write_run
+    from percopt_cli.io.runlog import write_run
 
     run, cfg = synthetic_run()
     d = tmp_path / "run"

@@ -16,10 +16,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from percopt_cli import sweep
 from percopt_cli.cli.main import app
-from percopt_cli.config import load_config
-from percopt_cli.simulate import make_estimator, simulate
+from percopt_cli.core.config import load_config
+from percopt_cli.runs import sweep
+from percopt_cli.runs.simulate import make_estimator, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / "configs" / "roundabout.yaml"

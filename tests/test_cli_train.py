@@ -15,9 +15,9 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from percopt_cli.atomic import PARTIAL_TAG
 from percopt_cli.cli.main import app
-from percopt_cli.config import load_config
+from percopt_cli.core.atomic import PARTIAL_TAG
+from percopt_cli.core.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "roundabout.yaml"
@@ -43,7 +43,7 @@ def leftovers(parent: Path, name: str) -> list[str]:
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     """Two small datasets of the default experiment: 600 images (seed 0) and 300 (seed 1)."""
-    from percopt_cli.dataset import write_dataset
+    from percopt_cli.io.dataset import write_dataset
 
     root = tmp_path_factory.mktemp("cli_train")
     write_dataset(load_config(CONFIG, DATA_SET), root / "d0", n=600, workers=1)

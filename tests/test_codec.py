@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from percopt_cli import codec
+from percopt_cli.imaging import codec
 
 cv2 = pytest.importorskip("cv2")
 

@@ -10,8 +10,8 @@ import yaml
 from typer.testing import CliRunner
 
 from percopt_cli.cli.main import app
-from percopt_cli.config import ExperimentConfig, config_to_dict, config_to_yaml, load_config
-from percopt_cli.errors import ConfigError
+from percopt_cli.core.config import ExperimentConfig, config_to_dict, config_to_yaml, load_config
+from percopt_cli.core.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "roundabout.yaml"

@@ -7,8 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
-from percopt_cli.controller import Box, Polygon, WaypointSchedule, step
-from percopt_cli.costs import Cost, Psi, ZeroPhi
+from percopt_cli.control.controller import Box, Polygon, WaypointSchedule, step
+from percopt_cli.control.costs import Cost, Psi, ZeroPhi
 
 BOX = Box(lower=np.array([-1.0, -0.5]), upper=np.array([0.8, 1.0]))
 POLY = Polygon(vertices=np.array([[0.0, -1.0], [1.0, 0.0], [0.5, 1.0], [-0.7, 0.6], [-1.0, -0.4]]))

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from percopt_cli.config import load_config
-from percopt_cli.costs import Psi, QuadraticPhi, barrier_weight, make_cost
+from percopt_cli.control.costs import Psi, QuadraticPhi, barrier_weight, make_cost
+from percopt_cli.core.config import load_config
 
 
 def _problem(rng, n=5, m=4):

@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from percopt_cli.atomic import PARTIAL_TAG
-from percopt_cli.config import load_config
-from percopt_cli.dataset import check_compatible, open_dataset, verify_dataset, write_dataset
-from percopt_cli.errors import DataError
-from percopt_cli.render import Renderer, redness_centroid
-from percopt_cli.scene import Scene
+from percopt_cli.core.atomic import PARTIAL_TAG
+from percopt_cli.core.config import load_config
+from percopt_cli.core.errors import DataError
+from percopt_cli.imaging.render import Renderer, redness_centroid
+from percopt_cli.io.dataset import check_compatible, open_dataset, verify_dataset, write_dataset
+from percopt_cli.world.scene import Scene
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -107,7 +107,7 @@ def test_read_in_any_order_matches_the_shards(tiny_dataset):
 
 
 def test_manifest_hash_and_round_trip(tiny_dataset):
-    from percopt_cli.dataset import DatasetManifest
+    from percopt_cli.io.dataset import DatasetManifest
 
     ds = open_dataset(tiny_dataset)
     assert ds.manifest_hash == hashlib.sha256((tiny_dataset / "manifest.json").read_bytes()).hexdigest()

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from percopt_cli import effects as fx
-from percopt_cli.config import load_config
+from percopt_cli.core.config import load_config
+from percopt_cli.imaging import effects as fx
+from percopt_cli.imaging.render import PRESETS, Renderer
 from percopt_cli.perception.centroid import CentroidEstimator
-from percopt_cli.render import PRESETS, Renderer
 
 
 def _cfg(difficulty, effects=None, extra=()):
@@ -44,7 +44,7 @@ def test_occlusion_hides_part_of_the_vehicle_and_never_moves_the_label():
     st = np.column_stack([rng.uniform(-1 + m, 1 - m, (120, 2)), rng.uniform(-math.pi, math.pi, 120)])
     a = r0.render(st)  # clean: the marked vehicle on the background
     b = a.copy()
-    from percopt_cli.render import Frame
+    from percopt_cli.imaging.render import Frame
 
     occ = next(e for e in r1.effects if e.name == "occlusion")
     frame = Frame(images=b, pixels=r1.camera.world_to_pixel(st[:, :2]), theta=st[:, 2],
@@ -66,7 +66,7 @@ def test_occlusion_hides_part_of_the_vehicle_and_never_moves_the_label():
 
 
 def test_hard_dataset_labels_are_the_sampled_states(tmp_path):
-    from percopt_cli.dataset import open_dataset, write_dataset
+    from percopt_cli.io.dataset import open_dataset, write_dataset
 
     cfg = _cfg("hard", {"occlusion": {"trees": 1.0}})
     write_dataset(cfg, tmp_path / "hard", n=96, workers=1)

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from percopt_cli import effects as fx
-from percopt_cli.config import load_config
-from percopt_cli.errors import ConfigError
-from percopt_cli.render import Renderer
+from percopt_cli.core.config import load_config
+from percopt_cli.core.errors import ConfigError
+from percopt_cli.imaging import effects as fx
+from percopt_cli.imaging.render import Renderer
 
 NEW = ("red_objects", "marking", "motion_blur", "occlusion", "shadows", "tilt", "white_balance", "sensor_noise", "jpeg")
 
@@ -217,7 +217,7 @@ def test_stamp_matches_a_float_blend_and_drops_parts_outside():
 def _random_frame(r, eff, n=300, seed=0, spread=4.0):
     """A frame of random images for one effect: noise images, vehicle positions up to ``spread`` px
     outside the image (patches cut by the border), random headings, background jitter and draws."""
-    from percopt_cli.render import Frame
+    from percopt_cli.imaging.render import Frame
 
     rng = np.random.default_rng(seed)
     size = r.camera.size

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from percopt_cli.config import config_to_dict, load_config
-from percopt_cli.errors import ModelError
+from percopt_cli.core.config import config_to_dict, load_config
+from percopt_cli.core.errors import ModelError
 from percopt_cli.perception.estimators import ExactEstimator, NetworkEstimator, NoisyEstimator
 from percopt_cli.perception.model import Architecture, build_model, save_model_dir
 

@@ -1,4 +1,4 @@
-"""The fused drawing kernel (percopt_cli/kernels.py) against an independent numpy drawing.
+"""The fused drawing kernel (percopt_cli/imaging/kernels.py) against an independent numpy drawing.
 
 The reference below draws the ``paper`` effects with vectorized numpy, pass by pass, from
 the renderer's own prepared parameters (the formulation the renderer used before the
@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from percopt_cli.config import load_config
-from percopt_cli.render import STREAM_BYTES, Frame, Renderer
+from percopt_cli.core.config import load_config
+from percopt_cli.imaging.render import STREAM_BYTES, Frame, Renderer
 
 
 def _cfg(*sets: str):

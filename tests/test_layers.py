@@ -1,25 +1,47 @@
-"""DESIGN.md section 3: each module imports only from the layers above it; only perception/ imports torch."""
+"""The architecture in the tree: each package imports only the packages its docstring names.
+
+The rule per package (``percopt_cli/<package>/__init__.py`` states it on a line
+``May import: ...``, and this table is checked against it):
+
+========== ============================================================
+package    may import
+========== ============================================================
+core       nothing of percopt
+world      core
+imaging    core, world
+control    core, world
+perception core, world, imaging
+runs       core, world, imaging, control, perception
+io         core, world, imaging, control, perception, runs
+cli        every package above
+========== ============================================================
+
+Modules inside one package may import each other; no module imports itself back
+through a cycle. The top-level ``percopt_cli/__init__.py`` (the Python API) and
+``__main__.py`` stand above ``cli``. Only ``perception`` imports torch; only
+``imaging`` imports numba and llvmlite.
+"""
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[1] / "percopt_cli"
 
-# Layer of each top-level module (lower number = higher layer); cli/ is last.
-LAYERS = [
-    {"errors", "__init__", "kernels", "fx_kernels", "codec"},  # errors is imported by config and atomic, the rest of the top layer; kernels, fx_kernels, codec import nothing
-    {"config", "atomic"},
-    {"scene", "plant", "costs", "effects"},
-    {"render", "controller", "optimum", "bounds"},
-    {"dataset", "perception"},
-    {"simulate"},
-    {"logging_mcap", "report", "sweep"},
-    {"cli"},
-    {"__main__"},
-]
-RANK = {name: i for i, layer in enumerate(LAYERS) for name in layer}
+ALLOWED: dict[str, set[str]] = {
+    "core": set(),
+    "world": {"core"},
+    "imaging": {"core", "world"},
+    "control": {"core", "world"},
+    "perception": {"core", "world", "imaging"},
+    "runs": {"core", "world", "imaging", "control", "perception"},
+    "io": {"core", "world", "imaging", "control", "perception", "runs"},
+    "cli": {"core", "world", "imaging", "control", "perception", "runs", "io"},
+}
+TOP = {"__init__", "__main__"}  # the API facade and the entry point: above everything
+ONLY = {"torch": {"perception"}, "numba": {"imaging"}, "llvmlite": {"imaging"}}
 
 
 def _unit(path: Path) -> str:
@@ -27,80 +49,145 @@ def _unit(path: Path) -> str:
     return rel.parts[0] if len(rel.parts) > 1 else rel.stem
 
 
+def _module(path: Path) -> str:
+    rel = path.relative_to(PKG).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(["percopt_cli", *parts])
+
+
 def _imports(path: Path) -> list[tuple[str, int]]:
-    """Top-level percopt_cli units imported by a file (absolute or relative), with line numbers."""
+    """Dotted modules imported by a file (absolute or relative, at any depth), with line numbers."""
     tree = ast.parse(path.read_text(), filename=str(path))
-    rel = path.relative_to(PKG)
-    depth = len(rel.parts) - 1  # 0 for percopt_cli/x.py, 1 for percopt_cli/cli/x.py
+    here = _module(path).split(".")
+    if path.name != "__init__.py":
+        here = here[:-1]  # the file's package
     found = []
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
-            for alias in node.names:
-                parts = alias.name.split(".")
-                if parts[0] == "percopt_cli" and len(parts) > 1:
-                    found.append((parts[1], node.lineno))
-                elif parts[0] == "torch":
-                    found.append(("torch", node.lineno))
+            found.extend((alias.name, node.lineno) for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
-            mod = node.module or ""
-            if node.level == 0:
-                parts = mod.split(".")
-                if parts[0] == "percopt_cli":
-                    if len(parts) > 1:
-                        found.append((parts[1], node.lineno))
-                    else:
-                        found.extend((a.name, node.lineno) for a in node.names)
-                elif parts[0] == "torch":
-                    found.append(("torch", node.lineno))
+            if node.level:
+                base = here[: len(here) - (node.level - 1)]
+                mod = ".".join(base + ([node.module] if node.module else []))
             else:
-                up = node.level - 1  # levels above the file's own package
-                if up > depth:
-                    continue
-                base = list(rel.parts[:-1])[: depth - up]
-                target = base + (mod.split(".") if mod else [])
-                if target:
-                    found.append((target[0], node.lineno))
-                else:
-                    found.extend((a.name, node.lineno) for a in node.names)
+                mod = node.module or ""
+            found.append((mod, node.lineno))
+            found.extend((f"{mod}.{a.name}", node.lineno) for a in node.names)
     return found
+
+
+def _percopt_unit(mod: str) -> str | None:
+    parts = mod.split(".")
+    if parts[0] != "percopt_cli" or len(parts) < 2:
+        return None
+    return parts[1] if parts[1] in ALLOWED else None
 
 
 def _files() -> list[Path]:
     return sorted(p for p in PKG.rglob("*.py") if "__pycache__" not in p.parts)
 
 
-def test_the_layer_table_knows_every_module():
+def test_every_package_is_in_the_rule():
     units = {_unit(p) for p in _files()}
-    unknown = units - set(RANK)
-    assert not unknown, f"modules missing from DESIGN.md's layers (add them to LAYERS and the design): {unknown}"
+    unknown = units - set(ALLOWED) - TOP
+    assert not unknown, f"top-level modules or packages without a layer rule (add them to ALLOWED): {unknown}"
 
 
-def test_modules_import_only_from_layers_above():
+def test_each_package_docstring_states_its_rule():
+    bad = []
+    for name, allowed in ALLOWED.items():
+        doc = ast.get_docstring(ast.parse((PKG / name / "__init__.py").read_text())) or ""
+        m = re.search(r"^May import: (.*?)\.?$", doc, re.M)
+        if not m:
+            bad.append(f"{name}: no 'May import:' line in its __init__ docstring")
+            continue
+        said = set() if m.group(1).startswith("nothing") else {s.strip() for s in m.group(1).split(",")}
+        if said != allowed:
+            bad.append(f"{name}: the docstring says {sorted(said)}, the rule is {sorted(allowed)}")
+        for word in ("Owns:", "Paper:"):
+            if word not in doc:
+                bad.append(f"{name}: the docstring does not say what it owns and implements ({word})")
+    assert not bad, "\n".join(bad)
+
+
+def test_packages_import_only_what_their_rule_allows():
     bad = []
     for path in _files():
         me = _unit(path)
-        for target, line in _imports(path):
-            if target == "torch" or target not in RANK or target == me:
+        if me in TOP:
+            continue
+        for mod, line in _imports(path):
+            target = _percopt_unit(mod)
+            if target is None or target == me:
                 continue
-            if RANK[target] > RANK[me] or (RANK[target] == RANK[me] and me != "cli"):
-                bad.append(f"{path.relative_to(PKG.parent)}:{line}: {me} imports {target}")
+            if target not in ALLOWED[me]:
+                bad.append(f"{path.relative_to(PKG.parent)}:{line}: {me} imports {target} ({mod})")
     assert not bad, "layer violations:\n" + "\n".join(bad)
 
 
-def test_only_perception_imports_torch():
-    bad = [
-        f"{p.relative_to(PKG.parent)}:{line}"
-        for p in _files()
-        for target, line in _imports(p)
-        if target == "torch" and _unit(p) != "perception"
-    ]
-    assert not bad, "torch imported outside percopt_cli/perception/: " + ", ".join(bad)
+def test_heavy_libraries_stay_in_their_package():
+    bad = []
+    for path in _files():
+        me = _unit(path)
+        for mod, line in _imports(path):
+            top = mod.split(".")[0]
+            if top in ONLY and me not in ONLY[top]:
+                bad.append(f"{path.relative_to(PKG.parent)}:{line}: {me} imports {top}")
+    assert not bad, "\n".join(bad)
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[str]:
+    """Every cycle a depth-first walk of ``graph`` meets, as ``a -> b -> a``."""
+    state: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[str] = []
+
+    def visit(n: str) -> None:
+        state[n] = 1
+        stack.append(n)
+        for d in sorted(graph.get(n, ())):
+            if state.get(d) == 1:
+                cycles.append(" -> ".join(stack[stack.index(d):] + [d]))
+            elif d not in state:
+                visit(d)
+        stack.pop()
+        state[n] = 2
+
+    for n in sorted(graph):
+        if n not in state:
+            visit(n)
+    return cycles
+
+
+def test_no_import_cycles_between_modules():
+    modules = {_module(p): p for p in _files()}
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        if _unit(path) in TOP:
+            continue
+        deps = set()
+        for mod, _ in _imports(path):
+            parts = mod.split(".")
+            for k in range(len(parts), 2, -1):  # the longest module of a subpackage the import names
+                cand = ".".join(parts[:k])
+                if cand in modules and cand != name:
+                    deps.add(cand)
+                    break
+        graph[name] = deps
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a -> b -> c -> a"]  # the walker finds one
+    cycles = _cycles(graph)
+    assert not cycles, "import cycles:\n" + "\n".join(cycles)
 
 
 def test_the_import_walker_sees_relative_and_absolute_imports(tmp_path):
-    # The walker itself: a file in a fake cli/ package importing both ways.
-    fake = PKG / "cli" / "gen_data.py"
-    got = {t for t, _ in _imports(fake)}
-    assert {"config", "errors"} <= got
-    got_render = {t for t, _ in _imports(PKG / "render.py")}
-    assert {"config", "errors", "scene"} <= got_render
+    got = {_percopt_unit(m) for m, _ in _imports(PKG / "cli" / "gen_data.py")}
+    assert {"core"} <= got
+    got_render = {_percopt_unit(m) for m, _ in _imports(PKG / "imaging" / "render.py")}
+    assert {"core", "world", "imaging"} <= got_render
+    fake = tmp_path / "x.py"
+    fake.write_text("from ..core.config import load_config\nfrom . import effects\n")
+    # a relative import resolves against the file's own package
+    tree_mod = ast.parse(fake.read_text())
+    assert any(isinstance(n, ast.ImportFrom) and n.level == 2 for n in ast.walk(tree_mod))

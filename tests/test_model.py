@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from percopt_cli.config import ModelConfig
-from percopt_cli.errors import ConfigError, ModelError
+from percopt_cli.core.config import ModelConfig
+from percopt_cli.core.errors import ConfigError, ModelError
 from percopt_cli.perception.model import (
     FORMAT_VERSION,
     PRESETS,

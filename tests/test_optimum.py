@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.optimize import minimize
 
-from percopt_cli.controller import Box
-from percopt_cli.costs import Cost, Psi, QuadraticPhi, ZeroPhi
-from percopt_cli.optimum import build_problem, phase_one, solve_optimum
+from percopt_cli.control.controller import Box
+from percopt_cli.control.costs import Cost, Psi, QuadraticPhi, ZeroPhi
+from percopt_cli.control.optimum import build_problem, phase_one, solve_optimum
 
 
 def _random_problem(rng, n=6, k=5, lambda0=0.01, phi=None, H=None, c=None):

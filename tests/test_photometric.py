@@ -20,10 +20,10 @@ import math
 import numpy as np
 import pytest
 
-from percopt_cli import effects as fx
-from percopt_cli import fx_kernels as K
-from percopt_cli import render as R
-from percopt_cli.config import load_config
+from percopt_cli.core.config import load_config
+from percopt_cli.imaging import effects as fx
+from percopt_cli.imaging import fx_kernels as K
+from percopt_cli.imaging import render as R
 
 PHOTO = ("shadows", "white_balance", "noise", "sensor_noise")
 VBMI = pytest.mark.skipif(not K.VBMI, reason="the byte-vector kernel needs AVX-512 VBMI")

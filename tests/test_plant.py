@@ -7,8 +7,8 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from percopt_cli.config import load_config
-from percopt_cli.plant import LTI, Disturbance, Unicycle, make_plant, rk4_interval, scipy_interval
+from percopt_cli.control.plant import LTI, Disturbance, Unicycle, make_plant, rk4_interval, scipy_interval
+from percopt_cli.core.config import load_config
 
 
 class _ConstantVW:

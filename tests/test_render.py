@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from percopt_cli.config import load_config
-from percopt_cli.errors import ConfigError
-from percopt_cli.render import EFFECTS, PRESETS, Renderer, redness, redness_centroid
+from percopt_cli.core.config import load_config
+from percopt_cli.core.errors import ConfigError
+from percopt_cli.imaging.render import EFFECTS, PRESETS, Renderer, redness, redness_centroid
 
 
 @pytest.fixture(scope="module")

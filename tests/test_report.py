@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-from test_logging_mcap import K1, synthetic_run
+from test_runlog import K1, synthetic_run
 
-from percopt_cli.logging_mcap import read_run, write_run
-from percopt_cli.report import error_figure, obstacle_labels, summarize, trajectory_figure
+from percopt_cli.io.runlog import read_run, write_run
+from percopt_cli.runs.report import error_figure, obstacle_labels, summarize, trajectory_figure
 
 
 @pytest.fixture(scope="module")

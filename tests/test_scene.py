@@ -9,8 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from percopt_cli.config import CameraConfig, load_config
-from percopt_cli.scene import Camera, Scene, road_cells, wrap_angle
+from percopt_cli.core.config import CameraConfig, load_config
+from percopt_cli.world.camera import Camera
+from percopt_cli.world.cells import road_cells
+from percopt_cli.world.scene import Scene, wrap_angle
 
 
 @pytest.fixture(scope="module")

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.linalg import expm
 
-from percopt_cli.config import load_config
-from percopt_cli.errors import ConfigError, SimulationError
+from percopt_cli.core.config import load_config
+from percopt_cli.core.errors import ConfigError, SimulationError
 from percopt_cli.perception.estimators import ExactEstimator
-from percopt_cli.simulate import initial_conditions, make_estimator, run_experiment, simulate, streams
+from percopt_cli.runs.simulate import initial_conditions, make_estimator, run_experiment, simulate, streams
 
 
 def test_rk4_and_scipy_agree_on_the_default_scene():
@@ -170,8 +170,8 @@ class _CentroidFromImages:
     needs_images = True
 
     def __init__(self, cfg):
-        from percopt_cli.render import redness_centroid
-        from percopt_cli.scene import Camera
+        from percopt_cli.imaging.render import redness_centroid
+        from percopt_cli.world.camera import Camera
 
         self._centroid = redness_centroid
         self.camera = Camera.from_config(cfg.camera)
@@ -183,7 +183,7 @@ class _CentroidFromImages:
 
 
 def test_image_estimator_sees_the_rendered_true_state():
-    pytest.importorskip("percopt_cli.render")
+    pytest.importorskip("percopt_cli.imaging.render")
     cfg = load_config(None, ["simulation.horizon=15", "render.difficulty=paper"])  # the paper's easy images
     est = _CentroidFromImages(cfg)
     tr = simulate(cfg, est, episodes=2, keep_images=1, keep_dense=False)

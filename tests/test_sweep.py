@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from percopt_cli import sweep
-from percopt_cli.errors import ArgumentError, ConfigError
+from percopt_cli.core.errors import ArgumentError, ConfigError
+from percopt_cli.runs import sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / "configs" / "roundabout.yaml"

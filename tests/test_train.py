@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from percopt_cli.config import load_config
-from percopt_cli.errors import ArgumentError, ConfigError
+from percopt_cli.core.config import load_config
+from percopt_cli.core.errors import ArgumentError, ConfigError
 from percopt_cli.perception.metrics import conformal_bound, error_summary, position_errors
 from percopt_cli.perception.train import (
     CHECKPOINT_FILE,
@@ -31,7 +31,7 @@ TINY = ["model.preset=tiny", "train.batch_size=32", "train.lr=0.02", "train.spli
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     """A tiny generated dataset (gen-data's writer): 800 images of 64x64."""
-    from percopt_cli.dataset import open_dataset, write_dataset
+    from percopt_cli.io.dataset import open_dataset, write_dataset
 
     cfg = load_config(None, ["dataset.n=800", "dataset.chunk_size=256", "dataset.workers=1", "render.difficulty=paper"])
     path = tmp_path_factory.mktemp("data") / "tiny"

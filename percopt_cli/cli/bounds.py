@@ -11,11 +11,11 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from ..atomic import atomic_file
-from ..bounds import VARIANTS, BoundReport, compare_with_log, compute_report, resolve_inputs
-from ..config import load_config
-from ..errors import ArgumentError, DataError, PercoptError, Verdict
-from .common import ConfigArg, SeedOpt, SetOpt, console, err_console, handle_errors
+from percopt_cli.cli.common import ConfigArg, SeedOpt, SetOpt, console, err_console, handle_errors
+from percopt_cli.control.bounds import VARIANTS, BoundReport, compare_with_log, compute_report, resolve_inputs
+from percopt_cli.core.atomic import atomic_file
+from percopt_cli.core.config import load_config
+from percopt_cli.core.errors import ArgumentError, DataError, PercoptError, Verdict
 
 DeriveOpt = Annotated[bool, typer.Option("--derive", help="Derive the constants the config leaves out from the plant, cost, perception and schedule.")]
 VariantOpt = Annotated[
@@ -41,7 +41,7 @@ def read_log(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DataError(f"{path}: no such file; --log takes RUN_DIR/run.mcap written by percopt simulate")
     try:
-        from ..logging_mcap import read_run
+        from percopt_cli.io.runlog import read_run
     except ImportError as exc:  # pragma: no cover - the logging module ships with percopt
         raise DataError(f"{path}: cannot read run logs ({exc})") from None
     try:

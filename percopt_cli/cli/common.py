@@ -21,7 +21,7 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from ..errors import PercoptError
+from percopt_cli.core.errors import PercoptError
 
 console = Console()
 err_console = Console(stderr=True, highlight=False, soft_wrap=True)

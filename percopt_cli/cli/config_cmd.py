@@ -6,8 +6,8 @@ import json
 
 import typer
 
-from ..config import ExperimentConfig, config_to_yaml, load_config
-from .common import ConfigArg, SeedOpt, SetOpt, console, handle_errors
+from percopt_cli.cli.common import ConfigArg, SeedOpt, SetOpt, console, handle_errors
+from percopt_cli.core.config import ExperimentConfig, config_to_yaml, load_config
 
 app = typer.Typer(help="Inspect experiment files.", no_args_is_help=True)
 

@@ -8,8 +8,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from .common import ForceOpt, ThreadsOpt, console, handle_errors, progress_bar
-from .train import _print_metrics, print_eps
+from percopt_cli.cli.common import ForceOpt, ThreadsOpt, console, handle_errors, progress_bar
+from percopt_cli.cli.train import _print_metrics, print_eps
 
 
 @handle_errors
@@ -28,17 +28,17 @@ def main(
     threads: ThreadsOpt = None,
 ) -> None:
     """Position errors (mean, median, p95, p99, max; m and px) and a conformal eps_hat on a dataset."""
-    from ..atomic import atomic_dir, check_output_path
-    from ..dataset import open_dataset
-    from ..errors import ModelError
-    from ..perception.estimators import _first_difference, json_short
-    from ..perception.model import META_FILE, load_model_dir
-    from .common import set_threads
+    from percopt_cli.cli.common import set_threads
+    from percopt_cli.core.atomic import atomic_dir, check_output_path
+    from percopt_cli.core.errors import ModelError
+    from percopt_cli.io.dataset import open_dataset
+    from percopt_cli.perception.estimators import _first_difference, json_short
+    from percopt_cli.perception.model import META_FILE, load_model_dir
 
     if out is not None:
         check_output_path(out, force, "output directory")
     n_threads = set_threads(threads)
-    from ..perception.train import set_torch_threads
+    from percopt_cli.perception.train import set_torch_threads
 
     set_torch_threads(n_threads)
     model, meta = load_model_dir(model_dir)
@@ -52,14 +52,14 @@ def main(
                 f"{json_short(cam[key])}; evaluate on data rendered with the model's camera"
             )
 
-    from ..perception.metrics import error_map_figure
-    from ..perception.train import evaluate
+    from percopt_cli.perception.metrics import error_map_figure
+    from percopt_cli.perception.train import evaluate
 
     same = meta.get("dataset", {}).get("manifest_hash") == ds.manifest_hash
     total = len(meta["split"]["test"]) if same and "split" in meta else ds.n
     import time
 
-    from ..perception.compare import comparison_rows, evaluate_centroid, evaluation_indices, format_table
+    from percopt_cli.perception.compare import comparison_rows, evaluate_centroid, evaluation_indices, format_table
 
     t_net = time.perf_counter()
     with progress_bar("evaluate", total, unit="img", enabled=not as_json) as advance:

@@ -9,9 +9,18 @@ from typing import Annotated, Optional
 
 import typer
 
-from ..config import load_config
-from ..errors import ArgumentError
-from .common import ForceOpt, SeedOpt, SetOpt, ThreadsOpt, console, handle_errors, progress_bar, set_threads
+from percopt_cli.cli.common import (
+    ForceOpt,
+    SeedOpt,
+    SetOpt,
+    ThreadsOpt,
+    console,
+    handle_errors,
+    progress_bar,
+    set_threads,
+)
+from percopt_cli.core.config import load_config
+from percopt_cli.core.errors import ArgumentError
 
 
 @handle_errors
@@ -34,7 +43,7 @@ def main(
     ] = None,
 ) -> None:
     """Render the training set X_tr: images of the vehicle near the road, labelled with state and road cell."""
-    from ..dataset import check_compatible, verify_dataset, write_dataset
+    from percopt_cli.io.dataset import check_compatible, verify_dataset, write_dataset
 
     if verify is not None:
         if out is not None:

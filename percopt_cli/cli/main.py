@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from .. import __version__
-from . import bounds, config_cmd, evaluate, gen_data, report, simulate, sweep, train
+from percopt_cli import __version__
+from percopt_cli.cli import bounds, config_cmd, evaluate, gen_data, report, simulate, sweep, train
 
 app = typer.Typer(
     name="percopt",

@@ -8,10 +8,10 @@ from typing import Annotated
 
 import typer
 
-from ..atomic import atomic_file
-from ..errors import ArgumentError
-from .common import err_console, handle_errors
-from .simulate import finish
+from percopt_cli.cli.common import err_console, handle_errors
+from percopt_cli.cli.simulate import finish
+from percopt_cli.core.atomic import atomic_file
+from percopt_cli.core.errors import ArgumentError
 
 RunDirArg = Annotated[Path, typer.Argument(help="Run directory written by percopt simulate (or its run.mcap).",
                                            show_default=False)]
@@ -39,8 +39,8 @@ def main(run_dir: RunDirArg, salvage: SalvageOpt = False) -> None:
     """Rebuild trajectory.png, error.png and summary.json from RUN_DIR/run.mcap and print
     the summary table. Exit 0 when every episode ended ok, 1 otherwise, 2 when the file
     is missing, not MCAP, truncated or corrupt (unless --salvage)."""
-    from ..logging_mcap import read_run
-    from ..report import summarize, write_figures
+    from percopt_cli.io.runlog import read_run
+    from percopt_cli.runs.report import summarize, write_figures
 
     run_dir = Path(run_dir)
     if run_dir.is_file() and run_dir.suffix == ".mcap":

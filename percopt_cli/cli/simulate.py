@@ -11,10 +11,7 @@ import typer
 from rich import box
 from rich.table import Table
 
-from ..atomic import atomic_dir, check_output_path
-from ..config import load_config
-from ..errors import ArgumentError
-from .common import (
+from percopt_cli.cli.common import (
     ConfigArg,
     ForceOpt,
     SeedOpt,
@@ -26,6 +23,9 @@ from .common import (
     progress_bar,
     set_threads,
 )
+from percopt_cli.core.atomic import atomic_dir, check_output_path
+from percopt_cli.core.config import load_config
+from percopt_cli.core.errors import ArgumentError
 
 ModelOpt = Annotated[
     Optional[Path],
@@ -74,7 +74,7 @@ def summary_table(summary: dict, title: str) -> Table:
 
 def print_statuses(summary: dict) -> None:
     """One line per episode that did not end 'ok' (first 10 per loop)."""
-    from ..report import OK_STATUSES
+    from percopt_cli.runs.report import OK_STATUSES
 
     for label, loop in summary["loops"].items():
         bad = [ep for ep in loop["episodes"] if ep["status"] not in OK_STATUSES]
@@ -87,7 +87,7 @@ def print_statuses(summary: dict) -> None:
 
 def finish(summary: dict, title: str, wrote: str) -> None:
     """Print the summary table and what was written; exit 1 when an episode did not end ok."""
-    from ..report import diverged
+    from percopt_cli.runs.report import diverged
 
     console.print(summary_table(summary, title))
     typer.echo(wrote)
@@ -115,9 +115,9 @@ def main(
     Exit code 0 when every episode ended ok, 1 when one diverged or left the
     workspace (the outputs are still written), 2 for bad input (nothing written).
     """
-    from .. import simulate as sim
-    from ..logging_mcap import write_run
-    from ..report import summarize, write_figures
+    from percopt_cli.io.runlog import write_run
+    from percopt_cli.runs import simulate as sim
+    from percopt_cli.runs.report import summarize, write_figures
 
     overrides = list(set_ or [])
     if episodes is not None:

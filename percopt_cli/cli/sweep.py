@@ -7,9 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from .. import sweep as sweep_mod
-from ..errors import ArgumentError
-from .common import ForceOpt, SeedOpt, SetOpt, err_console, handle_errors, progress_bar
+from percopt_cli.cli.common import ForceOpt, SeedOpt, SetOpt, err_console, handle_errors, progress_bar
+from percopt_cli.core.errors import ArgumentError
+from percopt_cli.runs import sweep as sweep_mod
 
 
 @handle_errors

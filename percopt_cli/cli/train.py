@@ -8,9 +8,19 @@ from typing import Annotated, Optional
 
 import typer
 
-from ..config import load_config
-from ..errors import ArgumentError
-from .common import ConfigArg, ForceOpt, SeedOpt, SetOpt, ThreadsOpt, console, err_console, handle_errors, progress_bar
+from percopt_cli.cli.common import (
+    ConfigArg,
+    ForceOpt,
+    SeedOpt,
+    SetOpt,
+    ThreadsOpt,
+    console,
+    err_console,
+    handle_errors,
+    progress_bar,
+)
+from percopt_cli.core.config import load_config
+from percopt_cli.core.errors import ArgumentError
 
 DataOpt = Annotated[Path, typer.Option("--data", help="Dataset directory (from `percopt gen-data`).", show_default=False)]
 OutOpt = Annotated[Path, typer.Option("--out", help="Model directory to write.", show_default=False)]
@@ -56,13 +66,13 @@ def main(
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
     """Train p_hat (images -> position) on a dataset; write model.pt, model.json, train.mcap."""
-    from ..atomic import check_output_path
-    from ..dataset import open_dataset
+    from percopt_cli.core.atomic import check_output_path
+    from percopt_cli.io.dataset import open_dataset
 
     cfg = load_config(config, set_, seed)
     if budget is not None and epochs is not None:
         raise ArgumentError("--budget and --epochs: give one of them, not both")
-    from ..perception.train import parse_budget, resolve_device
+    from percopt_cli.perception.train import parse_budget, resolve_device
 
     if epochs is None and budget is None:
         epochs = cfg.train.epochs
@@ -74,11 +84,11 @@ def main(
     ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
     ds.check_compatible(cfg)
 
-    from .common import set_threads
+    from percopt_cli.cli.common import set_threads
 
     n_threads = set_threads(threads or cfg.train.threads)
-    from ..perception.model import resolve_architecture
-    from ..perception.train import find_partial, make_split, resumable_dir, set_torch_threads, train
+    from percopt_cli.perception.model import resolve_architecture
+    from percopt_cli.perception.train import find_partial, make_split, resumable_dir, set_torch_threads, train
 
     set_torch_threads(n_threads)
     # Every check that can fail on the input runs before the output directory exists.

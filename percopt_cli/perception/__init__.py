@@ -1,5 +1,13 @@
-"""Perception: the map p_hat from camera images to positions.
+"""Perception: the map p_hat from camera images to positions, its training and its error.
 
-Only this package imports torch, and only :mod:`.model`, :mod:`.train` and the network
-estimator do (lazily), so the simulator and bounds run without loading it.
+Owns: :mod:`.model` (the network and its heads), :mod:`.train` (training, calibration),
+:mod:`.estimators` (the ``Estimator`` protocol: exact, noisy, network, centroid),
+:mod:`.metrics` (error statistics, the conformal ``eps_hat``), :mod:`.centroid` (the
+colour-threshold baseline) and :mod:`.compare`. Only this package imports torch, and
+only lazily, so the simulator and the bounds run without loading it.
+
+Paper: the perception map ``p_hat`` and its error bound ``eps`` (``x_hat_k = p_hat(zeta_k)``),
+the ResNet over road-pixel classes of Sec. 5.
+
+May import: core, world, imaging.
 """

@@ -31,7 +31,7 @@ class CentroidEstimator:
 
     Parameters
     ----------
-    camera : :class:`percopt_cli.scene.Camera` the images come from (pixels -> metres).
+    camera : :class:`percopt_cli.world.scene.Camera` the images come from (pixels -> metres).
     vehicle_color : RGB of the vehicle (``render.vehicle_color``).
     threshold : minimum normalised redness a pixel needs to count (0.1 drops sensor noise
         of the paper's images; raise it against faint red, lower it against dark shade).
@@ -56,7 +56,7 @@ class CentroidEstimator:
     @classmethod
     def from_config(cls, cfg) -> CentroidEstimator:
         """The baseline for an experiment: its camera and vehicle colour, default threshold."""
-        from ..scene import Camera
+        from percopt_cli.world.camera import Camera
 
         return cls(camera=Camera.from_config(cfg.camera), vehicle_color=tuple(cfg.render.vehicle_color),
                    batch_size=max(1, int(cfg.perception.batch_size)))

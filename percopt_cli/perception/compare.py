@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .centroid import CentroidEstimator
-from .metrics import conformal_bound, error_summary, position_errors
+from percopt_cli.perception.centroid import CentroidEstimator
+from percopt_cli.perception.metrics import conformal_bound, error_summary, position_errors
 
 __all__ = [
     "BaselineEvaluation", "evaluation_indices", "centroid_for_dataset", "evaluate_centroid", "comparison_rows", "format_table",

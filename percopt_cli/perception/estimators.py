@@ -105,8 +105,8 @@ def check_model_matches(meta: dict, cfg, where: str) -> None:
 
     ``where`` names the model.json for the message.
     """
-    from ..config import config_to_dict
-    from ..errors import ModelError
+    from percopt_cli.core.config import config_to_dict
+    from percopt_cli.core.errors import ModelError
 
     problems = []
     want_cam = {"size": cfg.camera.size, "center": list(cfg.camera.center), "extent": cfg.camera.extent}
@@ -153,7 +153,7 @@ class NetworkEstimator:
     needs_images = True
 
     def __init__(self, model, meta: dict, device: str = "cpu", batch_size: int = 1024) -> None:
-        from ..scene import Camera
+        from percopt_cli.world.camera import Camera
 
         self.model = model
         self.meta = meta
@@ -183,7 +183,7 @@ class NetworkEstimator:
         """
         from pathlib import Path
 
-        from .model import META_FILE, load_model_dir
+        from percopt_cli.perception.model import META_FILE, load_model_dir
 
         model, meta = load_model_dir(model_dir, device=device)
         if cfg is not None:
@@ -220,4 +220,4 @@ class NetworkEstimator:
         return self._camera.pixel_to_world(pixels)
 
 
-from .centroid import CentroidEstimator  # noqa: E402,F401  (perception.kind: centroid)
+from percopt_cli.perception.centroid import CentroidEstimator  # noqa: E402,F401  (perception.kind: centroid)

@@ -88,7 +88,7 @@ def error_map_figure(path, positions: np.ndarray, errors_m: np.ndarray, camera, 
     path : output PNG file.
     positions : (N, 2) true positions, metres.
     errors_m : (N,) errors, metres.
-    camera : :class:`percopt_cli.scene.Camera` (sets the axes and the pixel scale).
+    camera : :class:`percopt_cli.world.scene.Camera` (sets the axes and the pixel scale).
     """
     import matplotlib
 

@@ -2,7 +2,7 @@
 
 The network reads a camera image ``zeta = q(x)`` (``(N, H, W, 3)`` uint8) and returns
 the vehicle's position in continuous pixel coordinates ``(u, v)`` (the
-:class:`~percopt_cli.scene.Camera` convention: integer values are pixel centres), which
+:class:`~percopt_cli.world.scene.Camera` convention: integer values are pixel centres), which
 the camera's affine map turns into metres. Every head produces that same output, so
 training, metrics and the estimator have one code path:
 
@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..errors import ConfigError
+from percopt_cli.core.errors import ConfigError
 
 __all__ = [
     "Architecture",
@@ -408,7 +408,7 @@ def read_model_meta(directory) -> dict:
     import json
     from pathlib import Path
 
-    from ..errors import ModelError
+    from percopt_cli.core.errors import ModelError
 
     directory = Path(directory)
     if not directory.is_dir():
@@ -453,7 +453,7 @@ def load_model_dir(directory, device: str = "cpu") -> tuple[PerceptionNet, dict]
     import pickle
     from pathlib import Path
 
-    from ..errors import ModelError
+    from percopt_cli.core.errors import ModelError
 
     directory = Path(directory)
     meta = read_model_meta(directory)

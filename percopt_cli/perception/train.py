@@ -1,7 +1,7 @@
 """Training of the perception network ``p_hat`` and its held-out metrics.
 
 :func:`train` fits a :class:`~percopt_cli.perception.model.PerceptionNet` to a dataset
-(anything with the :class:`percopt_cli.dataset.Dataset` reading interface: ``n``,
+(anything with the :class:`percopt_cli.io.dataset.Dataset` reading interface: ``n``,
 ``camera``, ``cells``, ``manifest_hash``, ``manifest``, ``read(indices)``) and writes a
 model directory. Everything random comes from the config seed through
 ``numpy.random.SeedSequence``, so on a CPU the same config, seed and epoch count give
@@ -34,12 +34,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from .. import __version__
-from ..atomic import PARTIAL_TAG, atomic_file, check_output_path, partial_name
-from ..config import config_hash, config_to_dict
-from ..errors import ArgumentError, ConfigError, DataError
-from .metrics import conformal_bound, error_summary, position_errors
-from .model import Architecture, PerceptionNet, build_model, resolve_architecture, save_model_dir
+from percopt_cli import __version__
+from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, check_output_path, partial_name
+from percopt_cli.core.config import config_hash, config_to_dict
+from percopt_cli.core.errors import ArgumentError, ConfigError, DataError
+from percopt_cli.perception.metrics import conformal_bound, error_summary, position_errors
+from percopt_cli.perception.model import Architecture, PerceptionNet, build_model, resolve_architecture, save_model_dir
 
 __all__ = [
     "parse_budget",
@@ -367,7 +367,7 @@ def train(
     Parameters
     ----------
     cfg : ExperimentConfig (sections ``model``, ``train``, ``seed``).
-    dataset : an opened dataset (``percopt_cli.dataset.open_dataset``).
+    dataset : an opened dataset (``percopt_cli.io.dataset.open_dataset``).
     workdir : the partial output directory; a ``checkpoint.pt`` in it is resumed from.
     epochs, budget_s : stop after this many epochs, or this many seconds of training
         (exactly one is given).

@@ -16,10 +16,11 @@ from typing import Any
 
 import numpy as np
 
-from .atomic import atomic_file
-from .config import ExperimentConfig
-from .scene import Camera, Scene
-from .simulate import RunResult, Trajectory
+from percopt_cli.core.atomic import atomic_file
+from percopt_cli.core.config import ExperimentConfig
+from percopt_cli.runs.simulate import RunResult, Trajectory
+from percopt_cli.world.camera import Camera
+from percopt_cli.world.scene import Scene
 
 __all__ = ["SUMMARY_FORMAT", "summarize", "obstacle_labels", "trajectory_figure", "error_figure", "diverged",
            "write_figures"]
@@ -192,12 +193,12 @@ def _save(fig, path: Path) -> Path:
 def background(cfg: ExperimentConfig, size: int = 256) -> tuple[np.ndarray, tuple[float, float, float, float]]:
     """RGB image ``(H, W, 3)`` of the map and its extent (a_min, a_max, b_min, b_max).
 
-    The renderer's background when :mod:`percopt_cli.render` provides one, else the road
+    The renderer's background when :mod:`percopt_cli.imaging.render` provides one, else the road
     coverage of the scene drawn as asphalt on grass.
     """
     cam_cfg = cfg.camera
     try:
-        from .render import Renderer  # the gen-data renderer, when present
+        from percopt_cli.imaging.render import Renderer  # the gen-data renderer, when present
 
         bg = np.asarray(Renderer.from_config(cfg).background)
         cam = Camera.from_config(cam_cfg)

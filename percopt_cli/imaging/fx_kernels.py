@@ -1,4 +1,4 @@
-"""Compiled per-image loops of the ``realistic`` / ``hard`` effects of :mod:`percopt_cli.effects` (numba).
+"""Compiled per-image loops of the ``realistic`` / ``hard`` effects of :mod:`percopt_cli.imaging.effects` (numba).
 
 Each effect's pixel work for a block of images is one call here: a loop over the images
 and, inside, over the pixels each one touches, in compiled code (``nogil``, no block-sized
@@ -79,7 +79,7 @@ def _rows3(im, r0, c0, a3, e3, has_extra, col3, d3, lo, hi):  # pragma: no cover
 
 @njit(cache=True, nogil=True, inline="always")
 def _stamp3(im, row0, col0, a3, e3, has_extra, colour, diff, lo, hi, ta, te, col3, d3):  # pragma: no cover - compiled
-    """:func:`percopt_cli.effects.stamp` of one patch with top-left ``(row0, col0)``, in float32 as stamp.
+    """:func:`percopt_cli.imaging.effects.stamp` of one patch with top-left ``(row0, col0)``, in float32 as stamp.
 
     ``x <- clip(x + a (col - x) + f32(e diff), lo, hi)``, rounded, with the coverage spread
     over the channels: ``a3, e3 (P, 3 P)``, each value three times (banks are built so once).
@@ -219,7 +219,7 @@ def _splat(buf, table, q, na, kmin, pu, pv, ai, org_r, org_c):  # pragma: no cov
 @njit(cache=True, nogil=True)
 def marked_vehicle(images, pixels, d, length, ai, ts, scale, body, q, na, kmin, pad, mark, mkmin, mpad, has_mark,
                    mdr, mdc, red, diff, lo, hi):  # pragma: no cover - compiled
-    """The vehicle of :class:`percopt_cli.effects.MarkedVehicle`: smeared body and roof mark, blended.
+    """The vehicle of :class:`percopt_cli.imaging.effects.MarkedVehicle`: smeared body and roof mark, blended.
 
     Per image: the body coverage summed over the taps ``pixels + (t L) d`` (``t`` in
     ``ts``) and times ``scale`` (= 1 / taps), likewise the mark (its own table, origin
@@ -288,7 +288,7 @@ def marked_vehicle(images, pixels, d, length, ai, ts, scale, body, q, na, kmin, 
 
 @njit(cache=True, nogil=True)
 def trees(images, img, row0, col0, bank, bi, ri, tex, jit, fac, lo, hi, lo64, hi64):  # pragma: no cover - compiled
-    """Tree canopies of :class:`percopt_cli.effects.Occlusion`: stamps with a per-pixel colour.
+    """Tree canopies of :class:`percopt_cli.imaging.effects.Occlusion`: stamps with a per-pixel colour.
 
     The colour of patch pixel ``(y, x)`` is ``f32(clip(jit + f64(tex[ri, y, x]) fac, lo, hi))``
     (leaf texture over the jittered canopy colour), shifted with the coverage where the
@@ -333,7 +333,7 @@ def trees(images, img, row0, col0, bank, bi, ri, tex, jit, fac, lo, hi, lo64, hi
 
 @njit(cache=True, nogil=True)
 def bridges(images, img, cu, cv, n0, n1, half, conc, rail, lo, hi):  # pragma: no cover - compiled
-    """Bridges of :class:`percopt_cli.effects.Occlusion`: a band across the whole image with dark rails.
+    """Bridges of :class:`percopt_cli.imaging.effects.Occlusion`: a band across the whole image with dark rails.
 
     Per pixel ``d = (u - cu) n0 + (v - cv) n1`` (float64), coverage ``clip(f32(half + 0.5) -
     |d|, 0, 1)``, rail weight ``clip(|d| - f32(half - 1) + 0.5, 0, 1)``, colour ``f32(conc + rail
@@ -525,7 +525,7 @@ def photometric(images,
 
     The images are visited in the order of ``sn_off`` (with sensor noise): neighbouring
     windows of its bank overlap, so the bank comes from the cache. Each effect alone is this
-    kernel with its flag only (percopt_cli.effects); the renderer calls it once for a run of
+    kernel with its flag only (percopt_cli.imaging.effects); the renderer calls it once for a run of
     consecutive ones, so the image is loaded and stored once instead of once per effect.
     """
     n, nb = images.shape

@@ -12,11 +12,11 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from percopt_cli.config import ExperimentConfig, config_to_dict
-from percopt_cli.errors import DataError
-from percopt_cli.logging_mcap import EPOCH_NS, JSON_SCHEMAS, read_run, topic, write_run
-from percopt_cli.scene import Scene
-from percopt_cli.simulate import RunResult, Trajectory
+from percopt_cli.core.config import ExperimentConfig, config_to_dict
+from percopt_cli.core.errors import DataError
+from percopt_cli.io.runlog import EPOCH_NS, JSON_SCHEMAS, read_run, topic, write_run
+from percopt_cli.runs.simulate import RunResult, Trajectory
+from percopt_cli.world.scene import Scene
 
 E, K1, H = 3, 21, 16
 

@@ -1,6 +1,6 @@
 """Compiled per-image loops of the renderer's ``paper`` effects (numba, ``nogil``).
 
-:mod:`percopt_cli.render` draws a block of images effect by effect; each effect's pixel work
+:mod:`percopt_cli.imaging.render` draws a block of images effect by effect; each effect's pixel work
 is one call here over the whole block, looping over images and pixels in compiled code, so
 there is no per-image Python and no block-sized temporary. The arithmetic is the same as
 numpy's on the same dtypes (float32 blends, uint8 wrap-around additions), operation for

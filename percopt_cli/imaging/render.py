@@ -7,13 +7,13 @@ batch of states ``(N, 3)``, the vehicle and the per-image randomization.
 
 How each image is drawn. The effects below are *fused*: for a block of images each one
 computes its per-image parameters with vectorized numpy (``prepare``), and one compiled
-call (:func:`percopt_cli.kernels.draw_fused`) then builds every image in a small scratch
+call (:func:`percopt_cli.imaging.kernels.draw_fused`) then builds every image in a small scratch
 buffer that stays in the core's cache -- background, distractors, vehicle, noise -- and
 writes it to the output once, with streaming stores when the block is large. The effects
-that are not fused (blur, and the realistic effects of :mod:`percopt_cli.effects`) run on
+that are not fused (blur, and the realistic effects of :mod:`percopt_cli.imaging.effects`) run on
 the whole block between fused runs, in the preset's order; a run of consecutive per-pixel
 photometric effects (shadows, white balance, this noise, sensor noise) is one compiled
-pass too (:func:`percopt_cli.effects.draw_photometric`), each image read and written once.
+pass too (:func:`percopt_cli.imaging.effects.draw_photometric`), each image read and written once.
 
 1. *background* -- a copy of one of ``LEVELS**2`` pre-jittered backgrounds (brightness
    offset x contrast gain drawn per image, quantized to ``LEVELS`` values each);
@@ -49,11 +49,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from . import effects as _fx
-from .config import DiscObstacle, EnclosureObstacle, ExperimentConfig, RandomizeConfig, RenderConfig
-from .effects import resolve as resolve_effects
-from .errors import ConfigError
-from .scene import Camera, Scene
+from percopt_cli.core.config import DiscObstacle, EnclosureObstacle, ExperimentConfig, RandomizeConfig, RenderConfig
+from percopt_cli.core.errors import ConfigError
+from percopt_cli.imaging import effects as _fx
+from percopt_cli.imaging.effects import resolve as resolve_effects
+from percopt_cli.world.camera import Camera
+from percopt_cli.world.scene import Scene
 
 __all__ = ["Renderer", "Frame", "Effect", "EFFECTS", "PRESETS", "redness", "redness_centroid"]
 
@@ -145,10 +146,10 @@ _KERNELS: Any = None
 
 
 def _kernels() -> Any:
-    """:mod:`percopt_cli.kernels`, imported on first use (it imports numba)."""
+    """:mod:`percopt_cli.imaging.kernels`, imported on first use (it imports numba)."""
     global _KERNELS
     if _KERNELS is None:
-        from . import kernels
+        from percopt_cli.imaging import kernels
 
         _KERNELS = kernels
     return _KERNELS
@@ -188,13 +189,13 @@ class Frame:
 class Effect:
     """An image effect: ``draws`` uniforms per image, ``apply(frame)`` in place.
 
-    A *fused* effect is drawn by :func:`percopt_cli.kernels.draw_fused`: ``prepare(frame)``
+    A *fused* effect is drawn by :func:`percopt_cli.imaging.kernels.draw_fused`: ``prepare(frame)``
     computes the block's per-image parameters (vectorized numpy, no pixels touched) as the
     kernel's arguments for the effect's ``slot``, and the renderer draws a run of
     consecutive fused effects with one kernel call, image by image, so each image is built
     in the cache and written once. ``apply`` draws the effect alone the same way.
     A *photometric* effect (``photo_slot``: shadows, white balance, noise, sensor noise)
-    is drawn likewise by :func:`percopt_cli.effects.draw_photometric` (:func:`_runs`).
+    is drawn likewise by :func:`percopt_cli.imaging.effects.draw_photometric` (:func:`_runs`).
     """
 
     name: ClassVar[str] = ""
@@ -211,7 +212,7 @@ class Effect:
         raise NotImplementedError
 
 
-#: kernel argument order of :func:`percopt_cli.kernels.draw_fused`, by slot (fixed drawing order)
+#: kernel argument order of :func:`percopt_cli.imaging.kernels.draw_fused`, by slot (fixed drawing order)
 _SLOTS: dict[str, tuple[str, ...]] = {
     "bg": ("bank", "level"),
     "discs": ("d_u", "d_k", "d_palette", "d_gain", "d_offset", "d_pixels", "d_keepout", "d_rmin", "d_rmax",
@@ -263,7 +264,7 @@ def _runs(effects: list[Effect]) -> list[tuple[str, list[Effect]]]:
 
     ``kind`` is ``"fused"`` (consecutive effects with a :data:`_SLOTS` slot: one
     :func:`draw_fused` call), ``"photo"`` (consecutive per-pixel photometric effects: one
-    :func:`percopt_cli.effects.draw_photometric` call) or ``"apply"`` (one effect drawing
+    :func:`percopt_cli.imaging.effects.draw_photometric` call) or ``"apply"`` (one effect drawing
     itself). An effect with both slots (``noise``) joins the run it follows; at the start
     of a run it is photometric if the next effect is only photometric.
     """
@@ -423,7 +424,7 @@ class Noise(Effect):
     """Additive Gaussian sensor noise of std ``render.randomize.noise`` grey levels (bank + random offset).
 
     Both a fused paper effect (slot ``noise`` of :func:`draw_fused`: after the vehicle, as
-    in ``paper``) and a photometric one (slot ``noise`` of :func:`percopt_cli.effects.photometric`:
+    in ``paper``) and a photometric one (slot ``noise`` of :func:`percopt_cli.imaging.effects.photometric`:
     between white balance and sensor noise, as in ``realistic``), with the same arguments
     and the same bytes; ``apply`` draws it with :func:`draw_fused`.
     """
@@ -634,7 +635,7 @@ class Renderer:
         ``alpha = (1_S * T)`` sampled at the patch's pixel centres, for the square ``S``
         of side ``side_px`` centred at ``pixels`` and rotated by ``theta``; bilinear in the
         sub-pixel offset, nearest of ANGLE_BINS in ``theta mod pi/2``. (The renderer draws
-        the same coverage in :func:`percopt_cli.kernels.blend_coverage`.)
+        the same coverage in :func:`percopt_cli.imaging.kernels.blend_coverage`.)
         """
         p = self.patch
         base, wu, wv, row0, col0, du, dv = self._coverage_lookup(pixels, theta)

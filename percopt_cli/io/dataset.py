@@ -4,7 +4,7 @@ Positions are drawn uniformly from ``X_tr = X_eq + B[r_tr]`` -- the drivable reg
 dilated by ``dataset.r_tr`` (``Scene.road_distance(p) <= r_tr``) -- inside the part of
 the camera view where the whole vehicle is visible, headings uniformly in (-pi, pi].
 Each sample is labelled with its state ``(a, b, theta)`` (float32) and its road-cell
-class (int32; the paper's 135 road-pixel labels, see :func:`percopt_cli.scene.road_cells`).
+class (int32; the paper's 135 road-pixel labels, see :func:`percopt_cli.world.cells.road_cells`).
 
 Layout on disk (DESIGN.md section 5): ``manifest.json`` and shards ``images-00000.npy``
 (uint8 ``(n, H, W, 3)``), ``states-00000.npy`` (float32 ``(n, 3)``), ``cells-00000.npy``
@@ -34,12 +34,15 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
-from .atomic import PARTIAL_TAG, atomic_dir, check_output_path
-from .config import ExperimentConfig, config_hash, config_to_dict
-from .errors import ArgumentError, ConfigError, DataError
-from .render import Renderer
-from .scene import Camera, CellTable, Scene, road_cells, wrap_angle
+from percopt_cli import __version__
+from percopt_cli.core.atomic import PARTIAL_TAG, atomic_dir, check_output_path
+from percopt_cli.core.config import ExperimentConfig, config_hash, config_to_dict
+from percopt_cli.core.errors import ArgumentError, ConfigError, DataError
+from percopt_cli.imaging.render import Renderer
+from percopt_cli.world.camera import Camera
+from percopt_cli.world.cells import CellTable, road_cells
+from percopt_cli.world.sampling import acceptance as _acceptance
+from percopt_cli.world.sampling import sample_states, sampling_box
 
 __all__ = [
     "FORMAT_VERSION",
@@ -49,8 +52,6 @@ __all__ = [
     "open_dataset",
     "verify_dataset",
     "check_compatible",
-    "sample_states",
-    "sampling_box",
 ]
 
 FORMAT_VERSION = 1
@@ -152,56 +153,6 @@ class DatasetManifest:
 
     def to_json(self) -> bytes:
         return (json.dumps(self.to_dict(), indent=1) + "\n").encode()
-
-
-# --------------------------------------------------------------------------- sampling
-
-
-def sampling_box(scene: Scene, camera: Camera, margin: float) -> tuple[float, float, float, float]:
-    """``(a_min, a_max, b_min, b_max)``: the workspace inside the camera view shrunk by ``margin``.
-
-    ``margin`` is the vehicle's reach (half-diagonal plus the one-pixel filter), so every
-    sampled vehicle lies wholly in the image.
-    """
-    a0, a1, b0, b1 = camera.bounds
-    ws = scene.config.workspace
-    return (max(a0 + margin, ws.a[0]), min(a1 - margin, ws.a[1]), max(b0 + margin, ws.b[0]), min(b1 - margin, ws.b[1]))
-
-
-def _acceptance(scene: Scene, box: tuple[float, float, float, float], r_tr: float) -> float:
-    g = 256
-    a = np.linspace(box[0], box[1], g)
-    b = np.linspace(box[2], box[3], g)
-    pts = np.stack(np.meshgrid(a, b), axis=-1).reshape(-1, 2)
-    return float(np.mean(scene.road_distance(pts) <= r_tr))
-
-
-def sample_states(
-    scene: Scene, box: tuple[float, float, float, float], r_tr: float, n: int, rng: np.random.Generator,
-    acceptance: float = 0.5,
-) -> np.ndarray:
-    """``(n, 3)`` states uniform on ``X_tr = {p in box : road_distance(p) <= r_tr}``, headings uniform.
-
-    Rejection sampling: candidates uniform in ``box``, kept when within ``r_tr`` of the
-    drivable region; ``theta`` uniform in (-pi, pi].  Deterministic given ``rng``.
-    """
-    lo = np.array([box[0], box[2]])
-    hi = np.array([box[1], box[3]])
-    got: list[np.ndarray] = []
-    have = 0
-    for _ in range(10_000):
-        if have >= n:
-            break
-        m = max(64, int(math.ceil(1.25 * (n - have) / max(acceptance, 1e-3))))
-        cand = lo + (hi - lo) * rng.random((m, 2))
-        keep = cand[scene.road_distance(cand) <= r_tr]
-        got.append(keep)
-        have += keep.shape[0]
-    else:  # pragma: no cover - guarded by the acceptance check
-        raise ConfigError("dataset.r_tr: the training region X_tr is (almost) empty inside the camera view")
-    pos = np.concatenate(got)[:n] if got else np.zeros((0, 2))
-    theta = wrap_angle(rng.uniform(-math.pi, math.pi, n))
-    return np.column_stack([pos, theta])
 
 
 # --------------------------------------------------------------------------- plan and workers

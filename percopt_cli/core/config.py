@@ -18,7 +18,7 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from .errors import ConfigError
+from percopt_cli.core.errors import ConfigError
 
 Vec2 = tuple[float, float]
 
@@ -172,7 +172,7 @@ def signed_distance_to_obstacle(obs: DiscObstacle | PolygonObstacle | EnclosureO
     """Signed distance from ``p`` to the obstacle's free side (negative: inside the keep-out).
 
     A scalar helper used only to validate configuration values; the batched geometry
-    the simulator uses lives in :mod:`percopt_cli.scene`.
+    the simulator uses lives in :mod:`percopt_cli.world.scene`.
     """
     if isinstance(obs, DiscObstacle):
         return math.hypot(p[0] - obs.center[0], p[1] - obs.center[1]) - obs.radius

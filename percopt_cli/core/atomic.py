@@ -15,7 +15,7 @@ import signal
 from collections.abc import Iterator
 from pathlib import Path
 
-from .errors import ArgumentError
+from percopt_cli.core.errors import ArgumentError
 
 PARTIAL_TAG = ".partial-"
 

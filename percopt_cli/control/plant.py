@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import DisturbanceConfig, ExperimentConfig, PlantConfig
+from percopt_cli.core.config import DisturbanceConfig, ExperimentConfig, PlantConfig
 
 __all__ = [
     "Disturbance",

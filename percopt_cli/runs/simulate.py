@@ -8,7 +8,7 @@ At every sample ``t_k = k tau`` (``k = 0..K``, ``K = simulation.horizon``):
    obstacles at ``x_hat_k`` (inflated by ``render.vehicle_size / 2 + cost.safety``);
 3. Algorithm 1's step gives ``u_k`` (a fault, and no step, where ``x_hat_k`` is outside ``F_k``);
 4. the optimum ``u*_k`` of the sample's problem is solved with ``F_k`` built at the true
-   position (see :mod:`percopt_cli.optimum`);
+   position (see :mod:`percopt_cli.control.optimum`);
 5. the plant flows over ``[t_k, t_{k+1})`` with ``u_k`` held (zero-order hold).
 
 All episodes run as one batch. An episode whose state becomes non-finite or leaves the
@@ -24,14 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ExperimentConfig, config_to_dict
-from .controller import WaypointSchedule, make_uc, step
-from .costs import make_cost
-from .errors import SimulationError
-from .optimum import build_problem, solve_optimum
-from .perception.estimators import Estimator, ExactEstimator, NoisyEstimator
-from .plant import Unicycle, integrate_interval, make_plant
-from .scene import Scene
+from percopt_cli.control.controller import WaypointSchedule, make_uc, step
+from percopt_cli.control.costs import make_cost
+from percopt_cli.control.optimum import build_problem, solve_optimum
+from percopt_cli.control.plant import Unicycle, integrate_interval, make_plant
+from percopt_cli.core.config import ExperimentConfig, config_to_dict
+from percopt_cli.core.errors import SimulationError
+from percopt_cli.perception.estimators import Estimator, ExactEstimator, NoisyEstimator
+from percopt_cli.world.scene import Scene
 
 __all__ = [
     "Trajectory",
@@ -239,7 +239,7 @@ def make_estimator(cfg: ExperimentConfig, model_dir: Path | None = None) -> Esti
     if kind == "noisy":
         rng = np.random.default_rng(streams(cfg)[STREAM_NOISE])
         return NoisyEstimator(cfg.perception.noise, cfg.perception.noise_kind, rng=rng)
-    from .perception import estimators
+    from percopt_cli.perception import estimators
 
     if kind == "network":
         if model_dir is None:
@@ -258,7 +258,7 @@ def make_estimator(cfg: ExperimentConfig, model_dir: Path | None = None) -> Esti
 
 def _renderer(cfg: ExperimentConfig):
     try:
-        from .render import Renderer
+        from percopt_cli.imaging.render import Renderer
     except ImportError:
         return None
     return Renderer.from_config(cfg)
@@ -316,7 +316,7 @@ def simulate(cfg: ExperimentConfig, estimator: Estimator, *, episodes: int | Non
     keep_images = int(min(max(keep_images, 0), E))
     renderer = _renderer(cfg) if (needs_images or keep_images) else None
     if needs_images and renderer is None:
-        raise SimulationError("the estimator reads camera images but percopt_cli.render is not available")
+        raise SimulationError("the estimator reads camera images but percopt_cli.imaging.render is not available")
     if rng is None:
         rng = np.random.default_rng(st[STREAM_RENDER])
 

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ExperimentConfig, ScheduleConfig, UcConfig
-from .costs import Cost
-from .errors import SimulationError
+from percopt_cli.control.costs import Cost
+from percopt_cli.core.config import ExperimentConfig, ScheduleConfig, UcConfig
+from percopt_cli.core.errors import SimulationError
 
 __all__ = ["Box", "Polygon", "UC_SETS", "make_uc", "step", "WaypointSchedule"]
 

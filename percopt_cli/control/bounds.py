@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, DataError, ModelError
+from percopt_cli.core.errors import ConfigError, DataError, ModelError
 
 __all__ = [
     "CONSTANT_NAMES",

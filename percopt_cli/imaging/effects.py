@@ -19,7 +19,7 @@ sensor_noise   signal-dependent (shot + read) noise, saturating                 
 jpeg           JPEG's lossy path, libjpeg-turbo's arithmetic, in numba          codec
 ============== ================================================================ =========
 
-They run inside :class:`percopt_cli.render.Renderer`'s pipeline with the effects of the
+They run inside :class:`percopt_cli.imaging.render.Renderer`'s pipeline with the effects of the
 ``paper`` preset (``background, distractors, vehicle, blur, noise``), in the fixed order
 of :data:`ORDER`; ``marking`` and ``motion_blur`` change how the vehicle is drawn
 (:class:`MarkedVehicle` replaces the plain vehicle). :func:`resolve` turns
@@ -40,7 +40,7 @@ Every function here is batched on the leading axis and works on ``uint8`` images
 
 Speed: each effect's per-object decisions (places, headings, colours, which mask) are
 numpy on ``(n,)`` or ``(n, k)`` arrays; its pixel work is one compiled call per block
-(:mod:`percopt_cli.fx_kernels`, numba, imported when an effect is built) that loops over
+(:mod:`percopt_cli.imaging.fx_kernels`, numba, imported when an effect is built) that loops over
 the images and the pixels they touch, with no block-sized temporary. The kernels repeat
 the numpy formulation operation for operation (float32 blends, float64 where numpy
 promoted, round-half-even), so the images are byte for byte those of the numpy code they
@@ -57,7 +57,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .errors import ConfigError
+from percopt_cli.core.errors import ConfigError
 
 __all__ = [
     "ORDER",
@@ -263,8 +263,8 @@ def resolve(difficulty: str, overrides: dict[str, Any] | None = None) -> Resolve
 
 # --------------------------------------------------------------------------- pure functions
 def _kernels():
-    """:mod:`percopt_cli.fx_kernels`, imported on first use (numba is not loaded for config-only commands)."""
-    from . import fx_kernels
+    """:mod:`percopt_cli.imaging.fx_kernels`, imported on first use (numba is not loaded for config-only commands)."""
+    from percopt_cli.imaging import fx_kernels
 
     return fx_kernels
 
@@ -276,7 +276,7 @@ def _c_flat(images: np.ndarray) -> np.ndarray:
     return images.reshape(images.shape[0], -1)
 
 
-#: argument order of :func:`percopt_cli.fx_kernels.photometric`, by photometric slot (fixed order:
+#: argument order of :func:`percopt_cli.imaging.fx_kernels.photometric`, by photometric slot (fixed order:
 #: the pipeline order of :data:`ORDER`; ``noise`` is render.py's paper noise)
 PHOTO_SLOTS: dict[str, tuple[str, ...]] = {
     "shadows": ("masks", "sh_k", "sh_identity", "sh_lo"),
@@ -299,9 +299,9 @@ def photometric(images: np.ndarray, given: dict[str, dict[str, Any]]) -> None:
 
     ``images (n, H, W, 3)`` uint8, C-contiguous, in place. The slots are those of
     :data:`PHOTO_SLOTS`, in that order; each image is read and written once
-    (:func:`percopt_cli.fx_kernels.photometric`), with the same bytes as applying the
+    (:func:`percopt_cli.imaging.fx_kernels.photometric`), with the same bytes as applying the
     stages one after the other. Where the CPU has AVX-512 VBMI the pass is
-    :func:`percopt_cli.fx_kernels.photometric_vbmi` (integer steps and byte tables on 64-byte
+    :func:`percopt_cli.imaging.fx_kernels.photometric_vbmi` (integer steps and byte tables on 64-byte
     vectors, the same bytes, about twice as fast).
     """
     order = list(PHOTO_SLOTS)
@@ -512,7 +512,7 @@ def white_balance(images: np.ndarray, gains: np.ndarray, lo: int = 0, hi: int = 
 
     The gain is rounded to float32 and the product ``f32(x) g`` rounded half to even, as
     the per-image lookup table this replaced (``cv2.LUT``) did; one compiled pass over the
-    block (the white-balance stage of :func:`percopt_cli.fx_kernels.photometric`).
+    block (the white-balance stage of :func:`percopt_cli.imaging.fx_kernels.photometric`).
 
     Parameters
     ----------
@@ -527,7 +527,7 @@ def apply_shadows(images: np.ndarray, masks: np.ndarray, lo: int = 0) -> None:
 
     ``round(x m / 255)`` is OpenCV's ``multiply(scale=1/255)`` on uint8 (``x m`` is exact in
     float32 and never a half away from a multiple of 255; the shadows stage of
-    :func:`percopt_cli.fx_kernels.photometric`).
+    :func:`percopt_cli.imaging.fx_kernels.photometric`).
 
     Parameters
     ----------
@@ -560,7 +560,7 @@ def sensor_noise_split(images: np.ndarray, zpos: np.ndarray, zneg: np.ndarray, r
     sigma)(16 |z|) / 256``; then ``x <- (x + round(sigma zpos)) - round(sigma zneg)`` with
     saturating uint8 arithmetic and rounding half to even (only one of the two parts is
     non-zero per sample, so this is exactly ``clip(x + round(sigma z), 0, 255)``): one
-    compiled pass (:func:`percopt_cli.fx_kernels.sensor_noise`), the same bytes as the five
+    compiled pass (:func:`percopt_cli.imaging.fx_kernels.sensor_noise`), the same bytes as the five
     OpenCV uint8 passes it replaced.
     """
     n = images.shape[0]
@@ -1092,7 +1092,7 @@ class SensorNoise(_Fx):
 
 
 class Jpeg(_Fx):
-    """JPEG compression artefacts at ``quality``: :func:`percopt_cli.codec.jpeg_roundtrip`, deterministic.
+    """JPEG compression artefacts at ``quality``: :func:`percopt_cli.imaging.codec.jpeg_roundtrip`, deterministic.
 
     libjpeg-turbo's lossy path in numba, byte for byte what OpenCV's encode/decode of each
     image gives; :func:`jpeg` (libjpeg itself, on a mosaic) is kept as the reference.
@@ -1101,7 +1101,7 @@ class Jpeg(_Fx):
     name = "jpeg"
 
     def apply(self, frame) -> None:
-        from . import codec  # imports numba: only when images are compressed
+        from percopt_cli.imaging import codec  # imports numba: only when images are compressed
 
         images = frame.images
         if images.flags.c_contiguous:

@@ -1,6 +1,6 @@
 """Write and read closed-loop runs as MCAP (DESIGN.md section 6).
 
-A run file holds both loops of :class:`percopt_cli.simulate.RunResult`: the loop with
+A run file holds both loops of :class:`percopt_cli.runs.simulate.RunResult`: the loop with
 perception under ``/episode_E/...`` and its perfect-state twin under
 ``/oracle/episode_E/...``. Foxglove's well-known protobuf types
 (``foxglove-schemas-protobuf``, schemas registered with ``mcap-protobuf-support``) make a
@@ -67,12 +67,12 @@ from mcap.writer import Writer as McapWriter
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import register_schema
 
-from . import __version__
-from .atomic import atomic_file
-from .config import ExperimentConfig, config_to_yaml
-from .errors import DataError
-from .scene import Scene
-from .simulate import RunResult, Trajectory
+from percopt_cli import __version__
+from percopt_cli.core.atomic import atomic_file
+from percopt_cli.core.config import ExperimentConfig, config_to_yaml
+from percopt_cli.core.errors import DataError
+from percopt_cli.runs.simulate import RunResult, Trajectory
+from percopt_cli.world.scene import Scene
 
 __all__ = [
     "EPOCH_NS",
@@ -258,7 +258,7 @@ class RunWriter:
     Schemas and channels are registered once, on first use; chunks (256 KiB by default,
     zstd) are written as they fill, so memory stays flat however long the run. Leaving
     the block by an exception closes the file without its summary: it then reads as
-    truncated, never as complete (write it inside :func:`percopt_cli.atomic.atomic_dir`
+    truncated, never as complete (write it inside :func:`percopt_cli.core.atomic.atomic_dir`
     or :func:`atomic_file` so it does not even look present).
 
     Parameters

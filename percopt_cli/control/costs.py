@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import CostConfig, PhiConfig
+from percopt_cli.core.config import CostConfig, PhiConfig
 
 __all__ = ["barrier_weight", "ZeroPhi", "QuadraticPhi", "PHI", "make_phi", "Psi", "Cost", "make_cost"]
 

@@ -41,9 +41,9 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from . import __version__
-from .atomic import PARTIAL_TAG, atomic_file, check_output_path, sigterm_as_interrupt
-from .config import (
+from percopt_cli import __version__
+from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, check_output_path, sigterm_as_interrupt
+from percopt_cli.core.config import (
     ExperimentConfig,
     apply_overrides,
     config_to_dict,
@@ -51,7 +51,7 @@ from .config import (
     load_config,
     read_yaml,
 )
-from .errors import ArgumentError, ConfigError, DataError, PercoptError
+from percopt_cli.core.errors import ArgumentError, ConfigError, DataError, PercoptError
 
 __all__ = [
     "SweepSpec",
@@ -170,7 +170,7 @@ class Axis:
 
 def _parse_axis(path: str, raw: Any, mode: str) -> Axis:
     """Parse one axis value; raises ValueError with a user-facing message."""
-    from .config import _split_path  # the same dotted-path grammar as --set
+    from percopt_cli.core.config import _split_path  # the same dotted-path grammar as --set
 
     parts = tuple(_split_path(path))
     if isinstance(raw, list):
@@ -500,10 +500,10 @@ def warnings_off() -> Iterator[None]:
 
 
 def _simulate_point(cfg: ExperimentConfig, sim: dict[str, Any]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    from . import simulate as simulate_mod
+    from percopt_cli.runs import simulate as simulate_mod
 
     if not hasattr(simulate_mod, "simulate"):
-        raise PercoptError("the closed-loop simulator is not available in this build (percopt_cli.simulate.simulate)")
+        raise PercoptError("the closed-loop simulator is not available in this build (percopt_cli.runs.simulate.simulate)")
     model = Path(sim["model"]) if sim.get("model") else None
     estimator = simulate_mod.make_estimator(cfg, model) if model else simulate_mod.make_estimator(cfg)
     traj = simulate_mod.simulate(cfg, estimator, episodes=sim.get("episodes"), keep_images=0, keep_dense=False)
@@ -519,7 +519,7 @@ def _bounds_point(cfg: ExperimentConfig, bnd: dict[str, Any], log: dict[str, np.
     drift and ``|z_0|``, as ``percopt bounds --derive --log``) and the bound sequence is
     compared with every simulated sample.
     """
-    from . import bounds as bounds_mod
+    from percopt_cli.control import bounds as bounds_mod
 
     k = cfg.bounds.k if log is None else max(cfg.bounds.k, log["z_norm"].shape[1] - 1)
     inp = bounds_mod.resolve_inputs(cfg, derive=bool(bnd.get("derive", True)),
@@ -683,7 +683,7 @@ class LocalPoolExecutor:
         # forkserver: workers are forked from a clean server that has imported percopt once,
         # not from this process (whose threads, e.g. the progress bar's, must not be forked).
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["percopt_cli.sweep", "percopt_cli.simulate", "percopt_cli.bounds"])
+        ctx.set_forkserver_preload(["percopt_cli.runs.sweep", "percopt_cli.runs.simulate", "percopt_cli.control.bounds"])
         with _env(_ONE_THREAD):  # one BLAS thread per worker process, like Dask's nanny
             self.pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx)
             # Start every worker now (as a Dask cluster does), so a broken start fails before any output.
@@ -727,7 +727,7 @@ def _preload() -> None:
     preloads the same modules), so no point pays the imports."""
     import importlib
 
-    for name in ("percopt_cli.sweep", "percopt_cli.simulate", "percopt_cli.bounds"):
+    for name in ("percopt_cli.runs.sweep", "percopt_cli.runs.simulate", "percopt_cli.control.bounds"):
         importlib.import_module(name)
 
 

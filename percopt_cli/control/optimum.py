@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .costs import Cost
+from percopt_cli.control.costs import Cost
 
 __all__ = ["BarrierResult", "solve_barrier", "phase_one", "OptimumProblem", "solve_optimum"]
 

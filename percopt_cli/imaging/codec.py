@@ -33,7 +33,7 @@ them in float32 where that is exact and faster; each says why it is exact):
 
 The result is byte for byte OpenCV's (libjpeg-turbo 3.1.2, AVX2 SIMD) on every image, size
 and quality tested (tests/test_codec.py), about 4.5x faster than the mosaic encode/decode of
-:func:`percopt_cli.effects.jpeg` on the renderer's 64 x 64 blocks of 682 (about 13 against
+:func:`percopt_cli.imaging.effects.jpeg` on the renderer's 64 x 64 blocks of 682 (about 13 against
 59 µs per image; benchmarks/bench_codec.py, docs/performance-perception.md). Each image is
 processed alone, so the result does not depend on the batch.
 
@@ -48,7 +48,7 @@ work). Sums are cast back to ``int32`` before each shift (numba would otherwise 
 to ``int64`` and run 4 lanes instead of 8), and loops index views with loop counters only
 (an index such as ``plane[m - cw]`` keeps numba's negative-index test and runs scalar).
 
-numba is imported at the top of this module; :class:`percopt_cli.effects.Jpeg` imports the
+numba is imported at the top of this module; :class:`percopt_cli.imaging.effects.Jpeg` imports the
 module only when it first compresses images, so the CLI's other commands do not pay for it.
 Kernels are cached on disk (``cache=True``).
 """

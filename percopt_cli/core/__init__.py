@@ -1,0 +1,12 @@
+"""The base every other package stands on: error kinds, the experiment file, atomic outputs.
+
+Owns: :mod:`.errors` (every failure a user can cause, with its exit code), :mod:`.config`
+(the pydantic model of the YAML experiment file, ``--set`` overrides, one line per
+problem), :mod:`.atomic` (outputs built under a ``.partial-`` sibling and renamed when
+complete).
+
+Paper: none directly; the config names every quantity of the paper's problem, Algorithm 1
+and Theorem 1, with the defaults for what the paper leaves out (docs/config.md).
+
+May import: nothing of percopt.
+"""

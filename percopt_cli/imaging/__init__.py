@@ -1,0 +1,12 @@
+"""q(x): camera images of states, rendered in batches with seeded randomization.
+
+Owns: :mod:`.render` (the renderer and the paper's effects), :mod:`.effects` (the
+``realistic`` and ``hard`` presets), :mod:`.kernels` and :mod:`.fx_kernels` (the compiled
+pixel loops, numba), :mod:`.codec` (JPEG's lossy path, byte for byte libjpeg-turbo's).
+Only this package imports numba and llvmlite.
+
+Paper: the measurement ``zeta_k = q(x(k tau))`` of Sec. 5 (a top-down RGB image of the
+roundabout with the red vehicle).
+
+May import: core, world.
+"""
