@@ -23,7 +23,8 @@ from mcap.writer import Writer
 
 from percopt_cli.core.config import load_config
 from percopt_cli.io.runlog import read_run, write_run
-from percopt_cli.runs.simulate import make_estimator, run_experiment
+from percopt_cli.runs.experiment import make_estimator
+from percopt_cli.runs.simulate import run_experiment
 
 
 def naive(path: Path, run) -> None:

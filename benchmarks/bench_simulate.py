@@ -32,7 +32,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from percopt_cli.core.config import DiscObstacle, EnclosureObstacle, load_config  # noqa: E402
 from percopt_cli.perception.estimators import ExactEstimator  # noqa: E402
-from percopt_cli.runs.simulate import RunResult, initial_conditions, make_estimator, simulate, streams  # noqa: E402
+from percopt_cli.runs.experiment import Experiment, make_estimator, streams  # noqa: E402
+from percopt_cli.runs.simulate import RunResult, simulate  # noqa: E402
 
 # --------------------------------------------------------------------------- the naive reference
 
@@ -162,7 +163,7 @@ def main() -> None:
     print(f"default scene, {S} samples (horizon {cfg.simulation.horizon}), tau {cfg.simulation.tau} s, "
           f"cores {os.cpu_count()}, load {os.getloadavg()[0]:.2f}")
     n_naive = max(args.naive, 1)
-    x0_all = initial_conditions(cfg, max(max(args.episodes), n_naive), np.random.default_rng(streams(cfg)[0]))
+    x0_all = Experiment.from_config(cfg).loop.initial_conditions(max(max(args.episodes), n_naive), np.random.default_rng(streams(cfg)[0]))
 
     t0 = time.perf_counter()
     naive_x = [naive_episode(cfg, x0_all[e], with_optimum=False)[0] for e in range(n_naive)]

@@ -84,7 +84,7 @@ def test_batched_like_one_by_one_and_missing_vehicle_gives_the_centre(cfg):
 
 
 def test_the_simulator_builds_it_for_perception_kind_centroid(cfg):
-    from percopt_cli.runs.simulate import make_estimator
+    from percopt_cli.runs.experiment import make_estimator
 
     c = cfg.model_copy(deep=True)
     c.perception.kind = "centroid"

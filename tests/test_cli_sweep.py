@@ -19,7 +19,8 @@ from typer.testing import CliRunner
 from percopt_cli.cli.main import app
 from percopt_cli.core.config import load_config
 from percopt_cli.runs import sweep
-from percopt_cli.runs.simulate import make_estimator, simulate
+from percopt_cli.runs.experiment import make_estimator
+from percopt_cli.runs.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / "configs" / "roundabout.yaml"

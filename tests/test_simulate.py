@@ -9,7 +9,8 @@ from scipy.linalg import expm
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ConfigError, SimulationError
 from percopt_cli.perception.estimators import ExactEstimator
-from percopt_cli.runs.simulate import initial_conditions, make_estimator, run_experiment, simulate, streams
+from percopt_cli.runs.experiment import Experiment, make_estimator, streams
+from percopt_cli.runs.simulate import run_experiment, simulate
 
 
 def test_rk4_and_scipy_agree_on_the_default_scene():
@@ -61,7 +62,7 @@ def test_same_seed_gives_identical_arrays():
 
 def test_initial_conditions_start_exactly_at_the_start():
     cfg = load_config(None)
-    x0 = initial_conditions(cfg, 50, np.random.default_rng(streams(cfg)[0]))
+    x0 = Experiment.from_config(cfg).loop.initial_conditions(50, np.random.default_rng(streams(cfg)[0]))
     np.testing.assert_array_equal(x0[0], cfg.scene.start)
     assert np.all(np.linalg.norm(x0[:, :2] - x0[0, :2], axis=1) <= cfg.simulation.start_spread[0] + 1e-12)
     assert np.all(np.abs(x0[:, 2]) <= cfg.simulation.start_spread[1])

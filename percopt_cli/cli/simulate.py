@@ -117,6 +117,7 @@ def main(
     """
     from percopt_cli.io.runlog import write_run
     from percopt_cli.runs import simulate as sim
+    from percopt_cli.runs.experiment import Experiment
     from percopt_cli.runs.report import summarize, write_figures
 
     overrides = list(set_ or [])
@@ -133,13 +134,12 @@ def main(
     if model is not None and not model.is_dir():
         raise ArgumentError(f"--model {model}: no such directory")
     set_threads(threads)
-    sim.validate_setup(cfg)  # bad input is reported before any progress bar is drawn
-    estimator = sim.make_estimator(cfg, model_dir=model)
+    exp = Experiment.from_config(cfg, model_dir=model)  # bad input is reported before any progress bar is drawn
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
     # run_experiment advances once per sample of each loop: 2 (K + 1) in all.
     with progress_bar("simulate", total=2 * (cfg.simulation.horizon + 1), unit="samples") as advance:
-        run = sim.run_experiment(cfg, estimator, progress=advance, keep_images=keep_images)
+        run = sim.run_experiment(exp, progress=advance, keep_images=keep_images)
     summary = summarize(run)
     with atomic_dir(out, force=force) as tmp:
         with progress_bar("log", total=run.perception.samples, unit="samples") as advance:

@@ -501,12 +501,11 @@ def warnings_off() -> Iterator[None]:
 
 def _simulate_point(cfg: ExperimentConfig, sim: dict[str, Any]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     from percopt_cli.runs import simulate as simulate_mod
+    from percopt_cli.runs.experiment import Experiment
 
-    if not hasattr(simulate_mod, "simulate"):
-        raise PercoptError("the closed-loop simulator is not available in this build (percopt_cli.runs.simulate.simulate)")
     model = Path(sim["model"]) if sim.get("model") else None
-    estimator = simulate_mod.make_estimator(cfg, model) if model else simulate_mod.make_estimator(cfg)
-    traj = simulate_mod.simulate(cfg, estimator, episodes=sim.get("episodes"), keep_images=0, keep_dense=False)
+    exp = Experiment.from_config(cfg, model_dir=model)
+    traj = simulate_mod.simulate(exp, episodes=sim.get("episodes"), keep_images=0, keep_dense=False)
     metrics = trajectory_metrics(traj.z_norm, traj.r_err, traj.alive, traj.fault, traj.status)
     return metrics, {"z_norm": np.asarray(traj.z_norm, dtype=np.float64), "u_star": np.asarray(traj.u_star)}
 
