@@ -192,3 +192,51 @@ def test_image_estimator_sees_the_rendered_true_state():
     assert tr.images.shape == (1, tr.samples, cfg.camera.size, cfg.camera.size, 3)
     # The centroid of a rendered 0.1 m square is within a pixel (2 m / 64) of the true centre.
     assert np.abs(tr.x_hat - tr.r).max() < cfg.camera.extent / cfg.camera.size
+
+
+class _Doubtful:
+    """Exact positions with a confidence: low for episode 1 on every third sample (a scripted estimator)."""
+
+    needs_images = False
+
+    def __init__(self) -> None:
+        self.k = 0
+
+    def estimate_with_confidence(self, obs):
+        x = np.asarray(obs, dtype=np.float64)[:, :2].copy()
+        conf = np.ones(x.shape[0])
+        if self.k % 3 == 0:
+            conf[1] = 0.1
+            x[1] += 5.0  # a wild estimate: it must never be acted on
+        self.k += 1
+        return x, conf
+
+
+def test_low_confidence_holds_the_step_and_counts_it_apart_from_faults():
+    from percopt_cli.runs.report import summarize
+    from percopt_cli.runs.simulate import RunResult
+
+    cfg = load_config(None, ["simulation.horizon=30", "perception.reject_below=0.5"])
+    tr = simulate(cfg, _Doubtful(), episodes=3, keep_dense=False)
+    held = np.zeros((3, 31), dtype=bool)
+    held[1, ::3] = True
+    np.testing.assert_array_equal(tr.held, held)
+    assert not tr.fault.any()  # the wild estimates were held, not faulted
+    np.testing.assert_array_equal(tr.u[1, 3::3], tr.u[1, 2:-1:3])  # u_k = u_{k-1} on a held step
+    assert not np.array_equal(tr.u[1, 2::3], tr.u[1, 1:-1:3])  # and the loop moves otherwise
+    np.testing.assert_allclose(tr.confidence[1, ::3], 0.1)
+    # Without the threshold the same estimator is acted on: the wild estimate is outside F_k (faults).
+    free = simulate(load_config(None, ["simulation.horizon=30"]), _Doubtful(), episodes=3, keep_dense=False)
+    assert not free.held.any() and free.fault[1, ::3].all()
+    s = summarize(RunResult(tr, tr, {}, 0))
+    ep = s["loops"]["perception"]["episodes"][1]
+    assert ep["held"] == 11 and ep["faults"] == 0
+    assert s["loops"]["perception"]["aggregate"]["held"] == 11
+    assert ep["perception_error"]["acted_max"] == pytest.approx(0.0, abs=1e-12)  # never acted on a wild one
+    assert ep["perception_error"]["max"] == pytest.approx(5.0 * np.sqrt(2))
+
+
+def test_reject_below_outside_the_unit_interval_is_bad_input():
+    for v in ("-0.1", "1.5"):
+        with pytest.raises(ConfigError, match="perception.reject_below"):
+            load_config(None, [f"perception.reject_below={v}"])

@@ -55,10 +55,10 @@ def summary_table(summary: dict, title: str) -> Table:
     """A rich table of the aggregated summary: one row per loop.
 
     Columns: episodes ``E``, how many ended ok, the largest final ``|z_k|`` and ``max |z_k|``
-    over episodes, the mean RMS ``|r - r*|``, the smallest clearance, the faults."""
+    over episodes, the mean RMS ``|r - r*|``, the smallest clearance, the faults and the held steps."""
     table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
     table.add_column("loop", no_wrap=True, min_width=10)
-    for col in ("E", "ok", "|z| end", "|z| max", "rms err", "min clear", "faults"):
+    for col in ("E", "ok", "|z| end", "|z| max", "rms err", "min clear", "faults", "held"):
         table.add_column(col, justify="right", no_wrap=True)
 
     def f(v):
@@ -68,7 +68,8 @@ def summary_table(summary: dict, title: str) -> Table:
         agg = loop["aggregate"]
         clear = [v for v in agg["min_clearance"].values() if v is not None]
         table.add_row(label, str(agg["episodes"]), str(agg["ok"]), f(agg["final_z"]["max"]), f(agg["max_z"]["max"]),
-                      f(agg["r_err_rms"]["mean"]), f(min(clear) if clear else None), str(agg["faults"]))
+                      f(agg["r_err_rms"]["mean"]), f(min(clear) if clear else None), str(agg["faults"]),
+                      str(agg.get("held", 0)))
     return table
 
 

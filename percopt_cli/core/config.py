@@ -489,6 +489,11 @@ class PerceptionConfig(Section):
     noise: float = Field(0.0, ge=0, description="noisy: error size, metres (bound or standard deviation).")
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
+    reject_below: float = Field(
+        0.0, ge=0, le=1,
+        description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
+        "confidence is below this value; 0: never (estimators without a confidence are never held).",
+    )
 
 
 # --------------------------------------------------------------------------- bounds

@@ -73,7 +73,10 @@ def _episode(tr: Trajectory, e: int, names: Sequence[str]) -> dict:
     last = int(idx[-1]) if idx.size else 0
     z = tr.z_norm[e, alive]
     err = tr.r_err[e, alive]
-    perr = np.linalg.norm(tr.x_hat[e] - tr.r[e], axis=-1)[alive]
+    held = tr.held[e] if tr.held is not None else np.zeros(alive.shape, dtype=bool)
+    perr_all = np.linalg.norm(tr.x_hat[e] - tr.r[e], axis=-1)
+    perr = perr_all[alive]
+    acted = perr_all[alive & ~tr.fault[e] & ~held]
     clear = tr.clearance[e, alive]
     min_clear = {name: _nanstat(clear[:, j], np.min) for j, name in enumerate(names)}
     switches = np.flatnonzero(np.diff(tr.waypoint[e][alive]) != 0) + 1
@@ -90,10 +93,12 @@ def _episode(tr: Trajectory, e: int, names: Sequence[str]) -> dict:
             "rms": _nanstat(err, lambda a: np.sqrt(np.mean(a * a))),
             "max": _nanstat(err, np.max),
         },
-        "perception_error": {"mean": _nanstat(perr, np.mean), "max": _nanstat(perr, np.max)},
+        "perception_error": {"mean": _nanstat(perr, np.mean), "max": _nanstat(perr, np.max),
+                             "acted_max": _nanstat(acted, np.max)},
         "min_clearance": min_clear,
         "min_clearance_any": _nanstat(clear, np.min) if clear.size else float("nan"),
         "faults": int(tr.fault[e, alive].sum()),
+        "held": int(held[alive].sum()),
         "waypoint_switches": [float(tr.t[idx[s]]) for s in switches],
         "final_waypoint": int(tr.waypoint[e, last]),
     }
@@ -126,8 +131,10 @@ def _aggregate(eps: list[dict], names: Sequence[str]) -> dict:
         "r_err_rms": stats(col("r_err", "rms")),
         "r_err_max": stats(col("r_err", "max")),
         "perception_error_max": stats(col("perception_error", "max")),
+        "perception_error_acted_max": stats(col("perception_error", "acted_max")),
         "min_clearance": {n: _nanstat(col("min_clearance", n), np.min) for n in names},
         "faults": int(sum(ep["faults"] for ep in eps)),
+        "held": int(sum(ep["held"] for ep in eps)),
     }
 
 
@@ -138,7 +145,10 @@ def summarize(run: RunResult) -> dict:
     the final and maximum ``|z_k| = |(x_k - x*_k, u_k - u*_k)|``; the tracking error
     ``|r_k - r*_k|`` (final, mean, RMS, max); the perception error ``|x_hat_k - r_k|``;
     the minimum signed clearance to each obstacle (negative: the vehicle entered it);
-    the number of skipped steps (faults); the waypoint switch times; the status. The
+    the number of skipped steps (faults: the estimate lay where the barrier is undefined)
+    and of held steps (the estimate's confidence was below ``perception.reject_below``),
+    the largest perception error of a step that was taken (``acted_max``); the waypoint
+    switch times; the status. The
     aggregate takes the mean, min and max over episodes; ``timings`` is seconds per phase.
     Non-finite values are ``null``.
     """

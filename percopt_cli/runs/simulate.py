@@ -69,6 +69,9 @@ class Trajectory:
     lambda_k : (K+1,) barrier weight.
     waypoint : (E, K+1) int index of the active waypoint.
     fault : (E, K+1) bool: the step was skipped (estimate where the barrier is undefined).
+    held : optional (E, K+1) bool: the step was held because the estimator's confidence was below
+        ``perception.reject_below`` (the estimate was treated as missing; not a fault).
+    confidence : optional (E, K+1) the estimator's confidence in ``x_hat_k`` (estimators that give one).
     clearance : (E, K+1, n_obs) signed distance of the true position to each obstacle.
     alive : (E, K+1) bool: the episode is still running at sample k.
     status : (E,) 'ok' or the reason the episode ended ('diverged: ...', 'left workspace').
@@ -106,6 +109,8 @@ class Trajectory:
     timings: dict[str, float] = field(default_factory=dict)
     optimum_ok: np.ndarray | None = None
     x0: np.ndarray | None = None
+    held: np.ndarray | None = None
+    confidence: np.ndarray | None = None
 
     @property
     def episodes(self) -> int:
@@ -148,6 +153,8 @@ class _Sample:
     x_hat: np.ndarray
     u: np.ndarray
     fault: np.ndarray
+    held: np.ndarray
+    confidence: np.ndarray | None
     halfplanes: tuple[np.ndarray, np.ndarray]
     u_star: np.ndarray
     x_star: np.ndarray
@@ -166,6 +173,8 @@ class _Recorder:
         self.z, self.r_err = np.empty((E, S)), np.empty((E, S))
         self.waypoint = np.empty((E, S), dtype=np.int64)
         self.fault = np.zeros((E, S), dtype=bool)
+        self.held = np.zeros((E, S), dtype=bool)
+        self.confidence: np.ndarray | None = None
         self.clearance = np.empty((E, S, n_obs))
         self.alive = np.ones((E, S), dtype=bool)
         self.halfplanes = np.empty((E, S, n_obs, 3))
@@ -189,6 +198,11 @@ class _Recorder:
         self.alive[:, k] = state.alive
         self.halfplanes[:, k, :, :2], self.halfplanes[:, k, :, 2] = s.halfplanes
         self.ok[:, k] = s.ok
+        self.held[:, k] = s.held
+        if s.confidence is not None:
+            if self.confidence is None:
+                self.confidence = np.full(self.z.shape, np.nan)
+            self.confidence[:, k] = s.confidence
 
     def trajectory(self, exp: Experiment, state: LoopState, x0: np.ndarray, label: str,
                    timings: dict[str, float]) -> Trajectory:
@@ -201,7 +215,7 @@ class _Recorder:
             lambda_k=loop.cost.lam(np.arange(S)), waypoint=self.waypoint, fault=self.fault,
             clearance=self.clearance, alive=self.alive, status=tuple(state.status), label=label, dense_t=dense_t,
             dense_x=self.dense, halfplanes=self.halfplanes, images=self.images, timings=timings,
-            optimum_ok=self.ok, x0=x0.copy(),
+            optimum_ok=self.ok, x0=x0.copy(), held=self.held, confidence=self.confidence,
         )
 
 
@@ -216,24 +230,39 @@ def reset(exp: Experiment, x0: np.ndarray) -> LoopState:
                      alive=np.ones(E, dtype=bool), status=["ok"] * E)
 
 
-def perceive(estimator: Estimator, frames: np.ndarray | None, pose: np.ndarray) -> np.ndarray:
-    """``x_hat_k (E, 2)`` from the camera images (or the true poses, for a state estimator)."""
-    needs_images = bool(getattr(estimator, "needs_images", False))
-    x_hat = np.asarray(estimator.estimate(frames if needs_images else pose), dtype=np.float64)
-    if x_hat.shape != (pose.shape[0], 2):
-        raise SimulationError(f"the estimator returned shape {list(x_hat.shape)}; expected [{pose.shape[0]}, 2]")
-    return x_hat
+def perceive(estimator: Estimator, frames: np.ndarray | None, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """``x_hat_k (E, 2)`` from the camera images (or the true poses, for a state estimator), and its confidence.
+
+    The confidence ``(E,)`` is the estimator's ``estimate_with_confidence`` where it has one, else None.
+    """
+    obs = frames if bool(getattr(estimator, "needs_images", False)) else pose
+    with_conf = getattr(estimator, "estimate_with_confidence", None)
+    if with_conf is not None:
+        x_hat, conf = with_conf(obs)
+        conf = np.asarray(conf, dtype=np.float64)
+    else:
+        x_hat, conf = estimator.estimate(obs), None
+    x_hat = np.asarray(x_hat, dtype=np.float64)
+    E = pose.shape[0]
+    if x_hat.shape != (E, 2):
+        raise SimulationError(f"the estimator returned shape {list(x_hat.shape)}; expected [{E}, 2]")
+    if conf is not None and conf.shape != (E,):
+        raise SimulationError(f"the estimator returned a confidence of shape {list(conf.shape)}; expected [{E}]")
+    return x_hat, conf
 
 
-def act(exp: Experiment, state: LoopState, x_hat: np.ndarray, k: int):
+def act(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, k: int):
     """Algorithm 1 at sample ``k``: the waypoint, ``F_k`` at ``x_hat``, the projected-gradient step.
 
-    Returns ``(u, fault, geo_hat, (a_hat, b_hat))``; ``geo_hat`` is None where an estimate is
-    not finite (such an estimate has no free space: nan half-planes make its step a fault).
+    Where ``held`` (the estimate was rejected), the estimate counts as missing: the waypoint
+    does not advance on it and ``u_k = u_{k-1}`` (not a fault). Returns ``(u, fault, geo_hat,
+    (a_hat, b_hat))``; ``geo_hat`` is None where an estimate is not finite (such an estimate
+    has no free space: nan half-planes make its step a fault).
     """
     loop = exp.loop
     t_k = k * loop.tau
-    state.waypoint = loop.schedule.update(state.waypoint, t_k, x_hat)
+    seen = np.where(held[:, None], np.nan, x_hat) if held.any() else x_hat
+    state.waypoint = loop.schedule.update(state.waypoint, t_k, seen)
     r_d = loop.schedule.target(state.waypoint)
     if np.all(np.isfinite(x_hat)):
         geo_hat, a_hat, b_hat = loop.free_space(x_hat, t_k)
@@ -243,8 +272,8 @@ def act(exp: Experiment, state: LoopState, x_hat: np.ndarray, k: int):
         b_hat[~np.all(np.isfinite(x_hat), axis=1)] = np.nan
     H, _ = loop.plant.output_map(t_k)
     u, fault = step(state.u_prev, x_hat, k, loop.cost, loop.uc, loop.eta, r_d=r_d, a=a_hat, b=b_hat, H=H)
-    u = np.where(state.alive[:, None], u, state.u_prev)
-    return u, fault & state.alive, geo_hat, (a_hat, b_hat)
+    u = np.where((state.alive & ~held)[:, None], u, state.u_prev)
+    return u, fault & state.alive & ~held, geo_hat, (a_hat, b_hat)
 
 
 def optimum(exp: Experiment, state: LoopState, r: np.ndarray, x_hat: np.ndarray, geo_hat, u: np.ndarray, k: int):
@@ -337,6 +366,7 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
     if x0.ndim != 2 or x0.shape[1] != plant.n:
         raise SimulationError(f"initial states must be (E, {plant.n}) (got shape {list(x0.shape)})")
     E, S = x0.shape[0], exp.loop.horizon + 1
+    reject = float(exp.config.perception.reject_below)
     needs_images = bool(getattr(est, "needs_images", False))
     keep_images = int(min(max(keep_images, 0), E))
     renderer = exp.renderer if (needs_images or keep_images) else None
@@ -357,13 +387,15 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
             if keep_images:
                 rec.keep_images(k, frames, keep_images)
         t1 = time.perf_counter()
-        x_hat = perceive(est, frames, pose)
+        x_hat, conf = perceive(est, frames, pose)
+        held = (conf < reject) & state.alive if (conf is not None and reject > 0) else np.zeros(E, dtype=bool)
         t2 = time.perf_counter()
-        u, fault, geo_hat, halfplanes = act(exp, state, x_hat, k)
+        u, fault, geo_hat, halfplanes = act(exp, state, x_hat, held, k)
         t3 = time.perf_counter()
         u_star, x_star, r_star, ok, geo = optimum(exp, state, r, x_hat, geo_hat, u, k)
         t4 = time.perf_counter()
-        rec.store(k, plant, state, r, _Sample(x_hat=x_hat, u=u, fault=fault, halfplanes=halfplanes, u_star=u_star,
+        rec.store(k, plant, state, r, _Sample(x_hat=x_hat, u=u, fault=fault, held=held, confidence=conf,
+                                              halfplanes=halfplanes, u_star=u_star,
                                               x_star=x_star, r_star=r_star, ok=ok, clearance=geo.clearance))
         state.u_prev = u
         state.u_star_prev = np.where(ok[:, None], u_star, state.u_star_prev)
