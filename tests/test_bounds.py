@@ -15,6 +15,20 @@ from percopt_cli.control import bounds as bd
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ConfigError, ModelError
 
+
+def _derive(cfg, **kw):
+    """derive_constants on the config's built loop (as ``percopt bounds --derive`` does)."""
+    from percopt_cli.control.loop import ControlLoop
+
+    return bd.derive_constants(ControlLoop.from_config(cfg), delta=cfg.bounds.delta, perception=cfg.perception,
+                               given_eps=cfg.bounds.constants.eps, **kw)
+
+
+def _resolve(cfg, **kw):
+    from percopt_cli.control.loop import ControlLoop
+
+    return bd.resolve_inputs(ControlLoop.from_config(cfg), cfg.bounds, cfg.perception, **kw)
+
 BASE = dict(d1=1.0, d2=1.0, d3=2.0, mu=1.0, l_u=0.0, l_x=1.0, l_hu=1.0, sigma_w=0.0, drift=0.05, eps=0.02, z0=1.0)
 SETTINGS = settings(max_examples=60, derandomize=True, deadline=None)
 
@@ -321,13 +335,13 @@ def test_unicycle_contraction_holds_for_the_real_stabilizer():
 
 def test_unicycle_derivation_from_config():
     cfg = load_config(None, ["simulation.tau=0.5", "plant.kappa=2.0", "cost.lambda0=0.01", "bounds.delta=0.1"])
-    vals, src, kappa = bd.derive_constants(cfg, names=("d1", "d2", "d3", "mu", "l_u", "l_x", "l_hu", "sigma_w", "eps"))
+    vals, src, kappa = _derive(cfg, names=("d1", "d2", "d3", "mu", "l_u", "l_x", "l_hu", "sigma_w", "eps"))
     J = bd.unicycle_J(1.0)
     assert vals["d1"] == vals["d2"] == 1.0 and kappa == 2.0
     assert math.exp(-vals["d3"] * 0.5 / 2) == pytest.approx(math.exp(-J), rel=1e-12)
     assert vals["l_x"] == pytest.approx(1 + 0.01 * len(cfg.scene.obstacles) / 0.1 ** 2)
     assert vals["mu"] == 1.0 and vals["l_hu"] == 1.0 and vals["eps"] == 0.0
-    inp = bd.resolve_inputs(cfg.model_copy(update={}), derive=True)
+    inp = _resolve(cfg, derive=True)
     # tau_min through J: at tau_min, exp(-J(kappa tau)) equals corrected c*.
     tmin = bd.tau_min_schur("corrected", inp)
     g = inp.mu / (2 * inp.l_x * inp.l_hu ** 2)
@@ -340,16 +354,16 @@ def test_eps_from_model_json_both_layouts(tmp_path):
         d = tmp_path / f"m{i}"
         d.mkdir()
         (d / "model.json").write_text(json.dumps(meta))
-        vals, src, _ = bd.derive_constants(cfg, model_dir=d, names=("eps",))
+        vals, src, _ = _derive(cfg, model_dir=d, names=("eps",))
         assert vals["eps"] == [0.031, 0.042][i] and "model.json" in src["eps"]
     with pytest.raises(ConfigError, match="needs --model"):
-        bd.derive_constants(cfg, names=("eps",))
+        _derive(cfg, names=("eps",))
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "model.json").write_text("{}")
     with pytest.raises(ModelError, match="eps_hat"):
-        bd.derive_constants(cfg, model_dir=tmp_path / "bad", names=("eps",))
+        _derive(cfg, model_dir=tmp_path / "bad", names=("eps",))
     with pytest.raises(ConfigError, match="gaussian"):
-        bd.derive_constants(load_config(None, ["perception.kind=noisy", "perception.noise_kind=gaussian"]),
+        _derive(load_config(None, ["perception.kind=noisy", "perception.noise_kind=gaussian"]),
                             names=("eps",))
 
 
@@ -358,7 +372,7 @@ def test_lti_sinusoidal_disturbance_derivation():
     cfg = load_config(None, ["plant.kind=lti", f"plant.A={A}", "plant.B=[[1, 0], [0, 1]]", "plant.E=[[1, 0], [0, 1]]",
                              "plant.disturbance.kind=sinusoidal", "plant.disturbance.amplitude=[0.3, 0.4]",
                              "plant.disturbance.frequency=0.5", "cost.barrier=false"])
-    vals, src, _ = bd.derive_constants(cfg, names=("d1", "d2", "d3", "sigma_w"))
+    vals, src, _ = _derive(cfg, names=("d1", "d2", "d3", "sigma_w"))
     P = np.diag([0.5, 0.25])                                  # A^T P + P A = -I
     s = 2 * math.pi * 0.5 * 0.5                               # sup|w'| <= 2 pi f |amplitude|
     g = np.linalg.norm(P @ np.linalg.inv(np.array(A)), 2)

@@ -218,6 +218,7 @@ def test_z0_is_the_first_sample_of_the_bound_sequence_scale():
 def test_exact_constants_match_percopt_derivation(seed):
     """percopt's --derive for an lti config gives the same constants as this file's derivation."""
     from percopt_cli.control.bounds import derive_constants
+    from percopt_cli.control.loop import ControlLoop
     from percopt_cli.core.config import load_config
 
     rng = np.random.default_rng(seed)
@@ -225,8 +226,11 @@ def test_exact_constants_match_percopt_derivation(seed):
     cfg = load_config(None, [
         "plant.kind=lti", f"plant.A={F.tolist()}", f"plant.B={B.tolist()}", "cost.barrier=false",
         "cost.phi.kind=quadratic", "cost.phi.weight=0.5", "perception.kind=noisy", "perception.noise=0.03",
+        # a U_c that holds u_-1 (the loop is built, and checked, before its constants are derived)
+        "controller.Uc.lower=[-1e3, -1e3]", "controller.Uc.upper=[1e3, 1e3]",
     ])
-    vals, src, kappa = derive_constants(cfg, names=("d1", "d2", "d3", "mu", "l_u", "l_x", "l_hu", "sigma_w", "eps"))
+    vals, src, kappa = derive_constants(ControlLoop.from_config(cfg), delta=cfg.bounds.delta, perception=cfg.perception,
+                                        names=("d1", "d2", "d3", "mu", "l_u", "l_x", "l_hu", "sigma_w", "eps"))
     ref, _ = exact_constants(F, B, 0.5, 0.0)
     for name, v in ref.items():
         assert vals[name] == pytest.approx(v, rel=1e-10, abs=1e-12), name

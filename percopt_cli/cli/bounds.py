@@ -16,6 +16,7 @@ from percopt_cli.control.bounds import VARIANTS, BoundReport, compare_with_log, 
 from percopt_cli.core.atomic import atomic_file
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError, DataError, PercoptError, Verdict
+from percopt_cli.runs.experiment import Experiment
 
 DeriveOpt = Annotated[bool, typer.Option("--derive", help="Derive the constants the config leaves out from the plant, cost, perception and schedule.")]
 VariantOpt = Annotated[
@@ -205,7 +206,8 @@ def main(
     if model is not None and not Path(model).is_dir():
         raise ArgumentError(f"--model {model}: not a directory; pass a model directory written by percopt train")
     arrays = read_log(log) if log is not None else None
-    inputs = resolve_inputs(cfg, derive=derive, model_dir=model, log=arrays)
+    exp = Experiment.from_config(cfg, model_dir=model)
+    inputs = resolve_inputs(exp.loop, cfg.bounds, cfg.perception, derive=derive, model_dir=model, log=arrays)
     k_seq = cfg.bounds.k if k is None else k
     if arrays is not None:
         k_seq = max(k_seq, arrays["z_norm"].shape[1] - 1)

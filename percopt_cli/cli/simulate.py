@@ -135,7 +135,8 @@ def main(
     if model is not None and not model.is_dir():
         raise ArgumentError(f"--model {model}: no such directory")
     set_threads(threads)
-    exp = Experiment.from_config(cfg, model_dir=model)  # bad input is reported before any progress bar is drawn
+    exp = Experiment.from_config(cfg, model_dir=model)
+    exp.estimator  # noqa: B018 - bad input (setup, model) is reported before any progress bar is drawn
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
     # run_experiment advances once per sample of each loop: 2 (K + 1) in all.

@@ -15,7 +15,7 @@ perception noise, spare (:data:`STREAM_INITIAL` ...).
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -77,15 +77,16 @@ class Experiment:
     config : the validated experiment file (kept for logs and provenance).
     loop : the control parts (:class:`~percopt_cli.control.loop.ControlLoop`).
     camera : the camera of ``q(x)``.
-    estimator : ``x_hat_k = estimator(zeta_k)``, the one ``perception.kind`` names (or the one given).
     model_dir : the model directory of a network estimator, if any.
+    estimator : ``x_hat_k = estimator(zeta_k)`` (built on first use: a network loads torch).
+    renderer : ``q(x)`` (built on first use: it compiles the drawing kernels).
     """
 
     config: ExperimentConfig
     loop: ControlLoop
     camera: Camera
-    estimator: Estimator
     model_dir: Path | None = None
+    given_estimator: Estimator | None = field(default=None, repr=False)
 
     @classmethod
     def from_config(cls, cfg: ExperimentConfig, *, model_dir: Path | None = None,
@@ -100,17 +101,25 @@ class Experiment:
 
         Raises
         ------
-        SimulationError, ModelError
-            Parts that do not fit together (one line each), a missing or bad model.
+        SimulationError
+            Parts that do not fit together (one line each).
         """
-        loop = ControlLoop.from_config(cfg)
-        est = estimator if estimator is not None else make_estimator(cfg, model_dir)
-        return cls(config=cfg, loop=loop, camera=Camera.from_config(cfg.camera), estimator=est,
-                   model_dir=Path(model_dir) if model_dir is not None else None)
+        return cls(config=cfg, loop=ControlLoop.from_config(cfg), camera=Camera.from_config(cfg.camera),
+                   model_dir=Path(model_dir) if model_dir is not None else None, given_estimator=estimator)
+
+    @functools.cached_property
+    def estimator(self) -> Estimator:
+        """The estimator given to :meth:`from_config`, else the one ``perception.kind`` names (ModelError: bad model)."""
+        if self.given_estimator is not None:
+            return self.given_estimator
+        return make_estimator(self.config, self.model_dir)
 
     def with_estimator(self, estimator: Estimator) -> Experiment:
         """The same experiment seen through another estimator (the perfect-state twin, say)."""
-        return replace(self, estimator=estimator)
+        twin = replace(self, given_estimator=estimator)
+        if "renderer" in self.__dict__:
+            twin.__dict__["renderer"] = self.__dict__["renderer"]  # built once, shared
+        return twin
 
     @functools.cached_property
     def renderer(self) -> Any:

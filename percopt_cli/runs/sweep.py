@@ -521,8 +521,11 @@ def _bounds_point(cfg: ExperimentConfig, bnd: dict[str, Any], log: dict[str, np.
     from percopt_cli.control import bounds as bounds_mod
 
     k = cfg.bounds.k if log is None else max(cfg.bounds.k, log["z_norm"].shape[1] - 1)
-    inp = bounds_mod.resolve_inputs(cfg, derive=bool(bnd.get("derive", True)),
-                                    model_dir=Path(model) if model else None, log=log)
+    from percopt_cli.control.loop import ControlLoop
+
+    inp = bounds_mod.resolve_inputs(ControlLoop.from_config(cfg), cfg.bounds, cfg.perception,
+                                    derive=bool(bnd.get("derive", True)), model_dir=Path(model) if model else None,
+                                    log=log)
     rep = bounds_mod.compute_report(inp, variant="all", k=k)
     out: dict[str, Any] = {}
     for variant in BOUND_VARIANTS:

@@ -1,4 +1,4 @@
-"""Theorem 1 of Cothren et al. (IFAC 2023): constants, conditions, ``r_M1, c_M1`` and the bound.
+"""Theorem 1 of Cothren et al. (IFAC 2023): conditions, ``r_M1, c_M1`` and the bound, from given constants.
 
 Three variants (:data:`VARIANTS`), all computed from one set of constants
 (:class:`BoundInputs`):
@@ -21,51 +21,22 @@ Notation (docs/theory.md derives every line)::
     M3 = [[eta l_x l_hu sqrt(tau) / sqrt d1], [sqrt(d2 / d1) (1 + X) sqrt(tau)]]
     |z_k| <= N1 N2 r c^k |z_0| + N1 r / (1 - c) (|M2| |(drift, eps)| + |M3| sqrt(sigma_w))
 
-The module is pure numpy/scipy; it never prints. The derivation of constants from an
-experiment config (:func:`derive_constants`) is here too, so ``percopt bounds --derive``
-and the tests share it.
+Pure numpy/scipy; it never prints. The constants come from the config or from
+:mod:`.derive`.
 """
 
 from __future__ import annotations
 
-import functools
 import json
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from percopt_cli.core.errors import ConfigError, DataError, ModelError
-
-__all__ = [
-    "CONSTANT_NAMES",
-    "VARIANTS",
-    "BoundInputs",
-    "VariantReport",
-    "BoundReport",
-    "LogComparison",
-    "compute_report",
-    "theorem_matrices",
-    "spectral_norm",
-    "spectral_radius",
-    "schur_2x2",
-    "power_norms",
-    "r_of_c",
-    "choose_c",
-    "lyapunov_r",
-    "c_star",
-    "tau_min_schur",
-    "eta_max_schur",
-    "unicycle_J",
-    "unicycle_tau_for_J",
-    "derive_constants",
-    "resolve_inputs",
-    "compare_with_log",
-    "drift_from_u_star",
-]
+from percopt_cli.control.bounds.contraction import unicycle_tau_for_J
+from percopt_cli.core.errors import ConfigError
 
 CONSTANT_NAMES: tuple[str, ...] = (
     "d1", "d2", "d3", "mu", "l_u", "l_x", "l_hu", "sigma_w", "drift", "eps", "z0",
@@ -429,78 +400,6 @@ def tau_min_schur(variant: str, inp: BoundInputs) -> float | None:
     return max(0.0, (math.log(inp.d2 / inp.d1) - 2 * math.log(cs)) / inp.d3)
 
 
-# --------------------------------------------------------------------------- the unicycle's contraction
-
-
-_PHI_TABLE: dict[float, Any] = {}
-
-
-def _phi_table(t_end: float) -> tuple[np.ndarray, Any]:
-    """``G(t) = int_0^t cos^2 Phi``, ``Phi' = -(Phi + sin Phi)``, ``Phi(0) = pi``, on a grid to ``t_end``."""
-    # One table per 5 s block of t_end (at least 40 s), never a longer one left by an earlier
-    # call: J(T) must not depend on the process's history (a sweep's points give identical
-    # bytes on any worker).
-    t_end = max(40.0, 5.0 * math.ceil(t_end / 5.0))
-    cached = _PHI_TABLE.get(t_end)
-    if cached is not None:
-        return cached
-    from scipy.integrate import solve_ivp
-    from scipy.interpolate import CubicSpline
-
-    grid = np.linspace(0.0, t_end, int(t_end * 2000) + 1)
-
-    def rhs(t, y):
-        return [-(y[0] + math.sin(y[0])), math.cos(y[0]) ** 2]
-
-    sol = solve_ivp(rhs, (0.0, t_end), [math.pi, 0.0], t_eval=grid, rtol=1e-12, atol=1e-14, method="DOP853")
-    G = CubicSpline(grid, sol.y[1])
-    _PHI_TABLE[t_end] = (grid, G)
-    return grid, G
-
-
-def unicycle_J(T: float) -> float:
-    """``J(T) = min_phi0 int_0^T cos^2 phi(s) ds`` along ``phi' = -(phi + sin phi)`` (time ``s = kappa t``).
-
-    The stabilizer gives ``|u - r|' = -kappa cos^2(phi) |u - r|`` and ``phi' = -kappa (phi + sin phi)``,
-    so over one interval ``W`` contracts by ``exp(-J(kappa tau))`` in the worst heading. Every
-    heading lies on the one trajectory ``Phi`` from ``pi`` (the flow is monotone towards 0 and
-    symmetric), so ``J(T) = min_t0 G(t0 + T) - G(t0)`` (``t0 = inf``: ``phi0 = 0``, value ``T``).
-    The worst window straddles ``phi = pi/2``, where ``cos phi = 0`` and ``phi`` moves at speed
-    ``pi/2 + 1``: ``J(T) ~ (pi/2 + 1)^2 T^3 / 12`` for small ``T``.
-    """
-    T = float(T)
-    if T <= 0:
-        return 0.0
-    from scipy.optimize import minimize_scalar
-
-    grid, G = _phi_table(T + 40.0)
-    t0 = grid[grid <= grid[-1] - T]
-    vals = G(t0 + T) - G(t0)
-    i = int(np.argmin(vals))
-    best = float(vals[i])
-    lo, hi = t0[max(i - 1, 0)], t0[min(i + 1, t0.size - 1)]
-    if hi > lo:
-        res = minimize_scalar(lambda s: float(G(s + T) - G(s)), bounds=(lo, hi), method="bounded",
-                              options={"xatol": 1e-12})
-        best = min(best, float(res.fun))
-    return max(0.0, min(best, T))
-
-
-@functools.lru_cache(maxsize=256)
-def unicycle_tau_for_J(target: float) -> float:
-    """The smallest ``T`` with ``J(T) >= target`` (``J`` is increasing): Brent's method.
-
-    Cached per target: a report asks for the same ``c*`` from several variants.
-    """
-    if target <= 0:
-        return 0.0
-    from scipy.optimize import brentq
-
-    hi = max(1.0, target)
-    while unicycle_J(hi) < target:
-        hi *= 2
-    return float(brentq(lambda T: unicycle_J(T) - target, 0.0, hi, xtol=1e-12, rtol=1e-12))
-
 
 # --------------------------------------------------------------------------- reports
 
@@ -620,26 +519,19 @@ class BoundReport:
         return json.dumps(self.to_dict(), indent=2, allow_nan=False)
 
 
-def _variant(name: str, inp: BoundInputs, k_seq: int, m1: float, m2: float) -> VariantReport:
-    none = dict(M1=None, M2=None, M3=None, rho=None, schur=False, schur_margin=None, r_M1=None, c_M1=None,
-                K=None, r_lyap=None, b=None, N1=None, N2=None, transient=None, asymptotic=None, bound=None,
-                certified=False)
-    mats = theorem_matrices(name, inp)
-    if mats is None:
-        return VariantReport(name=name, reason=(
-            f"c_P is undefined: 1 - eta (2 mu - eta l^2) = {inp.c_P_squared:.4g} < 0, which needs mu > l "
-            f"(mu = {inp.mu:.4g}, l = {inp.l:.4g}); the constants are inconsistent"), **none)
-    M1, M2, M3 = mats
-    rho = spectral_radius(M1)
-    schur = rho < 1
-    base = dict(M1=M1, M2=M2, M3=M3, rho=rho, schur=schur, schur_margin=1 - rho)
-    c_P = inp.c_P
+_UNCERTIFIED = dict(r_M1=None, c_M1=None, K=None, r_lyap=None, b=None, N1=None, N2=None, transient=None,
+                    asymptotic=None, bound=None, certified=False)
+
+
+def _failed_conditions(name: str, inp: BoundInputs, rho: float) -> list[str]:
+    """Why a variant certifies nothing at these constants (empty: its conditions hold)."""
     problems = []
+    c_P = inp.c_P
     if c_P >= 1:
         problems.append(
             f"c_P = {c_P:.4g} >= 1: the gradient step does not contract (eta = {inp.eta:.4g} is outside "
             f"(0, 2 mu / l^2) = (0, {2 * inp.mu / inp.l ** 2 if inp.l > 0 else math.inf:.4g}))")
-    if not schur:
+    if not rho < 1:
         fam = "printed" if name == "printed" else "corrected"
         tmin = tau_min_schur(fam, inp)
         emax = eta_max_schur(fam, inp)
@@ -652,53 +544,71 @@ def _variant(name: str, inp: BoundInputs, k_seq: int, m1: float, m2: float) -> V
         tc = inp.tau - math.log(inp.d2 / inp.d1) / inp.d3
         if not tc > 0:
             problems.append(f"the paper's condition tau > log(d2/d1)/d3 fails by {-tc:.4g} s")
-    if problems:
-        return VariantReport(name=name, **base, r_M1=None, c_M1=None, K=None, r_lyap=None, b=None, N1=None,
-                             N2=None, transient=None, asymptotic=None, bound=None, certified=False,
-                             reason="; ".join(problems))
+    return problems
+
+
+def _printed_bound(inp: BoundInputs, M1, M2, M3, ks: np.ndarray, m1: float, m2: float, c: float, r: float):
+    """The paper's bound: ``(r m2 / m1) c^(k+1) |z_0| + b |M3| sigma_w + b |M2| |nu|``, ``b = r c / (m1 (1 + c))``."""
     nu = math.hypot(inp.drift, inp.eps)
-    nM2, nM3 = float(spectral_norm(M2)), float(spectral_norm(M3))
+    b = r * c / (m1 * (1 + c))
+    asym = b * float(spectral_norm(M3)) * inp.sigma_w + b * float(spectral_norm(M2)) * nu
+    return b, r * m2 / m1 * c * inp.z0, asym, r * m2 / m1 * c ** (ks + 1) * inp.z0 + asym
+
+
+def _corrected_bound(inp: BoundInputs, M2, M3, ks: np.ndarray, N1: float, N2: float, c: float, r: float):
+    """``N1 N2 r c^k |z_0| + (N1 r / (1 - c)) (|M2| |nu| + |M3| sqrt(sigma_w))``."""
+    nu = math.hypot(inp.drift, inp.eps)
+    b = N1 * r / (1 - c)
+    trans0 = N1 * N2 * r * inp.z0
+    asym = b * (float(spectral_norm(M2)) * nu + float(spectral_norm(M3)) * math.sqrt(inp.sigma_w))
+    return b, trans0, asym, trans0 * c ** ks + asym
+
+
+def _tight_bound(inp: BoundInputs, M1, M2, M3, k_seq: int, P, Q):
+    """``|P M1^k Q| |z_0| + |P (I - M1)^-1 (M2 nu + M3 sqrt(sigma_w))|``: the corrected recursion summed exactly."""
+    inv = np.linalg.inv(np.eye(2) - M1)
+    b = float(spectral_norm(P @ inv))
+    drive = M2 @ np.array([inp.drift, inp.eps]) + M3[:, 0] * math.sqrt(inp.sigma_w)
+    asym = float(np.linalg.norm(P @ inv @ drive))
+    pw = np.empty((k_seq + 1, 2, 2))
+    pw[0] = np.eye(2)
+    for j in range(1, k_seq + 1):
+        pw[j] = pw[j - 1] @ M1
+    trans = _norm2x2(P @ pw @ Q) * inp.z0
+    return b, float(trans[0]), asym, trans + asym
+
+
+def _variant(name: str, inp: BoundInputs, k_seq: int, m1: float, m2: float) -> VariantReport:
+    """One variant: its matrices, the conditions, ``r(c)`` at the best ``c`` and the bound sequence."""
+    mats = theorem_matrices(name, inp)
+    if mats is None:
+        return VariantReport(name=name, M1=None, M2=None, M3=None, rho=None, schur=False, schur_margin=None,
+                             reason=(f"c_P is undefined: 1 - eta (2 mu - eta l^2) = {inp.c_P_squared:.4g} < 0, which "
+                                     f"needs mu > l (mu = {inp.mu:.4g}, l = {inp.l:.4g}); the constants are "
+                                     "inconsistent"), **_UNCERTIFIED)
+    M1, M2, M3 = mats
+    rho = spectral_radius(M1)
+    base = dict(M1=M1, M2=M2, M3=M3, rho=rho, schur=rho < 1, schur_margin=1 - rho)
+    problems = _failed_conditions(name, inp, rho)
+    if problems:
+        return VariantReport(name=name, **base, **_UNCERTIFIED, reason="; ".join(problems))
     ks = np.arange(k_seq + 1)
     P, Q = output_matrices(inp)
     N1, N2 = float(spectral_norm(P)), float(spectral_norm(Q))
+    objective = (lambda r, c: r * c / (m1 * (1 + c))) if name == "printed" else (lambda r, c: r / (1 - c))
+    c, r, K = choose_c(M1, objective)
+    if K is None:
+        return VariantReport(name=name, **base, **_UNCERTIFIED,
+                             reason=f"rho(M1) = {rho:.8g} is so close to 1 that no certificate index "
+                                    f"K <= {K_MAX} exists for any c in (rho, 1)")
     if name == "printed":
-        c, r, K = choose_c(M1, lambda r, c: r * c / (m1 * (1 + c)))
-        if K is None:
-            return VariantReport(name=name, **base, r_M1=None, c_M1=None, K=None, r_lyap=None, b=None, N1=None,
-                                 N2=None, transient=None, asymptotic=None, bound=None, certified=False,
-                                 reason=f"rho(M1) = {rho:.8g} is so close to 1 that no certificate index "
-                                        f"K <= {K_MAX} exists for any c in (rho, 1)")
-        b = r * c / (m1 * (1 + c))
-        trans0 = r * m2 / m1 * c * inp.z0
-        asym = b * nM3 * inp.sigma_w + b * nM2 * nu
-        bound = r * m2 / m1 * c ** (ks + 1) * inp.z0 + asym
+        b, trans0, asym, bound = _printed_bound(inp, M1, M2, M3, ks, m1, m2, c, r)
         N1 = N2 = None
+    elif name == "corrected":
+        b, trans0, asym, bound = _corrected_bound(inp, M2, M3, ks, N1, N2, c, r)
     else:
-        c, r, K = choose_c(M1, lambda r, c: r / (1 - c))
-        if K is None:
-            return VariantReport(name=name, **base, r_M1=None, c_M1=None, K=None, r_lyap=None, b=None, N1=None,
-                                 N2=None, transient=None, asymptotic=None, bound=None, certified=False,
-                                 reason=f"rho(M1) = {rho:.8g} is so close to 1 that no certificate index "
-                                        f"K <= {K_MAX} exists for any c in (rho, 1)")
-        if name == "corrected":
-            b = N1 * r / (1 - c)
-            trans0 = N1 * N2 * r * inp.z0
-            asym = b * (nM2 * nu + nM3 * math.sqrt(inp.sigma_w))
-            bound = trans0 * c ** ks + asym
-        else:
-            inv = np.linalg.inv(np.eye(2) - M1)
-            b = float(spectral_norm(P @ inv))
-            drive = M2 @ np.array([inp.drift, inp.eps]) + M3[:, 0] * math.sqrt(inp.sigma_w)
-            asym = float(np.linalg.norm(P @ inv @ drive))
-            pw = np.empty((k_seq + 1, 2, 2))
-            pw[0] = np.eye(2)
-            for j in range(1, k_seq + 1):
-                pw[j] = pw[j - 1] @ M1
-            trans = _norm2x2(P @ pw @ Q) * inp.z0
-            trans0 = float(trans[0])
-            bound = trans + asym
-    r_lyap = lyapunov_r(M1, c) if K is not None else None
-    return VariantReport(name=name, **base, r_M1=r, c_M1=c, K=K, r_lyap=r_lyap, b=b, N1=N1, N2=N2,
+        b, trans0, asym, bound = _tight_bound(inp, M1, M2, M3, k_seq, P, Q)
+    return VariantReport(name=name, **base, r_M1=r, c_M1=c, K=K, r_lyap=lyapunov_r(M1, c), b=b, N1=N1, N2=N2,
                          transient=trans0, asymptotic=asym, bound=np.asarray(bound, dtype=np.float64),
                          certified=True, reason="certified")
 
@@ -801,298 +711,3 @@ def drift_from_u_star(u_star: np.ndarray) -> float:
     return float(d.max()) if d.size else 0.0
 
 
-# --------------------------------------------------------------------------- derived constants
-
-
-def _eps_from_model(model_dir: Path) -> tuple[float, str]:
-    path = Path(model_dir) / "model.json"
-    if not path.is_file():
-        raise ModelError(f"{path}: not found; --model must be a model directory written by percopt train")
-    try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelError(f"{path}: cannot read model metadata ({exc.__class__.__name__}: {exc})") from None
-    val = meta.get("eps_hat") if isinstance(meta, dict) else None
-    where = "eps_hat"
-    if val is None and isinstance(meta, dict) and isinstance(meta.get("metrics"), dict):
-        val, where = meta["metrics"].get("eps_hat"), "metrics.eps_hat"
-    if isinstance(val, dict):  # {"value": ..., "confidence": ...}
-        val = val.get("value")
-    if not isinstance(val, (int, float)) or isinstance(val, bool) or not math.isfinite(val) or val < 0:
-        raise ModelError(f"{path}: no usable eps_hat (got {val!r}); retrain, or give bounds.constants.eps")
-    return float(val), f"model: {path} {where}"
-
-
-def _uc_box(cfg, m: int) -> tuple[np.ndarray, np.ndarray] | None:
-    uc = cfg.controller.Uc
-    if uc.kind != "box":
-        return None
-    lo = uc.lower if uc.lower is not None else (list(cfg.scene.workspace.a[:1]) + list(cfg.scene.workspace.b[:1])
-                                               if m == 2 else [-np.inf] * m)
-    hi = uc.upper if uc.upper is not None else (list(cfg.scene.workspace.a[1:]) + list(cfg.scene.workspace.b[1:])
-                                               if m == 2 else [np.inf] * m)
-    return np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-
-
-def derive_constants(cfg, model_dir: Path | None = None, log: Mapping[str, np.ndarray] | None = None,
-                     names: Sequence[str] = CONSTANT_NAMES) -> tuple[dict[str, float], dict[str, str], float | None]:
-    """Derive the constants ``names`` from an experiment config; returns ``(values, sources, kappa)``.
-
-    lti (``x' = A x + B u + E w``, ``r = C x``): ``P`` solves ``A^T P + P A = -I`` (``Q = I``),
-    ``V = (x - h)^T P (x - h)``: ``d1 = lambda_min(P)``, ``d2 = lambda_max(P)``,
-    ``d3 = lambda_min(Q) / lambda_max(P)`` (halved when ``w`` varies, which buys
-    ``sigma_w = 2 |P A^-1 E|^2 sup|w'|^2 / lambda_min(Q)``); ``l_hu = |A^-1 B|``,
-    ``l_x = |C|^2 l_psi``, ``mu = w_phi + sigma_min(H)^2``, ``l_u = w_phi``, ``H = C (-A^-1 B)``.
-
-    unicycle: ``d1 = d2 = 1``, ``d3 = 2 J(kappa tau) / tau`` (so ``c_w = exp(-J)``), ``l_hu = 1``,
-    ``mu = 1 + w_phi``, ``l_x = 1 + lambda0 M / delta^2`` on the region at least ``delta`` from
-    every one of the ``M`` constraints (``1`` without the barrier).
-
-    ``eps`` from ``model_dir/model.json`` (``eps_hat``), else ``perception.noise``; ``drift`` and
-    ``z0`` from ``log`` (keys ``u_star``, ``z_norm``) or from the waypoint schedule.
-    Raises :class:`ConfigError` for a constant with no derivation, naming what to give by hand.
-    """
-    p = cfg.plant
-    tau = cfg.simulation.tau
-    lam0 = cfg.cost.lambda0 if cfg.cost.barrier else 0.0
-    M_con = len(cfg.scene.obstacles)
-    delta = cfg.bounds.delta
-    phi = cfg.cost.phi
-    w_phi = float(phi.weight) if phi.kind == "quadratic" else 0.0
-    l_psi = 1.0 + lam0 * M_con / delta ** 2
-    src_psi = (f"1 + lambda0 M / delta^2 = 1 + {lam0:g} * {M_con} / {delta:g}^2 (barrier Hessian where every "
-               "constraint is >= bounds.delta away)") if lam0 > 0 else "1 (quadratic psi: Hessian I)"
-    vals: dict[str, float] = {}
-    src: dict[str, str] = {}
-    problems: list[str] = []
-    kappa = None
-    dist = p.disturbance
-    amp = np.asarray(dist.amplitude, dtype=np.float64)
-    w_rate = 2 * math.pi * dist.frequency * float(np.linalg.norm(amp)) if dist.kind == "sinusoidal" else 0.0
-
-    if p.kind == "lti":
-        from scipy.linalg import solve_continuous_lyapunov
-
-        A = np.asarray(p.A, dtype=np.float64)
-        B = np.asarray(p.B, dtype=np.float64)
-        n, m = B.shape
-        C = np.asarray(p.C, dtype=np.float64) if getattr(p, "C", None) is not None else np.eye(n)[:2]
-        E = np.asarray(p.E, dtype=np.float64) if p.E is not None else np.zeros((n, amp.shape[0]))
-        P = solve_continuous_lyapunov(A.T, -np.eye(n))
-        P = (P + P.T) / 2
-        ev = np.linalg.eigvalsh(P)
-        AinvB = np.linalg.solve(A, B)
-        H = -C @ AinvB
-        nC = float(spectral_norm(C))
-        sv = np.linalg.svd(H, compute_uv=False)
-        smin = float(sv[-1]) if H.shape[1] <= H.shape[0] else 0.0
-        varying = w_rate > 0 and np.any(E != 0)
-        g = float(spectral_norm(P @ np.linalg.solve(A, E))) if E.size else 0.0
-        vals.update(d1=float(ev[0]), d2=float(ev[-1]), d3=(0.5 if varying else 1.0) / float(ev[-1]))
-        src["d1"] = "derived: lambda_min(P), A^T P + P A = -I (Q = I)"
-        src["d2"] = "derived: lambda_max(P), A^T P + P A = -I (Q = I)"
-        src["d3"] = ("derived: lambda_min(Q) / (2 lambda_max(P)) (half the decay pays for the varying w)"
-                     if varying else "derived: lambda_min(Q) / lambda_max(P), Q = I")
-        vals["sigma_w"] = 2 * g * g * w_rate ** 2 if varying else 0.0
-        src["sigma_w"] = (f"derived: 2 |P A^-1 E|^2 sup|w'|^2 with sup|w'| <= 2 pi f |amplitude| = {w_rate:.4g}"
-                          if varying else "derived: 0 (w is constant)")
-        vals["l_hu"] = float(spectral_norm(AinvB))
-        src["l_hu"] = "derived: |A^-1 B| (Lipschitz constant of h)"
-        vals["l_x"] = nC ** 2 * l_psi
-        src["l_x"] = f"derived: |C|^2 l_psi, l_psi = {src_psi}"
-        vals["mu"] = w_phi + smin ** 2
-        src["mu"] = "derived: w_phi + sigma_min(H)^2, H = C (-A^-1 B) (Hessian of the cost in u)"
-        vals["l_u"] = w_phi
-        src["l_u"] = "derived: phi's weight" if w_phi else "derived: 0 (phi = 0)"
-        eps_scale = 1.0 / nC if nC > 0 else 1.0
-        dH = float(spectral_norm(H.T)) if H.size else 0.0
-        shift = float(spectral_norm(H.T @ C @ np.linalg.solve(A, E))) * w_rate * tau if E.size else 0.0
-    elif p.kind == "unicycle":
-        kappa = float(p.kappa)
-        J = unicycle_J(kappa * tau)
-        vals.update(d1=1.0, d2=1.0)
-        src["d1"] = src["d2"] = "derived: unicycle, V = |r - u|^2"
-        if J <= 0:
-            problems.append(
-                f"bounds.constants.d3: the unicycle's worst-heading contraction J(kappa tau) = 0 at kappa tau = "
-                f"{kappa * tau:.3g}: it certifies nothing; give d3 by hand")
-        else:
-            vals["d3"] = 2 * J / tau
-            src["d3"] = (f"derived: equivalent 2 J(kappa tau) / tau with J({kappa * tau:.4g}) = {J:.6g}, "
-                         f"c_w = exp(-J) = {math.exp(-J):.6g} (worst heading)")
-        if dist.kind == "none" or not np.any(amp != 0):
-            vals["sigma_w"] = 0.0
-            src["sigma_w"] = "derived: 0 (no disturbance)"
-        elif "sigma_w" in names:
-            problems.append(
-                "bounds.constants.sigma_w: no derivation for a unicycle with a disturbance (the drift also "
-                "changes the heading dynamics behind J); give sigma_w by hand")
-        vals["l_hu"] = 1.0
-        src["l_hu"] = "derived: unicycle, h_u(u) = u"
-        vals["l_x"] = l_psi
-        src["l_x"] = f"derived: {src_psi}"
-        vals["mu"] = 1.0 + w_phi
-        src["mu"] = "derived: 1 + w_phi (psi's Hessian >= I, H = I)"
-        vals["l_u"] = w_phi
-        src["l_u"] = "derived: phi's weight" if w_phi else "derived: 0 (phi = 0)"
-        eps_scale = 1.0
-        dH = 1.0
-        shift = 0.0
-        C = np.eye(2)
-        m = 2
-    else:
-        raise ConfigError(f"plant.kind: no derivation of Theorem 1's constants for {p.kind!r}; give "
-                          "bounds.constants.d1, d2, d3, mu, l_u, l_x, l_hu, sigma_w by hand")
-
-    # eps: the perception error bound in the state's units.
-    if "eps" in names:
-        per = cfg.perception
-        if model_dir is not None:
-            eps, s = _eps_from_model(Path(model_dir))
-            vals["eps"], src["eps"] = eps * eps_scale, s
-        elif per.kind == "exact":
-            vals["eps"], src["eps"] = 0.0, "derived: 0 (perception.kind exact)"
-        elif per.kind == "noisy" and per.noise_kind in ("bounded", "bias"):
-            vals["eps"], src["eps"] = per.noise * eps_scale, f"derived: perception.noise ({per.noise_kind})"
-        elif per.kind == "noisy":
-            problems.append("bounds.constants.eps: gaussian perception noise has no bound; give eps by hand")
-        else:
-            problems.append(f"bounds.constants.eps: perception.kind {per.kind} needs --model MODEL_DIR (its "
-                            "model.json eps_hat) or eps by hand")
-        if "eps" in vals and eps_scale != 1.0:
-            src["eps"] += " / |C| (position error in state units)"
-
-    mu = vals["mu"]
-    # drift and z0: from the log where given, else from the schedule.
-    if log is not None and log.get("u_star") is not None:
-        vals["drift"], src["drift"] = drift_from_u_star(log["u_star"]), "log: sup |u*_{k+1} - u*_k|"
-    elif mu > 0:
-        wp = np.asarray(cfg.scene.waypoints, dtype=np.float64)
-        jump = float(np.max(np.linalg.norm(np.diff(wp, axis=0), axis=-1))) if len(wp) > 1 else 0.0
-        vals["drift"] = dH * jump / mu + shift / mu
-        approx = " (approximation: the barrier's and lambda_k's motion of u* is not included)" if lam0 > 0 else ""
-        src["drift"] = (f"derived: |H| max |r_d,i+1 - r_d,i| / mu = {dH:.4g} * {jump:.4g} / {mu:.4g}"
-                        + (" + w's sample-to-sample change" if shift else "") + approx)
-    elif "drift" in names:
-        problems.append("bounds.constants.drift: mu = 0, u* is not unique; give drift by hand")
-
-    if log is not None and log.get("z_norm") is not None:
-        z = np.asarray(log["z_norm"], dtype=np.float64)[..., 0]
-        z = z[np.isfinite(z)]
-        if z.size:
-            vals["z0"], src["z0"] = float(z.max()), "log: max over episodes of |z_0|"
-    if "z0" not in vals and "z0" in names:
-        try:
-            eps_r = vals["eps"] / eps_scale if "eps" in vals else float(cfg.bounds.constants.eps or 0.0) / eps_scale
-            vals["z0"], src["z0"] = _z0_from_config(cfg, C, m, w_phi, l_psi, eps_r, lam0)
-        except ConfigError as exc:
-            problems.extend(exc.problems)
-    missing = [nm for nm in names if nm not in vals and not any(pr.startswith(f"bounds.constants.{nm}:")
-                                                              for pr in problems)]
-    for nm in missing:
-        problems.append(f"bounds.constants.{nm}: no derivation for this config; give it by hand")
-    if problems:
-        raise ConfigError(*problems)
-    return {k: vals[k] for k in names}, {k: src[k] for k in names}, kappa
-
-
-def _z0_from_config(cfg, C: np.ndarray, m: int, w_phi: float, l_psi: float, eps_r: float,
-                    lam0: float) -> tuple[float, str]:
-    """``|z_0|`` of the nominal start: ``u_0`` one exact gradient step from ``u_{-1}``, ``u*_0`` the QP's solution."""
-    from scipy.optimize import lsq_linear
-
-    p = cfg.plant
-    box = _uc_box(cfg, m)
-    if box is None:
-        raise ConfigError("bounds.constants.z0: no derivation with a polygon U_c; give z0 by hand "
-                          "(or pass --log to read it from a run)")
-    lo, hi = box
-    r_d = np.asarray(cfg.scene.waypoints[0], dtype=np.float64)
-    start = np.asarray(cfg.scene.start, dtype=np.float64)
-    t_phi = np.asarray(cfg.cost.phi.target, dtype=np.float64) if cfg.cost.phi.target is not None else np.zeros(m)
-    if p.kind == "lti":
-        A = np.asarray(p.A, dtype=np.float64)
-        B = np.asarray(p.B, dtype=np.float64)
-        n = A.shape[0]
-        E = np.asarray(p.E, dtype=np.float64) if p.E is not None else None
-        w0 = (np.asarray(p.disturbance.amplitude, dtype=np.float64) * (
-            1.0 if p.disturbance.kind == "constant" else math.sin(p.disturbance.phase))
-              if p.disturbance.kind != "none" and E is not None else None)
-        cw = -np.linalg.solve(A, E @ w0) if w0 is not None else np.zeros(n)
-
-        def h(u):
-            return -np.linalg.solve(A, B @ u) + cw
-
-        H = -C @ np.linalg.solve(A, B)
-        if cfg.controller.u0 is not None:
-            u_prev = np.asarray(cfg.controller.u0, dtype=np.float64)
-        else:
-            u_prev = np.linalg.lstsq(H, start[:2] - C @ cw, rcond=None)[0]
-        x0 = np.asarray(p.x0, dtype=np.float64) if p.x0 is not None else h(u_prev)
-    else:
-        H = np.eye(2)
-        cw = np.zeros(2)
-
-        def h(u):
-            return np.asarray(u, dtype=np.float64)
-
-        u_prev = (np.asarray(cfg.controller.u0, dtype=np.float64) if cfg.controller.u0 is not None
-                  else start[:2].copy())
-        x0 = start[:2]
-    # u*_0: min w/2 |u - t|^2 + 1/2 |H u + C cw - r_d|^2 over the box (barrier ignored).
-    Aq = np.vstack([H, math.sqrt(w_phi) * np.eye(m)]) if w_phi > 0 else H
-    bq = np.concatenate([r_d - C @ cw, math.sqrt(w_phi) * t_phi]) if w_phi > 0 else r_d - C @ cw
-    lo_f = np.where(np.isfinite(lo), lo, -np.inf)
-    hi_f = np.where(np.isfinite(hi), hi, np.inf)
-    u_star = lsq_linear(Aq, bq, bounds=(lo_f, hi_f), tol=1e-12, lsmr_tol="auto").x
-    r0 = C @ x0 if p.kind == "lti" else x0
-    grad = w_phi * (u_prev - t_phi) + H.T @ (r0 - r_d)
-    u0 = np.clip(u_prev - cfg.controller.eta * grad, lo, hi)
-    # The estimate's error moves u_0 by at most eta |H| l_psi eps (the projection is non-expansive).
-    du = float(np.linalg.norm(u0 - u_star)) + cfg.controller.eta * float(spectral_norm(H)) * l_psi * eps_r
-    dx = float(np.linalg.norm(x0 - h(u_star)))
-    z0 = math.hypot(dx, du)
-    note = " (approximation: the barrier is ignored)" if lam0 > 0 else ""
-    return z0, ("derived: nominal start, u_0 one gradient step from u_{-1}, u*_0 the box-constrained optimum "
-                "for the first waypoint, plus eta |H| l_psi eps for the perception error" + note)
-
-
-def resolve_inputs(cfg, derive: bool = False, model_dir: Path | None = None,
-                   log: Mapping[str, np.ndarray] | None = None) -> BoundInputs:
-    """The constants of ``cfg.bounds.constants``, the missing ones derived when ``derive``.
-
-    Explicit values win; with ``derive`` the rest come from :func:`derive_constants` (each with
-    its source). Raises :class:`ConfigError` naming every missing constant.
-    """
-    given = cfg.bounds.constants.model_dump()
-    values: dict[str, float | None] = {k: given.get(k) for k in CONSTANT_NAMES}
-    sources = {k: "config: bounds.constants" for k, v in values.items() if v is not None}
-    kappa = None
-    missing = [k for k, v in values.items() if v is None]
-    if log is not None and not derive:
-        # A log supplies the measured drift and |z_0| even without --derive.
-        if values["drift"] is None and log.get("u_star") is not None:
-            values["drift"], sources["drift"] = drift_from_u_star(log["u_star"]), "log: sup |u*_{k+1} - u*_k|"
-        if values["z0"] is None and log.get("z_norm") is not None:
-            z = np.asarray(log["z_norm"], dtype=np.float64)[..., 0]
-            z = z[np.isfinite(z)]
-            if z.size:
-                values["z0"], sources["z0"] = float(z.max()), "log: max over episodes of |z_0|"
-        missing = [k for k, v in values.items() if v is None]
-    if derive and missing:
-        # Derivations of eps, drift, z0 can use constants given by hand (mu, l_x).
-        dv, ds, kappa = derive_constants(cfg, model_dir=model_dir, log=log, names=missing)
-        values.update(dv)
-        sources.update(ds)
-        if values["d3"] is not None and "d3" not in missing:
-            kappa = None  # d3 given by hand: an exponential contraction.
-    elif missing and model_dir is not None and "eps" in missing:
-        eps, s = _eps_from_model(Path(model_dir))
-        values["eps"], sources["eps"] = eps, s
-    return BoundInputs.from_mapping(values, tau=cfg.simulation.tau, eta=cfg.controller.eta, sources=sources,
-                                    unicycle_kappa=kappa)
-
-
-def missing_log_fields(path: Path, what: str) -> DataError:
-    """The error for a run log lacking a field the bound comparison needs."""
-    return DataError(f"{path}: {what}; --log needs a run.mcap written by percopt simulate")

@@ -1,0 +1,320 @@
+"""Theorem 1's constants derived from the built loop (``percopt bounds --derive``; docs/theory.md).
+
+:func:`derive_constants` takes the :class:`~percopt_cli.control.loop.ControlLoop` of an
+experiment (plant, cost, ``U_c``, ``u_{-1}``, schedule, scene, ``tau``, ``eta``) and derives,
+in named steps, the plant's Lyapunov and Lipschitz constants (:func:`lti_constants`,
+:func:`unicycle_constants`), the perception bound ``eps`` (:func:`eps_constant`), the drift
+of the optimum (:func:`drift_constant`) and ``|z_0|`` (:func:`z0_constant`). Each value comes
+with a source string. :func:`resolve_inputs` merges them with the constants given by hand.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from percopt_cli.control.bounds.contraction import unicycle_J
+from percopt_cli.control.bounds.theorem import CONSTANT_NAMES, BoundInputs, drift_from_u_star, spectral_norm
+from percopt_cli.control.controller import Box
+from percopt_cli.control.costs import QuadraticPhi
+from percopt_cli.control.loop import ControlLoop
+from percopt_cli.control.plant import LTI, Unicycle
+from percopt_cli.core.errors import ConfigError, DataError, ModelError
+
+__all__ = ["derive_constants", "resolve_inputs", "lti_constants", "unicycle_constants", "eps_constant",
+           "drift_constant", "z0_constant", "missing_log_fields"]
+
+
+@dataclass(frozen=True)
+class _Scales:
+    """What the plant's derivation hands to the later steps: the cost's curvature and the output map."""
+
+    l_psi: float  # Lipschitz constant of grad psi on the region
+    src_psi: str
+    lam0: float  # barrier weight at k = 0 (0 without the barrier)
+    w_phi: float  # phi's weight
+    eps_scale: float  # position error -> state units (1 / |C|)
+    dH: float  # |H|
+    shift: float  # |H^T C A^-1 E| tau sup|w'| (the optimum's motion from a varying w)
+
+
+def _scales(loop: ControlLoop, delta: float) -> _Scales:
+    cost = loop.cost
+    lam0 = float(cost.lambda0) if cost.psi.barrier else 0.0
+    M_con = loop.scene.n_obstacles
+    w_phi = float(cost.phi.weight) if isinstance(cost.phi, QuadraticPhi) else 0.0
+    l_psi = 1.0 + lam0 * M_con / delta ** 2
+    src_psi = (f"1 + lambda0 M / delta^2 = 1 + {lam0:g} * {M_con} / {delta:g}^2 (barrier Hessian where every "
+               "constraint is >= bounds.delta away)") if lam0 > 0 else "1 (quadratic psi: Hessian I)"
+    return _Scales(l_psi=l_psi, src_psi=src_psi, lam0=lam0, w_phi=w_phi, eps_scale=1.0, dH=1.0, shift=0.0)
+
+
+def _w_rate(dist) -> float:
+    """``sup |w'| <= 2 pi f |amplitude|`` of a sinusoidal drift (0 otherwise)."""
+    if dist.kind != "sinusoidal":
+        return 0.0
+    return 2 * math.pi * float(dist.frequency) * float(np.linalg.norm(dist.amplitude))
+
+
+def lti_constants(loop: ControlLoop, sc: _Scales) -> tuple[dict[str, float], dict[str, str], _Scales]:
+    """``x' = A x + B u + E w``, ``r = C x``: ``A^T P + P A = -I``, ``V = (x - h)^T P (x - h)`` (docs/theory.md)."""
+    from dataclasses import replace
+
+    from scipy.linalg import solve_continuous_lyapunov
+
+    p: LTI = loop.plant
+    A, B, C, E = p.A, p.B, p.C, p.E
+    n = A.shape[0]
+    P = solve_continuous_lyapunov(A.T, -np.eye(n))
+    P = (P + P.T) / 2
+    ev = np.linalg.eigvalsh(P)
+    AinvB = np.linalg.solve(A, B)
+    H = -C @ AinvB
+    nC = float(spectral_norm(C))
+    sv = np.linalg.svd(H, compute_uv=False)
+    smin = float(sv[-1]) if H.shape[1] <= H.shape[0] else 0.0
+    w_rate = _w_rate(p.disturbance)
+    varying = w_rate > 0 and np.any(E != 0)
+    g = float(spectral_norm(P @ np.linalg.solve(A, E))) if E.size else 0.0
+    vals = {"d1": float(ev[0]), "d2": float(ev[-1]), "d3": (0.5 if varying else 1.0) / float(ev[-1]),
+            "sigma_w": 2 * g * g * w_rate ** 2 if varying else 0.0, "l_hu": float(spectral_norm(AinvB)),
+            "l_x": nC ** 2 * sc.l_psi, "mu": sc.w_phi + smin ** 2, "l_u": sc.w_phi}
+    src = {
+        "d1": "derived: lambda_min(P), A^T P + P A = -I (Q = I)",
+        "d2": "derived: lambda_max(P), A^T P + P A = -I (Q = I)",
+        "d3": ("derived: lambda_min(Q) / (2 lambda_max(P)) (half the decay pays for the varying w)"
+               if varying else "derived: lambda_min(Q) / lambda_max(P), Q = I"),
+        "sigma_w": (f"derived: 2 |P A^-1 E|^2 sup|w'|^2 with sup|w'| <= 2 pi f |amplitude| = {w_rate:.4g}"
+                    if varying else "derived: 0 (w is constant)"),
+        "l_hu": "derived: |A^-1 B| (Lipschitz constant of h)",
+        "l_x": f"derived: |C|^2 l_psi, l_psi = {sc.src_psi}",
+        "mu": "derived: w_phi + sigma_min(H)^2, H = C (-A^-1 B) (Hessian of the cost in u)",
+        "l_u": "derived: phi's weight" if sc.w_phi else "derived: 0 (phi = 0)",
+    }
+    shift = float(spectral_norm(H.T @ C @ np.linalg.solve(A, E))) * w_rate * loop.tau if E.size else 0.0
+    sc = replace(sc, eps_scale=1.0 / nC if nC > 0 else 1.0, dH=float(spectral_norm(H.T)) if H.size else 0.0,
+                 shift=shift)
+    return vals, src, sc
+
+
+def unicycle_constants(loop: ControlLoop, sc: _Scales, names: Sequence[str]
+                       ) -> tuple[dict[str, float], dict[str, str], list[str]]:
+    """The stabilized unicycle: ``V = |r - u|^2``, the worst-heading contraction ``J(kappa tau)``, ``H = I``."""
+    p: Unicycle = loop.plant
+    kappa, tau = float(p.kappa), loop.tau
+    J = unicycle_J(kappa * tau)
+    vals: dict[str, float] = {"d1": 1.0, "d2": 1.0}
+    src = {"d1": "derived: unicycle, V = |r - u|^2", "d2": "derived: unicycle, V = |r - u|^2"}
+    problems = []
+    if J <= 0:
+        problems.append(
+            f"bounds.constants.d3: the unicycle's worst-heading contraction J(kappa tau) = 0 at kappa tau = "
+            f"{kappa * tau:.3g}: it certifies nothing; give d3 by hand")
+    else:
+        vals["d3"] = 2 * J / tau
+        src["d3"] = (f"derived: equivalent 2 J(kappa tau) / tau with J({kappa * tau:.4g}) = {J:.6g}, "
+                     f"c_w = exp(-J) = {math.exp(-J):.6g} (worst heading)")
+    dist = p.disturbance
+    if dist.kind == "none" or not np.any(dist.amplitude != 0):
+        vals["sigma_w"], src["sigma_w"] = 0.0, "derived: 0 (no disturbance)"
+    elif "sigma_w" in names:
+        problems.append(
+            "bounds.constants.sigma_w: no derivation for a unicycle with a disturbance (the drift also "
+            "changes the heading dynamics behind J); give sigma_w by hand")
+    vals.update(l_hu=1.0, l_x=sc.l_psi, mu=1.0 + sc.w_phi, l_u=sc.w_phi)
+    src.update(l_hu="derived: unicycle, h_u(u) = u", l_x=f"derived: {sc.src_psi}",
+               mu="derived: 1 + w_phi (psi's Hessian >= I, H = I)",
+               l_u="derived: phi's weight" if sc.w_phi else "derived: 0 (phi = 0)")
+    return vals, src, problems
+
+
+def _eps_from_model(model_dir: Path) -> tuple[float, str]:
+    path = Path(model_dir) / "model.json"
+    if not path.is_file():
+        raise ModelError(f"{path}: not found; --model must be a model directory written by percopt train")
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelError(f"{path}: cannot read model metadata ({exc.__class__.__name__}: {exc})") from None
+    val = meta.get("eps_hat") if isinstance(meta, dict) else None
+    where = "eps_hat"
+    if val is None and isinstance(meta, dict) and isinstance(meta.get("metrics"), dict):
+        val, where = meta["metrics"].get("eps_hat"), "metrics.eps_hat"
+    if isinstance(val, dict):  # {"value": ..., "confidence": ...}
+        val = val.get("value")
+    if not isinstance(val, (int, float)) or isinstance(val, bool) or not math.isfinite(val) or val < 0:
+        raise ModelError(f"{path}: no usable eps_hat (got {val!r}); retrain, or give bounds.constants.eps")
+    return float(val), f"model: {path} {where}"
+
+
+def eps_constant(perception, model_dir: Path | None, eps_scale: float) -> tuple[float | None, str, list[str]]:
+    """The perception error bound in the state's units: the model's ``eps_hat``, 0 (exact) or ``noise`` (bounded)."""
+    if model_dir is not None:
+        eps, s = _eps_from_model(Path(model_dir))
+        value, src = eps * eps_scale, s
+    elif perception.kind == "exact":
+        value, src = 0.0, "derived: 0 (perception.kind exact)"
+    elif perception.kind == "noisy" and perception.noise_kind in ("bounded", "bias"):
+        value, src = perception.noise * eps_scale, f"derived: perception.noise ({perception.noise_kind})"
+    elif perception.kind == "noisy":
+        return None, "", ["bounds.constants.eps: gaussian perception noise has no bound; give eps by hand"]
+    else:
+        return None, "", [f"bounds.constants.eps: perception.kind {perception.kind} needs --model MODEL_DIR (its "
+                          "model.json eps_hat) or eps by hand"]
+    if eps_scale != 1.0:
+        src += " / |C| (position error in state units)"
+    return value, src, []
+
+
+def drift_constant(loop: ControlLoop, sc: _Scales, mu: float, log: Mapping[str, np.ndarray] | None
+                   ) -> tuple[float | None, str]:
+    """``sup_k |u*_{k+1} - u*_k|``: measured in a log, else ``|H| max |r_d,i+1 - r_d,i| / mu`` (+ the drift of ``w``)."""
+    if log is not None and log.get("u_star") is not None:
+        return drift_from_u_star(log["u_star"]), "log: sup |u*_{k+1} - u*_k|"
+    if mu <= 0:
+        return None, ""
+    wp = loop.schedule.waypoints
+    jump = float(np.max(np.linalg.norm(np.diff(wp, axis=0), axis=-1))) if len(wp) > 1 else 0.0
+    approx = " (approximation: the barrier's and lambda_k's motion of u* is not included)" if sc.lam0 > 0 else ""
+    return sc.dH * jump / mu + sc.shift / mu, (
+        f"derived: |H| max |r_d,i+1 - r_d,i| / mu = {sc.dH:.4g} * {jump:.4g} / {mu:.4g}"
+        + (" + w's sample-to-sample change" if sc.shift else "") + approx)
+
+
+def _z0_from_log(log: Mapping[str, np.ndarray] | None) -> float | None:
+    if log is None or log.get("z_norm") is None:
+        return None
+    z = np.asarray(log["z_norm"], dtype=np.float64)[..., 0]
+    z = z[np.isfinite(z)]
+    return float(z.max()) if z.size else None
+
+
+def z0_constant(loop: ControlLoop, sc: _Scales, eps_r: float) -> tuple[float, str]:
+    """``|z_0|`` of the nominal start: ``u_0`` one exact gradient step from ``u_{-1}``, ``u*_0`` the QP's solution."""
+    from scipy.optimize import lsq_linear
+
+    if not isinstance(loop.uc, Box):
+        raise ConfigError("bounds.constants.z0: no derivation with a polygon U_c; give z0 by hand "
+                          "(or pass --log to read it from a run)")
+    lo, hi = loop.uc.lower, loop.uc.upper
+    plant = loop.plant
+    m = plant.m
+    r_d = loop.schedule.waypoints[0]
+    phi = loop.cost.phi
+    t_phi = phi.target if isinstance(phi, QuadraticPhi) else np.zeros(m)
+    H, c = plant.output_map(0.0)  # the steady position is H u + c
+    u_prev = loop.u0
+    x0 = plant.default_x0(loop.start, u_prev)
+    r0 = plant.position(x0[None])[0]
+    w_phi = sc.w_phi
+    # u*_0: min w/2 |u - t|^2 + 1/2 |H u + c - r_d|^2 over the box (barrier ignored).
+    Aq = np.vstack([H, math.sqrt(w_phi) * np.eye(m)]) if w_phi > 0 else H
+    bq = np.concatenate([r_d - c, math.sqrt(w_phi) * t_phi]) if w_phi > 0 else r_d - c
+    u_star = lsq_linear(Aq, bq, bounds=(lo, hi), tol=1e-12, lsmr_tol="auto").x
+    grad = w_phi * (u_prev - t_phi) + H.T @ (r0 - r_d)
+    u0 = np.clip(u_prev - loop.eta * grad, lo, hi)
+    # The estimate's error moves u_0 by at most eta |H| l_psi eps (the projection is non-expansive).
+    du = float(np.linalg.norm(u0 - u_star)) + loop.eta * float(spectral_norm(H)) * sc.l_psi * eps_r
+    x_star = plant.steady_state(u_star[None], 0.0, x0[None])[0]
+    dx = float(plant.state_error(x0[None], x_star[None])[0])
+    note = " (approximation: the barrier is ignored)" if sc.lam0 > 0 else ""
+    return math.hypot(dx, du), ("derived: nominal start, u_0 one gradient step from u_{-1}, u*_0 the box-constrained "
+                                "optimum for the first waypoint, plus eta |H| l_psi eps for the perception error" + note)
+
+
+def derive_constants(loop: ControlLoop, *, delta: float, perception, model_dir: Path | None = None,
+                     log: Mapping[str, np.ndarray] | None = None, given_eps: float | None = None,
+                     names: Sequence[str] = CONSTANT_NAMES) -> tuple[dict[str, float], dict[str, str], float | None]:
+    """Derive the constants ``names`` of a built loop; returns ``(values, sources, kappa)``.
+
+    lti (``x' = A x + B u + E w``, ``r = C x``): ``P`` solves ``A^T P + P A = -I`` (``Q = I``),
+    ``V = (x - h)^T P (x - h)``: ``d1 = lambda_min(P)``, ``d2 = lambda_max(P)``,
+    ``d3 = lambda_min(Q) / lambda_max(P)`` (halved when ``w`` varies, which buys
+    ``sigma_w = 2 |P A^-1 E|^2 sup|w'|^2 / lambda_min(Q)``); ``l_hu = |A^-1 B|``,
+    ``l_x = |C|^2 l_psi``, ``mu = w_phi + sigma_min(H)^2``, ``l_u = w_phi``, ``H = C (-A^-1 B)``.
+
+    unicycle: ``d1 = d2 = 1``, ``d3 = 2 J(kappa tau) / tau`` (so ``c_w = exp(-J)``), ``l_hu = 1``,
+    ``mu = 1 + w_phi``, ``l_x = 1 + lambda0 M / delta^2`` on the region at least ``delta`` from
+    every one of the ``M`` constraints (``1`` without the barrier).
+
+    ``eps`` from ``model_dir/model.json`` (``eps_hat``), else the ``perception`` section; ``drift``
+    and ``z0`` from ``log`` (keys ``u_star``, ``z_norm``) or from the schedule and the start.
+    ``given_eps`` (a hand-given eps) enters the derived ``z0``. Raises :class:`ConfigError` for a
+    constant with no derivation, naming what to give by hand.
+    """
+    sc = _scales(loop, delta)
+    kappa = None
+    if isinstance(loop.plant, LTI):
+        vals, src, sc = lti_constants(loop, sc)
+        problems: list[str] = []
+    elif isinstance(loop.plant, Unicycle):
+        vals, src, problems = unicycle_constants(loop, sc, names)
+        kappa = float(loop.plant.kappa)
+    else:
+        raise ConfigError(f"plant.kind: no derivation of Theorem 1's constants for {type(loop.plant).__name__}; "
+                          "give bounds.constants.d1, d2, d3, mu, l_u, l_x, l_hu, sigma_w by hand")
+    if "eps" in names:
+        eps, s, more = eps_constant(perception, model_dir, sc.eps_scale)
+        problems += more
+        if eps is not None:
+            vals["eps"], src["eps"] = eps, s
+    drift, s = drift_constant(loop, sc, vals["mu"], log)
+    if drift is not None:
+        vals["drift"], src["drift"] = drift, s
+    elif "drift" in names:
+        problems.append("bounds.constants.drift: mu = 0, u* is not unique; give drift by hand")
+    z0 = _z0_from_log(log)
+    if z0 is not None:
+        vals["z0"], src["z0"] = z0, "log: max over episodes of |z_0|"
+    elif "z0" in names:
+        eps_r = vals["eps"] / sc.eps_scale if "eps" in vals else float(given_eps or 0.0) / sc.eps_scale
+        try:
+            vals["z0"], src["z0"] = z0_constant(loop, sc, eps_r)
+        except ConfigError as exc:
+            problems.extend(exc.problems)
+    for nm in names:
+        if nm not in vals and not any(pr.startswith(f"bounds.constants.{nm}:") for pr in problems):
+            problems.append(f"bounds.constants.{nm}: no derivation for this config; give it by hand")
+    if problems:
+        raise ConfigError(*problems)
+    return {k: vals[k] for k in names}, {k: src[k] for k in names}, kappa
+
+
+def resolve_inputs(loop: ControlLoop, bounds, perception, derive: bool = False, model_dir: Path | None = None,
+                   log: Mapping[str, np.ndarray] | None = None) -> BoundInputs:
+    """The constants of the ``bounds`` section, the missing ones derived when ``derive``.
+
+    Explicit values win; with ``derive`` the rest come from :func:`derive_constants` (each with
+    its source). A log supplies the measured drift and ``|z_0|`` even without ``derive``.
+    Raises :class:`ConfigError` naming every missing constant.
+    """
+    given = bounds.constants.model_dump()
+    values: dict[str, float | None] = {k: given.get(k) for k in CONSTANT_NAMES}
+    sources = {k: "config: bounds.constants" for k, v in values.items() if v is not None}
+    kappa = None
+    if log is not None and not derive:
+        if values["drift"] is None and log.get("u_star") is not None:
+            values["drift"], sources["drift"] = drift_from_u_star(log["u_star"]), "log: sup |u*_{k+1} - u*_k|"
+        if values["z0"] is None and (z0 := _z0_from_log(log)) is not None:
+            values["z0"], sources["z0"] = z0, "log: max over episodes of |z_0|"
+    missing = [k for k, v in values.items() if v is None]
+    if derive and missing:
+        dv, ds, kappa = derive_constants(loop, delta=bounds.delta, perception=perception, model_dir=model_dir,
+                                         log=log, given_eps=values["eps"], names=missing)
+        values.update(dv)
+        sources.update(ds)
+        if "d3" not in missing:
+            kappa = None  # d3 given by hand: an exponential contraction.
+    elif missing and model_dir is not None and "eps" in missing:
+        values["eps"], sources["eps"] = _eps_from_model(Path(model_dir))
+    return BoundInputs.from_mapping(values, tau=loop.tau, eta=loop.eta, sources=sources, unicycle_kappa=kappa)
+
+
+def missing_log_fields(path: Path, what: str) -> DataError:
+    """The error for a run log lacking a field the bound comparison needs."""
+    return DataError(f"{path}: {what}; --log needs a run.mcap written by percopt simulate")
