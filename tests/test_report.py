@@ -11,7 +11,8 @@ from matplotlib.figure import Figure
 from test_runlog import K1, synthetic_run
 
 from percopt_cli.io.runlog import read_run, write_run
-from percopt_cli.runs.report import error_figure, obstacle_labels, summarize, trajectory_figure
+from percopt_cli.runs.experiment import Experiment
+from percopt_cli.runs.report import error_figure, obstacle_labels, save_figure, summarize, trajectory_figure
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +90,7 @@ def _blank_like(img, tmp_path):
 
 def test_trajectory_figure_draws_map_paths_and_stars(synth, tmp_path):
     run, cfg = synth
-    path = trajectory_figure(run, cfg, tmp_path / "trajectory.png")
+    path = save_figure(trajectory_figure(run, Experiment.from_config(cfg)), tmp_path / "trajectory.png")
     img = _pixels(path)
     blank = _blank_like(img, tmp_path)
     assert img.shape == blank.shape
@@ -100,17 +101,17 @@ def test_trajectory_figure_draws_map_paths_and_stars(synth, tmp_path):
     assert red.sum() > 100  # the waypoint stars
     assert blue.sum() > 50  # the path with perception
     # Deterministic: the same run gives the same bytes.
-    again = trajectory_figure(run, cfg, tmp_path / "again.png")
+    again = save_figure(trajectory_figure(run, Experiment.from_config(cfg)), tmp_path / "again.png")
     assert again.read_bytes() == path.read_bytes()
 
 
 def test_error_figure_differs_with_the_data(synth, tmp_path):
     run, cfg = synth
-    a = error_figure(run, tmp_path / "a.png")
+    a = save_figure(error_figure(run), tmp_path / "a.png")
     img = _pixels(a)
     blank = _blank_like(img, tmp_path)
     assert np.mean(np.any(np.abs(img[..., :3] - blank[..., :3]) > 0.05, axis=-1)) > 0.02
     other = synthetic_run(seed=11)[0]
-    b = error_figure(other, tmp_path / "b.png")
+    b = save_figure(error_figure(other), tmp_path / "b.png")
     assert a.read_bytes() != b.read_bytes()
-    assert error_figure(run, tmp_path / "c.png").read_bytes() == a.read_bytes()
+    assert save_figure(error_figure(run), tmp_path / "c.png").read_bytes() == a.read_bytes()

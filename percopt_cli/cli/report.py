@@ -40,6 +40,8 @@ def main(run_dir: RunDirArg, salvage: SalvageOpt = False) -> None:
     the summary table. Exit 0 when every episode ended ok, 1 otherwise, 2 when the file
     is missing, not MCAP, truncated or corrupt (unless --salvage)."""
     from percopt_cli.io.runlog import read_run
+    from percopt_cli.perception.estimators import ExactEstimator
+    from percopt_cli.runs.experiment import Experiment
     from percopt_cli.runs.report import summarize, write_figures
 
     run_dir = Path(run_dir)
@@ -64,7 +66,7 @@ def main(run_dir: RunDirArg, salvage: SalvageOpt = False) -> None:
     try:
         with atomic_file(out / "summary.json") as tmp:
             tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        write_figures(log.run, cfg, out)
+        write_figures(log.run, Experiment.from_config(cfg, estimator=ExactEstimator()), out)
     except OSError as exc:
         raise ArgumentError(f"{out}: cannot write the report there ({exc.strerror or exc})") from None
     run = log.run

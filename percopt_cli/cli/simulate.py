@@ -147,7 +147,7 @@ def main(
         with progress_bar("log", total=run.perception.samples, unit="samples") as advance:
             write_run(tmp / "run.mcap", run, cfg, model_hash=model_hash(model), progress=advance)
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        write_figures(run, cfg, tmp)
+        write_figures(run, exp, tmp)
     finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
                     f"{run.perception.samples - 1} samples of tau = {cfg.simulation.tau} s",
            f"wrote {out}/run.mcap, summary.json, trajectory.png, error.png")

@@ -12,18 +12,17 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from percopt_cli.core.atomic import atomic_file
 from percopt_cli.core.config import ExperimentConfig
+from percopt_cli.runs.experiment import Experiment
 from percopt_cli.runs.simulate import RunResult, Trajectory
-from percopt_cli.world.camera import Camera
-from percopt_cli.world.scene import Scene
 
 __all__ = ["SUMMARY_FORMAT", "summarize", "obstacle_labels", "trajectory_figure", "error_figure", "diverged",
-           "write_figures"]
+           "write_figures", "save_figure"]
 
 #: Version of the summary.json layout.
 SUMMARY_FORMAT = 1
@@ -183,6 +182,10 @@ def diverged(summary: dict) -> int:
 # --------------------------------------------------------------------------- figures
 
 
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+
 def _figure(w: float, h: float):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -200,29 +203,9 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def background(cfg: ExperimentConfig, size: int = 256) -> tuple[np.ndarray, tuple[float, float, float, float]]:
-    """RGB image ``(H, W, 3)`` of the map and its extent (a_min, a_max, b_min, b_max).
-
-    The renderer's background when :mod:`percopt_cli.imaging.render` provides one, else the road
-    coverage of the scene drawn as asphalt on grass.
-    """
-    cam_cfg = cfg.camera
-    try:
-        from percopt_cli.imaging.render import Renderer  # the gen-data renderer, when present
-
-        bg = np.asarray(Renderer.from_config(cfg).background)
-        cam = Camera.from_config(cam_cfg)
-        if bg.ndim == 3 and bg.shape[2] >= 3:
-            a0, a1, b0, b1 = cam.bounds
-            return bg[..., :3].astype(np.uint8), (a0, a1, b0, b1)
-    except Exception:  # noqa: BLE001 - fall back to the plain drawing below
-        pass
-    cam = Camera(size=size, center=tuple(cam_cfg.center), extent=cam_cfg.extent)
-    cover = Scene.from_config(cfg.scene).road_coverage(cam, supersample=2)[..., None]
-    grass = np.array([96, 140, 70], dtype=np.float64)
-    asphalt = np.array([110, 110, 115], dtype=np.float64)
-    img = (grass * (1 - cover) + asphalt * cover).astype(np.uint8)
-    return img, cam.bounds
+def background(exp: Experiment) -> tuple[np.ndarray, tuple[float, float, float, float]]:
+    """RGB image ``(H, W, 3)`` of the map (the renderer's background) and its extent (a_min, a_max, b_min, b_max)."""
+    return np.asarray(exp.renderer.background)[..., :3].astype(np.uint8), exp.camera.bounds
 
 
 def _path(tr: Trajectory, e: int) -> np.ndarray:
@@ -237,17 +220,17 @@ def _path(tr: Trajectory, e: int) -> np.ndarray:
     return tr.r[e, tr.alive[e]]
 
 
-def trajectory_figure(run: RunResult, cfg: ExperimentConfig, path: str | Path, max_episodes: int = 50) -> Path:
+def trajectory_figure(run: RunResult, exp: Experiment, max_episodes: int = 50) -> Figure:
     """The paper's Fig. 2: the map, the waypoints (red stars), the obstacles and the paths
     of the loop with perception (blue) and with perfect state (yellow), every episode up
-    to ``max_episodes`` (episode 0 drawn boldest). Written as PNG to ``path``."""
+    to ``max_episodes`` (episode 0 drawn boldest). Returns the matplotlib ``Figure``."""
     from matplotlib.patches import Circle, Polygon
 
     fig = _figure(6.0, 6.0)
     ax = fig.add_subplot(1, 1, 1)
-    img, (a0, a1, b0, b1) = background(cfg)
+    img, (a0, a1, b0, b1) = background(exp)
     ax.imshow(img, extent=(a0, a1, b0, b1), origin="upper", interpolation="nearest")
-    scene = Scene.from_config(cfg.scene)
+    scene = exp.loop.scene
     for obs in scene.obstacle_arrays(0.0):
         if obs["kind"] == "disc":
             ax.add_patch(Circle(tuple(obs["center"]), obs["radius"], facecolor="#2d6a2d", edgecolor="black",
@@ -268,11 +251,11 @@ def trajectory_figure(run: RunResult, cfg: ExperimentConfig, path: str | Path, m
                 ax.plot(p[-1, 0], p[-1, 1], marker="x", color="black", ms=8, zorder=4)
     start = run.perception.r[:n, 0]
     ax.plot(start[:, 0], start[:, 1], "o", color="white", mec="black", ms=5, label="start", zorder=4)
-    wp = np.asarray(cfg.scene.waypoints, dtype=np.float64)
+    wp = scene.waypoints
     ax.plot(wp[:, 0], wp[:, 1], "*", color="red", mec="darkred", ms=14, label="waypoints $r_{d,k}$", zorder=5)
     for i, w in enumerate(wp):
         ax.annotate(str(i), (w[0], w[1]), textcoords="offset points", xytext=(6, 6), color="white", fontsize=8)
-    ws = cfg.scene.workspace
+    ws = scene.config.workspace
     ax.set_xlim(*ws.a)
     ax.set_ylim(*ws.b)
     ax.set_aspect("equal")
@@ -281,12 +264,12 @@ def trajectory_figure(run: RunResult, cfg: ExperimentConfig, path: str | Path, m
     ax.set_title(f"Closed loop: {run.perception.episodes} episode(s), {run.perception.samples - 1} samples")
     ax.legend(loc="upper left", fontsize=8, framealpha=0.85)
     fig.tight_layout()
-    return _save(fig, path)
+    return fig
 
 
-def error_figure(run: RunResult, path: str | Path, max_episodes: int = 50) -> Path:
+def error_figure(run: RunResult, max_episodes: int = 50) -> Figure:
     """The paper's Fig. 3: ``|r(t) - r*(t)|`` at the samples for both loops (episode 0
-    bold, others thin), with the waypoint switches of episode 0 as dotted lines."""
+    bold, others thin), with the waypoint switches of episode 0 as dotted lines. Returns the ``Figure``."""
     fig = _figure(7.0, 3.6)
     ax = fig.add_subplot(1, 1, 1)
     n = min(run.perception.episodes, max_episodes)
@@ -308,10 +291,15 @@ def error_figure(run: RunResult, path: str | Path, max_episodes: int = 50) -> Pa
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
+    return fig
+
+
+def save_figure(fig: Figure, path: str | Path) -> Path:
+    """Write a figure as PNG, atomically; the same figure gives the same bytes."""
     return _save(fig, path)
 
 
-def write_figures(run: RunResult, cfg: ExperimentConfig, out_dir: str | Path) -> list[Path]:
+def write_figures(run: RunResult, exp: Experiment, out_dir: str | Path) -> list[Path]:
     """``trajectory.png`` and ``error.png`` of the run into ``out_dir``."""
     out = Path(out_dir)
-    return [trajectory_figure(run, cfg, out / "trajectory.png"), error_figure(run, out / "error.png")]
+    return [_save(trajectory_figure(run, exp), out / "trajectory.png"), _save(error_figure(run), out / "error.png")]
