@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO := demo-out
 
-.PHONY: install demo test lint bench clean
+.PHONY: install demo test lint bench clean schema
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PY) -m venv $(VENV)
@@ -23,6 +23,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests
+
+schema: $(STAMP)
+	$(BIN)/percopt config schema > configs/schema.json
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=schema.json
 # The paper's easy images (Cothren et al., IFAC 2023, Sec. 5): the roundabout experiment
 # of configs/roundabout.yaml rendered at `render.difficulty: paper` -- one red square on
 # a green and grey background, light brightness/contrast jitter, sensor noise and a few
@@ -90,12 +91,7 @@ dataset:
   cells: {nx: 20, ny: 20, min_road_fraction: 0.3}
 
 model:
-  preset: default
-  head: heatmap
-  width: 16
-  depth: [1, 1, 1]
-  stem: conv
-  stem_stride: 2
+  preset: default   # fills head, width, depth, stem, stem_stride (`percopt config show` prints them)
   heading: false
 
 train:

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=schema.json
 # The paper's example (Cothren et al., IFAC 2023, Sec. 5): a unicycle behind a
 # low-level stabilizer drives through a roundabout to five waypoints, avoiding the
 # island and a parked object, with a camera image read by a neural network.
@@ -89,12 +90,7 @@ dataset:
   cells: {nx: 20, ny: 20, min_road_fraction: 0.3}
 
 model:
-  preset: default
-  head: heatmap
-  width: 16
-  depth: [1, 1, 1]
-  stem: conv
-  stem_stride: 2
+  preset: default   # fills head, width, depth, stem, stem_stride (`percopt config show` prints them)
   heading: false
 
 train:

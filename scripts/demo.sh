@@ -14,7 +14,7 @@ $P train "$CFG" --data "$OUT/data" --out "$OUT/model" --budget 60s
 echo "== 3/5 simulate: the network in the loop, 4 episodes"
 $P simulate "$CFG" --model "$OUT/model" --out "$OUT/run" --episodes 4 --set perception.kind=network
 echo "== 4/5 report: figures and summary again from run.mcap alone"
-$P report "$OUT/run"
+$P report "$OUT/run" --force
 echo "== 5/5 bounds: Theorem 1 with derived constants, checked against the run"
 rc=0
 $P bounds "$CFG" --derive --model "$OUT/model" --log "$OUT/run/run.mcap" --variant all || rc=$?

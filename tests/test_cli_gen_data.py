@@ -114,3 +114,23 @@ def test_unwritable_parent(tmp_path):
         _one_error(_run(CONFIG, "--out", ro / "d", "--n", 5), "is not writable")
     finally:
         ro.chmod(0o755)
+
+
+def test_gen_data_and_config_show_speak_json(tmp_path):
+    """--json: one JSON object on stdout that says what was written (and the resolved config)."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from percopt_cli.cli.main import app
+
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "roundabout.yaml"
+    r = CliRunner().invoke(app, ["gen-data", str(cfg), "--out", str(tmp_path / "d"), "--n", "40", "--workers", "1",
+                                 "--set", "render.difficulty=paper", "--json"])
+    assert r.exit_code == 0, r.stderr
+    got = json.loads(r.stdout)
+    assert got["out"] == str(tmp_path / "d") and got["n"] == 40 and got["image_shape"] == [64, 64, 3]
+    r = CliRunner().invoke(app, ["gen-data", "--verify", str(tmp_path / "d"), "--json"])
+    assert r.exit_code == 0 and json.loads(r.stdout)["ok"] is True
+    r = CliRunner().invoke(app, ["config", "show", str(cfg), "--json", "--set", "camera.size=32"])
+    assert r.exit_code == 0 and json.loads(r.stdout)["camera"]["size"] == 32

@@ -78,10 +78,22 @@ def test_report_rebuilds_the_same_summary_and_figures(run_dir, tmp_path):
         assert rebuilt["loops"][loop].pop("timings") == {}
         original["loops"][loop].pop("timings")
     assert rebuilt == original
+    # The report exists now: rewriting it needs --force (one line, nothing changed).
+    before = (copy / "summary.json").read_bytes()
+    r = invoke("report", copy)
+    assert r.exit_code == 2 and error_lines(r) == [
+        f"error: {copy / 'summary.json'}: exists (report outputs: summary.json, trajectory.png, error.png); "
+        "pass --force to rewrite the report, or --out DIR to write it elsewhere"]
+    assert (copy / "summary.json").read_bytes() == before
     # With simulate's summary.json beside it, report keeps its timings: the same bytes.
     (copy / "summary.json").write_bytes((out / "summary.json").read_bytes())
-    assert invoke("report", copy).exit_code == 0
+    assert invoke("report", copy, "--force").exit_code == 0
     assert (copy / "summary.json").read_bytes() == (out / "summary.json").read_bytes()
+    # --out writes elsewhere; --json prints the summary
+    r = invoke("report", copy, "--out", tmp_path / "elsewhere", "--json")
+    assert r.exit_code == 0, r.stderr
+    assert json.loads(r.stdout)["out"] == str(tmp_path / "elsewhere")
+    assert {p.name for p in (tmp_path / "elsewhere").iterdir()} == {"summary.json", "trajectory.png", "error.png"}
 
 
 def test_existing_out_is_refused_without_force(run_dir):
@@ -130,7 +142,7 @@ def test_a_diverged_episode_is_exit_1_with_outputs_written(tmp_path, monkeypatch
     assert "perception episode 2: diverged: state is not finite" in result.stderr
     assert "verdict: 1 episode(s) did not end ok" in result.stderr
     assert {p.name for p in out.iterdir()} == FILES
-    assert invoke("report", out).exit_code == 1
+    assert invoke("report", out, "--force").exit_code == 1
 
 
 def test_report_refuses_missing_non_mcap_and_truncated_files(run_dir, tmp_path):
@@ -174,3 +186,13 @@ def test_report_salvage_redraws_from_the_readable_part(tmp_path):
     assert 0 < n < summary["salvaged"]["samples_total"] == 21
     assert summary["samples"] == n
     assert (d / "trajectory.png").stat().st_size > 0 and (d / "error.png").stat().st_size > 0
+
+
+def test_simulate_json_is_the_summary(tmp_path):
+    out = tmp_path / "run"
+    r = invoke("simulate", CONFIG, "--out", out, *TINY, "--json")
+    assert r.exit_code == 0, r.stderr
+    got = json.loads(r.stdout)
+    assert got["out"] == str(out)
+    written = json.loads((out / "summary.json").read_text())
+    assert {k: v for k, v in got.items() if k != "out"} == written

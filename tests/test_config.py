@@ -132,3 +132,43 @@ def test_every_config_field_is_documented():
 
     walk(ExperimentConfig, "")
     assert not missing, f"config fields without a description: {missing}"
+
+
+def test_shipped_configs_point_at_the_committed_schema_and_it_is_current():
+    """configs/*.yaml start with a yaml-language-server line; configs/schema.json is `percopt config schema`."""
+    res = CliRunner().invoke(app, ["config", "schema"])
+    assert res.exit_code == 0
+    committed = (ROOT / "configs" / "schema.json").read_text()
+    assert json.loads(committed) == json.loads(res.stdout), "configs/schema.json is stale: run `make schema`"
+    for path in sorted((ROOT / "configs").glob("*.yaml")):
+        first = path.read_text().splitlines()[0]
+        assert first == "# yaml-language-server: $schema=schema.json", f"{path.name}: first line is {first!r}"
+        load_config(path)
+
+
+def test_an_empty_file_is_an_error_not_the_defaults(tmp_path):
+    assert _problems(_write(tmp_path, "")) == (f"{tmp_path / 'x.yaml'}: empty file; write `{{}}` for the built-in defaults",)
+    assert _problems(_write(tmp_path, "# only a comment\n")) == (
+        f"{tmp_path / 'x.yaml'}: empty file; write `{{}}` for the built-in defaults",)
+    assert config_to_dict(load_config(_write(tmp_path, "{}\n"))) == config_to_dict(ExperimentConfig())
+
+
+def test_a_model_preset_fills_its_fields_and_a_conflicting_field_is_an_error(tmp_path):
+    from percopt_cli.core.config import MODEL_PRESETS
+
+    cfg = load_config(CONFIG)
+    spec = MODEL_PRESETS["default"]
+    shown = yaml.safe_load(config_to_yaml(cfg))["model"]
+    assert {k: shown[k] for k in spec} == spec  # config show prints what the model uses
+    tiny = load_config(CONFIG, ["model.preset=tiny"])
+    assert tiny.model.width == MODEL_PRESETS["tiny"]["width"] and tiny.model.depth == MODEL_PRESETS["tiny"]["depth"]
+    # a field equal to the preset's is fine; a different one names the conflict and the fix
+    assert load_config(CONFIG, ["model.width=32"]).model.width == 32
+    problems = _problems(CONFIG, ["model.width=16"])
+    assert len(problems) == 1 and "width 16 conflicts with preset default (width 32)" in problems[0]
+    assert "set model.preset: custom" in problems[0]
+    custom = load_config(_write(tmp_path, "model: {preset: custom, width: 24}\n")).model
+    assert (custom.width, custom.head, custom.depth) == (24, "heatmap", [1, 1, 1])
+    # the resolved section loads back to itself
+    again = load_config(_write(tmp_path, config_to_yaml(cfg)))
+    assert config_to_dict(again) == config_to_dict(cfg)

@@ -21,15 +21,15 @@ from percopt_cli.runs.experiment import Experiment
 DeriveOpt = Annotated[bool, typer.Option("--derive", help="Derive the constants the config leaves out from the plant, cost, perception and schedule.")]
 VariantOpt = Annotated[
     Optional[str],
-    typer.Option("--variant", help="printed | corrected | tight | all (default: bounds.variant, itself 'corrected')."),
+    typer.Option("--variant", metavar="NAME", help="printed | corrected | tight | all (default: bounds.variant, itself 'corrected')."),
 ]
 LogOpt = Annotated[
     Optional[Path],
-    typer.Option("--log", help="RUN_DIR/run.mcap of percopt simulate: compare its |z_k| with the bound; writes bounds.png next to it."),
+    typer.Option("--log", metavar="RUN.mcap", help="RUN_DIR/run.mcap of percopt simulate: compare its |z_k| with the bound; writes bounds.png next to it."),
 ]
-ModelOpt = Annotated[Optional[Path], typer.Option("--model", help="Model directory: eps is its model.json eps_hat.")]
+ModelOpt = Annotated[Optional[Path], typer.Option("--model", metavar="DIR", help="Model directory: eps is its model.json eps_hat.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of tables.")]
-KOpt = Annotated[Optional[int], typer.Option("--k", min=0, help="Length of the bound sequence (default: bounds.k).")]
+KOpt = Annotated[Optional[int], typer.Option("--k", metavar="K", min=0, help="Length of the bound sequence (default: bounds.k).")]
 
 
 def read_log(path: Path) -> dict[str, np.ndarray]:

@@ -26,16 +26,17 @@ from percopt_cli.core.errors import PercoptError
 console = Console()
 err_console = Console(stderr=True, highlight=False, soft_wrap=True)
 
-ConfigArg = Annotated[Path, typer.Argument(help="Experiment YAML file.", show_default=False)]
+ConfigArg = Annotated[Path, typer.Argument(help="Experiment YAML file.", show_default=False, metavar="CONFIG")]
 SetOpt = Annotated[
     Optional[list[str]],
-    typer.Option("--set", help="Override a config value: section.key=value (value parsed as YAML). Repeatable."),
+    typer.Option("--set", metavar="KEY=VALUE", help="Override a config value: section.key=value (value parsed as YAML). Repeatable."),
 ]
-SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="Root seed (replaces the config's seed).")]
+SeedOpt = Annotated[Optional[int], typer.Option("--seed", metavar="N", help="Root seed (replaces the config's seed).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Replace an existing output.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable JSON summary on stdout (instead of tables).")]
 ThreadsOpt = Annotated[
     Optional[int],
-    typer.Option("--threads", min=1, help="Threads for numpy/torch/OpenCV (default: the number of cores)."),
+    typer.Option("--threads", metavar="N", min=1, help="Threads for numpy/torch/OpenCV (default: the number of cores)."),
 ]
 
 

@@ -6,17 +6,20 @@ import json
 
 import typer
 
-from percopt_cli.cli.common import ConfigArg, SeedOpt, SetOpt, console, handle_errors
-from percopt_cli.core.config import ExperimentConfig, config_to_yaml, load_config
+from percopt_cli.cli.common import ConfigArg, JsonOpt, SeedOpt, SetOpt, console, handle_errors
+from percopt_cli.core.config import ExperimentConfig, config_to_dict, config_to_yaml, load_config
 
 app = typer.Typer(help="Inspect experiment files.", no_args_is_help=True)
 
 
 @app.command("show")
 @handle_errors
-def show(config: ConfigArg, set_: SetOpt = None, seed: SeedOpt = None) -> None:
-    """Print the resolved experiment (defaults filled in, overrides applied) as YAML."""
+def show(config: ConfigArg, set_: SetOpt = None, seed: SeedOpt = None, as_json: JsonOpt = False) -> None:
+    """Print the resolved experiment (defaults and presets filled in, overrides applied) as YAML (or JSON)."""
     cfg = load_config(config, set_, seed)
+    if as_json:
+        typer.echo(json.dumps(config_to_dict(cfg), indent=2))
+        return
     typer.echo(config_to_yaml(cfg), nl=False)
 
 

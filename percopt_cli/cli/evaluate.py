@@ -14,15 +14,15 @@ from percopt_cli.cli.train import _print_metrics, print_eps
 
 @handle_errors
 def main(
-    model_dir: Annotated[Path, typer.Argument(help="Model directory (from `percopt train`).", show_default=False)],
-    data: Annotated[Path, typer.Option("--data", help="Dataset directory to evaluate on.", show_default=False)],
+    model_dir: Annotated[Path, typer.Argument(help="Model directory (from `percopt train`).", show_default=False, metavar="MODEL_DIR")],
+    data: Annotated[Path, typer.Option("--data", metavar="DIR", help="Dataset directory to evaluate on.", show_default=False)],
     out: Annotated[
-        Optional[Path], typer.Option("--out", help="Write evaluation.json and error_map.png into this directory.")
+        Optional[Path], typer.Option("--out", metavar="DIR", help="Write evaluation.json and error_map.png into this directory.")
     ] = None,
     delta: Annotated[
-        Optional[float], typer.Option("--delta", min=1e-9, max=0.999999, help="Miscoverage of eps_hat (default: the model's).")
+        Optional[float], typer.Option("--delta", metavar="DELTA", min=1e-9, max=0.999999, help="Miscoverage of eps_hat (default: the model's).")
     ] = None,
-    batch_size: Annotated[int, typer.Option("--batch-size", min=1, help="Inference batch size.")] = 1024,
+    batch_size: Annotated[int, typer.Option("--batch-size", metavar="N", min=1, help="Inference batch size.")] = 1024,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     force: ForceOpt = False,
     threads: ThreadsOpt = None,

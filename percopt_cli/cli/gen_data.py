@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import time
 from pathlib import Path
 from typing import Annotated, Optional
@@ -11,6 +12,7 @@ import typer
 
 from percopt_cli.cli.common import (
     ForceOpt,
+    JsonOpt,
     SeedOpt,
     SetOpt,
     ThreadsOpt,
@@ -26,21 +28,22 @@ from percopt_cli.core.errors import ArgumentError
 @handle_errors
 def main(
     config: Annotated[
-        Optional[Path], typer.Argument(help="Experiment YAML file (optional with --verify).", show_default=False)
+        Optional[Path], typer.Argument(help="Experiment YAML file (optional with --verify).", show_default=False, metavar="CONFIG")
     ] = None,
-    out: Annotated[Optional[Path], typer.Option("--out", help="Dataset directory to create.")] = None,
-    n: Annotated[Optional[int], typer.Option("--n", help="Number of images (default: dataset.n).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", metavar="DIR", help="Dataset directory to create.")] = None,
+    n: Annotated[Optional[int], typer.Option("--n", metavar="N", help="Number of images (default: dataset.n).")] = None,
     seed: SeedOpt = None,
     workers: Annotated[
-        Optional[int], typer.Option("--workers", help="Worker processes (default: dataset.workers); bytes do not depend on it.")
+        Optional[int], typer.Option("--workers", metavar="N", help="Worker processes (default: dataset.workers); bytes do not depend on it.")
     ] = None,
     preview: Annotated[bool, typer.Option("--preview", help="Also write preview.png, a grid of labelled samples.")] = False,
     force: ForceOpt = False,
     set_: SetOpt = None,
     threads: ThreadsOpt = None,
     verify: Annotated[
-        Optional[Path], typer.Option("--verify", help="Re-check every SHA-256 and shape of DATA_DIR instead.")
+        Optional[Path], typer.Option("--verify", metavar="DIR", help="Re-check every SHA-256 and shape of DATA_DIR instead.")
     ] = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Render the training set X_tr: images of the vehicle near the road, labelled with state and road cell."""
     from percopt_cli.io.dataset import check_compatible, verify_dataset, write_dataset
@@ -53,6 +56,10 @@ def main(
             check_compatible(manifest, load_config(config, set_, seed), source=f"{verify}/manifest.json")
         files = 3 * len(manifest.shards)
         h, w, _ = manifest.image_shape
+        if as_json:
+            typer.echo(json.dumps({"verified": str(verify), "ok": True, "n": manifest.n,
+                                   "image_shape": list(manifest.image_shape), "files": files}, indent=2))
+            return
         typer.echo(f"ok: {verify}: {manifest.n} images {h}x{w}, {files} shard files match their SHA-256 and shapes")
         return
     if config is None:
@@ -79,6 +86,12 @@ def main(
         manifest = write_dataset(cfg, out, n=n, workers=workers, force=force, preview=preview, progress=advance)
     dt = time.perf_counter() - t0
     h, w, _ = manifest.image_shape
+    if as_json:
+        typer.echo(json.dumps({"out": str(out), "n": manifest.n, "image_shape": list(manifest.image_shape),
+                               "shards": len(manifest.shards), "n_classes": manifest.n_classes, "seed": manifest.seed,
+                               "seconds": round(dt, 3), "preview": str(out / "preview.png") if preview else None},
+                              indent=2))
+        return
     typer.echo(f"wrote {out}")
     extra = f", preview {out / 'preview.png'}" if preview else ""
     typer.echo(

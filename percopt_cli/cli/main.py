@@ -11,7 +11,7 @@ app = typer.Typer(
     name="percopt",
     help="Perception-based sampled-data optimization: datasets, training, closed loop, Theorem 1.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_enable=False,
     rich_markup_mode=None,
 )

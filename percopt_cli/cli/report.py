@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
-from percopt_cli.cli.common import err_console, handle_errors
+from percopt_cli.cli.common import ForceOpt, JsonOpt, ThreadsOpt, err_console, handle_errors, set_threads
 from percopt_cli.cli.simulate import finish
 from percopt_cli.core.atomic import atomic_file
 from percopt_cli.core.errors import ArgumentError
 
-RunDirArg = Annotated[Path, typer.Argument(help="Run directory written by percopt simulate (or its run.mcap).",
+RunDirArg = Annotated[Path, typer.Argument(metavar="RUN_DIR", help="Run directory written by percopt simulate (or its run.mcap).",
                                            show_default=False)]
 SalvageOpt = Annotated[bool, typer.Option("--salvage", help="Redraw from the readable part of a truncated or "
                                           "corrupt run.mcap instead of refusing it.")]
@@ -34,42 +34,67 @@ def _keep_timings(summary: dict, old_path: Path) -> None:
         pass
 
 
+OUTPUTS = ("summary.json", "trajectory.png", "error.png")
+"""What ``percopt report`` writes (into RUN_DIR, or --out)."""
+
+
+def _targets(run_dir: Path, out: Path | None) -> tuple[Path, Path]:
+    """``(run.mcap, output directory)`` of a RUN_DIR (or a .mcap file) and ``--out``."""
+    if run_dir.is_file() and run_dir.suffix == ".mcap":
+        mcap, default = run_dir, run_dir.parent
+    elif run_dir.is_dir():
+        mcap, default = run_dir / "run.mcap", run_dir
+    elif not run_dir.exists():
+        raise ArgumentError(f"{run_dir}: no such run directory")
+    else:
+        raise ArgumentError(f"{run_dir}: expected a run directory or a .mcap file")
+    if out is None:
+        return mcap, default
+    if out.exists() and not out.is_dir():
+        raise ArgumentError(f"--out {out}: is a file, not a directory")
+    if not out.parent.is_dir():
+        raise ArgumentError(f"--out {out}: parent directory {out.parent} does not exist")
+    return mcap, out
+
+
 @handle_errors
-def main(run_dir: RunDirArg, salvage: SalvageOpt = False) -> None:
+def main(run_dir: RunDirArg, salvage: SalvageOpt = False,
+         out: Annotated[Optional[Path], typer.Option("--out", metavar="DIR", help="Write the report here (default: "
+                                                     "RUN_DIR itself).")] = None,
+         force: ForceOpt = False, threads: ThreadsOpt = None, as_json: JsonOpt = False) -> None:
     """Rebuild trajectory.png, error.png and summary.json from RUN_DIR/run.mcap and print
-    the summary table. Exit 0 when every episode ended ok, 1 otherwise, 2 when the file
-    is missing, not MCAP, truncated or corrupt (unless --salvage)."""
+    the summary table. Existing report files are replaced only with --force. Exit 0 when
+    every episode ended ok, 1 otherwise, 2 when the file is missing, not MCAP, truncated
+    or corrupt (unless --salvage), or the report exists without --force."""
     from percopt_cli.io.runlog import read_run
     from percopt_cli.perception.estimators import ExactEstimator
     from percopt_cli.runs.experiment import Experiment
     from percopt_cli.runs.report import summarize, write_figures
 
-    run_dir = Path(run_dir)
-    if run_dir.is_file() and run_dir.suffix == ".mcap":
-        mcap, out = run_dir, run_dir.parent
-    elif run_dir.is_dir():
-        mcap, out = run_dir / "run.mcap", run_dir
-    elif not run_dir.exists():
-        raise ArgumentError(f"{run_dir}: no such run directory")
-    else:
-        raise ArgumentError(f"{run_dir}: expected a run directory or a .mcap file")
+    mcap, target = _targets(Path(run_dir), out)
+    existing = [name for name in OUTPUTS if (target / name).exists()]
+    if existing and not force:
+        raise ArgumentError(f"{target / existing[0]}: exists (report outputs: {', '.join(existing)}); pass --force to "
+                            "rewrite the report, or --out DIR to write it elsewhere")
+    set_threads(threads)
     log = read_run(mcap, salvage=salvage)
     if not log.complete:
         err_console.print(f"warning: {log.problem}: redrawing from {log.samples_read} of {log.samples_total} "
                           "samples", markup=False)
     cfg = log.config()
     summary = summarize(log.run)
-    _keep_timings(summary, out / "summary.json")
+    _keep_timings(summary, mcap.parent / "summary.json")
     if not log.complete:
         summary["salvaged"] = {"samples_read": log.samples_read, "samples_total": log.samples_total,
                                "problem": log.problem}
     try:
-        with atomic_file(out / "summary.json") as tmp:
+        target.mkdir(exist_ok=True)
+        with atomic_file(target / "summary.json") as tmp:
             tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        write_figures(log.run, Experiment.from_config(cfg, estimator=ExactEstimator()), out)
+        write_figures(log.run, Experiment.from_config(cfg, estimator=ExactEstimator()), target)
     except OSError as exc:
-        raise ArgumentError(f"{out}: cannot write the report there ({exc.strerror or exc})") from None
+        raise ArgumentError(f"{target}: cannot write the report there ({exc.strerror or exc})") from None
     run = log.run
     finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
                     f"{run.perception.samples - 1} samples (percopt {log.version})",
-           f"wrote {out}/summary.json, trajectory.png, error.png")
+           f"wrote {target}/summary.json, trajectory.png, error.png", as_json=as_json, out=target)

@@ -14,6 +14,7 @@ from rich.table import Table
 from percopt_cli.cli.common import (
     ConfigArg,
     ForceOpt,
+    JsonOpt,
     SeedOpt,
     SetOpt,
     ThreadsOpt,
@@ -29,12 +30,12 @@ from percopt_cli.core.errors import ArgumentError
 
 ModelOpt = Annotated[
     Optional[Path],
-    typer.Option("--model", help="Model directory written by percopt train (needed by perception.kind: network)."),
+    typer.Option("--model", metavar="DIR", help="Model directory written by percopt train (needed by perception.kind: network)."),
 ]
-OutOpt = Annotated[Path, typer.Option("--out", help="Run directory to write (must not exist unless --force).")]
+OutOpt = Annotated[Path, typer.Option("--out", metavar="DIR", help="Run directory to write (must not exist unless --force).")]
 EpisodesOpt = Annotated[
     Optional[int],
-    typer.Option("--episodes", help="Episodes simulated as one batch (replaces simulation.episodes)."),
+    typer.Option("--episodes", metavar="N", help="Episodes simulated as one batch (replaces simulation.episodes)."),
 ]
 
 
@@ -86,12 +87,16 @@ def print_statuses(summary: dict) -> None:
             err_console.print(f"{label}: {len(bad) - 10} more episodes did not end ok", markup=False)
 
 
-def finish(summary: dict, title: str, wrote: str) -> None:
-    """Print the summary table and what was written; exit 1 when an episode did not end ok."""
+def finish(summary: dict, title: str, wrote: str, as_json: bool = False, out: Path | None = None) -> None:
+    """Print the summary table (or, with ``as_json``, the summary as JSON) and what was written;
+    exit 1 when an episode did not end ok."""
     from percopt_cli.runs.report import diverged
 
-    console.print(summary_table(summary, title))
-    typer.echo(wrote)
+    if as_json:
+        typer.echo(json.dumps({"out": str(out) if out is not None else None, **summary}, indent=2, allow_nan=False))
+    else:
+        console.print(summary_table(summary, title))
+        typer.echo(wrote)
     bad = diverged(summary)
     if bad:
         print_statuses(summary)
@@ -109,6 +114,7 @@ def main(
     seed: SeedOpt = None,
     force: ForceOpt = False,
     threads: ThreadsOpt = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Run the closed loop with perception and its perfect-state twin; write run.mcap,
     summary.json, trajectory.png and error.png into RUN_DIR.
@@ -150,4 +156,4 @@ def main(
         write_figures(run, exp, tmp)
     finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
                     f"{run.perception.samples - 1} samples of tau = {cfg.simulation.tau} s",
-           f"wrote {out}/run.mcap, summary.json, trajectory.png, error.png")
+           f"wrote {out}/run.mcap, summary.json, trajectory.png, error.png", as_json=as_json, out=out)

@@ -14,18 +14,18 @@ from percopt_cli.runs import sweep as sweep_mod
 
 @handle_errors
 def main(
-    sweep_file: Annotated[Path, typer.Argument(help="Sweep YAML file (configs/sweeps/*.yaml).", show_default=False)],
-    out: Annotated[Optional[Path], typer.Option("--out", help="Output sweep directory.", show_default=False)] = None,
+    sweep_file: Annotated[Path, typer.Argument(help="Sweep YAML file (configs/sweeps/*.yaml).", show_default=False, metavar="SWEEP_FILE")],
+    out: Annotated[Optional[Path], typer.Option("--out", metavar="DIR", help="Output sweep directory.", show_default=False)] = None,
     scheduler: Annotated[
         str,
         typer.Option(
-            "--scheduler",
+            "--scheduler", metavar="SCHEDULER",
             help="local (process pool over all cores), local:N (Dask LocalCluster, N workers), "
             "tcp://HOST:PORT (an existing Dask scheduler) or sequential.",
         ),
     ] = "local",
     workers: Annotated[
-        Optional[int], typer.Option("--workers", min=1, help="Processes of the local pool (default: all cores).")
+        Optional[int], typer.Option("--workers", metavar="N", min=1, help="Processes of the local pool (default: all cores).")
     ] = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue an unfinished (or finished) sweep in --out: run only the "
@@ -33,7 +33,7 @@ def main(
     ] = False,
     force: ForceOpt = False,
     connect_timeout: Annotated[
-        float, typer.Option("--connect-timeout", min=0.1, help="Seconds to reach a tcp:// scheduler and a worker.")
+        float, typer.Option("--connect-timeout", metavar="SECONDS", min=0.1, help="Seconds to reach a tcp:// scheduler and a worker.")
     ] = 10.0,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Validate the sweep and every point; run nothing.")] = False,
     no_figures: Annotated[bool, typer.Option("--no-figures", help="Skip stability_map.png / sweep.png.")] = False,

@@ -22,8 +22,8 @@ from percopt_cli.cli.common import (
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError
 
-DataOpt = Annotated[Path, typer.Option("--data", help="Dataset directory (from `percopt gen-data`).", show_default=False)]
-OutOpt = Annotated[Path, typer.Option("--out", help="Model directory to write.", show_default=False)]
+DataOpt = Annotated[Path, typer.Option("--data", metavar="DIR", help="Dataset directory (from `percopt gen-data`).", show_default=False)]
+OutOpt = Annotated[Path, typer.Option("--out", metavar="DIR", help="Model directory to write.", show_default=False)]
 
 
 def _print_metrics(title: str, m: dict) -> None:
@@ -55,9 +55,9 @@ def main(
     config: ConfigArg,
     data: DataOpt,
     out: OutOpt,
-    budget: Annotated[Optional[str], typer.Option("--budget", help="Wall-clock training budget: 90s, 5m, 1h.")] = None,
-    epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Train this many epochs (deterministic).")] = None,
-    device: Annotated[Optional[str], typer.Option("--device", help="auto, cpu or cuda (default: train.device).")] = None,
+    budget: Annotated[Optional[str], typer.Option("--budget", metavar="DURATION", help="Wall-clock training budget: 90s, 5m, 1h.")] = None,
+    epochs: Annotated[Optional[int], typer.Option("--epochs", metavar="N", min=1, help="Train this many epochs (deterministic).")] = None,
+    device: Annotated[Optional[str], typer.Option("--device", metavar="DEVICE", help="auto, cpu or cuda (default: train.device).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
     set_: SetOpt = None,
     seed: SeedOpt = None,

@@ -312,18 +312,64 @@ class DatasetConfig(Section):
 # --------------------------------------------------------------------------- perception model
 
 
+#: Named architectures: the fields each preset fills (``model.heading`` always comes from the section).
+MODEL_PRESETS: dict[str, dict[str, Any]] = {
+    # For tests: trains in seconds on a few hundred images.
+    "tiny": {"head": "heatmap", "width": 8, "depth": [1], "stem": "patch", "stem_stride": 4},
+    # The measured best per CPU minute (docs/performance-train.md): a 4x4 patch stem (small
+    # channel counts at full resolution are memory-bound on a CPU) and two blocks whose
+    # soft-argmax with sub-cell offsets sits on the stride-4 map.
+    "default": {"head": "heatmap", "width": 32, "depth": [2], "stem": "patch", "stem_stride": 4},
+    # The paper's choice at CPU scale: a ResNet-18 body (four stages of two basic blocks,
+    # stride-2 stem + max pool) with the road-cell classifier.
+    "paper": {"head": "cells", "width": 16, "depth": [2, 2, 2, 2], "stem": "resnet", "stem_stride": 4},
+}
+#: The values ``preset: custom`` starts from.
+MODEL_CUSTOM_DEFAULTS: dict[str, Any] = {"head": "heatmap", "width": 16, "depth": [1, 1, 1], "stem": "conv",
+                                         "stem_stride": 2}
+
+
 class ModelConfig(Section):
-    """The perception network p_hat: a ResNet body and a head."""
+    """The perception network p_hat: a ResNet body and a head.
+
+    A named ``preset`` fills head, width, depth, stem and stem_stride; a field given beside
+    it must agree with the preset (or the preset must be ``custom``), so the resolved
+    config never shows a value that is not used.
+    """
 
     preset: Literal["default", "paper", "tiny", "custom"] = Field(
-        "default", description="Named architecture; 'custom' uses the fields below."
+        "default", description="Named architecture (fills head, width, depth, stem, stem_stride); 'custom': the fields below."
     )
-    head: Literal["cells", "regress", "heatmap"] = Field("heatmap", description="custom: output head.")
-    width: int = Field(16, ge=4, le=512, description="custom: channels of the first stage.")
-    depth: list[int] = Field(default_factory=lambda: [1, 1, 1], description="custom: residual blocks per stage.")
-    stem: Literal["conv", "resnet", "patch"] = Field("conv", description="custom: stem kind (docs/perception.md).")
-    stem_stride: int = Field(2, ge=1, le=8, description="custom: stride of the stem.")
+    head: Literal["cells", "regress", "heatmap"] = Field("heatmap", description="Output head (set by the preset).")
+    width: int = Field(16, ge=4, le=512, description="Channels of the first stage (set by the preset).")
+    depth: list[int] = Field(default_factory=lambda: [1, 1, 1], description="Residual blocks per stage (set by the preset).")
+    stem: Literal["conv", "resnet", "patch"] = Field("conv", description="Stem kind, docs/perception.md (set by the preset).")
+    stem_stride: int = Field(2, ge=1, le=8, description="Stride of the stem (set by the preset).")
     heading: bool = Field(False, description="Also predict the heading (cos, sin).")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_preset(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        preset = data.get("preset", "default")
+        spec = MODEL_PRESETS.get(preset) if isinstance(preset, str) else None
+        if spec is None:
+            if preset == "custom":
+                return {**MODEL_CUSTOM_DEFAULTS, **data}
+            return data  # an unknown preset is reported by the field's own check
+        conflicts = [
+            f"{key} {json.dumps(data[key])} conflicts with preset {preset} ({key} {json.dumps(value)}); "
+            f"remove model.{key} or set model.preset: custom"
+            for key, value in spec.items() if key in data and _as_list(data[key]) != _as_list(value)
+        ]
+        if conflicts:
+            raise ValueError("; ".join(conflicts))
+        return {**data, **spec}
+
+
+def _as_list(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
 
 
 class TrainConfig(Section):
@@ -814,13 +860,17 @@ def load_config(
     else:
         data, lines = read_yaml(Path(path))
     if data is None:
-        data = {}
+        raise ConfigError(f"{source}: empty file; write `{{}}` for the built-in defaults")
     if not isinstance(data, dict):
         raise ConfigError(f"{source}:1: the config must be a mapping of sections (got {type(data).__name__})")
     parsed = parse_overrides(overrides)
     if parsed:
-        # Overrides may address defaults the file does not spell out (a list item, say).
-        data = _deep_merge(config_to_dict(ExperimentConfig()), data)
+        # Overrides may address defaults the file does not spell out (a list item, say). The
+        # fields a model preset fills are left to the preset (an override may change it).
+        defaults = config_to_dict(ExperimentConfig())
+        for key in MODEL_CUSTOM_DEFAULTS:
+            defaults["model"].pop(key, None)
+        data = _deep_merge(defaults, data)
     apply_overrides(data, parsed)
     overridden = {tuple(p) for _, p, _ in parsed}
     if seed is not None:

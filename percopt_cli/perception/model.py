@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from percopt_cli.core.config import MODEL_PRESETS
 from percopt_cli.core.errors import ConfigError
 
 __all__ = [
@@ -92,18 +93,9 @@ class Architecture:
         return self.stem_stride * 2 ** (len(self.depth) - 1)
 
 
-# Presets: the architecture fields a named preset fixes (``model.heading`` still applies).
-PRESETS: dict[str, dict] = {
-    # For tests: trains in seconds on a few hundred images.
-    "tiny": {"head": "heatmap", "width": 8, "depth": (1,), "stem": "patch", "stem_stride": 4},
-    # The measured best per CPU minute (docs/performance-train.md): a 4x4 patch stem (small
-    # channel counts at full resolution are memory-bound on a CPU) and two blocks whose
-    # soft-argmax with sub-cell offsets sits on the stride-4 map.
-    "default": {"head": "heatmap", "width": 32, "depth": (2,), "stem": "patch", "stem_stride": 4},
-    # The paper's choice at CPU scale: a ResNet-18 body (four stages of two basic blocks,
-    # stride-2 stem + max pool) with the road-cell classifier.
-    "paper": {"head": "cells", "width": 16, "depth": (2, 2, 2, 2), "stem": "resnet", "stem_stride": 4},
-}
+# Presets: the architecture fields a named preset fixes (``model.heading`` still applies);
+# the config fills them in (core/config.py), so a resolved section already carries them.
+PRESETS: dict[str, dict] = {name: {**spec, "depth": tuple(spec["depth"])} for name, spec in MODEL_PRESETS.items()}
 
 
 def resolve_architecture(model_cfg, image_size: int, n_classes: int) -> Architecture:
@@ -118,18 +110,10 @@ def resolve_architecture(model_cfg, image_size: int, n_classes: int) -> Architec
         An unknown preset or head, or a ``cells`` head without road cells.
     """
     preset = model_cfg.preset
-    if preset == "custom":
-        spec = {
-            "head": model_cfg.head,
-            "width": model_cfg.width,
-            "depth": tuple(model_cfg.depth),
-            "stem": getattr(model_cfg, "stem", "conv"),
-            "stem_stride": getattr(model_cfg, "stem_stride", 2),
-        }
-    elif preset in PRESETS:
-        spec = dict(PRESETS[preset])
-    else:
+    if preset != "custom" and preset not in PRESETS:
         raise ConfigError(f"model.preset: unknown preset {preset!r}; expected one of {', '.join([*PRESETS, 'custom'])}")
+    spec = {"head": model_cfg.head, "width": model_cfg.width, "depth": tuple(model_cfg.depth),
+            "stem": model_cfg.stem, "stem_stride": model_cfg.stem_stride}
     if spec["head"] not in HEADS:
         raise ConfigError(f"model.head: unknown head {spec['head']!r}; expected one of {', '.join(HEADS)}")
     if not spec["depth"] or any(d < 1 for d in spec["depth"]):
