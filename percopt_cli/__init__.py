@@ -1,3 +1,207 @@
-"""percopt: perception-based sampled-data optimization of dynamical systems."""
+"""percopt: perception-based sampled-data optimization of dynamical systems -- the Python API.
+
+The pipeline of the command line, as functions (docs/api.md)::
+
+    import percopt_cli as pc
+
+    cfg = pc.load_config("configs/roundabout.yaml", overrides=["simulation.episodes=4"])
+    run = pc.simulate(cfg)                          # RunResult: the loop with perception and its twin
+    fig = pc.trajectory_figure(run, cfg)            # matplotlib Figure (the paper's Fig. 2)
+    report = pc.bounds(cfg, derive=True, log=run)   # Theorem 1, checked against the run
+
+Nothing heavy is imported until it is used: configs, the loop and the bounds load neither
+numba nor torch; rendering loads numba, a network loads torch.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "__version__",
+    "load_config",
+    "experiment",
+    "render",
+    "write_dataset",
+    "open_dataset",
+    "train",
+    "NetworkEstimator",
+    "simulate",
+    "bounds",
+    "read_run",
+    "trajectory_figure",
+    "error_figure",
+    "save_figure",
+]
+
+if TYPE_CHECKING:  # pragma: no cover - for readers and type checkers only
+    import numpy as np
+
+    from percopt_cli.control.bounds import BoundReport
+    from percopt_cli.core.config import ExperimentConfig
+    from percopt_cli.runs.experiment import Experiment
+    from percopt_cli.runs.simulate import RunResult
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] | None = None,
+                seed: int | None = None) -> ExperimentConfig:
+    """The validated experiment of a YAML file (None: the built-in defaults), with ``--set``-style overrides.
+
+    Raises :class:`~percopt_cli.core.errors.ConfigError` with one line per problem.
+    """
+    from percopt_cli.core.config import load_config as _load
+
+    return _load(path, overrides, seed)
+
+
+def experiment(cfg: ExperimentConfig, *, model_dir: str | Path | None = None, estimator: Any = None) -> Experiment:
+    """Every part of a run built once (plant, cost, ``U_c``, schedule, scene, camera, estimator, renderer)."""
+    from percopt_cli.runs.experiment import Experiment
+
+    return Experiment.from_config(cfg, model_dir=Path(model_dir) if model_dir is not None else None,
+                                  estimator=estimator)
+
+
+def _as_experiment(cfg: Any, **kw: Any) -> Experiment:
+    from percopt_cli.runs.experiment import Experiment
+
+    return cfg if isinstance(cfg, Experiment) else experiment(cfg, **kw)
+
+
+def render(cfg: ExperimentConfig, states: np.ndarray, *, seed: int | None = None) -> np.ndarray:
+    """Camera images ``q(x)`` ``(N, H, W, 3)`` uint8 of states ``(N, 3)`` (a, b, theta).
+
+    ``seed`` draws the preset's randomization (noise, distractors, ...); None draws clean images.
+    """
+    import numpy as np
+
+    rng = None if seed is None else np.random.default_rng(seed)
+    return _as_experiment(cfg).renderer.render(np.asarray(states, dtype=np.float64), rng)
+
+
+def write_dataset(cfg: ExperimentConfig, out: str | Path, *, n: int | None = None, workers: int | None = None,
+                  force: bool = False, preview: bool = False, progress: Any = None) -> Any:
+    """Render the training set into a dataset directory (as ``percopt gen-data``); returns its manifest."""
+    from percopt_cli.io.dataset import write_dataset as _write
+
+    return _write(cfg, Path(out), n=n, workers=workers, force=force, preview=preview, progress=progress)
+
+
+def open_dataset(path: str | Path, verify: bool = False) -> Any:
+    """A dataset directory written by ``percopt gen-data`` (or ``import-data``), opened for reading."""
+    from percopt_cli.io.dataset import open_dataset as _open
+
+    return _open(Path(path), verify=verify)
+
+
+def train(cfg: ExperimentConfig, *, data: str | Path, out: str | Path, epochs: int | None = None,
+          budget: str | float | None = None, device: str | None = None, force: bool = False,
+          resume: bool = False, progress: Any = None) -> Any:
+    """Train the perception network on a dataset and write the model directory ``out`` (as ``percopt train``).
+
+    Exactly one of ``epochs`` and ``budget`` (seconds, or text such as ``'5m'``); neither: the
+    config's ``train.epochs`` / ``train.budget``. Returns the
+    :class:`~percopt_cli.perception.train.TrainResult`.
+    """
+    from percopt_cli.perception.train import parse_budget, resolve_device, resumable_dir
+    from percopt_cli.perception.train import train as _train
+
+    if epochs is None and budget is None:
+        epochs = cfg.train.epochs
+        budget = None if epochs is not None else cfg.train.budget
+    budget_s = parse_budget(str(budget)) if budget is not None else None
+    ds = open_dataset(data, verify=True)
+    ds.check_compatible(cfg)
+    with resumable_dir(Path(out), force=force, resume=resume) as workdir:
+        return _train(cfg, ds, workdir, epochs=epochs, budget_s=budget_s,
+                      device=resolve_device(device or cfg.train.device), progress=progress)
+
+
+def simulate(cfg: ExperimentConfig | Experiment, estimator: Any = None, *, model_dir: str | Path | None = None,
+             episodes: int | None = None, keep_images: int = 0, progress: Any = None) -> RunResult:
+    """The closed loop with perception and its perfect-state twin from the same initial conditions.
+
+    ``estimator`` replaces the one ``perception.kind`` names; ``model_dir`` is the network's
+    model directory (``perception.kind: network``). Returns a
+    :class:`~percopt_cli.runs.simulate.RunResult` (``.perception``, ``.oracle``: Trajectory).
+    """
+    from percopt_cli.runs.simulate import run_experiment
+
+    exp = _as_experiment(cfg, model_dir=model_dir)
+    if estimator is not None:
+        exp = exp.with_estimator(estimator)
+    return run_experiment(exp, episodes=episodes, progress=progress, keep_images=keep_images)
+
+
+def _log_arrays(log: Any) -> dict | None:
+    """``{'z_norm', 'u_star'}`` of the perception loop of a RunResult, a RunLog or a run.mcap path."""
+    if log is None:
+        return None
+    if isinstance(log, (str, Path)):
+        from percopt_cli.cli.bounds import read_log
+
+        return read_log(Path(log))
+    run = getattr(log, "run", log)
+    traj = run.perception
+    return {"z_norm": traj.z_norm, "u_star": traj.u_star}
+
+
+def bounds(cfg: ExperimentConfig | Experiment, *, derive: bool = True, model_dir: str | Path | None = None,
+           log: Any = None, variant: str = "all", k: int | None = None) -> BoundReport:
+    """Theorem 1 for an experiment: constants (given, or derived with ``derive``), conditions, the bound.
+
+    ``log`` (a RunResult, a RunLog or a run.mcap path) supplies the measured drift and
+    ``|z_0|``; the bound sequence then covers the run. Returns a
+    :class:`~percopt_cli.control.bounds.BoundReport` (``.variants[name].certified``, ``.bound`` ...).
+    """
+    from percopt_cli.control.bounds import compute_report, resolve_inputs
+
+    exp = _as_experiment(cfg, model_dir=model_dir)
+    arrays = _log_arrays(log)
+    c = exp.config
+    inputs = resolve_inputs(exp.loop, c.bounds, c.perception, derive=derive,
+                            model_dir=Path(model_dir) if model_dir is not None else None, log=arrays)
+    k_seq = c.bounds.k if k is None else k
+    if arrays is not None:
+        k_seq = max(k_seq, arrays["z_norm"].shape[1] - 1)
+    return compute_report(inputs, variant=variant, k=k_seq)
+
+
+def read_run(path: str | Path, *, salvage: bool = False) -> Any:
+    """A ``run.mcap`` read back: ``.run`` (RunResult), ``.config()``, ``.complete`` (docs/simulate.md)."""
+    from percopt_cli.io.runlog import read_run as _read
+
+    return _read(Path(path), salvage=salvage)
+
+
+def trajectory_figure(run: RunResult, cfg: ExperimentConfig | Experiment) -> Any:
+    """The paper's Fig. 2 for a run: a matplotlib ``Figure`` (save it with :func:`save_figure` or ``fig.savefig``)."""
+    from percopt_cli.perception.estimators import ExactEstimator
+    from percopt_cli.runs.report import trajectory_figure as _fig
+
+    return _fig(run, _as_experiment(cfg, estimator=ExactEstimator()))
+
+
+def error_figure(run: RunResult) -> Any:
+    """The paper's Fig. 3 for a run, ``|r(t) - r*(t)|``: a matplotlib ``Figure``."""
+    from percopt_cli.runs.report import error_figure as _fig
+
+    return _fig(run)
+
+
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Write a figure as PNG (atomically; the same figure gives the same bytes)."""
+    from percopt_cli.runs.report import save_figure as _save
+
+    return _save(fig, Path(path))
+
+
+def __getattr__(name: str) -> Any:
+    if name == "NetworkEstimator":  # imports torch on first use only
+        from percopt_cli.perception.estimators import NetworkEstimator
+
+        return NetworkEstimator
+    raise AttributeError(f"module 'percopt_cli' has no attribute {name!r}")

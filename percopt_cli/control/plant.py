@@ -25,15 +25,20 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Protocol
 
 import numpy as np
 
 from percopt_cli.core.config import DisturbanceConfig, ExperimentConfig, PlantConfig
+from percopt_cli.core.errors import ConfigError
+from percopt_cli.core.plugins import call_factory, check_members
 
 __all__ = [
     "Disturbance",
+    "Plant",
     "Unicycle",
     "LTI",
+    "PythonPlant",
     "PLANTS",
     "make_plant",
     "rk4_interval",
@@ -238,6 +243,130 @@ class LTI:
         return self.steady_state(np.asarray(u0, dtype=np.float64)[None], 0.0)[0]
 
 
+class Plant(Protocol):
+    """What a plant must provide (``plant.kind: python``: the object ``plant.factory`` returns).
+
+    Batched on the leading axis: ``x (N, n)``, ``u (N, m)``.
+
+    Required
+    --------
+    n, m : state and input dimensions.
+    f(x, u, t) -> (N, n) : the vector field ``x' = f(x, u, w(t))`` (the disturbance is the plant's own).
+    h(u, t) -> (N, n) : the steady-state map ``x* = h(u, w(t))``.
+    H(t) -> (2, m) : the Jacobian of the steady position ``r(h(u))`` in ``u``. percopt's optimum needs
+        the steady position affine in ``u``, ``r(h(u)) = H u + c``; the plant is checked for it.
+
+    Optional
+    --------
+    position(x) -> (N, 2) : what the cost and the camera see (default ``x[:, :2]``).
+    pose(x) -> (N, 3) : ``(a, b, theta)`` for the camera (default the position and heading 0).
+    x0() -> (n,) : the initial state (default ``h(u_{-1})``).
+    constants() -> dict : any of ``d1, d2, d3, l_hu, sigma_w`` (Theorem 1's plant constants) and
+        ``l_r`` (Lipschitz constant of ``position``, default 1) for ``percopt bounds --derive``.
+    """
+
+    n: int
+    m: int
+
+    def f(self, x: np.ndarray, u: np.ndarray, t: float) -> np.ndarray: ...
+
+    def h(self, u: np.ndarray, t: float) -> np.ndarray: ...
+
+    def H(self, t: float) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class PythonPlant:
+    """A user's :class:`Plant` behind the interface the loop uses (shapes and affinity checked at build)."""
+
+    user: Any
+    n: int
+    m: int
+    disturbance: Disturbance = field(default_factory=Disturbance)
+
+    @classmethod
+    def build(cls, user: Any, where: str = "plant.factory") -> PythonPlant:
+        check_members(user, ("n", "m", "f", "h", "H"), where, "a Plant (docs/api.md)")
+        try:
+            n, m = int(user.n), int(user.m)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where}: n and m must be integers (got {user.n!r}, {user.m!r})") from None
+        if n < 1 or m < 1:
+            raise ConfigError(f"{where}: n and m must be positive (got n = {n}, m = {m})")
+        plant = cls(user=user, n=n, m=m)
+        plant._check(where)
+        return plant
+
+    def _check(self, where: str) -> None:
+        """Shapes of f, h, H and the affine steady position, on a small batch."""
+        rng = np.random.default_rng(0)
+        u = rng.standard_normal((3, self.m))
+        x = rng.standard_normal((3, self.n))
+        for name, got, want in (("f(x, u, t)", lambda: self.user.f(x, u, 0.0), (3, self.n)),
+                                ("h(u, t)", lambda: self.user.h(u, 0.0), (3, self.n)),
+                                ("H(t)", lambda: self.user.H(0.0), (2, self.m)),
+                                ("position(x)", lambda: self.position(x), (3, 2))):
+            try:
+                shape = np.shape(np.asarray(got(), dtype=np.float64))
+            except Exception as exc:  # noqa: BLE001 - the user's code failed: one line
+                raise ConfigError(f"{where}: {name} raised {type(exc).__name__}: {exc}") from None
+            if shape != want:
+                raise ConfigError(f"{where}: {name} returned shape {list(shape)}; expected {list(want)}")
+        H, c = self.output_map(0.0)
+        off = float(np.max(np.abs(self.position(self.user.h(u, 0.0)) - (u @ H.T + c))))
+        if not off <= 1e-6 * max(1.0, float(np.max(np.abs(c)))):
+            raise ConfigError(f"{where}: the steady position r(h(u)) is not H u + c (off by {off:.3g} at random u); "
+                              "percopt's optimum needs it affine in u with the Jacobian H(t)")
+
+    def f(self, x: np.ndarray, u: np.ndarray, t: float) -> np.ndarray:
+        return np.asarray(self.user.f(x, u, t), dtype=np.float64)
+
+    def position(self, x: np.ndarray) -> np.ndarray:
+        if hasattr(self.user, "position"):
+            return np.asarray(self.user.position(x), dtype=np.float64)
+        return np.asarray(x, dtype=np.float64)[..., :2]
+
+    def pose(self, x: np.ndarray) -> np.ndarray:
+        if hasattr(self.user, "pose"):
+            return np.asarray(self.user.pose(x), dtype=np.float64)
+        r = self.position(x)
+        return np.concatenate([r, np.zeros(r.shape[:-1] + (1,))], axis=-1)
+
+    def output_map(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """``(H, c)``: the steady position is ``H u + c``."""
+        H = np.asarray(self.user.H(t), dtype=np.float64)
+        c = self.position(np.asarray(self.user.h(np.zeros((1, self.m)), t), dtype=np.float64))[0]
+        return H, c
+
+    def steady_state(self, u: np.ndarray, t: float, x: np.ndarray | None = None) -> np.ndarray:
+        u = np.asarray(u, dtype=np.float64)
+        return np.asarray(self.user.h(u.reshape(-1, self.m), t), dtype=np.float64).reshape(u.shape[:-1] + (self.n,))
+
+    def state_error(self, x: np.ndarray, x_star: np.ndarray) -> np.ndarray:
+        return np.linalg.norm(x - x_star, axis=-1)
+
+    def default_u0(self, start: np.ndarray) -> np.ndarray:
+        """The least-squares input whose steady position is the start: ``u = H^+ (r_start - c)``."""
+        H, c = self.output_map(0.0)
+        return np.linalg.lstsq(H, np.asarray(start[:2]) - c, rcond=None)[0]
+
+    def default_x0(self, start: np.ndarray, u0: np.ndarray) -> np.ndarray:
+        """The user's ``x0()`` or the steady state of ``u0``."""
+        if hasattr(self.user, "x0"):
+            return np.asarray(self.user.x0(), dtype=np.float64).reshape(self.n)
+        return self.steady_state(np.asarray(u0, dtype=np.float64)[None], 0.0)[0]
+
+    def constants(self) -> dict[str, float]:
+        """Theorem 1's plant constants the user gives (``constants()``), else none."""
+        if not hasattr(self.user, "constants"):
+            return {}
+        return {str(k): float(v) for k, v in dict(self.user.constants()).items()}
+
+
+def _python(cfg: PlantConfig) -> PythonPlant:
+    return PythonPlant.build(call_factory(cfg.factory, "plant.factory", **cfg.params))
+
+
 def _unicycle(cfg: PlantConfig) -> Unicycle:
     return Unicycle(kappa=float(cfg.kappa), disturbance=Disturbance.from_config(cfg.disturbance))
 
@@ -252,7 +381,8 @@ def _lti(cfg: PlantConfig) -> LTI:
     return LTI(A=A, B=B, E=E, C=C, disturbance=dist, x0=x0)
 
 
-PLANTS: dict[str, Callable[[PlantConfig], Unicycle | LTI]] = {"unicycle": _unicycle, "lti": _lti}
+PLANTS: dict[str, Callable[[PlantConfig], Unicycle | LTI | PythonPlant]] = {
+    "unicycle": _unicycle, "lti": _lti, "python": _python}
 """``plant.kind`` -> builder from the plant section."""
 
 

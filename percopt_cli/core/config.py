@@ -403,10 +403,25 @@ class DisturbanceConfig(Section):
     phase: float = Field(0.0, description="Phase of the sinusoid, radians.")
 
 
-class PlantConfig(Section):
-    """The plant x' = f(x, u, w): the stabilized unicycle of the paper or an LTI system."""
+_FACTORY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
 
-    kind: Literal["unicycle", "lti"] = Field("unicycle", description="Plant model.")
+
+def _factory_spec(v: str | None) -> str | None:
+    if v is not None and not _FACTORY.match(v):
+        raise ValueError(f"must be 'package.module:function' (got {json.dumps(v)[:80]})")
+    return v
+
+
+class PlantConfig(Section):
+    """The plant x' = f(x, u, w): the stabilized unicycle of the paper, an LTI system, or your own (python)."""
+
+    kind: Literal["unicycle", "lti", "python"] = Field(
+        "unicycle", description="Plant model; 'python': the object plant.factory returns (runs that code; docs/api.md)."
+    )
+    factory: str | None = Field(
+        None, description="python: 'package.module:function' returning an object with the Plant protocol (docs/api.md)."
+    )
+    params: dict[str, Any] = Field(default_factory=dict, description="python: keyword arguments of plant.factory.")
     kappa: float = Field(4.0, gt=0, description="Gain of the unicycle's stabilizer, 1/second (the paper gives none; 4 tracks the default waypoints).")
     A: list[list[float]] | None = Field(None, description="lti: Hurwitz state matrix (n x n).")
     B: list[list[float]] | None = Field(None, description="lti: input matrix (n x m).")
@@ -417,8 +432,12 @@ class PlantConfig(Section):
     x0: list[float] | None = Field(None, description="lti: initial state; default the steady state of u0.")
     disturbance: DisturbanceConfig = Field(default_factory=DisturbanceConfig, description="w(t).")
 
+    _check_factory = field_validator("factory")(_factory_spec)
+
     @model_validator(mode="after")
     def _lti(self) -> "PlantConfig":
+        if self.kind == "python" and self.factory is None:
+            raise ValueError("a python plant needs plant.factory: 'package.module:function'")
         if self.kind != "lti":
             return self
         import numpy as np
@@ -531,7 +550,13 @@ class SimulationConfig(Section):
 class PerceptionConfig(Section):
     """How x_hat_k is obtained: exact, noisy, a trained network or a colour-centroid."""
 
-    kind: Literal["exact", "noisy", "network", "centroid"] = Field("exact", description="Estimator.")
+    kind: Literal["exact", "noisy", "network", "centroid", "python"] = Field(
+        "exact", description="Estimator; 'python': the object perception.factory returns (runs that code; docs/api.md)."
+    )
+    factory: str | None = Field(
+        None, description="python: 'package.module:function' called as function(config, **params), returning an estimator."
+    )
+    params: dict[str, Any] = Field(default_factory=dict, description="python: keyword arguments of perception.factory.")
     noise: float = Field(0.0, ge=0, description="noisy: error size, metres (bound or standard deviation).")
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
@@ -540,6 +565,14 @@ class PerceptionConfig(Section):
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
         "confidence is below this value; 0: never (estimators without a confidence are never held).",
     )
+
+    _check_factory = field_validator("factory")(_factory_spec)
+
+    @model_validator(mode="after")
+    def _python(self) -> "PerceptionConfig":
+        if self.kind == "python" and self.factory is None:
+            raise ValueError("a python estimator needs perception.factory: 'package.module:function'")
+        return self
 
 
 # --------------------------------------------------------------------------- bounds

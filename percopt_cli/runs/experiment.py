@@ -24,6 +24,7 @@ import numpy as np
 from percopt_cli.control.loop import ControlLoop
 from percopt_cli.core.config import ExperimentConfig
 from percopt_cli.core.errors import SimulationError
+from percopt_cli.core.plugins import call_factory, check_members
 from percopt_cli.perception.estimators import Estimator, ExactEstimator, NoisyEstimator
 from percopt_cli.world.camera import Camera
 
@@ -44,7 +45,8 @@ def make_estimator(cfg: ExperimentConfig, model_dir: Path | None = None) -> Esti
     """The estimator ``perception.kind`` names.
 
     ``exact``; ``noisy`` (seeded from ``cfg.seed``); ``network`` (``NetworkEstimator.load``:
-    needs ``model_dir``, raises ModelError for a bad model); ``centroid``.
+    needs ``model_dir``, raises ModelError for a bad model); ``centroid``; ``python``
+    (``perception.factory(cfg, **perception.params)``: runs the user's code).
 
     Raises
     ------
@@ -65,6 +67,10 @@ def make_estimator(cfg: ExperimentConfig, model_dir: Path | None = None) -> Esti
         return estimators.NetworkEstimator.load(Path(model_dir), cfg)
     if kind == "centroid":
         return estimators.CentroidEstimator.from_config(cfg)
+    if kind == "python":
+        est = call_factory(cfg.perception.factory, "perception.factory", cfg, **cfg.perception.params)
+        check_members(est, ("estimate", "needs_images"), "perception.factory", "an Estimator (docs/api.md)")
+        return est
     raise SimulationError(f"perception.kind: unknown estimator {kind!r}")
 
 

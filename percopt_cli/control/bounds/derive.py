@@ -23,7 +23,7 @@ from percopt_cli.control.bounds.theorem import CONSTANT_NAMES, BoundInputs, drif
 from percopt_cli.control.controller import Box
 from percopt_cli.control.costs import QuadraticPhi
 from percopt_cli.control.loop import ControlLoop
-from percopt_cli.control.plant import LTI, Unicycle
+from percopt_cli.control.plant import LTI, PythonPlant, Unicycle
 from percopt_cli.core.errors import ConfigError, DataError, ModelError
 
 __all__ = ["derive_constants", "resolve_inputs", "lti_constants", "unicycle_constants", "eps_constant",
@@ -131,6 +131,35 @@ def unicycle_constants(loop: ControlLoop, sc: _Scales, names: Sequence[str]
                mu="derived: 1 + w_phi (psi's Hessian >= I, H = I)",
                l_u="derived: phi's weight" if sc.w_phi else "derived: 0 (phi = 0)")
     return vals, src, problems
+
+
+PLANT_CONSTANTS = ("d1", "d2", "d3", "l_hu", "sigma_w")
+"""The plant's own constants a python plant may give in ``constants()``."""
+
+
+def python_constants(loop: ControlLoop, sc: _Scales, names: Sequence[str]
+                     ) -> tuple[dict[str, float], dict[str, str], _Scales, list[str]]:
+    """A user's plant: its ``constants()`` give the plant's part; the cost's part follows from ``H``.
+
+    ``mu = w_phi + sigma_min(H)^2`` and ``l_x = l_r^2 l_psi`` (``l_r``: the Lipschitz constant of
+    the position map, 1 unless ``constants()`` says otherwise), as for an LTI plant.
+    """
+    from dataclasses import replace
+
+    given = loop.plant.constants()
+    H, _ = loop.plant.output_map(0.0)
+    sv = np.linalg.svd(H, compute_uv=False)
+    smin = float(sv[-1]) if H.shape[1] <= H.shape[0] else 0.0
+    l_r = float(given.get("l_r", 1.0))
+    vals = {k: float(given[k]) for k in PLANT_CONSTANTS if k in given}
+    src = {k: "plant: constants() of plant.factory" for k in vals}
+    vals.update(mu=sc.w_phi + smin ** 2, l_x=l_r ** 2 * sc.l_psi, l_u=sc.w_phi)
+    src.update(mu="derived: w_phi + sigma_min(H)^2 (H from the plant)",
+               l_x=f"derived: l_r^2 l_psi with l_r = {l_r:g}, l_psi = {sc.src_psi}",
+               l_u="derived: phi's weight" if sc.w_phi else "derived: 0 (phi = 0)")
+    problems = [f"bounds.constants.{k}: the python plant gives no {k} (its constants() lacks it); give it by "
+                f"hand or return it from constants()" for k in PLANT_CONSTANTS if k in names and k not in vals]
+    return vals, src, replace(sc, eps_scale=1.0 / l_r if l_r > 0 else 1.0, dH=float(spectral_norm(H))), problems
 
 
 def _eps_from_model(model_dir: Path) -> tuple[float, str]:
@@ -255,6 +284,8 @@ def derive_constants(loop: ControlLoop, *, delta: float, perception, model_dir: 
     elif isinstance(loop.plant, Unicycle):
         vals, src, problems = unicycle_constants(loop, sc, names)
         kappa = float(loop.plant.kappa)
+    elif isinstance(loop.plant, PythonPlant):
+        vals, src, sc, problems = python_constants(loop, sc, names)
     else:
         raise ConfigError(f"plant.kind: no derivation of Theorem 1's constants for {type(loop.plant).__name__}; "
                           "give bounds.constants.d1, d2, d3, mu, l_u, l_x, l_hu, sigma_w by hand")
