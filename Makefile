@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO := demo-out
 
-.PHONY: install demo test lint bench clean schema
+.PHONY: install demo test lint bench clean schema install-check
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PY) -m venv $(VENV)
@@ -23,6 +23,14 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests
+
+# The documented install without the Makefile, from nothing, into a throw-away venv (minutes).
+install-check:
+	rm -rf build/install-check && $(PY) -m venv build/install-check
+	build/install-check/bin/python -m pip install -q torch==2.13.0
+	build/install-check/bin/python -m pip install -q '.[dask]'
+	cd build && install-check/bin/percopt --version && install-check/bin/percopt config show ../configs/roundabout.yaml > /dev/null
+	cd build && install-check/bin/python -c "import percopt_cli as pc; r = pc.simulate(pc.load_config(None, ['simulation.horizon=5'])); print('install-check: ok', r.perception.samples, 'samples')"
 
 schema: $(STAMP)
 	$(BIN)/percopt config schema > configs/schema.json
