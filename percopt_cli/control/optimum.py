@@ -74,6 +74,23 @@ def _merit(Qa, qa, Ga, ga, c, z):
     return np.where(np.all(s > 0, axis=1), val, np.inf)
 
 
+def _step_length(Qa, qa, Ga, ga, c, za, s, dz, lam2) -> np.ndarray:
+    """Fraction to the boundary (1% of every slack kept), then Armijo backtracking on ``f_mu``."""
+    gdz = (Ga @ dz[..., None])[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(gdz > 0, s / gdz, np.inf)
+    t = np.minimum(1.0, 0.99 * ratio.min(axis=1))
+    f0 = _merit(Qa, qa, Ga, ga, c, za)
+    for _ in range(40):
+        f1 = _merit(Qa, qa, Ga, ga, c, za + t[:, None] * dz)
+        # Near the solution the decrease is below round-off: the full step is taken.
+        bad = ~(f1 <= f0 - 0.25 * t * lam2 + 1e-14 * np.abs(f0)) & (lam2 > 1e-14)
+        if not bad.any():
+            break
+        t = np.where(bad, 0.5 * t, t)
+    return t
+
+
 def solve_barrier(Q: np.ndarray, q: np.ndarray, G: np.ndarray, g: np.ndarray, w: np.ndarray, z0: np.ndarray,
                   *, mu0: np.ndarray | float | None = None, mu_final: float = MU_FINAL, shrink: float = 1e-4,
                   max_iter: int = 100) -> BarrierResult:
@@ -129,20 +146,7 @@ def solve_barrier(Q: np.ndarray, q: np.ndarray, G: np.ndarray, g: np.ndarray, w:
         hess = Qa + GT @ (Ga * (inv / s)[..., None])
         dz = -_solve_small(hess, grad)
         lam2 = np.maximum(-np.einsum("nd,nd->n", grad, dz), 0.0)
-        # Fraction to the boundary, then Armijo backtracking on f_mu.
-        gdz = (Ga @ dz[..., None])[..., 0]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(gdz > 0, s / gdz, np.inf)
-        t = np.minimum(1.0, 0.99 * ratio.min(axis=1))
-        f0 = _merit(Qa, qa, Ga, ga, c, za)
-        for _ in range(40):
-            f1 = _merit(Qa, qa, Ga, ga, c, za + t[:, None] * dz)
-            # Near the solution the decrease is below round-off: the full step is taken.
-            bad = ~(f1 <= f0 - 0.25 * t * lam2 + 1e-14 * np.abs(f0)) & (lam2 > 1e-14)
-            if not bad.any():
-                break
-            t = np.where(bad, 0.5 * t, t)
-        za = za + t[:, None] * dz
+        za = za + _step_length(Qa, qa, Ga, ga, c, za, s, dz, lam2)[:, None] * dz
         finished = (mua <= mu_final) & (lam2 < 1e-20)
         mua = np.where(lam2 <= 0.25 * mua, np.maximum(mua * shrink, mu_final), mua)
         if finished.any():
