@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import base64
 import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
-from mcap_protobuf.decoder import DecoderFactory
 
 from percopt_cli.core.config import ExperimentConfig, config_to_dict
 from percopt_cli.core.errors import DataError
@@ -69,6 +68,8 @@ def synthetic_trajectory(cfg: ExperimentConfig, label: str, seed: int, diverge: 
         fault=rng.random((E, K1)) < 0.1, clearance=clear, alive=alive, status=tuple(status), label=label,
         dense_t=dense_t, dense_x=dense_x, halfplanes=halfplanes, images=images,
         timings={"control": 0.125, "dynamics": 0.5}, optimum_ok=np.ones((E, K1), dtype=bool), x0=x[:, 0].copy(),
+        held=rng.random((E, K1)) < 0.2,
+        confidence=np.where(rng.random((E, K1)) < 0.1, np.nan, rng.random((E, K1))) if label == "perception" else None,
     )
 
 
@@ -85,7 +86,7 @@ def assert_same_trajectory(a: Trajectory, b: Trajectory, images: bool = True) ->
                  "clearance", "dense_t", "dense_x", "x0"):
         # JSON floats are written with repr and protobuf doubles are exact: equal bits (NaN where NaN).
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
-    for name in ("waypoint", "fault", "alive", "optimum_ok"):
+    for name in ("waypoint", "fault", "alive", "optimum_ok", "held", "confidence"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     assert a.status == b.status
     assert a.label == b.label
@@ -129,20 +130,63 @@ def test_same_run_gives_the_same_bytes(tmp_path, written):
     assert other.read_bytes() != path.read_bytes()
 
 
-def test_log_times_are_epoch_plus_simulated_time_and_foxglove_messages_decode(written):
-    path, run, cfg = written
-    tau = cfg.simulation.tau
+def _independent_decoders(schemas) -> dict[int, object]:
+    """A decoder per schema id that is not percopt's: protobuf's descriptor pool built from
+    the schema bytes (a FileDescriptorSet) for protobuf, ``json.loads`` for JSON."""
+    out = {}
+    for sid, schema in schemas.items():
+        if schema.encoding == "protobuf":
+            pool = descriptor_pool.DescriptorPool()
+            files = {fd.name: fd for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file}
+
+            def add(name, pool=pool, files=files):
+                fd = files.pop(name, None)
+                if fd is not None:
+                    for dep in fd.dependency:
+                        add(dep)
+                    pool.Add(fd)
+
+            while files:
+                add(next(iter(files)))
+            out[sid] = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name)).FromString
+        else:
+            assert schema.encoding == "jsonschema", schema.encoding
+            out[sid] = json.loads
+    return out
+
+
+def _read_all(path: Path) -> tuple[dict[str, list], dict[str, object], list, dict]:
+    """Every message of the file by topic as (log_time, decoded, schema name), decoded independently."""
     seen: dict[str, list] = {}
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
-        schemas = {s.name: s for s in summary.schemas.values()}
-        factory = DecoderFactory()
+        decoders = _independent_decoders(summary.schemas)
         for schema, channel, message in reader.iter_messages():
-            dec = factory.decoder_for(channel.message_encoding, schema) or json.loads
-            seen.setdefault(channel.topic, []).append((message.log_time, dec(message.data), schema.name))
+            seen.setdefault(channel.topic, []).append((message.log_time, decoders[schema.id](message.data), schema.name))
         attachments = list(reader.iter_attachments())
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    return seen, {s.name: s for s in summary.schemas.values()}, attachments, metadata
+
+
+def test_every_topic_decodes_with_an_independent_decoder(written):
+    path, run, cfg = written
+    seen, schemas, _, _ = _read_all(path)
+    per_episode = {f"{p}/episode_{e}/{n}" for p in ("", "/oracle") for e in range(2)
+                   for n in ("pose", "control", "metrics")}
+    expected = per_episode | {"/episode_0/camera", "/episode_1/camera", "/tf", "/scene", "/episodes",
+                              "/oracle/episodes", "/poses", "/oracle/poses"}
+    assert set(seen) == expected
+    for name in expected - {"/tf", "/scene"}:
+        assert len(seen[name]) == K1, name  # one record per sample
+    assert schemas["percopt.Batch"].encoding == "protobuf"
+    assert schemas["foxglove.PosesInFrame"].encoding == "protobuf"
+
+
+def test_log_times_are_epoch_plus_simulated_time_and_foxglove_messages_decode(written):
+    path, run, cfg = written
+    tau = cfg.simulation.tau
+    seen, schemas, attachments, metadata = _read_all(path)
     for name in ("foxglove.FrameTransforms", "foxglove.PoseInFrame", "foxglove.RawImage", "foxglove.SceneUpdate"):
         assert schemas[name].encoding == "protobuf"
     for name, data in JSON_SCHEMAS.items():
@@ -158,8 +202,6 @@ def test_log_times_are_epoch_plus_simulated_time_and_foxglove_messages_decode(wr
         assert msg.pose.position.x == pytest.approx(run.perception.x[1, k, 0], abs=0)
         theta = 2 * math.atan2(msg.pose.orientation.z, msg.pose.orientation.w)
         assert theta == pytest.approx(run.perception.x[1, k, 2], abs=1e-12)
-    est = seen[topic("oracle", 0, "pose_estimate")]
-    assert [m.pose.position.y for _, m, _ in est] == list(run.oracle.x_hat[0, :, 1])
     cam = seen[topic("perception", 0, "camera")]
     assert cam[3][1].encoding == "rgb8" and cam[3][1].width == H
     assert np.frombuffer(cam[3][1].data, np.uint8).reshape(H, H, 3).tolist() == run.perception.images[0, 3].tolist()
@@ -174,7 +216,70 @@ def test_log_times_are_epoch_plus_simulated_time_and_foxglove_messages_decode(wr
     assert len(scene0.entities[2].spheres) == len(cfg.scene.waypoints)
     assert [a.name for a in attachments][0] == "config.yaml"
     assert metadata["percopt"]["seed"] == str(cfg.seed)
+    assert metadata["percopt"]["format"] == "2"
     assert "diverged" in metadata["percopt.result"]["status_perception"]
+
+
+def test_the_vehicle_has_a_frame_locked_body_of_its_size(written):
+    path, _, cfg = written
+    seen, _, _, _ = _read_all(path)
+    bodies = [e for _, msg, _ in seen["/scene"] for e in msg.entities if e.id.endswith("/body")]
+    assert {e.frame_id for e in bodies} == {f"{p}episode_{e}/vehicle" for p in ("", "oracle/") for e in range(2)}
+    size = cfg.render.vehicle_size
+    for ent in bodies:
+        assert ent.frame_locked and len(ent.cubes) == 1
+        cube = ent.cubes[0]
+        assert (cube.size.x, cube.size.y, cube.size.z) == (size, size, size)
+        assert (cube.pose.position.x, cube.pose.position.y) == (0.0, 0.0)  # centred on the vehicle's frame
+        assert ent.lifetime.seconds == 0 and ent.lifetime.nanos == 0  # forever: it follows /tf
+
+
+def test_the_estimate_is_a_position_without_a_heading(written):
+    path, run, _ = written
+    seen, _, _, _ = _read_all(path)
+    for label, tr in (("perception", run.perception), ("oracle", run.oracle)):
+        name = ("oracle/" if label == "oracle" else "") + "episode_1/estimate"
+        ents = [(ns, e) for ns, upd, _ in seen["/scene"] for e in upd.entities if e.id == name]
+        assert [ns for ns, _ in ents] == [EPOCH_NS + round(k * 0.05 * 1e9) for k in range(K1)]  # one per sample
+        for k, (_, ent) in enumerate(ents):
+            assert ent.frame_id == "map" and not ent.arrows and len(ent.spheres) == 1
+            sph = ent.spheres[0]
+            assert (sph.pose.position.x, sph.pose.position.y) == tuple(tr.x_hat[1, k])
+            q = sph.pose.orientation
+            assert (q.x, q.y, q.z, q.w) == (0.0, 0.0, 0.0, 1.0)  # no heading: the true one is not borrowed
+    assert not any(e.id.startswith("episode_2") for _, upd, _ in seen["/scene"] for e in upd.entities)
+
+
+def test_all_episode_records_are_protobuf_arrays(written):
+    path, run, _ = written
+    seen, schemas, _, _ = _read_all(path)
+    for label, tr in (("perception", run.perception), ("oracle", run.oracle)):
+        batches = seen[topic(label, None, "episodes")]
+        for k, (ns, b, _) in enumerate(batches):
+            assert ns == EPOCH_NS + round(k * 0.05 * 1e9)
+            assert b.k == k and b.t == tr.t[k] and b.episodes == E and b.state_dim == 3 and b.n_obs == 3
+            x = np.array(b.x).reshape(E, 3)
+            np.testing.assert_array_equal(x, tr.x[:, k])  # exact, NaN where NaN (episode 2 from k = 15)
+            np.testing.assert_array_equal(np.array(b.z_norm), tr.z_norm[:, k])
+            np.testing.assert_array_equal(np.array(b.clearance).reshape(E, 3), tr.clearance[:, k])
+            assert list(b.waypoint) == tr.waypoint[:, k].tolist()
+            assert list(b.fault) == tr.fault[:, k].tolist() and list(b.alive) == tr.alive[:, k].tolist()
+            assert list(b.held) == tr.held[:, k].tolist()
+            if tr.confidence is None:
+                assert len(b.confidence) == 0
+            else:
+                np.testing.assert_array_equal(np.array(b.confidence), tr.confidence[:, k])
+        poses = seen[topic(label, None, "poses")]
+        for k, (_, p, _) in enumerate(poses):
+            assert p.frame_id == "map" and len(p.poses) == E
+            got = np.array([[q.position.x, q.position.y] for q in p.poses])
+            np.testing.assert_array_equal(got, np.nan_to_num(tr.r[:, k], nan=0.0))
+            th = np.array([2 * math.atan2(q.orientation.z, q.orientation.w) for q in p.poses])
+            np.testing.assert_allclose(th, np.nan_to_num(tr.x[:, k, 2], nan=0.0), atol=1e-12)
+    fields = {f.name: f for f in descriptor_pb2.FileDescriptorSet.FromString(schemas["percopt.Batch"].data)
+              .file[0].message_type[0].field}
+    assert fields["z_norm"].type == descriptor_pb2.FieldDescriptorProto.TYPE_DOUBLE
+    assert fields["z_norm"].label == descriptor_pb2.FieldDescriptorProto.LABEL_REPEATED
 
 
 def test_json_records_follow_their_schema(written):
@@ -182,7 +287,7 @@ def test_json_records_follow_their_schema(written):
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         recs = {}
-        for schema, channel, message in reader.iter_messages(topics=["/episodes", "/episode_1/metrics"]):
+        for schema, channel, message in reader.iter_messages(topics=["/episode_0/control", "/episode_1/metrics"]):
             recs.setdefault(channel.topic, []).append((json.loads(schema.data), json.loads(message.data)))
     types = {"number": (int, float), "integer": int, "boolean": bool, "array": list, "string": str}
     for entries in recs.values():
@@ -191,16 +296,13 @@ def test_json_records_follow_their_schema(written):
             for key, value in rec.items():
                 if value is not None:
                     assert isinstance(value, types[schema["properties"][key]["type"]]), key
-    batch = recs["/episodes"][16][1]  # packed arrays: base64 of little-endian bytes
-    x = np.frombuffer(base64.b64decode(batch["x"]), "<f8").reshape(E, 3)
-    np.testing.assert_array_equal(x, run.perception.x[:, 16])  # episode 2 diverged at k = 15: NaN kept
-    assert np.isnan(x[2]).all()
-    assert np.frombuffer(base64.b64decode(batch["alive"]), "|b1").tolist() == [True, True, False]
-    assert np.frombuffer(base64.b64decode(batch["waypoint"]), "<i4").tolist() == [2, 2, 2]
     m = recs["/episode_1/metrics"][7][1]
     assert m["z_norm"] == run.perception.z_norm[1, 7]
     assert m["perception_error"] == pytest.approx(np.linalg.norm(run.perception.x_hat[1, 7] - run.perception.r[1, 7]))
     assert m["faults"] == int(run.perception.fault[1, :8].sum())
+    assert m["held"] == bool(run.perception.held[1, 7])
+    conf = run.perception.confidence[1, 7]
+    assert (m["confidence"] is None) if np.isnan(conf) else (m["confidence"] == conf)
 
 
 def test_non_finite_values_are_null_in_the_per_episode_records(tmp_path):
@@ -322,12 +424,54 @@ def test_foxglove_layout_names_topics_and_fields_the_run_has(written):
     channels = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
     panels = layout["configById"]
     assert {p.split("!")[0] for p in panels} == {"3D", "Image", "Plot"}
-    for name in panels["3D!percopt-scene"]["topics"]:
+    shown = panels["3D!percopt-scene"]["topics"]
+    for name in shown:
         assert name in channels, name
+    assert {"/poses", "/oracle/poses", "/episode_0/pose"} <= set(shown)  # every episode; episode 0 in full
     assert channels[panels["Image!percopt-camera"]["imageMode"]["imageTopic"]].name == "foxglove.RawImage"
     plotted = [p["value"] for key, cfg in panels.items() if key.startswith("Plot") for p in cfg["paths"]]
     assert "/episode_0/metrics.z_norm" in plotted and "/oracle/episode_0/metrics.z_norm" in plotted
+    assert "/episodes.z_norm[3]" in plotted
+    double = descriptor_pb2.FieldDescriptorProto.TYPE_DOUBLE
     for value in plotted:
         name, field = value.split(".", 1)
-        props = json.loads(channels[name].data)["properties"]
-        assert props[field]["type"] == "number", value
+        schema = channels[name]
+        if schema.encoding == "protobuf":  # an element of a repeated double: name[index]
+            base, index = field.rstrip("]").split("[")
+            assert int(index) >= 0
+            fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+            (msg,) = [m for f in fds.file for m in f.message_type if f"{f.package}.{m.name}" == schema.name]
+            (fd,) = [f for f in msg.field if f.name == base]
+            assert fd.type == double and fd.label == descriptor_pb2.FieldDescriptorProto.LABEL_REPEATED, value
+        else:
+            props = json.loads(schema.data)["properties"]
+            assert props[field]["type"] == "number", value
+
+
+def test_a_format_1_log_still_reads(tmp_path):
+    """tests/data/run-format1.mcap was written by percopt's format-1 writer (``/episodes`` as JSON
+    with base64 arrays) from ``synthetic_run(synthetic_config(log_episodes=1, log_images=False))``."""
+    log = read_run(Path(__file__).parent / "data" / "run-format1.mcap")
+    assert log.format == 1 and log.complete and log.samples_read == K1
+    assert log.model_hash == "cd" * 32
+    run, _ = synthetic_run(synthetic_config(log_episodes=1, log_images=False))
+    for got, want in ((log.run.perception, run.perception), (log.run.oracle, run.oracle)):
+        for name in ("t", "x", "r", "x_hat", "u", "u_star", "x_star", "r_star", "z_norm", "r_err", "lambda_k",
+                     "clearance", "dense_t", "dense_x", "x0", "waypoint", "fault", "alive", "optimum_ok"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+        assert got.status == want.status
+        assert got.held is None and got.confidence is None  # format 1 had neither
+        np.testing.assert_array_equal(got.halfplanes[0], want.halfplanes[0])
+
+
+def test_a_newer_format_is_refused_in_one_line(tmp_path, written):
+    """(The metadata lies outside the chunks: the data-section CRC fails too, but the format is named first.)"""
+    path, _, _ = written
+    data = path.read_bytes().replace(b'format\x01\x00\x00\x002', b'format\x01\x00\x00\x009', 1)
+    assert data != path.read_bytes()
+    bad = tmp_path / "newer.mcap"
+    bad.write_bytes(data)
+    with pytest.raises(DataError) as exc:
+        read_run(bad)
+    (msg,) = exc.value.problems
+    assert "run format 9 is newer than this percopt reads (2); upgrade percopt" in msg

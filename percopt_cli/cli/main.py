@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from percopt_cli import __version__
-from percopt_cli.cli import bounds, config_cmd, evaluate, gen_data, report, simulate, sweep, train
+from percopt_cli.cli import bounds, config_cmd, evaluate, gen_data, import_data, report, simulate, sweep, train
 
 app = typer.Typer(
     name="percopt",
@@ -31,6 +31,7 @@ def _root(
 
 
 app.command("gen-data")(gen_data.main)
+app.command("import-data")(import_data.main)
 app.command("train")(train.main)
 app.command("evaluate")(evaluate.main)
 app.command("simulate")(simulate.main)

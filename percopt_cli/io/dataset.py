@@ -666,12 +666,18 @@ def _section(d: dict[str, Any], dotted: str) -> Any:
 def check_compatible(manifest: DatasetManifest, cfg: ExperimentConfig, source: str | None = None) -> None:
     """Raise :class:`DataError` naming every value of camera, scene, render, dataset.cells that differs.
 
+    (``render`` is not compared for a dataset of imported images: nothing rendered them.)
+
     The fix names the ``--set`` that reproduces the dataset's value.
     """
     where = source or MANIFEST
     ours = config_to_dict(cfg)
     problems = []
+    # Imported images (percopt import-data) were not rendered: the render section does not shape them.
+    imported = manifest.render.get("source") == "import-data"
     for sec in COMPATIBLE_SECTIONS:
+        if imported and sec == "render":
+            continue
         a = _flatten(_section(manifest.config, sec), sec)
         b = _flatten(_section(ours, sec), sec)
         for key in sorted(set(a) | set(b)):

@@ -1,0 +1,146 @@
+"""What a run looks like in Foxglove's 3D panel: the ``foxglove.SceneUpdate`` entities of run.mcap.
+
+* ``road``, ``obstacles``, ``waypoints`` in ``map`` (once; obstacles again each sample when they move);
+* ``[oracle/]episode_E/vehicle/body``: a cube of the vehicle's size, frame-locked to the
+  vehicle's frame, so it moves with ``/tf`` (written once);
+* ``[oracle/]episode_E/estimate``: the estimate ``x_hat_k`` as what it is, a position
+  with no heading (a sphere in ``map``);
+* ``[oracle/]episode_E/vehicle/halfplanes``: the boundary lines of ``F_k``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
+from foxglove_schemas_protobuf.CylinderPrimitive_pb2 import CylinderPrimitive
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
+from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
+from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+
+from percopt_cli.core.config import SceneConfig
+from percopt_cli.io.runformat import frame, stamp
+from percopt_cli.world.scene import Scene
+
+__all__ = ["static_scene", "obstacle_entity", "halfplane_entity", "vehicle_bodies", "estimate_entity", "quat", "f0"]
+
+WHITE = Color(r=1.0, g=1.0, b=1.0, a=1.0)
+ROAD = Color(r=0.45, g=0.45, b=0.45, a=1.0)
+OBSTACLE = Color(r=0.2, g=0.55, b=0.2, a=0.8)
+WAYPOINT = Color(r=0.9, g=0.1, b=0.1, a=1.0)
+#: Per loop: with perception blue, the perfect-state twin yellow (as in the figures).
+LOOP_COLOR = {"perception": Color(r=0.12, g=0.37, b=0.84, a=0.9), "oracle": Color(r=0.95, g=0.76, b=0.0, a=0.9)}
+ESTIMATE = {"perception": Color(r=1.0, g=0.25, b=0.25, a=1.0), "oracle": Color(r=1.0, g=0.9, b=0.5, a=1.0)}
+
+
+def f0(v: float) -> float:
+    """``v``, or 0 where it is not finite (Foxglove draws nothing at NaN)."""
+    v = float(v)
+    return v if math.isfinite(v) else 0.0
+
+
+def p3(a: float, b: float, z: float = 0.0) -> Point3:
+    return Point3(x=float(a), y=float(b), z=z)
+
+
+def quat(theta: float) -> Quaternion:
+    """Rotation by ``theta`` about the world z axis (the map is the a-b plane)."""
+    if not math.isfinite(theta):
+        theta = 0.0
+    return Quaternion(x=0.0, y=0.0, z=math.sin(theta / 2), w=math.cos(theta / 2))
+
+
+def _at(a: float, b: float, z: float) -> Pose:
+    return Pose(position=Vector3(x=float(a), y=float(b), z=z), orientation=quat(0.0))
+
+
+def obstacle_entity(scene: Scene, t: float, ns: int) -> SceneEntity:
+    """Discs as flat cylinders, polygons and enclosures as outlines, at time ``t``."""
+    cyl, lines = [], []
+    for obs in scene.obstacle_arrays(t):
+        if obs["kind"] == "disc":
+            c, r = obs["center"], float(obs["radius"])
+            cyl.append(CylinderPrimitive(pose=_at(c[0], c[1], 0.0), size=Vector3(x=2 * r, y=2 * r, z=0.01),
+                                         bottom_scale=1.0, top_scale=1.0, color=OBSTACLE))
+        else:
+            v = obs["vertices"]
+            pts = [p3(p[0], p[1], 0.01) for p in v] + [p3(v[0][0], v[0][1], 0.01)]
+            lines.append(LinePrimitive(type=LinePrimitive.LINE_STRIP, thickness=0.01, scale_invariant=False,
+                                       points=pts, color=OBSTACLE, pose=Pose(orientation=quat(0.0))))
+    return SceneEntity(timestamp=stamp(ns), frame_id="map", id="obstacles", cylinders=cyl, lines=lines)
+
+
+def static_scene(cfg: SceneConfig, scene: Scene, ns: int) -> SceneUpdate:
+    """Roads (lines of their width), the ring, obstacles, and the waypoints ``r_d,i`` with labels."""
+    ident = Pose(orientation=quat(0.0))
+    roads = [
+        LinePrimitive(type=LinePrimitive.LINE_STRIP, thickness=float(road.width), scale_invariant=False,
+                      points=[p3(p[0], p[1], -0.01) for p in road.points], color=ROAD, pose=ident)
+        for road in cfg.roads
+    ]
+    if cfg.roundabout is not None:
+        ring = cfg.roundabout
+        mid = 0.5 * (ring.island_radius + ring.outer_radius)
+        ang = np.linspace(0.0, 2 * np.pi, 97)
+        roads.append(LinePrimitive(
+            type=LinePrimitive.LINE_STRIP, thickness=float(ring.outer_radius - ring.island_radius),
+            scale_invariant=False, color=ROAD, pose=ident,
+            points=[p3(ring.center[0] + mid * math.cos(a), ring.center[1] + mid * math.sin(a), -0.01) for a in ang]))
+    spheres = [SpherePrimitive(pose=_at(w[0], w[1], 0.02), size=Vector3(x=0.04, y=0.04, z=0.04), color=WAYPOINT)
+               for w in cfg.waypoints]
+    texts = [TextPrimitive(pose=_at(w[0], w[1] + 0.04, 0.05), billboard=True, font_size=14.0,
+                           scale_invariant=True, color=WHITE, text=f"r_d,{i}") for i, w in enumerate(cfg.waypoints)]
+    return SceneUpdate(entities=[
+        SceneEntity(timestamp=stamp(ns), frame_id="map", id="road", lines=roads),
+        obstacle_entity(scene, 0.0, ns),
+        SceneEntity(timestamp=stamp(ns), frame_id="map", id="waypoints", spheres=spheres, texts=texts),
+    ])
+
+
+def vehicle_bodies(labels: dict[str, int], size: float, ns: int) -> SceneUpdate:
+    """A cube of side ``size`` per logged episode, frame-locked to ``[oracle/]episode_E/vehicle``.
+
+    ``labels`` maps each loop to its number of logged episodes. Written once: a
+    frame-locked entity follows its frame's transforms in ``/tf``.
+    """
+    entities = []
+    for label, count in labels.items():
+        for e in range(count):
+            cube = CubePrimitive(pose=_at(0.0, 0.0, size / 2), size=Vector3(x=size, y=size, z=size),
+                                 color=LOOP_COLOR[label])
+            entities.append(SceneEntity(timestamp=stamp(ns), frame_id=frame(label, e), id=f"{frame(label, e)}/body",
+                                        frame_locked=True, cubes=[cube]))
+    return SceneUpdate(entities=entities)
+
+
+def estimate_entity(label: str, e: int, x_hat: np.ndarray, size: float, ns: int) -> SceneEntity:
+    """The estimate ``x_hat_k`` of one episode: a sphere of diameter ``size / 2`` in ``map``, no heading."""
+    sphere = SpherePrimitive(pose=_at(f0(x_hat[0]), f0(x_hat[1]), size), size=Vector3(x=size / 2, y=size / 2, z=size / 2),
+                             color=ESTIMATE[label])
+    name = frame(label, e).rsplit("/", 1)[0] + "/estimate"
+    return SceneEntity(timestamp=stamp(ns), frame_id="map", id=name, spheres=[sphere])
+
+
+def halfplane_entity(label: str, e: int, pos: np.ndarray, hp: np.ndarray, ns: int) -> SceneEntity:
+    """Boundary segments ``a^T r = b`` of the half-planes, 0.6 m long, centred at the
+    foot of the perpendicular from the position used to build them."""
+    pts = []
+    for a1, a2, b in hp:
+        nrm = math.hypot(a1, a2)
+        if not (math.isfinite(nrm) and nrm > 0 and math.isfinite(b)) or not np.isfinite(pos).all():
+            continue
+        n1, n2 = a1 / nrm, a2 / nrm
+        off = (b / nrm) - (n1 * pos[0] + n2 * pos[1])
+        fa, fb = pos[0] + off * n1, pos[1] + off * n2
+        pts += [p3(fa - 0.3 * n2, fb + 0.3 * n1, 0.005), p3(fa + 0.3 * n2, fb - 0.3 * n1, 0.005)]
+    line = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=0.006, scale_invariant=False, points=pts,
+                         color=LOOP_COLOR[label], pose=Pose(orientation=quat(0.0)))
+    return SceneEntity(timestamp=stamp(ns), frame_id="map", id=f"{frame(label, e)}/halfplanes", lines=[line])
