@@ -14,7 +14,8 @@ Prints wall and CPU seconds, sample-steps per CPU second, file sizes, read times
 log's share of the command (target: at most 20 %; the command is loops + summary +
 figures + log, as `percopt simulate` runs them), the CPU and the load average.
 
-    .venv/bin/python benchmarks/bench_logging.py [EPISODES] [HORIZON] [--repeat R]   (defaults: 1000 600 1)
+    .venv/bin/python benchmarks/bench_logging.py [EPISODES] [HORIZON] [--repeat R] [--library]
+    (defaults: 1000 600 1; --library adds the protobuf-library writer, which is slow)
 """
 
 from __future__ import annotations
@@ -120,6 +121,7 @@ def main() -> None:
     ap.add_argument("episodes", nargs="?", type=int, default=1000)
     ap.add_argument("horizon", nargs="?", type=int, default=600)
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--library", action="store_true", help="also time the protobuf-library writer (slow)")
     args = ap.parse_args()
     cfg = load_config(Path(__file__).parents[1] / "configs" / "roundabout.yaml",
                       [f"simulation.horizon={args.horizon}", f"simulation.episodes={args.episodes}",
@@ -131,6 +133,8 @@ def main() -> None:
     steps = run.perception.episodes * run.perception.samples
     writers = {"format 1 (JSON, base64)": FormatOneWriter, "protobuf library": LibraryWriter,
                "percopt write_run": runlog.RunWriter}
+    if not args.library:
+        del writers["protobuf library"]
     times: dict[str, list[Clock]] = {name: [] for name in writers}
     reads: dict[str, list[float]] = {name: [] for name in writers}
     sizes: dict[str, int] = {}

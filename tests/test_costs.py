@@ -75,3 +75,67 @@ def test_make_cost_reads_the_section():
     cost = make_cost(cfg.cost, 2)
     assert cost.phi.weight == 2.0 and np.allclose(cost.phi.target, 0.0)
     np.testing.assert_allclose(cost.lam(3), 0.5 * np.exp(-0.6))
+
+
+def _map_units_step(u_prev, x_hat, k, lam0, gamma, s, eta, r_d, a, b, lo, hi):
+    """Algorithm 1's step computed the long way in map units (every length times ``s``), back in metres.
+
+    An independent computation: psi in map units, ``1/2 |r' - r_d'|^2 - lambda_k sum log(b' - a^T r')``,
+    its gradient written out here, the box ``U_c`` scaled, the step taken there."""
+    r, rd, bb, u = s * x_hat, s * r_d, s * b, s * u_prev
+    slack = bb - np.einsum("nmj,nj->nm", a, r)
+    lam = lam0 * np.exp(-gamma * k)
+    grad = (r - rd) + lam * np.einsum("nmj,nm->nj", a, 1.0 / slack)
+    return np.clip(u - eta * grad, s * lo, s * hi) / s
+
+
+def test_cost_units_state_the_problem_in_map_units():
+    from percopt_cli.control.controller import Box, step
+
+    rng = np.random.default_rng(5)
+    r, r_d, _, a, b = _problem(rng, n=6, m=3)
+    u_prev = r + 0.05 * rng.normal(size=r.shape)
+    lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    for s in (1.0, 32.0, 0.25):
+        cfg = load_config(None, ["cost.lambda0=1.0", "cost.gamma=0.1", f"cost.units={s}"])
+        cost = make_cost(cfg.cost, 2)
+        assert cost.units == s and cost.lambda0 == 1.0 / s**2
+        u, fault = step(u_prev, r, 3, cost, Box(lo, hi), 0.05, r_d=r_d, a=a, b=b, H=np.eye(2))
+        assert not fault.any()
+        want = _map_units_step(u_prev, r, 3, 1.0, 0.1, s, 0.05, r_d, a, b, lo, hi)
+        np.testing.assert_allclose(u, want, rtol=1e-12, atol=1e-14)
+    # The units matter: the barrier's pull differs between metres and pixels.
+    assert not np.allclose(_map_units_step(u_prev, r, 3, 1.0, 0.1, 1.0, 0.05, r_d, a, b, lo, hi),
+                           _map_units_step(u_prev, r, 3, 1.0, 0.1, 32.0, 0.05, r_d, a, b, lo, hi))
+
+
+def test_the_optimum_in_map_units_is_the_metre_optimum_scaled():
+    from scipy.optimize import minimize
+
+    from percopt_cli.control.optimum import build_problem, solve_optimum
+
+    rng = np.random.default_rng(6)
+    r, r_d, _, a, b = _problem(rng, n=3, m=3)
+    s, lam0 = 32.0, 1.0
+    cost = make_cost(load_config(None, [f"cost.lambda0={lam0}", "cost.gamma=0.0", f"cost.units={s}"]).cost, 2)
+    G, g = np.vstack([np.eye(2), -np.eye(2)]), np.full(4, 5.0)
+    prob = build_problem(cost, 0, r_d, a, b, np.eye(2), np.zeros(2), G, g)
+    u_star, ok = solve_optimum(prob, [r])
+    assert ok.all()
+    for e in range(3):  # the reference: scipy on psi written in map units, the minimiser scaled back
+        def f(up, e=e):
+            sl = s * b[e] - a[e] @ up
+            return np.inf if np.any(sl <= 0) else 0.5 * np.sum((up - s * r_d[e]) ** 2) - lam0 * np.log(sl).sum()
+        ref = minimize(f, s * r[e], method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-14, "maxiter": 20000}).x
+        np.testing.assert_allclose(u_star[e], ref / s, atol=1e-7)
+
+
+def test_cost_units_must_be_positive_and_finite():
+    import pytest
+
+    from percopt_cli.core.errors import ConfigError
+
+    for bad in ("0", "-2", ".inf"):
+        with pytest.raises(ConfigError) as exc:
+            load_config(None, [f"cost.units={bad}"])
+        assert len(exc.value.problems) == 1 and "cost.units" in exc.value.problems[0]

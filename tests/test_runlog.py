@@ -173,7 +173,7 @@ def test_every_topic_decodes_with_an_independent_decoder(written):
     path, run, cfg = written
     seen, schemas, _, _ = _read_all(path)
     per_episode = {f"{p}/episode_{e}/{n}" for p in ("", "/oracle") for e in range(2)
-                   for n in ("pose", "control", "metrics")}
+                   for n in ("control", "metrics")}
     expected = per_episode | {"/episode_0/camera", "/episode_1/camera", "/tf", "/scene", "/episodes",
                               "/oracle/episodes", "/poses", "/oracle/poses"}
     assert set(seen) == expected
@@ -187,7 +187,7 @@ def test_log_times_are_epoch_plus_simulated_time_and_foxglove_messages_decode(wr
     path, run, cfg = written
     tau = cfg.simulation.tau
     seen, schemas, attachments, metadata = _read_all(path)
-    for name in ("foxglove.FrameTransforms", "foxglove.PoseInFrame", "foxglove.RawImage", "foxglove.SceneUpdate"):
+    for name in ("foxglove.FrameTransforms", "foxglove.PosesInFrame", "foxglove.RawImage", "foxglove.SceneUpdate"):
         assert schemas[name].encoding == "protobuf"
     for name, data in JSON_SCHEMAS.items():
         assert schemas[name].encoding == "jsonschema" and schemas[name].data == data
@@ -195,17 +195,20 @@ def test_log_times_are_epoch_plus_simulated_time_and_foxglove_messages_decode(wr
         text = json.dumps(doc)
         assert "$ref" not in text and "anyOf" not in text
         assert all(isinstance(p["type"], str) for p in doc["properties"].values())
-    pose = seen[topic("perception", 1, "pose")]
-    assert len(pose) == K1
-    for k, (ns, msg, _) in enumerate(pose):
+    tfs = seen["/tf"]
+    assert len(tfs) == 2 * K1  # one per sample and loop
+    for k, (ns, msg, _) in enumerate(tfs[0::2]):  # the perception loop's (written first at each sample)
         assert ns == EPOCH_NS + round(k * tau * 1e9)
-        assert msg.pose.position.x == pytest.approx(run.perception.x[1, k, 0], abs=0)
-        theta = 2 * math.atan2(msg.pose.orientation.z, msg.pose.orientation.w)
-        assert theta == pytest.approx(run.perception.x[1, k, 2], abs=1e-12)
+        (tf,) = [t for t in msg.transforms if t.child_frame_id == "episode_1/vehicle"]
+        assert tf.parent_frame_id == "map" and (tf.timestamp.seconds, tf.timestamp.nanos) == divmod(ns, 10**9)
+        want = np.nan_to_num(run.perception.x[1, k], nan=0.0)
+        assert (tf.translation.x, tf.translation.y, tf.translation.z) == (want[0], want[1], 0.0)
+        theta = 2 * math.atan2(tf.rotation.z, tf.rotation.w)
+        assert theta == pytest.approx(want[2], abs=1e-12)
     cam = seen[topic("perception", 0, "camera")]
     assert cam[3][1].encoding == "rgb8" and cam[3][1].width == H
     assert np.frombuffer(cam[3][1].data, np.uint8).reshape(H, H, 3).tolist() == run.perception.images[0, 3].tolist()
-    assert topic("perception", 2, "pose") not in seen  # only log_episodes = 2 in full
+    assert topic("perception", 2, "metrics") not in seen  # only log_episodes = 2 in full
     assert topic("oracle", 0, "camera") not in seen
     assert seen["/episode_0/metrics"][5][1]["z_norm"] == run.perception.z_norm[0, 5]
     assert seen["/oracle/episode_1/control"][4][1]["u"] == list(run.oracle.u[1, 4])
@@ -427,7 +430,7 @@ def test_foxglove_layout_names_topics_and_fields_the_run_has(written):
     shown = panels["3D!percopt-scene"]["topics"]
     for name in shown:
         assert name in channels, name
-    assert {"/poses", "/oracle/poses", "/episode_0/pose"} <= set(shown)  # every episode; episode 0 in full
+    assert {"/poses", "/oracle/poses", "/scene", "/tf"} <= set(shown)  # every episode; bodies and estimates
     assert channels[panels["Image!percopt-camera"]["imageMode"]["imageTopic"]].name == "foxglove.RawImage"
     plotted = [p["value"] for key, cfg in panels.items() if key.startswith("Plot") for p in cfg["paths"]]
     assert "/episode_0/metrics.z_norm" in plotted and "/oracle/episode_0/metrics.z_norm" in plotted

@@ -156,19 +156,34 @@ class Psi:
 
 @dataclass(frozen=True)
 class Cost:
-    """``phi_k + psi_k``: the cost section resolved for a plant with ``m`` inputs."""
+    """``phi_k + psi_k``: the cost section resolved for a plant with ``m`` inputs, in metres.
+
+    ``lambda0`` is the barrier weight in metres: the config's ``cost.lambda0 / units^2``
+    (``units``: map units per metre of the config's ``cost.units``; see :func:`make_cost`).
+    """
 
     phi: ZeroPhi | QuadraticPhi
     psi: Psi
     lambda0: float
     gamma: float
+    units: float = 1.0
 
     def lam(self, k: int | np.ndarray) -> np.ndarray:
-        """``lambda_k``."""
+        """``lambda_k`` in metres (``lambda0 exp(-gamma k)``)."""
         return barrier_weight(k, self.lambda0, self.gamma)
 
 
 def make_cost(cfg: CostConfig, m: int) -> Cost:
-    """The cost of a config's ``cost`` section for ``m`` inputs."""
+    """The cost of a config's ``cost`` section for ``m`` inputs.
+
+    ``cost.units`` (``s`` map units per metre) states the cost in the map's units: every
+    length ``l`` is ``s l`` there. Scaling every length of the problem by ``s`` (positions,
+    obstacles, waypoints and the input, a position for the unicycle) leaves the tracking
+    term's gradient step and ``phi`` unchanged and the barrier's gradient ``lambda a / s_i``
+    smaller by ``s`` relative to them: ``psi`` in map units is ``s^2`` times ``psi`` in
+    metres with the weight ``lambda / s^2``, plus a constant, so Algorithm 1's step and the
+    optimum ``u*_k`` in map units are the metre ones with ``lambda0 / s^2``.
+    """
+    s = float(cfg.units)
     return Cost(phi=make_phi(cfg.phi, m), psi=Psi(barrier=bool(cfg.barrier)),
-                lambda0=float(cfg.lambda0), gamma=float(cfg.gamma))
+                lambda0=float(cfg.lambda0) / (s * s), gamma=float(cfg.gamma), units=s)

@@ -420,10 +420,19 @@ class CostConfig(Section):
     """psi_k(r) = 1/2 |r - r_d,k|^2 - lambda_k sum_i log(b_i - a_i^T r), lambda_k = lambda0 exp(-gamma k)."""
 
     phi: PhiConfig = Field(default_factory=PhiConfig, description="The input cost phi_k.")
-    lambda0: float = Field(0.002, ge=0, description="Barrier weight at k = 0, m^2 (paper: 1, in its unknown map units; see docs/dynamics.md).")
+    lambda0: float = Field(0.002, ge=0, description="Barrier weight at k = 0, in the map units of cost.units (m^2 when units is 1; the paper: 1 in image pixels, see docs/paper.md).")
     gamma: float = Field(0.002, ge=0, description="Decay rate of the barrier weight per sample (paper: 0.1; see docs/dynamics.md).")
     safety: float = Field(0.02, ge=0, description="Safety distance added to the vehicle half-size, metres.")
     barrier: bool = Field(True, description="Include the obstacle log-barrier.")
+    units: float = Field(
+        1.0, gt=0, description="Map units per metre in which psi_k is stated (1: metres; the paper's map: image "
+        "pixels, camera.size / camera.extent). Algorithm 1 and u*_k with every length in these units are the "
+        "metre problem with the barrier weight lambda_k / units^2 (docs/paper.md).")
+
+    @field_validator("units")
+    @classmethod
+    def _finite_units(cls, v: float) -> float:
+        return _finite(v)
 
 
 class UcConfig(Section):

@@ -16,8 +16,8 @@ descriptor (field numbers, types) and the tests decode its output with protobuf'
 parser. Reading uses protobuf's parser (:func:`message_class`), which is fast.
 
 :func:`poses_in_frame` encodes a ``foxglove.PosesInFrame`` of every episode the same
-way: each pose is a fixed-size record (position and orientation, all seven doubles
-written), built for all episodes at once as a numpy structured array.
+way: each pose is a fixed-size record (the four doubles that are not always zero),
+built for all episodes at once as a numpy structured array.
 """
 
 from __future__ import annotations
@@ -152,28 +152,27 @@ def encode_batch(values: dict[str, Any]) -> bytes:
 # --------------------------------------------------------------------------- PosesInFrame
 
 # One pose inside foxglove.PosesInFrame.poses (field 3): tag, length, then Pose{position
-# (1): Vector3{x, y, z}, orientation (2): Quaternion{x, y, z, w}}, every double tagged.
+# (1): Vector3{x (1), y (2)}, orientation (2): Quaternion{z (3), w (4)}}. The fields that
+# are always 0 here (position z, orientation x and y) are left out, as proto3 does with zeros.
 _POSE = np.dtype([
     ("tag", "u1"), ("len", "u1"),
     ("p_tag", "u1"), ("p_len", "u1"), ("px_t", "u1"), ("px", "<f8"), ("py_t", "u1"), ("py", "<f8"),
-    ("pz_t", "u1"), ("pz", "<f8"),
-    ("q_tag", "u1"), ("q_len", "u1"), ("qx_t", "u1"), ("qx", "<f8"), ("qy_t", "u1"), ("qy", "<f8"),
-    ("qz_t", "u1"), ("qz", "<f8"), ("qw_t", "u1"), ("qw", "<f8"),
+    ("q_tag", "u1"), ("q_len", "u1"), ("qz_t", "u1"), ("qz", "<f8"), ("qw_t", "u1"), ("qw", "<f8"),
 ])
-assert _POSE.itemsize == 69 and not _POSE.isalignedstruct
-_POSE_CONST = {"tag": 0x1A, "len": 67, "p_tag": 0x0A, "p_len": 27, "px_t": 0x09, "py_t": 0x11, "pz_t": 0x19,
-               "q_tag": 0x12, "q_len": 36, "qx_t": 0x09, "qy_t": 0x11, "qz_t": 0x19, "qw_t": 0x21}
+assert _POSE.itemsize == 42 and not _POSE.isalignedstruct
+_POSE_CONST = {"tag": 0x1A, "len": 40, "p_tag": 0x0A, "p_len": 18, "px_t": 0x09, "py_t": 0x11,
+               "q_tag": 0x12, "q_len": 18, "qz_t": 0x19, "qw_t": 0x21}
 
 
 def poses_in_frame(ns: int, frame_id: str, position: np.ndarray, theta: np.ndarray) -> bytes:
     """``foxglove.PosesInFrame`` bytes: one pose per row, ``(a, b, 0)`` turned by ``theta`` about z.
 
     ``position (E, 2)``; ``theta (E,)``. Non-finite values are written as 0 (a pose with
-    NaN would not draw); the episode's own records keep them.
+    NaN would not draw); the all-episode ``percopt.Batch`` keeps them.
     """
     pos = np.nan_to_num(np.asarray(position, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
     th = np.nan_to_num(np.asarray(theta, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    rec = np.zeros(pos.shape[0], dtype=_POSE)
+    rec = np.empty(pos.shape[0], dtype=_POSE)
     for name, value in _POSE_CONST.items():
         rec[name] = value
     rec["px"], rec["py"] = pos[:, 0], pos[:, 1]

@@ -13,10 +13,9 @@ Topics (``P`` is ``""`` for the loop with perception and ``"/oracle"`` for the t
 ============================  =========================  ===========================================
 topic                         schema                     content
 ============================  =========================  ===========================================
-``/tf``                       foxglove.FrameTransforms   ``map -> [oracle/]episode_E/vehicle``
+``/tf``                       foxglove.FrameTransforms   ``map -> [oracle/]episode_E/vehicle``: true pose
 ``/scene``                    foxglove.SceneUpdate       road, obstacles, waypoints, vehicle bodies; per
                                                          sample: estimates x_hat_k (spheres), half-planes
-``P/episode_E/pose``          foxglove.PoseInFrame       true pose (a, b, theta)
 ``P/episode_E/camera``        foxglove.RawImage (rgb8)   image the controller saw (when kept)
 ``P/episode_E/control``       percopt.Control (JSON)     u_k, u*_k, x*_k, r*_k, lambda_k, waypoint
 ``P/episode_E/metrics``       percopt.Metrics (JSON)     |z_k|, |r - r*|, |x_hat - r|, clearance, held
@@ -44,8 +43,6 @@ from typing import Any
 import numpy as np
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
-from foxglove_schemas_protobuf.Pose_pb2 import Pose
-from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
@@ -85,6 +82,11 @@ __all__ = [
     "topic",
 ]
 
+#: Chunk compression by name. lz4 is the default: on a 1,000-episode run it writes in about
+#: 70 % of zstd's CPU time (zstd level 3, all mcap offers, is the largest cost of the write)
+#: for files about twice the size (docs/performance-logging.md); pass "zstd" for archives.
+COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
+
 #: The arrays of one sample that :meth:`RunWriter.write_sample` takes (episodes on the leading axis).
 SAMPLE_ARRAYS = ("x", "r", "x_hat", "u", "u_star", "x_star", "r_star", "z_norm", "r_err", "waypoint", "fault",
                  "clearance", "alive", "halfplanes", "images", "optimum_ok", "held", "confidence")
@@ -115,7 +117,7 @@ class RunWriter:
     """Stream a run into an MCAP file; a context manager (``with RunWriter(...) as w:``).
 
     Schemas and channels are registered once, on first use; chunks (1 MiB by default,
-    zstd) are written as they fill, so memory stays flat however long the run. Leaving
+    lz4) are written as they fill, so memory stays flat however long the run. Leaving
     the block by an exception closes the file without its summary: it then reads as
     truncated, never as complete (write it inside :func:`percopt_cli.core.atomic.atomic_dir`
     or :func:`atomic_file` so it does not even look present).
@@ -131,6 +133,7 @@ class RunWriter:
     full_episodes : how many leading episodes get the per-episode topics.
     model_hash : SHA-256 of the perception model, if any.
     chunk_size : bytes per chunk before compression.
+    compression : ``"lz4"`` (default: fast) or ``"zstd"`` (about half the size, slower).
     """
 
     def __init__(
@@ -147,7 +150,11 @@ class RunWriter:
         full_episodes: int,
         model_hash: str | None = None,
         chunk_size: int = 1 << 20,
+        compression: str = "lz4",
     ) -> None:
+        if compression not in COMPRESSION:
+            raise ValueError(f"compression must be one of {sorted(COMPRESSION)} (got {compression!r})")
+        self._compression = compression
         self.path = Path(path)
         self.config = config
         self.seed = int(seed)
@@ -177,7 +184,7 @@ class RunWriter:
         self._writer = McapWriter(
             self._file,
             chunk_size=self._chunk_size,
-            compression=CompressionType.ZSTD,
+            compression=COMPRESSION[self._compression],
             enable_crcs=True,
             enable_data_crcs=True,
         )
@@ -314,8 +321,6 @@ class RunWriter:
             rot = runscene.quat(float(theta[e]))
             tfs.append(FrameTransform(timestamp=ts, parent_frame_id="map", child_frame_id=fid, translation=where,
                                       rotation=rot))
-            self._proto(topic(label, e, "pose"), PoseInFrame(timestamp=ts, frame_id="map",
-                                                             pose=Pose(position=where, orientation=rot)), ns)
             entities.append(runscene.estimate_entity(label, e, x_hat[e], self._size, ns))
             images = a["images"]
             if images is not None and e < len(images):
@@ -400,13 +405,14 @@ def write_run(
     model_hash: str | None = None,
     progress: Callable[..., None] | None = None,
     chunk_size: int = 1 << 20,
+    compression: str = "lz4",
 ) -> Path:
     """Write both loops of ``run`` to ``path`` (atomically: a partial file never has its name).
 
     Episodes ``0 .. L-1`` get the per-episode Foxglove topics, where
     ``L = simulation.log_episodes`` (0: all); every episode is in the compact
     ``/episodes`` and ``/oracle/episodes`` records. ``progress(n)`` is called once per
-    sample written (both loops).
+    sample written (both loops). ``compression``: the chunks' (:data:`COMPRESSION`).
     """
     loops = {"perception": run.perception, "oracle": run.oracle}
     ref = run.perception
@@ -421,7 +427,7 @@ def write_run(
     with atomic_file(path) as tmp:
         with RunWriter(tmp, cfg, run.seed, episodes=ref.episodes, samples=K1, state_dim=ref.x.shape[-1],
                        input_dim=ref.u.shape[-1], n_obs=ref.clearance.shape[-1], full_episodes=L,
-                       model_hash=model_hash, chunk_size=chunk_size) as w:
+                       model_hash=model_hash, chunk_size=chunk_size, compression=compression) as w:
             for k0 in range(0, K1, _BLOCK):
                 blocks = {label: _block(tr, k0, log_images) for label, tr in loops.items()}
                 for k in range(k0, min(K1, k0 + _BLOCK)):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +20,7 @@ from typing import Any
 import numpy as np
 import yaml
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
-from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, DataEnd, Message, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -102,6 +103,7 @@ class _Collect:
         self.control: dict[tuple[str, int], dict[int, list]] = {}
         self.images: dict[tuple[str, int], dict[int, np.ndarray]] = {}
         self.ended = False
+        self.end = self.stopped_at = 0  # file size; where the reader stopped
 
 
 def _parse_episode_topic(name: str) -> tuple[str, int, str] | None:
@@ -156,12 +158,13 @@ class _Scanner:
                 np.frombuffer(img.data, dtype=np.uint8).reshape(img.height, img.width, 3))
 
 
-def _scan(path: Path, col: _Collect) -> str:
-    """Read every record; returns '' or the reason the file stops early."""
+def _records(path: Path, col: _Collect) -> None:
+    """Route every record of the file; raises what the stream reader raises on damaged bytes."""
     scanner = _Scanner(col)
-    try:
-        with open(path, "rb") as fh:
-            reader = StreamReader(fh, validate_crcs=True, record_size_limit=1 << 31)
+    with open(path, "rb") as fh:
+        col.end = path.stat().st_size
+        reader = StreamReader(fh, validate_crcs=True, record_size_limit=1 << 31)
+        try:
             for rec in reader.records:
                 if isinstance(rec, Message):
                     scanner.message(rec)
@@ -175,8 +178,14 @@ def _scan(path: Path, col: _Collect) -> str:
                     col.attachments[rec.name] = rec.data
                 elif isinstance(rec, DataEnd):
                     col.ended = True
-                elif isinstance(rec, Footer):
-                    pass
+        finally:
+            col.stopped_at = fh.tell()
+
+
+def _scan(path: Path, col: _Collect) -> str:
+    """Read every record; returns '' or the reason the file stops early."""
+    try:
+        _records(path, col)
     except InvalidMagic as exc:
         if not col.meta and not col.channels:
             raise DataError(f"{path}: not an MCAP file (bad magic {exc.args[0]!r} at the start); "
@@ -184,11 +193,13 @@ def _scan(path: Path, col: _Collect) -> str:
         return "truncated (bad magic at the end)"
     except EndOfFile:
         return "truncated"
+    except struct.error as exc:  # a record cut short: at the end of the file, the file was cut
+        return "truncated" if col.stopped_at >= col.end else f"corrupt ({exc})"
     except CRCValidationError as exc:
         return f"corrupt ({exc})"
     except (McapError, ValueError, KeyError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         return f"corrupt ({type(exc).__name__}: {exc})"
-    except Exception as exc:  # noqa: BLE001 - zstd/protobuf decoding errors of damaged bytes
+    except Exception as exc:  # noqa: BLE001 - lz4/zstd/protobuf decoding errors of damaged bytes
         return f"corrupt ({type(exc).__name__}: {exc})"
     return ""
 

@@ -123,24 +123,30 @@ def vehicle_bodies(labels: dict[str, int], size: float, ns: int) -> SceneUpdate:
 
 def estimate_entity(label: str, e: int, x_hat: np.ndarray, size: float, ns: int) -> SceneEntity:
     """The estimate ``x_hat_k`` of one episode: a sphere of diameter ``size / 2`` in ``map``, no heading."""
-    sphere = SpherePrimitive(pose=_at(f0(x_hat[0]), f0(x_hat[1]), size), size=Vector3(x=size / 2, y=size / 2, z=size / 2),
-                             color=ESTIMATE[label])
-    name = frame(label, e).rsplit("/", 1)[0] + "/estimate"
-    return SceneEntity(timestamp=stamp(ns), frame_id="map", id=name, spheres=[sphere])
+    d = size / 2
+    sphere = SpherePrimitive(pose=Pose(position=Vector3(x=f0(x_hat[0]), y=f0(x_hat[1]), z=size), orientation=_IDENT.orientation),
+                             size=Vector3(x=d, y=d, z=d), color=ESTIMATE[label])
+    return SceneEntity(timestamp=stamp(ns), frame_id="map", id=f"{frame(label, e)[:-len('/vehicle')]}/estimate",
+                       spheres=[sphere])
+
+
+_IDENT = Pose(orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
 
 
 def halfplane_entity(label: str, e: int, pos: np.ndarray, hp: np.ndarray, ns: int) -> SceneEntity:
     """Boundary segments ``a^T r = b`` of the half-planes, 0.6 m long, centred at the
     foot of the perpendicular from the position used to build them."""
     pts = []
-    for a1, a2, b in hp:
-        nrm = math.hypot(a1, a2)
-        if not (math.isfinite(nrm) and nrm > 0 and math.isfinite(b)) or not np.isfinite(pos).all():
-            continue
-        n1, n2 = a1 / nrm, a2 / nrm
-        off = (b / nrm) - (n1 * pos[0] + n2 * pos[1])
-        fa, fb = pos[0] + off * n1, pos[1] + off * n2
-        pts += [p3(fa - 0.3 * n2, fb + 0.3 * n1, 0.005), p3(fa + 0.3 * n2, fb - 0.3 * n1, 0.005)]
+    pa, pb = float(pos[0]), float(pos[1])
+    if math.isfinite(pa) and math.isfinite(pb):
+        for a1, a2, b in np.asarray(hp, dtype=np.float64).reshape(-1, 3).tolist():  # a few rows: plain floats
+            nrm = math.hypot(a1, a2)
+            if not (math.isfinite(nrm) and nrm > 0 and math.isfinite(b)):
+                continue
+            n1, n2 = a1 / nrm, a2 / nrm
+            off = b / nrm - (n1 * pa + n2 * pb)
+            fa, fb = pa + off * n1, pb + off * n2
+            pts += [Point3(x=fa - 0.3 * n2, y=fb + 0.3 * n1, z=0.005), Point3(x=fa + 0.3 * n2, y=fb - 0.3 * n1, z=0.005)]
     line = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=0.006, scale_invariant=False, points=pts,
-                         color=LOOP_COLOR[label], pose=Pose(orientation=quat(0.0)))
+                         color=LOOP_COLOR[label], pose=_IDENT)
     return SceneEntity(timestamp=stamp(ns), frame_id="map", id=f"{frame(label, e)}/halfplanes", lines=[line])
