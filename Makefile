@@ -4,8 +4,13 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO := demo-out
+# make paper: the paper's Sec. 5 (configs/paper.yaml) into $(PAPER_OUT); quick variant for a
+# try: make paper PAPER_N=2000 PAPER_BUDGET=30s
+PAPER_OUT ?= paper-out
+PAPER_N ?= 94500
+PAPER_BUDGET ?= 5m
 
-.PHONY: install demo test lint bench clean
+.PHONY: install demo paper test lint bench clean
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PY) -m venv $(VENV)
@@ -21,6 +26,9 @@ install: $(STAMP)
 demo: $(STAMP)
 	bash scripts/demo.sh $(DEMO)
 
+paper: $(STAMP)
+	PERCOPT=$(BIN)/percopt bash scripts/paper.sh $(PAPER_OUT) $(PAPER_N) $(PAPER_BUDGET)
+
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests
 
@@ -31,4 +39,4 @@ bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
 
 clean:
-	rm -rf $(DEMO) build *.egg-info
+	rm -rf $(DEMO) $(PAPER_OUT) build *.egg-info

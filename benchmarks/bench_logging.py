@@ -4,8 +4,9 @@ Runs what `percopt simulate` runs (``perception: exact``, default scene): the tw
 the summary, the log and the figures, and logs the same run three ways in one process,
 in turn (``--repeat`` rounds, medians):
 
-* ``format 1``: today's ``/episodes`` before protobuf -- one JSON record per sample whose
-  arrays are base64 strings (the same per-episode topics; no ``/poses``);
+* ``format 1``: ``/episodes`` before protobuf -- one JSON record per sample whose arrays
+  are base64 strings, in zstd chunks of 256 KiB as format 1 wrote them (the per-episode
+  topics of format 2; no ``/poses``);
 * ``protobuf library``: ``percopt.Batch`` filled with ``msg.x.extend(array)`` and
   serialized by protobuf (plus ``/poses`` through protobuf's classes);
 * ``percopt write_run``: ``percopt.Batch`` and ``/poses`` packed from numpy (percopt_cli.io.records).
@@ -47,7 +48,11 @@ from percopt_cli.runs.simulate import run_experiment
 
 
 class FormatOneWriter(runlog.RunWriter):
-    """``/episodes`` as format 1 wrote it: JSON with base64 arrays; no ``/poses``."""
+    """``/episodes`` as format 1 wrote it: JSON with base64 arrays, zstd chunks of 256 KiB; no ``/poses``."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.update(compression="zstd", chunk_size=1 << 18)
+        super().__init__(*args, **kwargs)
 
     def _write_batch(self, label, ns, values):
         record = {"k": values["k"], "t": values["t"], "lambda_k": values["lambda_k"], "episodes": values["episodes"]}

@@ -1,11 +1,12 @@
-# The paper's easy images (Cothren et al., IFAC 2023, Sec. 5): the roundabout experiment
-# of configs/roundabout.yaml rendered at `render.difficulty: paper` -- one red square on
-# a green and grey background, light brightness/contrast jitter, sensor noise and a few
-# non-red distractor blobs. A colour threshold and a centroid (perception.kind: centroid)
-# locate the vehicle on these images to about 0.03 px on average (p99 < 0.1 px), as well
-# as a trained network: use this file to reproduce the paper's experiment, and the
-# `realistic` / `hard` presets (docs/perception-difficulty.md) to study perception that
-# needs a network. Every field is documented in `percopt config schema`.
+# The paper's experiment as printed (Cothren et al., IFAC 2023, Sec. 5); `make paper` runs it.
+# phi_k = 0, lambda_k = 1/exp(0.1 k) stated in the paper's map units -- image pixels, 64 px
+# for the 2 m view (cost.units: 32 px per metre; in metres the same lambda_k throws the first
+# input 0.8-1 m, in pixels the first step is the tracking step, docs/paper.md) -- 94,500
+# images of 64x64, the cell classifier (model.preset: paper), the network in the loop, the
+# waypoints and obstacles of Fig. 2. The paper's easy images (render.difficulty: paper:
+# one red square on a green and grey background, light jitter, sensor noise, a few
+# non-red distractors). Values the paper does not give are listed in docs/paper.md with
+# what we chose. Every field is documented in `percopt config schema`.
 
 name: paper
 
@@ -90,12 +91,7 @@ dataset:
   cells: {nx: 20, ny: 20, min_road_fraction: 0.3}
 
 model:
-  preset: default
-  head: heatmap
-  width: 16
-  depth: [1, 1, 1]
-  stem: conv
-  stem_stride: 2
+  preset: paper
   heading: false
 
 train:
@@ -126,9 +122,10 @@ plant:
 
 cost:
   phi: {kind: zero, weight: 0.0, target: null}
-  lambda0: 0.002
-  gamma: 0.002
-  safety: 0.02
+  lambda0: 1.0
+  gamma: 0.1
+  units: 32.0
+  safety: 0.01
   barrier: true
 
 controller:
@@ -147,7 +144,7 @@ simulation:
   log_images: true
   log_episodes: 4
 
-perception: {kind: exact, noise: 0.0, noise_kind: bounded, batch_size: 1024}
+perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024}
 
 bounds:
   variant: corrected
