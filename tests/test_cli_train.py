@@ -77,6 +77,7 @@ def test_train_writes_a_complete_model_directory(model, data):
 
 
 def test_train_mcap_holds_the_training_curves(model):
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
     from mcap.reader import make_reader
 
     out, _ = model
@@ -85,16 +86,20 @@ def test_train_mcap_holds_the_training_curves(model):
         reader = make_reader(fh)
         seen: dict[str, list] = {}
         for schema, channel, message in reader.iter_messages():
-            assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
-            props = json.loads(schema.data)["properties"]
-            assert all(set(v) == {"type"} for v in props.values())  # flat schema: one plain type each
-            rec = json.loads(message.data)
-            assert set(rec) <= set(props)
-            assert message.log_time == rec["step"] * 10**9
+            # protobuf doubles that Foxglove plots, decoded here from the schema bytes alone
+            assert channel.message_encoding == "protobuf" and schema.encoding == "protobuf"
+            pool = descriptor_pool.DescriptorPool()
+            for fd in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+                pool.Add(fd)
+            desc = pool.FindMessageTypeByName(schema.name)
+            assert all(f.type == descriptor_pb2.FieldDescriptorProto.TYPE_DOUBLE for f in desc.fields)
+            rec = message_factory.GetMessageClass(desc).FromString(message.data)
+            assert message.log_time == int(rec.step) * 10**9
             seen.setdefault(channel.topic, []).append(rec)
     assert set(seen) == {"/train/loss", "/val/error"}
-    assert [r["epoch"] for r in seen["/val/error"]] == [0, 1, 2]
-    assert seen["/val/error"][-1]["step"] == meta["training"]["steps"] == 27  # 300 // 32 = 9 steps x 3 epochs
+    assert [r.epoch for r in seen["/val/error"]] == [0, 1, 2]
+    assert seen["/val/error"][-1].step == meta["training"]["steps"] == 27  # 300 // 32 = 9 steps x 3 epochs
+    assert all(r.loss > 0 for r in seen["/train/loss"])
 
 
 def test_evaluate_on_the_training_dataset_reproduces_the_stored_test_metrics(model, data):

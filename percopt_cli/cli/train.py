@@ -122,6 +122,12 @@ def main(
             with resumable_dir(out, force=force, resume=resume) as workdir:
                 state["workdir"] = workdir
                 result = train(cfg, ds, workdir, epochs=epochs, budget_s=budget_s, device=dev, progress=progress)
+                from percopt_cli.io.trainlog import write_train_log
+
+                # train.mcap as protobuf curves that Foxglove plots (replaces the trainer's JSON one).
+                write_train_log(workdir / "train.mcap", result.history,
+                                metadata={"architecture": result.architecture.to_dict(),
+                                          "dataset_manifest_hash": ds.manifest_hash})
         except KeyboardInterrupt:
             stack.close()
             where = state.get("workdir")
