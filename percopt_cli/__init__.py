@@ -115,9 +115,14 @@ def train(cfg: ExperimentConfig, *, data: str | Path, out: str | Path, epochs: i
     budget_s = parse_budget(str(budget)) if budget is not None else None
     ds = open_dataset(data, verify=True)
     ds.check_compatible(cfg)
+    from percopt_cli.io.trainlog import write_train_log
+
     with resumable_dir(Path(out), force=force, resume=resume) as workdir:
-        return _train(cfg, ds, workdir, epochs=epochs, budget_s=budget_s,
-                      device=resolve_device(device or cfg.train.device), progress=progress)
+        result = _train(cfg, ds, workdir, epochs=epochs, budget_s=budget_s,
+                        device=resolve_device(device or cfg.train.device), progress=progress)
+        write_train_log(workdir / "train.mcap", result.history, metadata={
+            "architecture": result.architecture.to_dict(), "dataset_manifest_hash": ds.manifest_hash})
+    return result
 
 
 def simulate(cfg: ExperimentConfig | Experiment, estimator: Any = None, *, model_dir: str | Path | None = None,
