@@ -1,4 +1,4 @@
-"""sweep.py: axes, validation of every point, executors, streaming, resume, CSV, figures."""
+"""The sweep package: axes, validation of every point, executors, streaming, resume, CSV, figures."""
 
 from __future__ import annotations
 
@@ -15,6 +15,9 @@ import pytest
 
 from percopt_cli.core.errors import ArgumentError, ConfigError
 from percopt_cli.runs import sweep
+from percopt_cli.runs.sweep.figures import grid_stats, study_axes
+from percopt_cli.runs.sweep.results import final_rows, unlock
+from percopt_cli.runs.sweep.spec import parse_axis
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / "configs" / "roundabout.yaml"
@@ -53,14 +56,14 @@ def counting_point(task):
 
 
 def test_axis_forms_match_numpy():
-    ax = sweep._parse_axis("simulation.tau", {"linspace": [0.05, 1.0, 12]}, "grid")
+    ax = parse_axis("simulation.tau", {"linspace": [0.05, 1.0, 12]}, "grid")
     np.testing.assert_allclose(ax.values, np.linspace(0.05, 1.0, 12), rtol=0, atol=0)
-    ax = sweep._parse_axis("perception.noise", {"logspace": [1e-3, 1e-1, 5]}, "grid")
+    ax = parse_axis("perception.noise", {"logspace": [1e-3, 1e-1, 5]}, "grid")
     np.testing.assert_allclose(ax.values, [1e-3, 1e-2 / math.sqrt(10), 1e-2, 1e-1 / math.sqrt(10), 1e-1],
                                rtol=1e-12)
-    assert sweep._parse_axis("seed", {"range": 4}, "grid").values == (0, 1, 2, 3)
-    assert sweep._parse_axis("seed", {"range": [2, 9, 3]}, "grid").values == (2, 5, 8)
-    assert sweep._parse_axis("controller.eta", [0.1, 0.2], "grid").values == (0.1, 0.2)
+    assert parse_axis("seed", {"range": 4}, "grid").values == (0, 1, 2, 3)
+    assert parse_axis("seed", {"range": [2, 9, 3]}, "grid").values == (2, 5, 8)
+    assert parse_axis("controller.eta", [0.1, 0.2], "grid").values == (0.1, 0.2)
 
 
 @pytest.mark.parametrize("raw, needle", [
@@ -74,23 +77,23 @@ def test_axis_forms_match_numpy():
 ])
 def test_bad_axis_forms_say_what_is_expected(raw, needle):
     with pytest.raises(ValueError, match=None) as exc:
-        sweep._parse_axis("controller.eta", raw, "grid")
+        parse_axis("controller.eta", raw, "grid")
     assert needle in str(exc.value)
 
 
 def test_grid_is_the_cartesian_product_first_axis_slowest():
-    a = sweep._parse_axis("simulation.tau", [1, 2], "grid")
-    b = sweep._parse_axis("controller.eta", [10, 20, 30], "grid")
+    a = parse_axis("simulation.tau", [1, 2], "grid")
+    b = parse_axis("controller.eta", [10, 20, 30], "grid")
     rows = sweep.expand_axes([a, b], "grid", None, 0)
     assert [(r["simulation.tau"], r["controller.eta"]) for r in rows] == [
         (1, 10), (1, 20), (1, 30), (2, 10), (2, 20), (2, 30)]
 
 
 def test_random_draws_are_seeded_and_inside_their_laws():
-    axes = [sweep._parse_axis("simulation.tau", {"uniform": [0.1, 0.3]}, "random"),
-            sweep._parse_axis("perception.noise", {"loguniform": [1e-3, 1e-1]}, "random"),
-            sweep._parse_axis("seed", {"range": 5}, "random"),
-            sweep._parse_axis("controller.eta", [0.1, 0.2], "random")]
+    axes = [parse_axis("simulation.tau", {"uniform": [0.1, 0.3]}, "random"),
+            parse_axis("perception.noise", {"loguniform": [1e-3, 1e-1]}, "random"),
+            parse_axis("seed", {"range": 5}, "random"),
+            parse_axis("controller.eta", [0.1, 0.2], "random")]
     one = sweep.expand_axes(axes, "random", 200, 3)
     two = sweep.expand_axes(axes, "random", 200, 3)
     other = sweep.expand_axes(axes, "random", 200, 4)
@@ -218,7 +221,7 @@ def test_sequential_local_pool_and_dask_give_the_same_rows(tmp_path, dask_addres
     # values come from the point function, one per point (an independent recomputation)
     for r, pt in zip(rows, plan.points):
         if r["status"] == "ok":
-            expect = toy_point(sweep._task(pt, plan.compute))["metrics"]["z_tail"]
+            expect = toy_point(sweep.task_of(pt, plan.compute))["metrics"]["z_tail"]
             assert float(r["z_tail"]) == expect
         else:
             assert pt.values["controller.eta"] == 0.95
@@ -287,8 +290,8 @@ def test_resume_after_an_interrupted_run_computes_only_the_missing_points(tmp_pa
     CALLS.clear()
     prep = sweep.prepare_output(plan, out, resume=True)
     assert len(prep.done) == 4  # 5 rows, one of them failed (eta=0.95 at index 4): retried
-    outcome = sweep.run_sweep(plan, prep, sweep.SequentialExecutor(sweep.SchedulerSpec("sequential")),
-                              point_fn=counting_point, figures=False)
+    with sweep.open_executor(sweep.SchedulerSpec("sequential")) as ex:
+        outcome = sweep.run_sweep(plan, prep, ex, point_fn=counting_point, figures=False)
     assert sorted(CALLS) == list(range(4, 18))
     assert outcome.computed == 14 and outcome.skipped == 4
     assert not work.exists()
@@ -328,7 +331,7 @@ def test_a_second_writer_on_the_same_partial_dir_is_refused(tmp_path):
         with pytest.raises(ArgumentError, match="another percopt sweep is writing there"):
             sweep.prepare_output(plan, tmp_path / "out", resume=True)
     finally:
-        sweep._unlock(sweep.partial_dir(tmp_path / "out"))
+        unlock(sweep.partial_dir(tmp_path / "out"))
 
 
 # ------------------------------------------------------------------ metrics, CSV, figures
@@ -375,8 +378,8 @@ def test_stability_map_and_line_figure_are_drawn(tmp_path):
     img = (tmp_path / "map" / "stability_map.png").read_bytes()
     assert img[:8] == b"\x89PNG\r\n\x1a\n" and len(img) > 10_000
     # the grid means over the seed axis feed the map: check one cell against the rows
-    rows = sweep._final_rows(plan, tmp_path / "map")
-    means, diverged, failed = sweep._grid_stats(plan, rows, sweep._study_axes(plan))
+    rows = final_rows(plan, tmp_path / "map")
+    means, diverged, failed = grid_stats(plan, rows, study_axes(plan))
     cell = [r["metrics"]["z_tail"] for r in rows
             if r["values"]["simulation.tau"] == 0.2 and r["values"]["controller.eta"] == 0.5]
     assert means["z"][1, 1] == pytest.approx(np.mean(cell), rel=1e-15)
