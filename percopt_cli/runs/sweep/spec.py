@@ -13,6 +13,7 @@ import hashlib
 import itertools
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -33,6 +34,9 @@ from percopt_cli.core.errors import ConfigError
 
 FORMAT_VERSION = 1
 MAX_LISTED_PROBLEMS = 50
+
+#: ``where("axes", key)`` -> ``FILE:LINE`` of that key in the sweep file (``FILE`` when unknown).
+Where = Callable[..., str]
 
 
 # --------------------------------------------------------------------------- the sweep file
@@ -342,7 +346,7 @@ def _read_spec(path: Path) -> tuple[SweepSpec, dict[tuple[Any, ...], int]]:
         raise ConfigError(*format_validation_error(exc, str(path), lines)) from None
 
 
-def _base_config(path: Path, spec: SweepSpec, where: Any, overrides: list[str] | None,
+def _base_config(path: Path, spec: SweepSpec, where: Where, overrides: list[str] | None,
                  seed: int | None) -> dict[str, Any]:
     """The base config with the file's ``set:`` and the CLI's ``--set``, as plain data."""
     base_path = None
@@ -365,7 +369,7 @@ def _base_config(path: Path, spec: SweepSpec, where: Any, overrides: list[str] |
     return config_to_dict(base_cfg)
 
 
-def _parse_axes(spec: SweepSpec, base: dict[str, Any], where: Any) -> list[Axis]:
+def _parse_axes(spec: SweepSpec, base: dict[str, Any], where: Where) -> list[Axis]:
     """Every axis of the file, each on a path the base config has; one line per bad axis."""
     axes: list[Axis] = []
     problems: list[str] = []
@@ -411,7 +415,7 @@ def _resolve_points(path: Path, base: dict[str, Any], axes: list[Axis], rows: li
     return points
 
 
-def _refuse_repeats(points: list[Point], where: Any) -> None:
+def _refuse_repeats(points: list[Point], where: Where) -> None:
     seen: dict[str, int] = {}
     for p in points:
         if p.hash in seen:
