@@ -24,6 +24,7 @@ import itertools
 import os
 import queue
 from collections.abc import Callable, Iterator
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
@@ -145,8 +146,6 @@ def stream_rows(ex: SweepExecutor, fn: PointFn, tasks: list[dict[str, Any]]) -> 
 
 def _row_of(fut: cf.Future, task: dict[str, Any]) -> dict[str, Any]:
     """The finished future's row, or the error row of its task."""
-    from concurrent.futures.process import BrokenProcessPool
-
     try:
         return fut.result()
     except BrokenProcessPool as exc:
@@ -182,7 +181,6 @@ def _env(values: dict[str, str]) -> Iterator[None]:
 def _open_pool(spec: SchedulerSpec, connect_timeout: float) -> SweepExecutor:
     """A ``ProcessPoolExecutor`` over ``workers`` processes (default: all cores), every worker started."""
     import multiprocessing
-    from concurrent.futures.process import BrokenProcessPool
 
     n = spec.workers or os.cpu_count() or 1
     # forkserver: workers are forked from a clean server that has imported percopt once,
