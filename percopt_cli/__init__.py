@@ -32,6 +32,7 @@ __all__ = [
     "simulate",
     "bounds",
     "read_run",
+    "sweep",
     "trajectory_figure",
     "error_figure",
     "save_figure",
@@ -180,6 +181,26 @@ def read_run(path: str | Path, *, salvage: bool = False) -> Any:
     from percopt_cli.io.runlog import read_run as _read
 
     return _read(Path(path), salvage=salvage)
+
+
+def sweep(sweep_file: str | Path, out: str | Path, *, scheduler: str = "local", workers: int | None = None,
+          overrides: list[str] | None = None, seed: int | None = None, resume: bool = False, force: bool = False,
+          figures: bool = True, progress: Any = None) -> Any:
+    """Run a parameter study (as ``percopt sweep``) into ``out``; returns its ``SweepOutcome``.
+
+    ``scheduler``: ``sequential``, ``local`` (a process pool), ``local:N`` (a Dask LocalCluster)
+    or ``tcp://HOST:PORT``. The rows are in ``out/results.csv`` and ``out/results.jsonl``
+    (``percopt_cli.runs.sweep.read_results``).
+    """
+    from percopt_cli.runs import sweep as sw
+
+    spec = sw.parse_scheduler(scheduler, workers)
+    plan = sw.load_sweep(Path(sweep_file), overrides, seed)
+    out = Path(out)
+    sw.check_target(plan, out, resume=resume, force=force)
+    with sw.open_executor(spec) as executor:
+        prepared = sw.prepare_output(plan, out, resume=resume, force=force)
+        return sw.run_sweep(plan, prepared, executor, progress=progress, figures=figures)
 
 
 def trajectory_figure(run: RunResult, cfg: ExperimentConfig | Experiment) -> Any:

@@ -226,3 +226,19 @@ def test_shipped_sweep_files_are_valid():
     for f in files:
         plan = sweep.load_sweep(f)
         assert len(plan.points) >= 2
+
+
+def test_sweep_json_summary_and_the_python_api(grid, sequential_run, tmp_path):
+    import json
+
+    import percopt_cli as pc
+
+    res = cli(str(grid), "--out", str(tmp_path / "j"), "--scheduler", "sequential", "--json", "--threads", "1")
+    assert res.exit_code == 1  # the network points fail (no --model): rows with their error
+    got = json.loads(res.stdout)
+    assert (got["points"], got["failed"], got["computed"]) == (4, 2, 4) and got["out"] == str(tmp_path / "j")
+    # The API runs the same sweep and writes the same results.csv bytes.
+    outcome = pc.sweep(grid, tmp_path / "api", scheduler="sequential")
+    assert outcome.points == 4 and outcome.failed == 2
+    _, seq = sequential_run
+    assert (tmp_path / "api" / "results.csv").read_bytes() == (seq / "results.csv").read_bytes()

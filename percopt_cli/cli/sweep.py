@@ -2,12 +2,23 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from percopt_cli.cli.common import ForceOpt, SeedOpt, SetOpt, err_console, handle_errors, progress_bar
+from percopt_cli.cli.common import (
+    ForceOpt,
+    JsonOpt,
+    SeedOpt,
+    SetOpt,
+    ThreadsOpt,
+    err_console,
+    handle_errors,
+    progress_bar,
+    set_threads,
+)
 from percopt_cli.core.errors import ArgumentError
 from percopt_cli.runs import sweep as sweep_mod
 
@@ -39,6 +50,8 @@ def main(
     no_figures: Annotated[bool, typer.Option("--no-figures", help="Skip stability_map.png / sweep.png.")] = False,
     set_: SetOpt = None,
     seed: SeedOpt = None,
+    threads: ThreadsOpt = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Run a parameter study: every point of the sweep file's axes, on a pool or a Dask cluster.
 
@@ -50,6 +63,7 @@ def main(
     if workers is not None and spec.kind != "local":
         raise ArgumentError(f"--workers {workers}: only sizes the local pool; with --scheduler {scheduler} "
                             "the cluster decides (local:N sets N)")
+    set_threads(threads or 1)  # this process's points (sequential); pool and Dask workers run one thread each
     plan = sweep_mod.load_sweep(sweep_file, set_, seed)
     if dry_run:
         typer.echo(f"{sweep_file}: {len(plan.points)} points over {', '.join(a.path for a in plan.axes)} "
@@ -78,10 +92,17 @@ def main(
         err_console.print(note, markup=False)
     for line in outcome.failures:
         err_console.print(f"failed: {line}", markup=False)
-    typer.echo(
-        f"{outcome.out}: {outcome.points} points ({outcome.computed} computed, {outcome.skipped} kept, "
-        f"{outcome.failed} failed) in {outcome.seconds:.1f} s; results.csv"
-        + "".join(f", {f}" for f in outcome.figures)
-    )
+    if as_json:
+        typer.echo(json.dumps({"out": str(outcome.out), "points": outcome.points, "computed": outcome.computed,
+                               "kept": outcome.skipped, "failed": outcome.failed, "failures": list(outcome.failures),
+                               "figures": list(outcome.figures), "seconds": round(outcome.seconds, 3),
+                               "scheduler": outcome.scheduler, "results": str(Path(outcome.out) / "results.csv")},
+                              indent=2))
+    else:
+        typer.echo(
+            f"{outcome.out}: {outcome.points} points ({outcome.computed} computed, {outcome.skipped} kept, "
+            f"{outcome.failed} failed) in {outcome.seconds:.1f} s; results.csv"
+            + "".join(f", {f}" for f in outcome.figures)
+        )
     if outcome.failed:
         raise typer.Exit(1)
