@@ -42,6 +42,7 @@ install-check:
 
 schema: $(STAMP)
 	$(BIN)/percopt config schema > configs/schema.json
+	$(BIN)/percopt config schema --sweep > configs/sweep-schema.json
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

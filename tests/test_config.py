@@ -144,6 +144,15 @@ def test_shipped_configs_point_at_the_committed_schema_and_it_is_current():
         first = path.read_text().splitlines()[0]
         assert first == "# yaml-language-server: $schema=schema.json", f"{path.name}: first line is {first!r}"
         load_config(path)
+    from percopt_cli.runs.sweep import load_sweep
+
+    res = CliRunner().invoke(app, ["config", "schema", "--sweep"])
+    committed = (ROOT / "configs" / "sweep-schema.json").read_text()
+    assert json.loads(committed) == json.loads(res.stdout), "configs/sweep-schema.json is stale: run `make schema`"
+    for path in sorted((ROOT / "configs" / "sweeps").glob("*.yaml")):
+        first = path.read_text().splitlines()[0]
+        assert first == "# yaml-language-server: $schema=../sweep-schema.json", f"{path.name}: first line is {first!r}"
+        load_sweep(path)
 
 
 def test_an_empty_file_is_an_error_not_the_defaults(tmp_path):

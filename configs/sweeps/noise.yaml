@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../sweep-schema.json
 # How the tracking error grows with the perception error (Theorem 1: linearly in eps),
 # Monte Carlo over 5 seeds: bounded noise of radius `perception.noise` metres.
 #

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../sweep-schema.json
 # Where does the closed loop track, and where does Theorem 1 certify it?
 # The default roundabout scene with exact perception, over the sampling period tau and
 # the step size eta. results.csv holds the empirical tracking error of every point and

@@ -25,8 +25,13 @@ def show(config: ConfigArg, set_: SetOpt = None, seed: SeedOpt = None, as_json: 
 
 @app.command("schema")
 @handle_errors
-def schema() -> None:
-    """Print the JSON Schema of the experiment file (for editor validation)."""
+def schema(sweep: bool = typer.Option(False, "--sweep", help="The sweep file's schema instead.")) -> None:
+    """Print the JSON Schema of the experiment file, or of a sweep file (configs/schema.json, configs/sweep-schema.json)."""
+    if sweep:
+        from percopt_cli.runs.sweep import SweepSpec
+
+        typer.echo(json.dumps(SweepSpec.model_json_schema(), indent=2))
+        return
     typer.echo(json.dumps(ExperimentConfig.model_json_schema(), indent=2))
 
 

@@ -338,6 +338,9 @@ def load_sweep(path: str | Path, overrides: list[str] | None = None, seed: int |
 def _read_spec(path: Path) -> tuple[SweepSpec, dict[tuple[Any, ...], int]]:
     """The validated sweep file and the line of each of its keys."""
     data, lines = read_yaml(path)
+    if data is None:
+        raise ConfigError(f"{path}: empty file; a sweep file names a base config, axes and what to compute "
+                          "(configs/sweeps/*.yaml)")
     if not isinstance(data, dict):
         raise ConfigError(f"{path}:1: a sweep file must be a mapping (got {type(data).__name__})")
     try:
