@@ -181,3 +181,7 @@ def test_a_model_preset_fills_its_fields_and_a_conflicting_field_is_an_error(tmp
     # the resolved section loads back to itself
     again = load_config(_write(tmp_path, config_to_yaml(cfg)))
     assert config_to_dict(again) == config_to_dict(cfg)
+    # --set model.preset on a printed config replaces the architecture it spells out
+    printed = _write(tmp_path, config_to_yaml(cfg))
+    assert config_to_dict(load_config(printed, ["model.preset=tiny"])) == config_to_dict(tiny)
+    assert load_config(printed, ["model.preset=custom", "model.width=24"]).model.width == 24

@@ -913,6 +913,7 @@ def load_config(
         for key in MODEL_CUSTOM_DEFAULTS:
             defaults["model"].pop(key, None)
         data = _deep_merge(defaults, data)
+    _drop_replaced_architecture(data, parsed)
     apply_overrides(data, parsed)
     overridden = {tuple(p) for _, p, _ in parsed}
     if seed is not None:
@@ -922,6 +923,21 @@ def load_config(
         return ExperimentConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(*format_validation_error(exc, source, lines, overridden)) from None
+
+
+def _drop_replaced_architecture(data: dict[str, Any], parsed: list[tuple[str, list[str | int], Any]]) -> None:
+    """An override of ``model.preset`` replaces the architecture the file spelled out.
+
+    A config printed by ``config show`` (or stored in a run) lists the fields its preset
+    filled; ``--set model.preset=tiny`` on it means "this architecture instead", so those
+    fields are dropped unless an override sets them too."""
+    paths = {tuple(p) for _, p, _ in parsed}
+    model = data.get("model")
+    if ("model", "preset") not in paths or not isinstance(model, dict):
+        return
+    for key in MODEL_CUSTOM_DEFAULTS:
+        if ("model", key) not in paths:
+            model.pop(key, None)
 
 
 def config_to_dict(cfg: BaseModel) -> dict[str, Any]:
