@@ -1,21 +1,23 @@
-"""``percopt bounds CONFIG``: Theorem 1's constants, conditions and tracking bound (docs/theory.md)."""
+"""``percopt bounds CONFIG``: Theorem 1's constants, conditions and tracking bound, checked on a run (docs/theory.md)."""
 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
 import numpy as np
 import typer
-from rich.table import Table
 
-from percopt_cli.cli.common import ConfigArg, SeedOpt, SetOpt, console, err_console, handle_errors
-from percopt_cli.control.bounds import VARIANTS, BoundReport, compare_with_log, compute_report, resolve_inputs
-from percopt_cli.core.atomic import atomic_file
-from percopt_cli.core.config import load_config
-from percopt_cli.core.errors import ArgumentError, DataError, PercoptError, Verdict
+from percopt_cli.cli import bounds_view as view
+from percopt_cli.cli.common import ConfigArg, SeedOpt, SetOpt, err_console, handle_errors
+from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, eps_constant, resolve_inputs
+from percopt_cli.control.bounds.certificate import Certificate, certify_run, dense_errors
+from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
+from percopt_cli.control.bounds.region import Region, RunArrays
+from percopt_cli.control.controller import Box
+from percopt_cli.core.config import ExperimentConfig, config_to_dict, load_config
+from percopt_cli.core.errors import ArgumentError, ConfigError, DataError, PercoptError, Verdict
 from percopt_cli.runs.experiment import Experiment
 
 DeriveOpt = Annotated[bool, typer.Option("--derive", help="Derive the constants the config leaves out from the plant, cost, perception and schedule.")]
@@ -25,161 +27,217 @@ VariantOpt = Annotated[
 ]
 LogOpt = Annotated[
     Optional[Path],
-    typer.Option("--log", help="RUN_DIR/run.mcap of percopt simulate: compare its |z_k| with the bound; writes bounds.png next to it."),
+    typer.Option("--log", help="RUN_DIR/run.mcap of percopt simulate: check the run against the derivation's region and "
+                               "the bound; takes tau, eta, plant, cost and scene from the log; writes bounds.mcap and "
+                               "bounds.png next to it."),
 ]
-ModelOpt = Annotated[Optional[Path], typer.Option("--model", help="Model directory: eps is its model.json eps_hat.")]
+ModelOpt = Annotated[Optional[Path], typer.Option("--model", help="Model directory: eps from its model.json (bounds.eps.kind).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of tables.")]
 KOpt = Annotated[Optional[int], typer.Option("--k", min=0, help="Length of the bound sequence (default: bounds.k).")]
+EpsLogOpt = Annotated[bool, typer.Option("--eps-from-log", help="eps = the largest perception error the --log run saw "
+                                                                "(an a posteriori check).")]
+DesignOpt = Annotated[bool, typer.Option("--design", help="Search tau and eta (and the ranges given) for the smallest "
+                                                          "certified asymptotic radius; needs --derive.")]
+OutOpt = Annotated[Optional[Path], typer.Option("--out", help="Directory for bounds.mcap and bounds.png (without --log); "
+                                                             "with --design also design.yaml, the best point's overlay.")]
 
 
-def read_log(path: Path) -> dict[str, np.ndarray]:
-    """``{'z_norm': (E, K+1), 'u_star': (E, K+1, m)}`` of the perception loop of a percopt run log.
+def _range(opt: str) -> Any:
+    return Annotated[Optional[str], typer.Option(opt, metavar="LO:HI", help=f"--design: search {opt[2:]} in [LO, HI].")]
 
-    Raises :class:`DataError` for a file that is missing, not a percopt run, or lacks the
-    optimal trajectory ``u*_k``.
-    """
+
+TauOpt, EtaOpt, KappaOpt, Lambda0Opt, SafetyOpt = (_range(o) for o in ("--tau", "--eta", "--kappa", "--lambda0",
+                                                                         "--safety"))
+
+#: Config fields the bound uses: with --log they come from the log, and CONFIG may not contradict them.
+USED_FIELDS = ("scene", "plant", "cost", "controller", "simulation.tau", "simulation.start_spread", "render.vehicle_size")
+
+
+def parse_range(opt: str, text: str) -> tuple[float, float]:
+    """``"LO:HI"`` -> ``(lo, hi)``, ``lo < hi`` both finite (ArgumentError otherwise: empty or inverted)."""
+    try:
+        lo, hi = (float(p) for p in text.split(":"))
+    except ValueError:
+        raise ArgumentError(f"{opt} {text!r}: expected LO:HI (two numbers)") from None
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        raise ArgumentError(f"{opt} {text}: LO and HI must be finite")
+    if not lo < hi:
+        raise ArgumentError(f"{opt} {text}: an {'empty' if lo == hi else 'inverted'} range; expected LO < HI")
+    return lo, hi
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(d, dict):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    return {prefix: d}
+
+
+def config_differences(cli: ExperimentConfig, logged: ExperimentConfig) -> list[str]:
+    """The :data:`USED_FIELDS` leaves in which two configs differ (dotted paths)."""
+    a, b = _flat(config_to_dict(cli)), _flat(config_to_dict(logged))
+    used = [p for p in sorted(set(a) | set(b)) if any(p == f or p.startswith(f + ".") for f in USED_FIELDS)]
+    return [p for p in used if a.get(p) != b.get(p)]
+
+
+def read_log(path: Path):
+    """The run log (a :class:`~percopt_cli.io.runlog.RunLog`); DataError for a file that is not a percopt run."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file; --log takes RUN_DIR/run.mcap written by percopt simulate")
+    from percopt_cli.io.runlog import read_run
+
     try:
-        from percopt_cli.io.runlog import read_run
-    except ImportError as exc:  # pragma: no cover - the logging module ships with percopt
-        raise DataError(f"{path}: cannot read run logs ({exc})") from None
-    try:
-        got = read_run(path)
+        return read_run(path)
     except PercoptError:
         raise
     except Exception as exc:  # noqa: BLE001 - any parser failure means: not a percopt run
         raise DataError(f"{path}: not a percopt run log ({exc.__class__.__name__}: {exc})") from None
-    run = getattr(got, "run", got)
-    traj = getattr(run, "perception", None)
-    if traj is None:
-        raise DataError(f"{path}: has no perception loop; not a percopt run log")
-    return log_arrays(path, getattr(traj, "z_norm", None), getattr(traj, "u_star", None))
 
 
-def log_arrays(path: Path, z_norm: Any, u_star: Any) -> dict[str, np.ndarray]:
-    """Validate the arrays read from a log (the part of :func:`read_log` tested with synthetic arrays)."""
-    if z_norm is None:
-        raise DataError(f"{path}: has no |z_k| (metrics z_norm); --log needs a run.mcap written by percopt simulate")
-    z = np.atleast_2d(np.asarray(z_norm, dtype=np.float64))
-    if u_star is None:
-        raise DataError(f"{path}: lacks the optimal trajectory u*_k; --log needs a run.mcap written by percopt simulate")
-    u = np.asarray(u_star, dtype=np.float64)
-    if u.ndim == 2:
-        u = u[None]
-    if u.ndim != 3 or u.shape[:2] != z.shape or not np.isfinite(u).any():
-        raise DataError(f"{path}: lacks the optimal trajectory u*_k (got shape {list(u.shape)} for z of "
-                        f"shape {list(z.shape)}); --log needs a run.mcap written by percopt simulate")
-    if not np.isfinite(z).any():
-        raise DataError(f"{path}: every |z_k| is missing or non-finite")
-    return {"z_norm": z, "u_star": u}
+def _eps_spec(cfg: ExperimentConfig, model: Path | None, from_log: bool, run: RunArrays | None) -> EpsSpec | None:
+    """The perception bound: ``--eps-from-log`` > ``bounds.constants.eps`` > ``--model`` > the perception section."""
+    kind, delta = cfg.bounds.eps.kind, cfg.bounds.eps.delta
+    if from_log and run is not None:
+        e = run.e[run.valid]
+        return EpsSpec(float(e.max()) if e.size else 0.0, "a_posteriori", "log: the largest |x_hat_k - r_k| the run saw",
+                       n_set=int(e.size))
+    given = cfg.bounds.constants.eps
+    if given is not None:
+        if kind == "conformal" and delta is None:
+            raise ConfigError("bounds.eps.delta: needed with bounds.eps.kind conformal and a hand-given "
+                              "bounds.constants.eps (the per-sample miscoverage it holds at)")
+        return EpsSpec(float(given), kind, "config: bounds.constants.eps", delta=delta if kind == "conformal" else None)
+    if model is not None:
+        from percopt_cli.io.modelmeta import eps_from_model
+
+        return eps_from_model(model, kind, delta)
+    return eps_constant(cfg.perception, None, 1.0)[0]
 
 
-def plot_overlay(target: Path, report: BoundReport, z_norm: np.ndarray, tau: float) -> None:
-    """Write ``bounds.png``: every episode's ``|z_k|`` and each certified bound, log scale."""
-    import matplotlib
+def _region(cfg: ExperimentConfig, loop, inp, derive: bool, eps: EpsSpec | None) -> Region:
+    def derived(name: str) -> bool:
+        return inp.sources.get(name, "").startswith("derived")
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
-    k = np.arange(z_norm.shape[1])
-    for e in range(z_norm.shape[0]):
-        ax.plot(k * tau, z_norm[e], color="0.3", lw=0.8, alpha=0.6, label="simulated |z_k|" if e == 0 else None)
-    colors = {"printed": "tab:red", "corrected": "tab:blue", "tight": "tab:green"}
-    for name, v in report.variants.items():
-        if v.bound is not None:
-            ax.plot(k * tau, v.bound[: k.size], color=colors[name], lw=1.6, label=f"{name} bound")
-    uncertified = [name for name, v in report.variants.items() if v.bound is None]
-    if uncertified:
-        ax.text(0.99, 0.02, "no bound from " + ", ".join(uncertified) + " (certifies nothing: see the table)",
-                transform=ax.transAxes, ha="right", va="bottom", fontsize=8, color="tab:red")
-    ax.set_yscale("log")
-    ax.set_xlabel("t = k tau [s]")
-    ax.set_ylabel("|z_k|")
-    ax.set_title("Theorem 1: simulated tracking error and bound")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    with atomic_file(target) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    box = (loop.uc.lower, loop.uc.upper) if isinstance(loop.uc, Box) else None
+    return Region(delta=cfg.bounds.delta if derive and derived("l_x") else None,
+                  eps=eps.value if eps is not None else inp.eps, drift=inp.drift if derived("drift") else None,
+                  z0=inp.z0 if derived("z0") else None, drift_points=derived("drift"), box=box)
 
 
-def _f(v: Any) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, (int, np.integer)):
-        return str(v)
-    if isinstance(v, float) and not math.isfinite(v):
-        return str(v)
-    return f"{v:.6g}"
+def _model_check(model: Path | None, runlog) -> None:
+    if model is None or not runlog.model_hash:
+        return
+    from percopt_cli.cli.simulate import model_hash
+
+    if model_hash(model) != runlog.model_hash:
+        err_console.print(f"warning: --model {model}: its files differ from those of the model the run was made "
+                          "with (run.mcap model_hash); eps may not be the run's", markup=False)
 
 
-def _mat(M: np.ndarray | None) -> str:
-    if M is None:
-        return "-"
-    return "[" + "; ".join(" ".join(f"{x:.4g}" for x in row) for row in M) + "]"
+def _certify(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, model: Path | None,
+             eps_from_log: bool) -> tuple[Certificate, ExperimentConfig, RunArrays, np.ndarray, Any]:
+    from percopt_cli.io.boundslog import run_arrays
+
+    runlog = read_log(log)
+    run, x_star = run_arrays(log, runlog)
+    cfg_log = runlog.config()
+    diffs = config_differences(cfg_cli, cfg_log)
+    if diffs:
+        shown = ", ".join(diffs[:8]) + (f" and {len(diffs) - 8} more" if len(diffs) > 8 else "")
+        raise ArgumentError(f"CONFIG differs from the config stored in {log} in fields the bound uses: {shown}; with "
+                            "--log they come from the log (drop them or --set them to the run's values)")
+    _model_check(model, runlog)
+    cfg = cfg_log.model_copy(update={"bounds": cfg_cli.bounds})
+    loop = Experiment.from_config(cfg).loop
+    eps = _eps_spec(cfg, model, eps_from_log, run)
+    log_dict = {"u_star": run.u_star, "z_norm": run.z_norm}
+    inp = resolve_inputs(loop, cfg.bounds, cfg.perception, derive=derive, eps=eps, log=None if derive else log_dict)
+    eps = eps or EpsSpec(inp.eps, "sup", inp.sources.get("eps", "config"))
+    region = _region(cfg, loop, inp, derive, eps)
+    cert = certify_run(loop, inp, run, variant=name, region=region, eps=eps,
+                       sc=loop_scales(loop, cfg.bounds.delta), x_star=x_star)
+    return cert, cfg, run, x_star, loop
 
 
-def print_tables(report: BoundReport, comparisons: list[dict]) -> None:
-    d = report.to_dict()
-    t = Table(title="Theorem 1: constants", title_justify="left")
-    t.add_column("constant")
-    t.add_column("value", justify="right")
-    t.add_column("source")
-    for name, c in d["constants"].items():
-        t.add_row(name, _f(c["value"]), c["source"])
-    console.print(t)
-    t = Table(title="shared quantities and conditions", title_justify="left")
-    t.add_column("quantity")
-    t.add_column("value", justify="right")
-    t.add_column("meaning")
-    t.add_row("l", _f(report.l), "l_u + l_hu^2 l_x")
-    t.add_row("c_w", _f(report.c_w), "exp(-d3 tau / 2) sqrt(d2 / d1)")
-    t.add_row("c_P", _f(report.c_P), "sqrt(1 - eta (2 mu - eta l^2))")
-    t.add_row("m1, m2", f"{_f(report.m1)}, {_f(report.m2)}", "min(1, sqrt d1), max(1, sqrt d2)")
-    c = report.conditions
-    tc, ec = c["tau_condition"], c["eta_condition"]
-    t.add_row("tau > log(d2/d1)/d3", f"{_f(tc['holds'])} (margin {_f(tc['margin'])})", "paper; only gives c_w < 1")
-    t.add_row("0 < eta < 2 mu/l^2", f"{_f(ec['holds'])} (margin {_f(ec['margin'])})", "paper; c_P < 1")
-    for fam, v in c["tau_min_schur"].items():
-        t.add_row(f"tau_min_schur ({fam})", _f(v), "smallest tau for which some eta makes M1 Schur")
-    for fam, v in c["eta_max_schur"].items():
-        t.add_row(f"eta_max_schur ({fam})", _f(v), "largest eta with M1 Schur at this tau")
-    console.print(t)
-    t = Table(title="variants", title_justify="left")
-    t.add_column("")
-    for name in report.variants:
-        t.add_column(name, justify="right")
-    rows = [("M1", lambda v: _mat(v.M1)), ("M2", lambda v: _mat(v.M2)), ("M3", lambda v: _mat(v.M3)),
-            ("rho(M1)", lambda v: _f(v.rho)), ("Schur", lambda v: _f(v.schur)), ("r_M1", lambda v: _f(v.r_M1)),
-            ("c_M1", lambda v: _f(v.c_M1)), ("K", lambda v: _f(v.K)), ("r (Lyapunov)", lambda v: _f(v.r_lyap)),
-            ("b", lambda v: _f(v.b)), ("N1, N2", lambda v: "-" if v.N1 is None else f"{v.N1:.4g}, {v.N2:.4g}"),
-            ("transient (k=0)", lambda v: _f(v.transient)), ("asymptotic", lambda v: _f(v.asymptotic)),
-            ("bound k=0 .. end", lambda v: "-" if v.bound is None else f"{v.bound[0]:.4g} .. {v.bound[-1]:.4g}"),
-            ("certified", lambda v: _f(v.certified))]
-    for label, fn in rows:
-        t.add_row(label, *[fn(v) for v in report.variants.values()])
-    console.print(t)
-    for w in report.warnings:
-        err_console.print(f"warning: {w}", markup=False)
-    for name, v in report.variants.items():
-        if not v.certified:
-            console.print(f"{name}: certifies nothing: {v.reason}", markup=False, highlight=False)
-    for cmp in comparisons:
-        n = len(cmp["violations"])
-        console.print(
-            f"log vs {cmp['variant']}: max |z_k| / bound = {_f(cmp['max_ratio'])} at episode {cmp['argmax'][0]}, "
-            f"k = {cmp['argmax'][1]}; {n} of {cmp['samples']} samples violate the bound", markup=False)
-        for viol in cmp["violations"][:20]:
-            console.print(f"  violation: episode {viol['episode']} k {viol['k']}: |z| = {viol['z']:.6g} > "
-                          f"bound {viol['bound']:.6g}", markup=False)
-        if n > 20:
-            console.print(f"  ... {n - 20} more (all in --json)", markup=False)
+def _write_outputs(where: Path, cert_or_report, t: np.ndarray, run: RunArrays | None, x_star, loop, cfg,
+                   log: Path | None) -> tuple[Path, Path]:
+    from percopt_cli.io.boundslog import BOUNDS_FILE, write_bounds
+
+    if isinstance(cert_or_report, Certificate):
+        cert = cert_or_report
+        seqs, report = cert.sequences(), cert.apriori
+        meta = certificate_json(cert)
+        per_ep = dict(cert.posterior)
+    else:
+        report, seqs, meta, per_ep = cert_or_report, {}, {}, {}
+        for n, v in report.variants.items():
+            if v.bound is not None:
+                seqs[n] = v.bound
+    meta = {**meta, "report": report.to_dict(), "config_yaml": _yaml(cfg), "run": str(log) if log else ""}
+    betas = {n: (0.0 if n == "printed" else report.inputs.beta) for n in seqs}
+    z_max = None if run is None else np.nanmax(np.where(run.live, run.z_norm, np.nan), axis=0)
+    mcap = write_bounds(where / BOUNDS_FILE, meta=meta, t=t, sequences=seqs, betas=betas, z_max=z_max,
+                        per_episode=per_ep, episodes=cfg.simulation.log_episodes or 4)
+    dense = None
+    if run is not None and (dz := dense_errors(loop, run, x_star)) is not None:
+        dense = (run.dense_t, dz[0][0], dz[1])
+    png = where / "bounds.png"
+    uncertified = [n for n, v in report.variants.items() if v.bound is None]
+    view.plot_bounds(png, t, seqs, None if run is None else np.where(run.live, run.z_norm, np.nan), dense, betas,
+                     uncertified)
+    return mcap, png
+
+
+def _yaml(cfg: ExperimentConfig) -> str:
+    from percopt_cli.core.config import config_to_yaml
+
+    return config_to_yaml(cfg)
+
+
+def certificate_json(cert: Certificate) -> dict[str, Any]:
+    """The certificate's verdicts, region, violations, run constants and checks (JSON-ready)."""
+    cmp = [c.to_dict() for c in cert.comparisons.values()]
+    return {
+        "verdicts": {"variant": cert.deciding, "certified_a_priori": cert.certified_apriori,
+                     "certified_for_this_run": cert.certified_run},
+        "region": cert.region.lines(), "violations": [v.to_dict() for v in cert.violations],
+        "run_constants": {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+                          for k, v in cert.run_info.items()},
+        "run": cert.run_report.to_dict(), "comparisons": cmp, "dense": cert.dense,
+        "tightness": {n: {k: (None if v is None or not np.isfinite(v) else v) for k, v in d.items()}
+                      for n, d in cert.ratios.items()},
+        "scheduled": {n: [float(x) for x in b] for n, b in cert.scheduled.items()},
+        "eps": cert.eps.to_dict(cert.K), "guarantee": cert.eps.guarantee(cert.K),
+    }
+
+
+def _verdict_lines(cert: Certificate) -> list[str]:
+    lines = [f"{cert.deciding}: {v.reason}" for n, v in cert.apriori.variants.items()
+             if n == cert.deciding and not v.certified]
+    lines += [v.line() for v in cert.violations]
+    for name, c in cert.comparisons.items():
+        if c.violations and not name.startswith("printed") and cert.apriori.variants.get(name.split("_")[-1]):
+            e, k, z, b = c.violations[0]
+            lines.append(f"the run exceeds the {name} bound at episode {e}, sample {k}: |z| = {z:.4g} > {b:.4g}")
+    return lines
+
+
+def _check_options(derive: bool, design: bool, log: Path | None, eps_from_log: bool, model: Path | None,
+                   ranges: dict[str, str | None]) -> dict[str, tuple[float, float]]:
+    """Every option problem before any work starts (ArgumentError: exit 2, nothing written)."""
+    if design and not derive:
+        raise ArgumentError("--design needs --derive (it searches the derived constants)")
+    if eps_from_log and log is None:
+        raise ArgumentError("--eps-from-log needs --log RUN_DIR/run.mcap (the run whose largest error it takes)")
+    given = {k: v for k, v in ranges.items() if v is not None}
+    if given and not design:
+        raise ArgumentError(f"--{next(iter(given))}: a search range needs --design")
+    if model is not None and not Path(model).is_dir():
+        raise ArgumentError(f"--model {model}: not a directory; pass a model directory written by percopt train")
+    return {k: parse_range(f"--{k}", v) for k, v in given.items()}
 
 
 @handle_errors
@@ -191,39 +249,94 @@ def main(
     model: ModelOpt = None,
     as_json: JsonOpt = False,
     k: KOpt = None,
+    eps_from_log: EpsLogOpt = False,
+    design: DesignOpt = False,
+    tau: TauOpt = None,
+    eta: EtaOpt = None,
+    kappa: KappaOpt = None,
+    lambda0: Lambda0Opt = None,
+    safety: SafetyOpt = None,
+    out: OutOpt = None,
     set_: SetOpt = None,
     seed: SeedOpt = None,
 ) -> None:
     """Theorem 1 as printed and as derived: constants, conditions, r_M1 / c_M1 and the bound on |z_k|.
 
-    Exit 0 when the selected variant certifies a bound (with 'all': the corrected one), 1 when it
-    does not (the output says which condition fails and by how much), 2 for bad input.
+    With --log, the run is checked against the region the derivation assumed, and two verdicts
+    are given side by side: certified a priori (the region contains the run) and certified for
+    this run (the constants over the visited region). Exit 0 when the selected variant
+    certifies (with 'all': the corrected one; with --log: a priori, no violated assumption), 1
+    when it does not (one line per reason), 2 for bad input.
     """
     cfg = load_config(config, set_, seed)
     name = variant if variant is not None else cfg.bounds.variant
     if name not in VARIANTS + ("all",):
         raise ArgumentError(f"--variant {name}: unknown; expected printed, corrected, tight or all")
-    if model is not None and not Path(model).is_dir():
-        raise ArgumentError(f"--model {model}: not a directory; pass a model directory written by percopt train")
-    arrays = read_log(log) if log is not None else None
-    exp = Experiment.from_config(cfg, model_dir=model)
-    inputs = resolve_inputs(exp.loop, cfg.bounds, cfg.perception, derive=derive, model_dir=model, log=arrays)
+    ranges = _check_options(derive, design, log, eps_from_log, model,
+                            {"tau": tau, "eta": eta, "kappa": kappa, "lambda0": lambda0, "safety": safety})
+    if out is not None and not (Path(out).is_dir() or Path(out).parent.is_dir()):
+        raise ArgumentError(f"--out {out}: neither a directory nor in an existing one")
+    if design:
+        from percopt_cli.cli.bounds_design import run_design
+
+        return run_design(cfg, name, ranges, model, out, as_json)
+    if log is not None:
+        return _main_log(cfg, Path(log), name, derive, model, eps_from_log, as_json)
+    return _main_plain(cfg, name, derive, model, k, out, as_json)
+
+
+def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | None, k: int | None, out: Path | None,
+                as_json: bool) -> None:
+    loop = Experiment.from_config(cfg).loop
+    eps = _eps_spec(cfg, model, False, None)
+    inp = resolve_inputs(loop, cfg.bounds, cfg.perception, derive=derive, eps=eps)
+    eps = eps or EpsSpec(inp.eps, "sup", inp.sources.get("eps", "config"))
     k_seq = cfg.bounds.k if k is None else k
-    if arrays is not None:
-        k_seq = max(k_seq, arrays["z_norm"].shape[1] - 1)
-    report = compute_report(inputs, variant=name, k=k_seq)
-    comparisons = []
-    if arrays is not None:
-        for vname, v in report.variants.items():
-            if v.bound is not None:
-                comparisons.append(compare_with_log(vname, v.bound, arrays["z_norm"]).to_dict())
-        plot_overlay(Path(log).parent / "bounds.png", report, arrays["z_norm"], cfg.simulation.tau)
+    report = compute_report(inp, variant=name, k=k_seq)
+    K = cfg.simulation.horizon + 1
+    scheduled = {}
+    if derive and inp.sources.get("drift", "").startswith("derived"):
+        from percopt_cli.control.bounds import scheduled_bound
+
+        seq = scheduled_drift(loop, loop_scales(loop, cfg.bounds.delta), inp.mu, k_seq + 1)
+        if seq is not None and compute_report(inp, variant="tight", k=0).variants["tight"].certified:
+            scheduled["scheduled"] = scheduled_bound(inp, "tight", seq)
+    files = None
+    if out is not None:
+        Path(out).mkdir(exist_ok=True)
+        files = _write_outputs(Path(out), report, np.arange(k_seq + 1) * loop.tau, None, None, loop, cfg, None)
     if as_json:
-        out = report.to_dict()
-        if arrays is not None:
-            out["log"] = {"path": str(log), "figure": str(Path(log).parent / "bounds.png"), "comparisons": comparisons}
-        typer.echo(json.dumps(out, indent=2, allow_nan=False))
+        d = report.to_dict()
+        d.update(eps=eps.to_dict(K), guarantee=eps.guarantee(K),
+                 scheduled={n: [float(x) for x in b] for n, b in scheduled.items()})
+        if files:
+            d["files"] = [str(f) for f in files]
+        typer.echo(json.dumps(d, indent=2, allow_nan=False))
     else:
-        print_tables(report, comparisons)
+        view.print_report(report, eps.guarantee(K), scheduled)
     if not report.certified:
         raise Verdict(*report.verdict_lines())
+
+
+def _main_log(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, model: Path | None, eps_from_log: bool,
+              as_json: bool) -> None:
+    cert, cfg, run, x_star, loop = _certify(cfg_cli, log, name, derive, model, eps_from_log)
+    mcap, png = _write_outputs(log.parent, cert, run.t, run, x_star, loop, cfg, log)
+    if as_json:
+        d = cert.apriori.to_dict()
+        d.update(certificate_json(cert))
+        d["log"] = {"path": str(log), "figure": str(png), "bounds_mcap": str(mcap),
+                    "comparisons": [c.to_dict() for c in cert.comparisons.values()]}
+        typer.echo(json.dumps(d, indent=2, allow_nan=False, default=_jsonable))
+    else:
+        view.print_certificate(cert, log)
+    if not cert.certified_apriori:
+        raise Verdict(*_verdict_lines(cert))
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, (np.floating, np.integer)):
+        return v.item()
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    raise TypeError(type(v).__name__)

@@ -513,6 +513,19 @@ class BoundConstants(Section):
     drift: float | None = Field(None, description="sup_k |u*_{k+1} - u*_k|.")
     eps: float | None = Field(None, description="Perception error bound eps_hat + eps_bar, metres.")
     z0: float | None = Field(None, description="Initial error |z_0|.")
+    l_F: float | None = Field(None, description="Lipschitz constant of r_hat -> grad psi(r; F(r_hat)) (0 without obstacles).")
+    l_self: float | None = Field(None, description="Lipschitz constant of r -> grad psi(r; F(r)) (default l_x).")
+    jump: float | None = Field(None, description="Largest jump of grad psi(r; F(r)) (an enclosure's medial axis; default 0).")
+
+
+class EpsBoundConfig(Section):
+    """In what sense the perception bound eps holds (docs/theory.md)."""
+
+    kind: Literal["sup", "conformal"] = Field(
+        "sup", description="sup: a supremum (by hand, the estimator's, or the largest error over a model's calibration "
+                           "set); conformal: a split-conformal eps_hat at level 1 - delta per sample.")
+    delta: float | None = Field(None, gt=0, lt=1, description="conformal: the per-sample miscoverage (default: the "
+                                                            "model's train.delta); model.json must have eps_hat at it.")
 
 
 class BoundsConfig(Section):
@@ -520,7 +533,9 @@ class BoundsConfig(Section):
 
     variant: Literal["printed", "corrected", "tight", "all"] = Field("corrected", description="Bound to report.")
     constants: BoundConstants = Field(default_factory=BoundConstants, description="Explicit constants.")
-    delta: float = Field(0.05, gt=0, description="unicycle derivation: minimum distance to every constraint, metres.")
+    eps: EpsBoundConfig = Field(default_factory=EpsBoundConfig, description="Kind and level of the perception bound.")
+    delta: float = Field(0.05, gt=0, description="derivation's region: every slack the recursion uses is at least "
+                                                 "delta, metres.")
     k: int = Field(100, ge=0, description="Length of the bound sequence.")
 
 

@@ -3,55 +3,75 @@
 :func:`derive_constants` takes the :class:`~percopt_cli.control.loop.ControlLoop` of an
 experiment (plant, cost, ``U_c``, ``u_{-1}``, schedule, scene, ``tau``, ``eta``) and derives,
 in named steps, the plant's Lyapunov and Lipschitz constants (:func:`lti_constants`,
-:func:`unicycle_constants`), the perception bound ``eps`` (:func:`eps_constant`), the drift
-of the optimum (:func:`drift_constant`) and ``|z_0|`` (:func:`z0_constant`). Each value comes
-with a source string. :func:`resolve_inputs` merges them with the constants given by hand.
+:func:`unicycle_constants`), how the free space moves with the estimate
+(:func:`perception_constants`: ``l_F``, ``l_self``, ``jump``), the perception bound ``eps``
+(:func:`eps_constant`), the drift of the optimum (:func:`drift_constant`) and ``|z_0|``
+(:func:`z0_constant`). Each value comes with a source string, and every one is valid on the
+region :class:`~percopt_cli.control.bounds.region.Region` states (every slack the recursion uses
+at least ``bounds.delta``, all headings, ``U_c``), which ``--log`` checks on a run.
+:func:`resolve_inputs` merges them with the constants given by hand.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from percopt_cli.control.bounds.contraction import unicycle_J
-from percopt_cli.control.bounds.theorem import CONSTANT_NAMES, BoundInputs, drift_from_u_star, spectral_norm
+from percopt_cli.control.bounds.eps import EpsSpec
+from percopt_cli.control.bounds.freespace import freespace_constants
+from percopt_cli.control.bounds.theorem import (
+    CONSTANT_NAMES,
+    PERCEPTION_NAMES,
+    BoundInputs,
+    drift_from_u_star,
+    spectral_norm,
+)
 from percopt_cli.control.controller import Box
 from percopt_cli.control.costs import QuadraticPhi
 from percopt_cli.control.loop import ControlLoop
 from percopt_cli.control.plant import LTI, Unicycle
-from percopt_cli.core.errors import ConfigError, DataError, ModelError
+from percopt_cli.core.errors import ConfigError, DataError
 
 __all__ = ["derive_constants", "resolve_inputs", "lti_constants", "unicycle_constants", "eps_constant",
-           "drift_constant", "z0_constant", "missing_log_fields"]
+           "drift_constant", "z0_constant", "missing_log_fields", "perception_constants", "scheduled_drift",
+           "Scales", "scales", "loop_scales"]
 
 
 @dataclass(frozen=True)
-class _Scales:
+class Scales:
     """What the plant's derivation hands to the later steps: the cost's curvature and the output map."""
 
     l_psi: float  # Lipschitz constant of grad psi on the region
     src_psi: str
     lam0: float  # barrier weight at k = 0 (0 without the barrier)
     w_phi: float  # phi's weight
-    eps_scale: float  # position error -> state units (1 / |C|)
-    dH: float  # |H|
-    shift: float  # |H^T C A^-1 E| tau sup|w'| (the optimum's motion from a varying w)
+    delta: float  # the region's slack
+    n_con: int  # constraints M
+    eps_scale: float = 1.0  # position error -> state units (1 / |C|)
+    c_norm: float = 1.0  # |C|
+    dH: float = 1.0  # |H|
+    shift: float = 0.0  # |H^T C A^-1 E| tau sup|w'| (the optimum's motion from a varying w)
+    h_shift: float = 0.0  # |A^-1 E| tau sup|w'| (h's motion between samples)
+
+    @property
+    def barrier_grad(self) -> float:
+        """``sup |lambda_k sum_i a_i / s_i| <= lambda0 M / delta`` on the region (position units)."""
+        return self.lam0 * self.n_con / self.delta if self.lam0 > 0 else 0.0
 
 
-def _scales(loop: ControlLoop, delta: float) -> _Scales:
+def scales(loop: ControlLoop, delta: float) -> Scales:
     cost = loop.cost
     lam0 = float(cost.lambda0) if cost.psi.barrier else 0.0
     M_con = loop.scene.n_obstacles
     w_phi = float(cost.phi.weight) if isinstance(cost.phi, QuadraticPhi) else 0.0
     l_psi = 1.0 + lam0 * M_con / delta ** 2
     src_psi = (f"1 + lambda0 M / delta^2 = 1 + {lam0:g} * {M_con} / {delta:g}^2 (barrier Hessian where every "
-               "constraint is >= bounds.delta away)") if lam0 > 0 else "1 (quadratic psi: Hessian I)"
-    return _Scales(l_psi=l_psi, src_psi=src_psi, lam0=lam0, w_phi=w_phi, eps_scale=1.0, dH=1.0, shift=0.0)
+               "slack is >= bounds.delta)") if lam0 > 0 else "1 (quadratic psi: Hessian I)"
+    return Scales(l_psi=l_psi, src_psi=src_psi, lam0=lam0, w_phi=w_phi, delta=float(delta), n_con=M_con)
 
 
 def _w_rate(dist) -> float:
@@ -61,10 +81,8 @@ def _w_rate(dist) -> float:
     return 2 * math.pi * float(dist.frequency) * float(np.linalg.norm(dist.amplitude))
 
 
-def lti_constants(loop: ControlLoop, sc: _Scales) -> tuple[dict[str, float], dict[str, str], _Scales]:
+def lti_constants(loop: ControlLoop, sc: Scales) -> tuple[dict[str, float], dict[str, str], Scales]:
     """``x' = A x + B u + E w``, ``r = C x``: ``A^T P + P A = -I``, ``V = (x - h)^T P (x - h)`` (docs/theory.md)."""
-    from dataclasses import replace
-
     from scipy.linalg import solve_continuous_lyapunov
 
     p: LTI = loop.plant
@@ -96,13 +114,15 @@ def lti_constants(loop: ControlLoop, sc: _Scales) -> tuple[dict[str, float], dic
         "mu": "derived: w_phi + sigma_min(H)^2, H = C (-A^-1 B) (Hessian of the cost in u)",
         "l_u": "derived: phi's weight" if sc.w_phi else "derived: 0 (phi = 0)",
     }
-    shift = float(spectral_norm(H.T @ C @ np.linalg.solve(A, E))) * w_rate * loop.tau if E.size else 0.0
-    sc = replace(sc, eps_scale=1.0 / nC if nC > 0 else 1.0, dH=float(spectral_norm(H.T)) if H.size else 0.0,
-                 shift=shift)
+    AinvE = np.linalg.solve(A, E) if E.size else np.zeros((n, 0))
+    shift = float(spectral_norm(H.T @ C @ AinvE)) * w_rate * loop.tau if E.size else 0.0
+    h_shift = float(spectral_norm(AinvE)) * w_rate * loop.tau if E.size else 0.0
+    sc = replace(sc, eps_scale=1.0 / nC if nC > 0 else 1.0, c_norm=nC, dH=float(spectral_norm(H.T)) if H.size else 0.0,
+                 shift=shift, h_shift=h_shift)
     return vals, src, sc
 
 
-def unicycle_constants(loop: ControlLoop, sc: _Scales, names: Sequence[str]
+def unicycle_constants(loop: ControlLoop, sc: Scales, names: Sequence[str]
                        ) -> tuple[dict[str, float], dict[str, str], list[str]]:
     """The stabilized unicycle: ``V = |r - u|^2``, the worst-heading contraction ``J(kappa tau)``, ``H = I``."""
     p: Unicycle = loop.plant
@@ -133,57 +153,83 @@ def unicycle_constants(loop: ControlLoop, sc: _Scales, names: Sequence[str]
     return vals, src, problems
 
 
-def _eps_from_model(model_dir: Path) -> tuple[float, str]:
-    path = Path(model_dir) / "model.json"
-    if not path.is_file():
-        raise ModelError(f"{path}: not found; --model must be a model directory written by percopt train")
-    try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelError(f"{path}: cannot read model metadata ({exc.__class__.__name__}: {exc})") from None
-    val = meta.get("eps_hat") if isinstance(meta, dict) else None
-    where = "eps_hat"
-    if val is None and isinstance(meta, dict) and isinstance(meta.get("metrics"), dict):
-        val, where = meta["metrics"].get("eps_hat"), "metrics.eps_hat"
-    if isinstance(val, dict):  # {"value": ..., "confidence": ...}
-        val = val.get("value")
-    if not isinstance(val, (int, float)) or isinstance(val, bool) or not math.isfinite(val) or val < 0:
-        raise ModelError(f"{path}: no usable eps_hat (got {val!r}); retrain, or give bounds.constants.eps")
-    return float(val), f"model: {path} {where}"
+def eps_constant(perception, eps: EpsSpec | None, eps_scale: float) -> tuple[EpsSpec | None, float | None, str,
+                                                                            list[str]]:
+    """The perception bound: ``eps`` (a model's, by kind) else 0 (exact) or ``noise`` (bounded); in state units.
+
+    Returns ``(spec, value, source, problems)``; ``value`` is ``spec.value * eps_scale``.
+    """
+    if eps is None:
+        if perception.kind == "exact":
+            eps = EpsSpec(0.0, "sup", "derived: 0 (perception.kind exact)", what="estimator")
+        elif perception.kind == "noisy" and perception.noise_kind in ("bounded", "bias"):
+            eps = EpsSpec(float(perception.noise), "sup", f"derived: perception.noise ({perception.noise_kind})",
+                          what="estimator")
+        elif perception.kind == "noisy":
+            return None, None, "", ["bounds.constants.eps: gaussian perception noise has no bound; give eps by hand"]
+        else:
+            return None, None, "", [f"bounds.constants.eps: perception.kind {perception.kind} needs --model MODEL_DIR "
+                                    "(its model.json calibration) or eps by hand"]
+    src = eps.source + (" / |C| (position error in state units)" if eps_scale != 1.0 else "")
+    return eps, eps.value * eps_scale, src, []
 
 
-def eps_constant(perception, model_dir: Path | None, eps_scale: float) -> tuple[float | None, str, list[str]]:
-    """The perception error bound in the state's units: the model's ``eps_hat``, 0 (exact) or ``noise`` (bounded)."""
-    if model_dir is not None:
-        eps, s = _eps_from_model(Path(model_dir))
-        value, src = eps * eps_scale, s
-    elif perception.kind == "exact":
-        value, src = 0.0, "derived: 0 (perception.kind exact)"
-    elif perception.kind == "noisy" and perception.noise_kind in ("bounded", "bias"):
-        value, src = perception.noise * eps_scale, f"derived: perception.noise ({perception.noise_kind})"
-    elif perception.kind == "noisy":
-        return None, "", ["bounds.constants.eps: gaussian perception noise has no bound; give eps by hand"]
-    else:
-        return None, "", [f"bounds.constants.eps: perception.kind {perception.kind} needs --model MODEL_DIR (its "
-                          "model.json eps_hat) or eps by hand"]
-    if eps_scale != 1.0:
-        src += " / |C| (position error in state units)"
-    return value, src, []
+def perception_constants(loop: ControlLoop, sc: Scales) -> tuple[dict[str, float], dict[str, str]]:
+    """``l_F``, ``l_self`` and ``jump`` of the scene's free space (:mod:`.freespace`), in state units.
+
+    ``r = C x``: the gradient in ``x`` is ``C^T grad psi(C x)``, so ``l_F`` and ``l_self`` scale
+    as ``l_x`` (``|C|^2``) and ``jump`` as a gradient (``|C|``).
+    """
+    fs = freespace_constants(loop.scene, loop.margin, sc.lam0, sc.delta)
+    c2 = sc.c_norm ** 2
+    note = f" x |C|^2 = {c2:.4g}" if sc.c_norm != 1.0 else ""
+    vals = {"l_F": fs.l_F * c2, "l_self": fs.l_self * c2, "jump": fs.jump * sc.c_norm}
+    src = {"l_F": fs.sources["l_F"] + note, "l_self": fs.sources["l_self"] + note,
+           "jump": fs.sources["jump"] + (f" x |C| = {sc.c_norm:.4g}" if sc.c_norm != 1.0 else "")}
+    return vals, src
 
 
-def drift_constant(loop: ControlLoop, sc: _Scales, mu: float, log: Mapping[str, np.ndarray] | None
+def drift_constant(loop: ControlLoop, sc: Scales, mu: float, log: Mapping[str, np.ndarray] | None
                    ) -> tuple[float | None, str]:
-    """``sup_k |u*_{k+1} - u*_k|``: measured in a log, else ``|H| max |r_d,i+1 - r_d,i| / mu`` (+ the drift of ``w``)."""
+    """``sup_k |u*_{k+1} - u*_k|``: measured in a log, else derived from the schedule and the barrier.
+
+    The problem ``k`` is ``mu``-strongly convex on ``U_c``, so ``|u*_k - u*_{k-1}| <= |grad f_k(u) -
+    grad f_{k-1}(u)| / mu`` at ``u = u*_{k-1}``: ``|H|`` times the waypoint's jump plus the barrier
+    terms of both problems, each at most ``lambda0 M / delta`` where ``h(u*_{k-1})`` keeps a slack
+    ``>= delta`` in both ``F_{k-1}`` and ``F_k`` (the region), plus a varying ``w``'s shift.
+    """
     if log is not None and log.get("u_star") is not None:
         return drift_from_u_star(log["u_star"]), "log: sup |u*_{k+1} - u*_k|"
     if mu <= 0:
         return None, ""
     wp = loop.schedule.waypoints
     jump = float(np.max(np.linalg.norm(np.diff(wp, axis=0), axis=-1))) if len(wp) > 1 else 0.0
-    approx = " (approximation: the barrier's and lambda_k's motion of u* is not included)" if sc.lam0 > 0 else ""
-    return sc.dH * jump / mu + sc.shift / mu, (
-        f"derived: |H| max |r_d,i+1 - r_d,i| / mu = {sc.dH:.4g} * {jump:.4g} / {mu:.4g}"
-        + (" + w's sample-to-sample change" if sc.shift else "") + approx)
+    bar = 2 * sc.barrier_grad
+    src = (f"derived: (|H| (max |r_d,i+1 - r_d,i| + 2 lambda0 M / delta) + shift) / mu = ({sc.dH:.4g} ({jump:.4g} + "
+           f"{bar:.4g}) + {sc.shift:.4g}) / {mu:.4g} (valid where h(u*_k-1) keeps slack >= delta in F_k-1 and F_k)")
+    return (sc.dH * (jump + bar) + sc.shift) / mu, src
+
+
+def scheduled_drift(loop: ControlLoop, sc: Scales, mu: float, K1: int) -> np.ndarray | None:
+    """The a priori drift at each sample ``(K1,)`` of a time schedule (None: another kind, or ``mu = 0``).
+
+    As :func:`drift_constant`, with the waypoint's jump only where the schedule switches and the
+    barrier's weights ``lambda_{k-1} + lambda_k`` of the two samples.
+    """
+    sch = loop.schedule
+    if sch.kind != "time" or mu <= 0:
+        return None
+    idx = np.zeros(1, dtype=np.int64)
+    targets = np.empty((K1, 2))
+    for k in range(K1):
+        idx = sch.update(idx, k * loop.tau, np.zeros((1, 2)))
+        targets[k] = sch.target(idx)[0]
+    jumps = np.zeros(K1)
+    jumps[1:] = np.linalg.norm(np.diff(targets, axis=0), axis=-1)
+    lam = loop.cost.lam(np.arange(K1)) if sc.lam0 > 0 else np.zeros(K1)
+    bar = np.zeros(K1)
+    bar[1:] = (lam[1:] + lam[:-1]) * sc.n_con / sc.delta
+    return (sc.dH * (jumps + bar) + sc.shift) / mu
 
 
 def _z0_from_log(log: Mapping[str, np.ndarray] | None) -> float | None:
@@ -194,8 +240,24 @@ def _z0_from_log(log: Mapping[str, np.ndarray] | None) -> float | None:
     return float(z.max()) if z.size else None
 
 
-def z0_constant(loop: ControlLoop, sc: _Scales, eps_r: float) -> tuple[float, str]:
-    """``|z_0|`` of the nominal start: ``u_0`` one exact gradient step from ``u_{-1}``, ``u*_0`` the QP's solution."""
+def _spread(loop: ControlLoop, sc: Scales) -> tuple[float, float]:
+    """How far an episode's start may be from the nominal one: ``(state, position)`` norms."""
+    pos = float(loop.start_spread[0])
+    if isinstance(loop.plant, Unicycle):
+        return pos, pos
+    return pos * math.sqrt(loop.plant.n), pos * math.sqrt(loop.plant.n) * sc.c_norm
+
+
+def z0_constant(loop: ControlLoop, sc: Scales, eps_r: float) -> tuple[float, str]:
+    """``|z_0|`` over every episode's start: the nominal start's error plus what the barrier, spread and estimate move.
+
+    Nominal: ``u_0`` one gradient step from ``u_{-1}`` at the start, ``u*_0`` the box-constrained
+    optimum for the first waypoint, both without the barrier. The barrier moves ``u*_0`` by at
+    most ``rho_b = |H| lambda0 M / (delta mu)`` (sensitivity of a ``mu``-strongly convex problem;
+    ``h(u*_0)`` keeps slack ``>= delta``), a start within ``simulation.start_spread`` moves the
+    state by ``rho_x`` (position ``rho_r``), and the step sees ``x_hat_0`` within ``eps + rho_r`` of
+    the nominal start and the barrier's gradient ``<= lambda0 M / delta``.
+    """
     from scipy.optimize import lsq_linear
 
     if not isinstance(loop.uc, Box):
@@ -212,25 +274,48 @@ def z0_constant(loop: ControlLoop, sc: _Scales, eps_r: float) -> tuple[float, st
     x0 = plant.default_x0(loop.start, u_prev)
     r0 = plant.position(x0[None])[0]
     w_phi = sc.w_phi
-    # u*_0: min w/2 |u - t|^2 + 1/2 |H u + c - r_d|^2 over the box (barrier ignored).
+    # u*_0 without the barrier: min w/2 |u - t|^2 + 1/2 |H u + c - r_d|^2 over the box.
     Aq = np.vstack([H, math.sqrt(w_phi) * np.eye(m)]) if w_phi > 0 else H
     bq = np.concatenate([r_d - c, math.sqrt(w_phi) * t_phi]) if w_phi > 0 else r_d - c
     u_star = lsq_linear(Aq, bq, bounds=(lo, hi), tol=1e-12, lsmr_tol="auto").x
     grad = w_phi * (u_prev - t_phi) + H.T @ (r0 - r_d)
     u0 = np.clip(u_prev - loop.eta * grad, lo, hi)
-    # The estimate's error moves u_0 by at most eta |H| l_psi eps (the projection is non-expansive).
-    du = float(np.linalg.norm(u0 - u_star)) + loop.eta * float(spectral_norm(H)) * sc.l_psi * eps_r
+    mu = 1.0 + w_phi if isinstance(plant, Unicycle) else None
+    if mu is None:
+        sv = np.linalg.svd(H, compute_uv=False)
+        mu = w_phi + (float(sv[-1]) ** 2 if H.shape[1] <= H.shape[0] else 0.0)
+    rho_x, rho_r = _spread(loop, sc)
+    rho_b = sc.dH * sc.barrier_grad / mu if (sc.barrier_grad and mu > 0) else (0.0 if not sc.barrier_grad else math.inf)
     x_star = plant.steady_state(u_star[None], 0.0, x0[None])[0]
-    dx = float(plant.state_error(x0[None], x_star[None])[0])
-    note = " (approximation: the barrier is ignored)" if sc.lam0 > 0 else ""
-    return math.hypot(dx, du), ("derived: nominal start, u_0 one gradient step from u_{-1}, u*_0 the box-constrained "
-                                "optimum for the first waypoint, plus eta |H| l_psi eps for the perception error" + note)
+    dx = float(plant.state_error(x0[None], x_star[None])[0]) + rho_x + rho_b * float(spectral_norm(_state_map(plant)))
+    du = (float(np.linalg.norm(u0 - u_star)) + rho_b
+          + loop.eta * float(spectral_norm(H)) * (eps_r + rho_r + sc.barrier_grad))
+    return math.hypot(dx, du), (
+        f"derived: nominal start (u_0 one gradient step from u_-1, u*_0 the box-constrained optimum for the first "
+        f"waypoint, no barrier), plus the barrier's shift of u*_0 ({rho_b:.3g}), the start spread ({rho_x:.3g}) and "
+        f"eta |H| (eps + spread + lambda0 M / delta) for u_0")
 
 
-def derive_constants(loop: ControlLoop, *, delta: float, perception, model_dir: Path | None = None,
+def _state_map(plant) -> np.ndarray:
+    """``dh/du``: the state's steady-state sensitivity (unicycle: the position, ``I``)."""
+    if isinstance(plant, LTI):
+        return np.linalg.solve(-plant.A, plant.B)
+    return np.eye(plant.m)
+
+
+def loop_scales(loop: ControlLoop, delta: float) -> Scales:
+    """The :class:`Scales` of a loop (an LTI plant's output map included)."""
+    sc = scales(loop, delta)
+    if isinstance(loop.plant, LTI):
+        sc = lti_constants(loop, sc)[2]
+    return sc
+
+
+def derive_constants(loop: ControlLoop, *, delta: float, perception, eps: EpsSpec | None = None,
                      log: Mapping[str, np.ndarray] | None = None, given_eps: float | None = None,
-                     names: Sequence[str] = CONSTANT_NAMES) -> tuple[dict[str, float], dict[str, str], float | None]:
-    """Derive the constants ``names`` of a built loop; returns ``(values, sources, kappa)``.
+                     names: Sequence[str] = CONSTANT_NAMES) -> tuple[dict[str, float], dict[str, str], float | None,
+                                                                     Scales]:
+    """Derive the constants ``names`` of a built loop; returns ``(values, sources, kappa, scales)``.
 
     lti (``x' = A x + B u + E w``, ``r = C x``): ``P`` solves ``A^T P + P A = -I`` (``Q = I``),
     ``V = (x - h)^T P (x - h)``: ``d1 = lambda_min(P)``, ``d2 = lambda_max(P)``,
@@ -239,15 +324,15 @@ def derive_constants(loop: ControlLoop, *, delta: float, perception, model_dir: 
     ``l_x = |C|^2 l_psi``, ``mu = w_phi + sigma_min(H)^2``, ``l_u = w_phi``, ``H = C (-A^-1 B)``.
 
     unicycle: ``d1 = d2 = 1``, ``d3 = 2 J(kappa tau) / tau`` (so ``c_w = exp(-J)``), ``l_hu = 1``,
-    ``mu = 1 + w_phi``, ``l_x = 1 + lambda0 M / delta^2`` on the region at least ``delta`` from
-    every one of the ``M`` constraints (``1`` without the barrier).
+    ``mu = 1 + w_phi``, ``l_x = 1 + lambda0 M / delta^2`` on the region where every slack is at
+    least ``delta`` (``1`` without the barrier).
 
-    ``eps`` from ``model_dir/model.json`` (``eps_hat``), else the ``perception`` section; ``drift``
-    and ``z0`` from ``log`` (keys ``u_star``, ``z_norm``) or from the schedule and the start.
-    ``given_eps`` (a hand-given eps) enters the derived ``z0``. Raises :class:`ConfigError` for a
-    constant with no derivation, naming what to give by hand.
+    ``l_F, l_self, jump`` from the scene (:func:`perception_constants`); ``eps`` from ``eps`` (a
+    model's, by kind), else the ``perception`` section; ``drift`` and ``z0`` from ``log`` (keys
+    ``u_star``, ``z_norm``) or derived. ``given_eps`` (a hand-given eps) enters the derived ``z0``.
+    Raises :class:`ConfigError` for a constant with no derivation, naming what to give by hand.
     """
-    sc = _scales(loop, delta)
+    sc = scales(loop, delta)
     kappa = None
     if isinstance(loop.plant, LTI):
         vals, src, sc = lti_constants(loop, sc)
@@ -258,11 +343,14 @@ def derive_constants(loop: ControlLoop, *, delta: float, perception, model_dir: 
     else:
         raise ConfigError(f"plant.kind: no derivation of Theorem 1's constants for {type(loop.plant).__name__}; "
                           "give bounds.constants.d1, d2, d3, mu, l_u, l_x, l_hu, sigma_w by hand")
+    pv, ps = perception_constants(loop, sc)
+    vals.update(pv)
+    src.update(ps)
     if "eps" in names:
-        eps, s, more = eps_constant(perception, model_dir, sc.eps_scale)
+        _, value, s, more = eps_constant(perception, eps, sc.eps_scale)
         problems += more
-        if eps is not None:
-            vals["eps"], src["eps"] = eps, s
+        if value is not None:
+            vals["eps"], src["eps"] = value, s
     drift, s = drift_constant(loop, sc, vals["mu"], log)
     if drift is not None:
         vals["drift"], src["drift"] = drift, s
@@ -282,21 +370,23 @@ def derive_constants(loop: ControlLoop, *, delta: float, perception, model_dir: 
             problems.append(f"bounds.constants.{nm}: no derivation for this config; give it by hand")
     if problems:
         raise ConfigError(*problems)
-    return {k: vals[k] for k in names}, {k: src[k] for k in names}, kappa
+    return {k: vals[k] for k in names}, {k: src[k] for k in names}, kappa, sc
 
 
-def resolve_inputs(loop: ControlLoop, bounds, perception, derive: bool = False, model_dir: Path | None = None,
+def resolve_inputs(loop: ControlLoop, bounds, perception, derive: bool = False, eps: EpsSpec | None = None,
                    log: Mapping[str, np.ndarray] | None = None) -> BoundInputs:
     """The constants of the ``bounds`` section, the missing ones derived when ``derive``.
 
     Explicit values win; with ``derive`` the rest come from :func:`derive_constants` (each with
-    its source). A log supplies the measured drift and ``|z_0|`` even without ``derive``.
-    Raises :class:`ConfigError` naming every missing constant.
+    its source). A log supplies the measured drift and ``|z_0|`` even without ``derive``, and
+    ``eps`` (a model's, or the log's) fills ``eps``. Raises :class:`ConfigError` naming every
+    missing constant.
     """
     given = bounds.constants.model_dump()
-    values: dict[str, float | None] = {k: given.get(k) for k in CONSTANT_NAMES}
+    names = CONSTANT_NAMES + PERCEPTION_NAMES
+    values: dict[str, float | None] = {k: given.get(k) for k in names}
     sources = {k: "config: bounds.constants" for k, v in values.items() if v is not None}
-    kappa = None
+    kappa, h_shift = None, 0.0
     if log is not None and not derive:
         if values["drift"] is None and log.get("u_star") is not None:
             values["drift"], sources["drift"] = drift_from_u_star(log["u_star"]), "log: sup |u*_{k+1} - u*_k|"
@@ -304,17 +394,19 @@ def resolve_inputs(loop: ControlLoop, bounds, perception, derive: bool = False, 
             values["z0"], sources["z0"] = z0, "log: max over episodes of |z_0|"
     missing = [k for k, v in values.items() if v is None]
     if derive and missing:
-        dv, ds, kappa = derive_constants(loop, delta=bounds.delta, perception=perception, model_dir=model_dir,
-                                         log=log, given_eps=values["eps"], names=missing)
+        dv, ds, kappa, sc = derive_constants(loop, delta=bounds.delta, perception=perception, eps=eps, log=log,
+                                             given_eps=values["eps"], names=missing)
         values.update(dv)
         sources.update(ds)
+        h_shift = sc.h_shift
         if "d3" not in missing:
             kappa = None  # d3 given by hand: an exponential contraction.
-    elif missing and model_dir is not None and "eps" in missing:
-        values["eps"], sources["eps"] = _eps_from_model(Path(model_dir))
-    return BoundInputs.from_mapping(values, tau=loop.tau, eta=loop.eta, sources=sources, unicycle_kappa=kappa)
+    elif "eps" in missing and eps is not None:
+        values["eps"], sources["eps"] = eps.value, eps.source
+    return BoundInputs.from_mapping(values, tau=loop.tau, eta=loop.eta, sources=sources, unicycle_kappa=kappa,
+                                    h_shift=h_shift)
 
 
-def missing_log_fields(path: Path, what: str) -> DataError:
+def missing_log_fields(path, what: str) -> DataError:
     """The error for a run log lacking a field the bound comparison needs."""
     return DataError(f"{path}: {what}; --log needs a run.mcap written by percopt simulate")

@@ -43,6 +43,18 @@ CONSTANT_NAMES: tuple[str, ...] = (
 )
 """The constants of Theorem 1 a user gives in ``bounds.constants`` (tau, eta come from the loop)."""
 
+PERCEPTION_NAMES: tuple[str, ...] = ("l_F", "l_self", "jump")
+"""The free space's dependence on the estimate (docs/theory.md, "F_k is built at the estimate"):
+
+* ``l_F``: Lipschitz constant of ``r_hat -> grad psi(r; F(r_hat))`` (the split of the corrected variant,
+  whose error coefficient is ``l_x + l_F``);
+* ``l_self``: Lipschitz constant of ``r -> grad psi(r; F(r))`` (the tight variant's coefficient,
+  ``min(l_self, l_x + l_F)``);
+* ``jump``: the largest jump of that gradient where ``F``'s map is discontinuous (an enclosure's
+  nearest wall changes), an additive gradient error.
+
+Without obstacles (or without the barrier) they are 0, ``l_x`` and 0."""
+
 VARIANTS: tuple[str, ...] = ("printed", "corrected", "tight")
 
 #: Largest power of M1 examined when computing r(c) (the certificate index K must be below it).
@@ -87,22 +99,30 @@ class BoundInputs:
     eta: float
     sources: Mapping[str, str] = field(default_factory=dict)
     unicycle_kappa: float | None = None
+    l_F: float = 0.0
+    l_self: float | None = None
+    jump: float = 0.0
+    h_shift: float = 0.0
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, float | None], tau: float, eta: float,
                      sources: Mapping[str, str] | None = None, unicycle_kappa: float | None = None,
-                     where: str = "bounds.constants") -> "BoundInputs":
+                     where: str = "bounds.constants", h_shift: float = 0.0) -> "BoundInputs":
         """Validate and build; raises :class:`ConfigError` with one line per problem.
 
         A missing constant names ``--derive`` as the fix; non-positive ``d1, d2, d3, tau, eta``
         and negative or non-finite others are errors. ``eta`` outside ``(0, 2 mu / l^2)`` is not
-        an input error: it is a verdict of :func:`compute_report`.
+        an input error: it is a verdict of :func:`compute_report`. :data:`PERCEPTION_NAMES` may be
+        left out: ``l_F = jump = 0`` and ``l_self = l_x`` (a free space that does not move with the
+        estimate; the caller decides whether that is true).
         """
         problems = []
         vals: dict[str, float] = {}
-        for name in CONSTANT_NAMES:
+        for name in CONSTANT_NAMES + PERCEPTION_NAMES:
             v = values.get(name)
             if v is None:
+                if name in PERCEPTION_NAMES:
+                    continue
                 problems.append(
                     f"{where}.{name}: missing; give it in the config (or --set {where}.{name}=VALUE) "
                     "or pass --derive to derive it from the plant and cost"
@@ -122,12 +142,43 @@ class BoundInputs:
         if problems:
             raise ConfigError(*problems)
         src = {name: (sources or {}).get(name, "config") for name in CONSTANT_NAMES}
+        defaults = {"l_F": "default: 0 (F_k does not move with the estimate)",
+                    "l_self": "default: l_x (F_k does not move with the estimate)",
+                    "jump": "default: 0 (no discontinuous free space)"}
+        for name in PERCEPTION_NAMES:
+            src[name] = (sources or {}).get(name, "config") if name in vals else defaults[name]
         src["tau"] = "config: simulation.tau"
         src["eta"] = "config: controller.eta"
-        return cls(**vals, tau=float(tau), eta=float(eta), sources=src, unicycle_kappa=unicycle_kappa)
+        return cls(**vals, tau=float(tau), eta=float(eta), sources=src, unicycle_kappa=unicycle_kappa,
+                   h_shift=float(h_shift))
 
     def values(self) -> dict[str, float]:
-        return {name: getattr(self, name) for name in CONSTANT_NAMES + ("tau", "eta")}
+        out = {name: getattr(self, name) for name in CONSTANT_NAMES}
+        out.update(l_F=self.l_F, l_self=self.l_e("tight"), jump=self.jump)
+        out.update(tau=self.tau, eta=self.eta)
+        return out
+
+    def l_e(self, variant: str) -> float:
+        """The perception error's coefficient: ``|grad psi(x_hat; F(x_hat)) - grad psi(r; F(r))| <= l_e |x_hat - r| + jump``.
+
+        corrected: the split ``l_x + l_F`` (THEORY.md's addendum); tight: ``min(l_self, l_x + l_F)``
+        (the total derivative of ``r -> grad psi(r; F(r))``); printed: the paper's ``l_x``.
+        """
+        if variant == "printed":
+            return self.l_x
+        split = self.l_x + self.l_F
+        if variant == "corrected":
+            return split
+        return min(split, self.l_x if self.l_self is None else self.l_self)
+
+    @property
+    def beta(self) -> float:
+        """Between samples: ``|z(t)| <= bound_k + beta`` on ``[t_k, t_k+1)`` (docs/theory.md, Theorem 2).
+
+        ``W(t)^2 <= W_k^2 + (t - t_k) sigma_w`` gives ``sqrt(tau sigma_w / d1)``; ``h_shift`` is
+        how far ``h(u_k, w(t))`` moves in one interval (a varying ``w``).
+        """
+        return math.sqrt(self.tau * self.sigma_w / self.d1) + self.h_shift
 
     @property
     def l(self) -> float:  # noqa: E743 - the paper's name
@@ -219,6 +270,22 @@ def power_norms(M: np.ndarray, kmax: int = K_MAX) -> tuple[np.ndarray, float]:
     return logs, s
 
 
+def r_of_cs(M: np.ndarray, cs: np.ndarray, logs: tuple[np.ndarray, float] | None = None
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`r_of_c` for an array of ``c`` at once: ``(r (n,), K (n,))`` with ``K = -1`` (and ``r = inf``) where none."""
+    logn, s = logs if logs is not None else power_norms(M)
+    cs = np.atleast_1d(np.asarray(cs, dtype=np.float64))
+    k = np.arange(logn.shape[0])[:, None]
+    lr = logn[:, None] + k * (math.log(s) - np.log(cs))[None, :]
+    # A small margin below 1 so that rounding in the powers cannot make |A^K| slightly > 1.
+    hit = lr[1:] <= -1e-12
+    found = hit.any(axis=0)
+    K = np.where(found, np.argmax(hit, axis=0) + 1, -1)
+    masked = np.where(k < np.where(found, K, 0)[None, :], lr, -np.inf)
+    r = np.where(found, np.exp(np.max(masked, axis=0)), np.inf)
+    return r, K
+
+
 def r_of_c(M: np.ndarray, c: float, logs: tuple[np.ndarray, float] | None = None) -> tuple[float, int | None]:
     """``r(c) = sup_k |M^k| / c^k`` exactly, and the certificate index ``K``.
 
@@ -227,41 +294,35 @@ def r_of_c(M: np.ndarray, c: float, logs: tuple[np.ndarray, float] | None = None
     ``r(c) = max_{0 <= j < K} |A^j|``; ``r >= |A^0| = 1``. Returns ``(inf, None)`` when no such
     ``K <= K_MAX`` exists (``c <= rho`` or ``c`` too close to ``rho``).
     """
-    logn, s = logs if logs is not None else power_norms(M)
-    k = np.arange(logn.shape[0])
-    lr = logn + k * (math.log(s) - math.log(c))
-    # A small margin below 1 so that rounding in the powers cannot make |A^K| slightly > 1.
-    hit = np.nonzero(lr[1:] <= -1e-12)[0]
-    if hit.size == 0:
-        return math.inf, None
-    K = int(hit[0]) + 1
-    return float(np.exp(np.max(lr[:K]))), K
+    r, K = r_of_cs(M, np.array([c]), logs)
+    return (float(r[0]), int(K[0])) if K[0] > 0 else (math.inf, None)
 
 
 def choose_c(M: np.ndarray, objective: Callable[[float, float], float]) -> tuple[float, float, int | None]:
     """Pick ``c`` in ``(rho, 1)`` minimising ``objective(r(c), c)``; returns ``(c, r, K)``.
 
     A coarse logit-spaced grid over ``(rho, 1)`` then a finer grid around the best point.
-    Any ``c`` in the interval gives a valid bound; the search only makes it smaller.
+    Any ``c`` in the interval gives a valid bound; the search only makes it smaller. The
+    powers are taken to 256 first: where every ``c`` of a grid finds its certificate index
+    there, ``r(c)`` equals the full ``K_MAX`` computation.
     """
     rho = spectral_radius(M)
     if not rho < 1:
         return math.nan, math.inf, None
-    logs = power_norms(M)
+    short = power_norms(M, 256)
 
     def evaluate(ts: np.ndarray) -> tuple[float, float, float, int | None]:
-        best = (math.inf, math.nan, math.inf, None)
-        for t in ts:
-            c = rho + (1 - rho) * float(t)
-            if not rho < c < 1:
-                continue
-            r, K = r_of_c(M, c, logs)
-            if K is None:
-                continue
-            val = objective(r, c)
-            if val < best[0]:
-                best = (val, c, r, K)
-        return best
+        cs = rho + (1 - rho) * ts
+        cs = cs[(cs > rho) & (cs < 1)]
+        r, K = r_of_cs(M, cs, short)
+        miss = K < 0
+        if miss.any():  # only the c close to rho need more powers
+            r[miss], K[miss] = r_of_cs(M, cs[miss], power_norms(M))
+        vals = np.array([objective(float(ri), float(ci)) if ki > 0 else math.inf for ri, ci, ki in zip(r, cs, K)])
+        if vals.size == 0 or not np.isfinite(vals).any():
+            return math.inf, math.nan, math.inf, None
+        i = int(np.argmin(vals))
+        return float(vals[i]), float(cs[i]), float(r[i]), int(K[i])
 
     ts = 1.0 / (1.0 + np.exp(-np.linspace(-12, 12, 97)))
     val, c, r, K = evaluate(ts)
@@ -308,24 +369,70 @@ def theorem_matrices(variant: str, inp: BoundInputs) -> tuple[np.ndarray, np.nda
     c_P = inp.c_P
     if c_P is None:
         return None
-    eta, l_x, l_hu, d1, d2, tau = inp.eta, inp.l_x, inp.l_hu, inp.d1, inp.d2, inp.tau
-    c_w, e, X = inp.c_w, inp.e, inp.X
-    sd1, sd2, st = math.sqrt(d1), math.sqrt(d2), math.sqrt(tau)
+    if variant in ("corrected", "tight"):
+        M1b, M2b, M3b, _ = corrected_matrices(inp, inp.l_x, inp.l_e(variant))
+        return M1b, M2b, M3b[:, None]
+    eta, l_x, l_hu, d1, tau = inp.eta, inp.l_x, inp.l_hu, inp.d1, inp.tau
+    c_w = inp.c_w
+    sd1, st = math.sqrt(d1), math.sqrt(tau)
     if variant == "printed":
         M1 = [[c_P, eta * l_x * l_hu * c_w / sd1],
               [c_w * l_hu * sd1 * (1 + c_P), c_w * (1 + c_w * eta * l_x * l_hu ** 2)]]
         M2 = [[1.0, eta * l_x * l_hu],
               [c_w * l_hu * sd1 * (c_P + 1), c_w * sd1 * l_hu * eta * l_x * l_hu]]
         M3 = [[c_w * eta * l_x * l_hu ** 2 * (st + 1)], [eta * l_x * l_hu * st / sd1]]
-    elif variant in ("corrected", "tight"):
-        M1 = [[c_P, eta * l_x * l_hu * e / sd1],
-              [sd2 * l_hu * (1 + c_P), c_w * (1 + X)]]
-        M2 = [[c_P, eta * l_x * l_hu],
-              [sd2 * l_hu * (1 + c_P), sd2 * X]]
-        M3 = [[eta * l_x * l_hu * st / sd1], [math.sqrt(d2 / d1) * (1 + X) * st]]
     else:
         raise ValueError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
     return np.array(M1), np.array(M2), np.array(M3)
+
+
+def corrected_matrices(inp: BoundInputs, l_x, l_e) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``M1 (..., 2, 2)``, ``M2 (..., 2, 2)``, ``M3 (..., 2)``, ``M4 (..., 2)`` of the corrected recursion.
+
+    ``l_x`` and ``l_e`` may be arrays (one per sample: the a posteriori recursion) or scalars;
+    the other constants come from ``inp``. ``c_P`` uses ``l = l_u + l_hu^2 l_x`` (NaN where its
+    radicand is negative)::
+
+        M1 = [[c_P, eta l_x l_hu e / sqrt d1], [sqrt d2 l_hu (1 + c_P), c_w (1 + eta l_x l_hu^2)]]
+        M2 = [[c_P, eta l_e l_hu], [sqrt d2 l_hu (1 + c_P), sqrt d2 eta l_e l_hu^2]]
+        M3 = [eta l_x l_hu sqrt(tau) / sqrt d1, sqrt(d2 / d1) (1 + eta l_x l_hu^2) sqrt(tau)]
+        M4 = [eta l_hu, sqrt d2 eta l_hu^2]
+    """
+    l_x = np.asarray(l_x, dtype=np.float64)
+    l_e = np.asarray(l_e, dtype=np.float64)
+    eta, l_hu, d1, d2, tau = inp.eta, inp.l_hu, inp.d1, inp.d2, inp.tau
+    sd1, sd2, st = math.sqrt(d1), math.sqrt(d2), math.sqrt(tau)
+    lip = inp.l_u + l_hu ** 2 * l_x
+    rad = 1.0 - eta * (2.0 * inp.mu - eta * lip ** 2)
+    with np.errstate(invalid="ignore"):
+        c_P = np.where(rad >= 0, np.sqrt(np.maximum(rad, 0.0)), np.nan)
+    X = eta * l_x * l_hu ** 2
+    shape = np.broadcast(l_x, l_e).shape
+    M1 = np.empty(shape + (2, 2))
+    M1[..., 0, 0] = c_P
+    M1[..., 0, 1] = eta * l_x * l_hu * inp.e / sd1
+    M1[..., 1, 0] = sd2 * l_hu * (1 + c_P)
+    M1[..., 1, 1] = inp.c_w * (1 + X)
+    M2 = np.empty(shape + (2, 2))
+    M2[..., 0, 0] = c_P
+    M2[..., 0, 1] = eta * l_e * l_hu
+    M2[..., 1, 0] = sd2 * l_hu * (1 + c_P)
+    M2[..., 1, 1] = sd2 * eta * l_e * l_hu ** 2
+    M3 = np.empty(shape + (2,))
+    M3[..., 0] = eta * l_x * l_hu * st / sd1
+    M3[..., 1] = math.sqrt(d2 / d1) * (1 + X) * st
+    M4 = np.broadcast_to(jump_column(inp), shape + (2,)).copy()
+    return M1, M2, M3, M4
+
+
+def jump_column(inp: BoundInputs) -> np.ndarray:
+    """``M4``: how an additive gradient error ``j`` (``jump``) drives ``omega``: ``[eta l_hu, sqrt(d2) eta l_hu^2]``.
+
+    The perception error enters the gradient step as ``eta l_hu (l_e |e| + j)`` and the jump of
+    ``u`` carries it into ``W`` with ``sqrt(d2) l_hu``, exactly as M2's second column (which is
+    ``l_e`` times this one).
+    """
+    return np.array([inp.eta * inp.l_hu, math.sqrt(inp.d2) * inp.eta * inp.l_hu ** 2])
 
 
 def output_matrices(inp: BoundInputs) -> tuple[np.ndarray, np.ndarray]:
@@ -373,7 +480,7 @@ def eta_max_schur(variant: str, inp: BoundInputs) -> float | None:
     L = inp.l_x * inp.l_hu ** 2
     k = _kappa_ratio(variant, inp.c_w, L)
     mu, lip = inp.mu, inp.l
-    if not k < mu or mu > lip:
+    if not k < mu or mu > lip or not math.isfinite(lip):
         return None
     if lip == 0:
         return math.inf
@@ -388,7 +495,7 @@ def tau_min_schur(variant: str, inp: BoundInputs) -> float | None:
     solved by bisection on the non-decreasing ``J``.
     """
     L = inp.l_x * inp.l_hu ** 2
-    if inp.mu <= 0 or inp.mu > inp.l:
+    if inp.mu <= 0 or inp.mu > inp.l or not math.isfinite(L):
         return None
     g = math.inf if L == 0 else inp.mu / (2 * L)
     cs = c_star(variant, g)
@@ -443,6 +550,12 @@ class VariantReport:
     bound: np.ndarray | None
     certified: bool
     reason: str
+    l_e: float | None = None
+    beta: float = 0.0
+
+    def between(self) -> np.ndarray | None:
+        """The bound on ``|z(t)|`` for ``t`` in ``[t_k, t_k+1)``: ``bound_k + beta`` (docs/theory.md, Theorem 2)."""
+        return None if self.bound is None else self.bound + self.beta
 
     def to_dict(self) -> dict[str, Any]:
         def mat(M):
@@ -456,6 +569,8 @@ class VariantReport:
             "transient": _num(self.transient), "asymptotic": _num(self.asymptotic),
             "bound": None if self.bound is None else [float(v) for v in self.bound],
             "certified": self.certified, "reason": self.reason,
+            "l_e": _num(self.l_e), "between_samples": {"beta": _num(self.beta),
+                                                       "meaning": "|z(t)| <= bound_k + beta on [t_k, t_k+1)"},
         }
 
 
@@ -556,19 +671,21 @@ def _printed_bound(inp: BoundInputs, M1, M2, M3, ks: np.ndarray, m1: float, m2: 
 
 
 def _corrected_bound(inp: BoundInputs, M2, M3, ks: np.ndarray, N1: float, N2: float, c: float, r: float):
-    """``N1 N2 r c^k |z_0| + (N1 r / (1 - c)) (|M2| |nu| + |M3| sqrt(sigma_w))``."""
+    """``N1 N2 r c^k |z_0| + (N1 r / (1 - c)) (|M2| |nu| + |M3| sqrt(sigma_w) + |M4| jump)``."""
     nu = math.hypot(inp.drift, inp.eps)
     b = N1 * r / (1 - c)
     trans0 = N1 * N2 * r * inp.z0
-    asym = b * (float(spectral_norm(M2)) * nu + float(spectral_norm(M3)) * math.sqrt(inp.sigma_w))
+    asym = b * (float(spectral_norm(M2)) * nu + float(spectral_norm(M3)) * math.sqrt(inp.sigma_w)
+                + float(np.linalg.norm(jump_column(inp))) * inp.jump)
     return b, trans0, asym, trans0 * c ** ks + asym
 
 
 def _tight_bound(inp: BoundInputs, M1, M2, M3, k_seq: int, P, Q):
-    """``|P M1^k Q| |z_0| + |P (I - M1)^-1 (M2 nu + M3 sqrt(sigma_w))|``: the corrected recursion summed exactly."""
+    """``|P M1^k Q| |z_0| + |P (I - M1)^-1 (M2 nu + M3 sqrt(sigma_w) + M4 jump)|``: the recursion summed exactly."""
     inv = np.linalg.inv(np.eye(2) - M1)
     b = float(spectral_norm(P @ inv))
-    drive = M2 @ np.array([inp.drift, inp.eps]) + M3[:, 0] * math.sqrt(inp.sigma_w)
+    drive = (M2 @ np.array([inp.drift, inp.eps]) + M3[:, 0] * math.sqrt(inp.sigma_w)
+             + jump_column(inp) * inp.jump)
     asym = float(np.linalg.norm(P @ inv @ drive))
     pw = np.empty((k_seq + 1, 2, 2))
     pw[0] = np.eye(2)
@@ -587,8 +704,14 @@ def _variant(name: str, inp: BoundInputs, k_seq: int, m1: float, m2: float) -> V
                                      f"needs mu > l (mu = {inp.mu:.4g}, l = {inp.l:.4g}); the constants are "
                                      "inconsistent"), **_UNCERTIFIED)
     M1, M2, M3 = mats
+    if not (np.all(np.isfinite(M1)) and np.all(np.isfinite(M2)) and np.all(np.isfinite(M3))):
+        bad = [n for n, v in inp.values().items() if not math.isfinite(v)]
+        return VariantReport(name=name, M1=M1, M2=M2, M3=M3, rho=None, schur=False, schur_margin=None,
+                             reason=f"{', '.join(bad) or 'a constant'} is infinite (a slack reached 0: the barrier is "
+                                    "undefined there)", **_UNCERTIFIED)
     rho = spectral_radius(M1)
-    base = dict(M1=M1, M2=M2, M3=M3, rho=rho, schur=rho < 1, schur_margin=1 - rho)
+    base = dict(M1=M1, M2=M2, M3=M3, rho=rho, schur=rho < 1, schur_margin=1 - rho, l_e=inp.l_e(name),
+                beta=0.0 if name == "printed" else inp.beta)
     problems = _failed_conditions(name, inp, rho)
     if problems:
         return VariantReport(name=name, **base, **_UNCERTIFIED, reason="; ".join(problems))

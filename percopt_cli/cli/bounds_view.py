@@ -1,0 +1,176 @@
+"""What ``percopt bounds`` prints and draws: tables, the verdicts side by side, ``bounds.png``."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.table import Table
+
+from percopt_cli.cli.common import console, err_console
+from percopt_cli.control.bounds import BoundReport
+from percopt_cli.control.bounds.certificate import Certificate
+from percopt_cli.core.atomic import atomic_file
+
+COLORS = {"printed": "tab:red", "corrected": "tab:blue", "tight": "tab:green", "scheduled": "tab:olive",
+          "run_corrected": "tab:purple", "run_tight": "tab:pink", "a_posteriori": "tab:orange"}
+
+
+def _f(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, (int, np.integer)):
+        return str(v)
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    return f"{v:.6g}"
+
+
+def _mat(M: np.ndarray | None) -> str:
+    if M is None:
+        return "-"
+    return "[" + "; ".join(" ".join(f"{x:.4g}" for x in row) for row in M) + "]"
+
+
+def _say(text: str) -> None:
+    console.print(text, markup=False, highlight=False)
+
+
+def constants_table(report: BoundReport, title: str = "Theorem 1: constants") -> None:
+    t = Table(title=title, title_justify="left")
+    for col, kw in (("constant", {}), ("value", {"justify": "right"}), ("source", {})):
+        t.add_column(col, **kw)
+    for name, c in report.to_dict()["constants"].items():
+        t.add_row(name, _f(c["value"]), c["source"])
+    console.print(t)
+
+
+def conditions_table(report: BoundReport) -> None:
+    t = Table(title="shared quantities and conditions", title_justify="left")
+    for col, kw in (("quantity", {}), ("value", {"justify": "right"}), ("meaning", {})):
+        t.add_column(col, **kw)
+    t.add_row("l", _f(report.l), "l_u + l_hu^2 l_x")
+    t.add_row("c_w", _f(report.c_w), "exp(-d3 tau / 2) sqrt(d2 / d1)")
+    t.add_row("c_P", _f(report.c_P), "sqrt(1 - eta (2 mu - eta l^2))")
+    t.add_row("m1, m2", f"{_f(report.m1)}, {_f(report.m2)}", "min(1, sqrt d1), max(1, sqrt d2)")
+    c = report.conditions
+    tc, ec = c["tau_condition"], c["eta_condition"]
+    t.add_row("tau > log(d2/d1)/d3", f"{_f(tc['holds'])} (margin {_f(tc['margin'])})", "paper; only gives c_w < 1")
+    t.add_row("0 < eta < 2 mu/l^2", f"{_f(ec['holds'])} (margin {_f(ec['margin'])})", "paper; c_P < 1")
+    for fam, v in c["tau_min_schur"].items():
+        t.add_row(f"tau_min_schur ({fam})", _f(v), "smallest tau for which some eta makes M1 Schur")
+    for fam, v in c["eta_max_schur"].items():
+        t.add_row(f"eta_max_schur ({fam})", _f(v), "largest eta with M1 Schur at this tau")
+    console.print(t)
+
+
+def variants_table(report: BoundReport, title: str = "variants") -> None:
+    t = Table(title=title, title_justify="left")
+    t.add_column("")
+    for name in report.variants:
+        t.add_column(name, justify="right")
+    rows = [("M1", lambda v: _mat(v.M1)), ("M2", lambda v: _mat(v.M2)), ("M3", lambda v: _mat(v.M3)),
+            ("l_e (perception)", lambda v: _f(v.l_e)), ("rho(M1)", lambda v: _f(v.rho)),
+            ("Schur", lambda v: _f(v.schur)), ("r_M1", lambda v: _f(v.r_M1)), ("c_M1", lambda v: _f(v.c_M1)),
+            ("K", lambda v: _f(v.K)), ("r (Lyapunov)", lambda v: _f(v.r_lyap)), ("b", lambda v: _f(v.b)),
+            ("N1, N2", lambda v: "-" if v.N1 is None else f"{v.N1:.4g}, {v.N2:.4g}"),
+            ("transient (k=0)", lambda v: _f(v.transient)), ("asymptotic", lambda v: _f(v.asymptotic)),
+            ("bound k=0 .. end", lambda v: "-" if v.bound is None else f"{v.bound[0]:.4g} .. {v.bound[-1]:.4g}"),
+            ("certified", lambda v: _f(v.certified))]
+    for label, fn in rows:
+        t.add_row(label, *[fn(v) for v in report.variants.values()])
+    console.print(t)
+
+
+def print_report(report: BoundReport, eps_line: str, scheduled: dict[str, np.ndarray] | None = None) -> None:
+    """The a priori report: constants, conditions, variants, why a variant certifies nothing, eps's sense."""
+    constants_table(report)
+    conditions_table(report)
+    variants_table(report)
+    for w in report.warnings:
+        err_console.print(f"warning: {w}", markup=False)
+    for name, v in report.variants.items():
+        if not v.certified:
+            _say(f"{name}: certifies nothing: {v.reason}")
+    for name, b in (scheduled or {}).items():
+        _say(f"{name} (a priori, tight recursion driven by the time schedule's drift): bound {b[0]:.4g} at k = 0, largest "
+             f"{np.max(b):.4g}, {b[-1]:.4g} at the end")
+    _say(f"perception bound: {eps_line}")
+
+
+def print_certificate(cert: Certificate, log_path: Path) -> None:
+    """With ``--log``: the region, the violations, the verdicts side by side, the run's constants, the checks."""
+    print_report(cert.apriori, cert.eps.guarantee(cert.K), cert.scheduled)
+    _say(f"region the derivation assumed (checked on {log_path}):")
+    for line in cert.region.lines():
+        _say(f"  {line}")
+    for v in cert.violations:
+        _say(f"  violated: {v.line()}")
+    ri = cert.run_info
+    _say(f"the run's region: smallest slack {ri['min_slack']:.4g} m at episode {ri['min_slack_at'][0]}, sample "
+         f"{ri['min_slack_at'][1]}; l_x {ri['l_x']:.4g}, l_F {ri['l_F']:.4g}, l_self {ri['l_self']:.4g}, "
+         f"jump {ri['jump']:.4g} (position units)")
+    variants_table(cert.run_report, title="variants at the constants of the region the run visited (for this run)")
+    d = cert.deciding
+    t = Table(title=f"verdicts ({d})", title_justify="left")
+    t.add_column("certified a priori")
+    t.add_column("certified for this run")
+    t.add_row(_f(cert.certified_apriori), _f(cert.certified_run))
+    console.print(t)
+    t = Table(title="bounds against the simulated |z_k| (and |z(t)| between samples)", title_justify="left")
+    for col in ("bound", "max |z|/bound", "samples above", "dense points above", "bound at end",
+                "max |z| last half", "end / max last half"):
+        t.add_column(col, justify="right")
+    for name, cmp in cert.comparisons.items():
+        dn = cert.dense.get(name)
+        ti = cert.ratios.get(name, {})
+        t.add_row(name, _f(cmp.max_ratio), f"{len(cmp.violations)} / {cmp.samples}",
+                  "-" if not dn else f"{dn['above']} / {dn['points']}", _f(ti.get("bound_end")),
+                  _f(ti.get("z_max_last_half")), _f(ti.get("bound_over_z_last_half")))
+    console.print(t)
+
+
+def plot_bounds(target: Path, t: np.ndarray, sequences: dict[str, np.ndarray], z_norm: np.ndarray | None,
+                dense: tuple[np.ndarray, np.ndarray, np.ndarray] | None, betas: dict[str, float],
+                uncertified: list[str]) -> None:
+    """``bounds.png``: every episode's ``|z_k|`` under each bound (log scale); below, ``|z(t)|`` between samples."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = 2 if dense is not None else 1
+    fig, axes = plt.subplots(rows, 1, figsize=(8, 4 * rows), dpi=120, squeeze=False)
+    ax = axes[0, 0]
+    if z_norm is not None:
+        for e in range(min(z_norm.shape[0], 200)):
+            ax.plot(t, z_norm[e], color="0.3", lw=0.6, alpha=0.4, label="simulated |z_k|" if e == 0 else None)
+    for name, seq in sequences.items():
+        ax.plot(t[: seq.size], seq[: t.size], color=COLORS.get(name, "k"), lw=1.5, label=name)
+    if uncertified:
+        ax.text(0.99, 0.02, "no bound from " + ", ".join(uncertified) + " (certifies nothing: see the table)",
+                transform=ax.transAxes, ha="right", va="bottom", fontsize=8, color="tab:red")
+    ax.set_title("Theorem 1: simulated tracking error and bounds")
+    if dense is not None:
+        dt, dz, k = dense
+        bx = axes[1, 0]
+        bx.plot(dt, dz, color="0.3", lw=0.7, label="|z(t)| (dense path, episode 0)")
+        for name, seq in sequences.items():
+            if name != "printed":
+                bx.step(t[: seq.size], seq[: t.size] + betas.get(name, 0.0), where="post", color=COLORS.get(name, "k"),
+                        lw=1.2, label=f"{name} between samples")
+        bx.set_title("between samples (Theorem 2): |z(t)| <= bound_k + beta on [t_k, t_k+1)")
+    for a in axes[:, 0]:
+        a.set_yscale("log")
+        a.set_xlabel("t [s]")
+        a.set_ylabel("|z|")
+        a.grid(True, which="both", alpha=0.3)
+        a.legend(loc="best", fontsize=7)
+    fig.tight_layout()
+    with atomic_file(target) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
