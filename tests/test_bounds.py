@@ -20,8 +20,9 @@ def _derive(cfg, **kw):
     """derive_constants on the config's built loop (as ``percopt bounds --derive`` does)."""
     from percopt_cli.control.loop import ControlLoop
 
-    return bd.derive_constants(ControlLoop.from_config(cfg), delta=cfg.bounds.delta, perception=cfg.perception,
-                               given_eps=cfg.bounds.constants.eps, **kw)
+    vals, src, kappa, _ = bd.derive_constants(ControlLoop.from_config(cfg), delta=cfg.bounds.delta,
+                                              perception=cfg.perception, given_eps=cfg.bounds.constants.eps, **kw)
+    return vals, src, kappa
 
 
 def _resolve(cfg, **kw):
@@ -348,23 +349,58 @@ def test_unicycle_derivation_from_config():
     assert math.exp(-bd.unicycle_J(kappa * tmin)) == pytest.approx(g / (1 + g), rel=1e-6)
 
 
-def test_eps_from_model_json_both_layouts(tmp_path):
+def _model_dir(tmp_path, name, meta):
+    d = tmp_path / name
+    d.mkdir()
+    (d / "model.json").write_text(json.dumps(meta))
+    return d
+
+
+def test_eps_from_model_json_kinds_and_levels(tmp_path):
+    """sup: the calibration set's largest error; conformal: eps_hat at the level asked for, else a clear error."""
+    from percopt_cli.io.modelmeta import eps_from_model
+
+    levels = {"0.01": {"delta": 0.01, "eps_hat_m": 0.02, "n_calibration": 2000, "needed": 99},
+              "0.001": {"delta": 0.001, "eps_hat_m": 0.05, "n_calibration": 2000, "needed": 999},
+              "0.0001": {"delta": 0.0001, "eps_hat_m": None, "n_calibration": 2000, "needed": 9999}}
+    meta = {"eps_hat": {"delta": 0.01, "eps_hat_m": 0.02, "value": 0.02, "n_calibration": 2000},
+            "eps_hat_levels": levels, "metrics": {"calibration": {"n": 2000, "max_m": 0.31}},
+            "calibration": {"n": 2000, "seed": 7}}
+    d = _model_dir(tmp_path, "issue13", meta)
+    sup = eps_from_model(d, "sup", None)
+    assert (sup.kind, sup.value, sup.n_set) == ("sup", 0.31, 2000) and "2000 calibration images" in sup.source
+    assert "seed 7" in sup.source and "finite set" in sup.guarantee(53)
+    c = eps_from_model(d, "conformal", 0.001)
+    assert (c.value, c.delta, c.level) == (0.05, 0.001, pytest.approx(0.999))
+    assert "1 - K delta = 0.947" in c.guarantee(53)
+    assert eps_from_model(d, "conformal", None).delta == 0.01  # the model's own train.delta
+    with pytest.raises(ModelError, match="too few"):
+        eps_from_model(d, "conformal", 1e-4)
+    with pytest.raises(ModelError, match=r"no eps_hat at bounds.eps.delta = 1e-05 \(levels in the file: 0.01, 0.001"):
+        eps_from_model(d, "conformal", 1e-5)
+    # main's layout: one level, no eps_hat_levels
+    old = _model_dir(tmp_path, "main", {"eps_hat": {"delta": 0.01, "eps_hat_m": 0.04, "n_calibration": 500},
+                                         "metrics": {"calibration": {"n": 500, "max_m": 0.2}}})
+    assert eps_from_model(old, "conformal", None).value == 0.04
+    with pytest.raises(ModelError, match="levels in the file: 0.01"):
+        eps_from_model(old, "conformal", 1e-3)
+    bare = _model_dir(tmp_path, "bare", {"eps_hat": 0.031})
+    with pytest.raises(ModelError, match="no conformal level"):
+        eps_from_model(bare, "conformal", None)
+    with pytest.raises(ModelError, match="metrics.calibration.max_m"):
+        eps_from_model(bare, "sup", None)
+    with pytest.raises(ModelError, match="not found"):
+        eps_from_model(tmp_path, "sup", None)
+
+
+def test_eps_without_a_model():
     cfg = load_config(None, ["perception.kind=network"])
-    for i, meta in enumerate([{"eps_hat": 0.031}, {"metrics": {"eps_hat": 0.042}}]):
-        d = tmp_path / f"m{i}"
-        d.mkdir()
-        (d / "model.json").write_text(json.dumps(meta))
-        vals, src, _ = _derive(cfg, model_dir=d, names=("eps",))
-        assert vals["eps"] == [0.031, 0.042][i] and "model.json" in src["eps"]
     with pytest.raises(ConfigError, match="needs --model"):
         _derive(cfg, names=("eps",))
-    (tmp_path / "bad").mkdir()
-    (tmp_path / "bad" / "model.json").write_text("{}")
-    with pytest.raises(ModelError, match="eps_hat"):
-        _derive(cfg, model_dir=tmp_path / "bad", names=("eps",))
     with pytest.raises(ConfigError, match="gaussian"):
-        _derive(load_config(None, ["perception.kind=noisy", "perception.noise_kind=gaussian"]),
-                            names=("eps",))
+        _derive(load_config(None, ["perception.kind=noisy", "perception.noise_kind=gaussian"]), names=("eps",))
+    vals, src, _ = _derive(load_config(None, ["perception.kind=noisy", "perception.noise=0.02"]), names=("eps",))
+    assert vals["eps"] == 0.02 and "perception.noise" in src["eps"]
 
 
 def test_lti_sinusoidal_disturbance_derivation():

@@ -229,8 +229,9 @@ def test_exact_constants_match_percopt_derivation(seed):
         # a U_c that holds u_-1 (the loop is built, and checked, before its constants are derived)
         "controller.Uc.lower=[-1e3, -1e3]", "controller.Uc.upper=[1e3, 1e3]",
     ])
-    vals, src, kappa = derive_constants(ControlLoop.from_config(cfg), delta=cfg.bounds.delta, perception=cfg.perception,
-                                        names=("d1", "d2", "d3", "mu", "l_u", "l_x", "l_hu", "sigma_w", "eps"))
+    vals, src, kappa, _ = derive_constants(ControlLoop.from_config(cfg), delta=cfg.bounds.delta,
+                                           perception=cfg.perception,
+                                           names=("d1", "d2", "d3", "mu", "l_u", "l_x", "l_hu", "sigma_w", "eps"))
     ref, _ = exact_constants(F, B, 0.5, 0.0)
     for name, v in ref.items():
         assert vals[name] == pytest.approx(v, rel=1e-10, abs=1e-12), name
