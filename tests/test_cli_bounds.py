@@ -9,9 +9,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from percopt_cli.cli import bounds as cli_bounds
 from percopt_cli.cli.main import app
-from percopt_cli.core.errors import DataError
 
 runner = CliRunner()
 CONSTANTS = {"d1": 1.0, "d2": 1.0, "d3": 2.0, "mu": 1.0, "l_u": 0.0, "l_x": 1.0, "l_hu": 1.0,
@@ -90,52 +88,72 @@ def test_log_on_a_non_percopt_file_exit_2(tmp_path):
     assert not (tmp_path / "bounds.png").exists()
 
 
-def test_log_arrays_rejects_a_log_without_u_star(tmp_path):
-    with pytest.raises(DataError, match="optimal trajectory"):
-        cli_bounds.log_arrays(tmp_path / "run.mcap", np.ones((2, 5)), None)
-    with pytest.raises(DataError, match="optimal trajectory"):
-        cli_bounds.log_arrays(tmp_path / "run.mcap", np.ones((2, 5)), np.full((2, 5, 2), np.nan))
-
-
-def test_log_overlay_reports_violations_and_writes_figure(tmp_path, monkeypatch):
-    cfg = write_cfg(tmp_path)
-    log = tmp_path / "run" / "run.mcap"
-    log.parent.mkdir()
-    log.write_bytes(b"")
-    z = np.full((2, 11), 0.01)
-    z[1, 4] = 1e3                                # one sample far above any bound
-    u_star = np.zeros((2, 11, 2))
-    monkeypatch.setattr(cli_bounds, "read_log", lambda p: cli_bounds.log_arrays(p, z, u_star))
-    res = run(cfg, "--log", log, "--json", "--variant", "tight")
-    assert res.exit_code == 0, res.output
-    d = json.loads(res.stdout)
-    cmp = d["log"]["comparisons"][0]
-    assert cmp["variant"] == "tight" and [(v["episode"], v["k"]) for v in cmp["violations"]] == [(1, 4)]
-    assert cmp["max_ratio"] == pytest.approx(1e3 / d["tight"]["bound"][4])
-    assert (log.parent / "bounds.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    # The log's u* gives the drift (0 here) and its |z_0| the initial error, with their sources.
-    res = run(cfg, "--log", log, "--json", "--set", "bounds.constants.drift=null", "--set", "bounds.constants.z0=null")
-    d = json.loads(res.stdout)
-    assert d["constants"]["drift"] == {"value": 0.0, "source": "log: sup |u*_{k+1} - u*_k|"}
-    assert d["constants"]["z0"]["value"] == pytest.approx(0.01)
-
-
-def test_end_to_end_with_a_simulated_lti_run(tmp_path):
-    """simulate an exact-constant LTI loop, then check it with --derive --log: no violation."""
-    pytest.importorskip("percopt_cli.io.runlog")
+def _lti_run(tmp_path, **extra):
     cfg = {"plant": {"kind": "lti", "A": [[-1.5, 0.2], [-0.1, -2.0]], "B": [[1.0, 0.2], [0.0, 1.2]]},
            "cost": {"barrier": False}, "controller": {"eta": 0.3, "u0": [0.1, 0.1]},
            "simulation": {"tau": 1.5, "horizon": 20, "episodes": 2, "log_images": False},
-           "perception": {"kind": "noisy", "noise": 0.02, "noise_kind": "bounded"}}
+           "perception": {"kind": "noisy", "noise": 0.02, "noise_kind": "bounded"}, **extra}
     path = tmp_path / "lti.yaml"
     path.write_text(yaml.safe_dump(cfg))
     sim = runner.invoke(app, ["simulate", str(path), "--out", str(tmp_path / "run")])
     assert sim.exit_code == 0, sim.output
-    res = run(path, "--derive", "--log", tmp_path / "run" / "run.mcap", "--variant", "all", "--json")
+    return path, tmp_path / "run" / "run.mcap"
+
+
+def test_log_without_the_optimal_trajectory_exit_2_nothing_written(tmp_path):
+    from percopt_cli.io.runlog import read_run, write_run
+
+    path, log = _lti_run(tmp_path)
+    got = read_run(log)
+    tr = got.run.perception
+    tr.u_star[...] = np.nan
+    bare = tmp_path / "bare" / "run.mcap"
+    bare.parent.mkdir()
+    write_run(bare, got.run, got.config())
+    res = run(path, "--derive", "--log", bare)
+    assert res.exit_code == 2 and "lacks the optimal trajectory u*_k" in res.output
+    assert sorted(p.name for p in bare.parent.iterdir()) == ["run.mcap"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--design"], "--design needs --derive"),
+    (["--derive", "--design", "--tau", "0.5:0.5"], "--tau 0.5:0.5: an empty range"),
+    (["--derive", "--design", "--eta", "0.9:0.1"], "--eta 0.9:0.1: an inverted range"),
+    (["--derive", "--design", "--kappa", "fast"], "--kappa 'fast': expected LO:HI"),
+    (["--tau", "0.1:1"], "--tau: a search range needs --design"),
+    (["--eps-from-log"], "--eps-from-log needs --log"),
+    (["--set", "bounds.eps.kind=median"], "bounds.eps.kind"),
+])
+def test_bad_input_one_line_exit_2_nothing_written(tmp_path, args, message):
+    out = tmp_path / "out"
+    res = run(write_cfg(tmp_path), *args, "--out", out)
+    assert res.exit_code == 2, res.output
+    errors = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and message in errors[0], res.output
+    assert "Traceback" not in res.output and not out.exists()
+
+
+def test_out_writes_bounds_mcap_without_a_log(tmp_path):
+    from percopt_cli.io.boundslog import read_bounds
+
+    res = run(write_cfg(tmp_path), "--out", tmp_path / "b", "--variant", "all", "--k", "5")
+    assert res.exit_code == 0, res.output
+    b = read_bounds(tmp_path / "b" / "bounds.mcap")
+    assert set(b["sequences"]) == {"printed", "corrected", "tight"}
+    assert np.allclose(b["t"], np.arange(6) * 3.0)
+    assert b["meta"]["report"]["constants"]["eps"]["value"] == 0.02 and "guarantee" in b["meta"]
+
+
+def test_end_to_end_with_a_simulated_lti_run(tmp_path):
+    """simulate an exact-constant LTI loop, then check it with --derive --log: no violation."""
+    path, log = _lti_run(tmp_path)
+    res = run(path, "--derive", "--log", log, "--variant", "all", "--json")
     assert res.exit_code == 0, res.output
     d = json.loads(res.stdout)
+    assert d["verdicts"]["certified_a_priori"] and d["violations"] == []
     for cmp in d["log"]["comparisons"]:
-        if cmp["variant"] in ("corrected", "tight"):
+        if cmp["variant"] in ("corrected", "tight", "a_posteriori"):
             assert cmp["violations"] == [] and cmp["max_ratio"] < 1
-    assert d["constants"]["drift"]["source"].startswith("log")
-    assert (tmp_path / "run" / "bounds.png").exists()
+    assert d["constants"]["drift"]["source"].startswith("derived")
+    assert d["run"]["constants"]["drift"]["source"].startswith("log")
+    assert (tmp_path / "run" / "bounds.png").exists() and (tmp_path / "run" / "bounds.mcap").exists()

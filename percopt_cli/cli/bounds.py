@@ -122,7 +122,11 @@ def _region(cfg: ExperimentConfig, loop, inp, derive: bool, eps: EpsSpec | None)
         return inp.sources.get(name, "").startswith("derived")
 
     box = (loop.uc.lower, loop.uc.upper) if isinstance(loop.uc, Box) else None
-    return Region(delta=cfg.bounds.delta if derive and derived("l_x") else None,
+    barrier = bool(loop.cost.psi.barrier) and loop.cost.lambda0 > 0 and loop.scene.n_obstacles > 0
+    why = ("" if derive and derived("l_x") and barrier else
+           "the constants were given by hand: their region is the user's" if not (derive and derived("l_x")) else
+           "no barrier: the derived constants hold everywhere")
+    return Region(delta=cfg.bounds.delta if not why else None, no_delta=why,
                   eps=eps.value if eps is not None else inp.eps, drift=inp.drift if derived("drift") else None,
                   z0=inp.z0 if derived("z0") else None, drift_points=derived("drift"), box=box)
 
@@ -163,7 +167,7 @@ def _certify(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, mode
 
 
 def _write_outputs(where: Path, cert_or_report, t: np.ndarray, run: RunArrays | None, x_star, loop, cfg,
-                   log: Path | None) -> tuple[Path, Path]:
+                   log: Path | None, extra: dict | None = None) -> tuple[Path, Path]:
     from percopt_cli.io.boundslog import BOUNDS_FILE, write_bounds
 
     if isinstance(cert_or_report, Certificate):
@@ -176,7 +180,8 @@ def _write_outputs(where: Path, cert_or_report, t: np.ndarray, run: RunArrays | 
         for n, v in report.variants.items():
             if v.bound is not None:
                 seqs[n] = v.bound
-    meta = {**meta, "report": report.to_dict(), "config_yaml": _yaml(cfg), "run": str(log) if log else ""}
+    meta = {**meta, **(extra or {}), "report": report.to_dict(), "config_yaml": _yaml(cfg),
+            "run": str(log) if log else ""}
     betas = {n: (0.0 if n == "printed" else report.inputs.beta) for n in seqs}
     z_max = None if run is None else np.nanmax(np.where(run.live, run.z_norm, np.nan), axis=0)
     mcap = write_bounds(where / BOUNDS_FILE, meta=meta, t=t, sequences=seqs, betas=betas, z_max=z_max,
@@ -304,7 +309,9 @@ def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | No
     files = None
     if out is not None:
         Path(out).mkdir(exist_ok=True)
-        files = _write_outputs(Path(out), report, np.arange(k_seq + 1) * loop.tau, None, None, loop, cfg, None)
+        extra = {"eps": eps.to_dict(K), "guarantee": eps.guarantee(K),
+                 "verdicts": {"variant": "corrected" if name == "all" else name, "certified": report.certified}}
+        files = _write_outputs(Path(out), report, np.arange(k_seq + 1) * loop.tau, None, None, loop, cfg, None, extra)
     if as_json:
         d = report.to_dict()
         d.update(eps=eps.to_dict(K), guarantee=eps.guarantee(K),

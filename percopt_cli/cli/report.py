@@ -11,7 +11,7 @@ import typer
 from percopt_cli.cli.common import err_console, handle_errors
 from percopt_cli.cli.simulate import finish
 from percopt_cli.core.atomic import atomic_file
-from percopt_cli.core.errors import ArgumentError
+from percopt_cli.core.errors import ArgumentError, PercoptError
 
 RunDirArg = Annotated[Path, typer.Argument(help="Run directory written by percopt simulate (or its run.mcap).",
                                            show_default=False)]
@@ -63,13 +63,62 @@ def main(run_dir: RunDirArg, salvage: SalvageOpt = False) -> None:
     if not log.complete:
         summary["salvaged"] = {"samples_read": log.samples_read, "samples_total": log.samples_total,
                                "problem": log.problem}
+    bounds = _read_bounds(out, log)
+    if bounds is not None:
+        summary["bounds"] = bounds[0]
+    exp = Experiment.from_config(cfg, estimator=ExactEstimator())
     try:
         with atomic_file(out / "summary.json") as tmp:
             tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        write_figures(log.run, Experiment.from_config(cfg, estimator=ExactEstimator()), out)
+        write_figures(log.run, exp, out)
+        if bounds is not None:
+            _redraw_bounds(out, log, bounds[1], exp.loop)
     except OSError as exc:
         raise ArgumentError(f"{out}: cannot write the report there ({exc.strerror or exc})") from None
     run = log.run
     finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
                     f"{run.perception.samples - 1} samples (percopt {log.version})",
-           f"wrote {out}/summary.json, trajectory.png, error.png")
+           f"wrote {out}/summary.json, trajectory.png, error.png" + (", bounds.png (from bounds.mcap)" if bounds else ""))
+
+
+def _read_bounds(out: Path, log):
+    """``(summary entry, BoundsLog)`` from ``out/bounds.mcap`` when it is there and belongs to this run, else None."""
+    from percopt_cli.io.boundslog import BOUNDS_FILE, read_bounds
+
+    path = out / BOUNDS_FILE
+    if not path.is_file():
+        return None
+    try:
+        b = read_bounds(path)
+    except PercoptError as exc:
+        err_console.print(f"warning: {exc.problems[0]}; bounds.png not redrawn", markup=False)
+        return None
+    if b["t"].shape != log.run.perception.t.shape:
+        err_console.print(f"warning: {path}: its samples do not match this run's; not used", markup=False)
+        return None
+    meta = b["meta"]
+    entry = {"file": str(path), **(meta.get("verdicts") or {}), "guarantee": meta.get("guarantee"),
+             "violations": [v["line"] for v in meta.get("violations") or []],
+             "tightness": meta.get("tightness"), "variants": {
+                 n: {"certified": v.get("certified"), "asymptotic": v.get("asymptotic")}
+                 for n, v in (meta.get("report") or {}).items() if isinstance(v, dict) and "certified" in v}}
+    return entry, b
+
+
+def _redraw_bounds(out: Path, log, b, loop) -> None:
+    """bounds.png again from bounds.mcap and run.mcap (the dense path from the run)."""
+    import numpy as np
+
+    from percopt_cli.cli.bounds_view import plot_bounds
+    from percopt_cli.control.bounds.certificate import dense_errors
+    from percopt_cli.io.boundslog import run_arrays
+
+    run, x_star = run_arrays(out / "run.mcap", log)
+    seqs = {n: v for n, v in b["sequences"].items() if "/" not in n and n != "simulated"}
+    beta = float((b["meta"].get("report") or {}).get("tight", {}).get("between_samples", {}).get("beta") or 0.0)
+    betas = {n: (0.0 if n == "printed" else beta) for n in seqs}
+    dz = dense_errors(loop, run, x_star)
+    dense = None if dz is None else (run.dense_t, dz[0][0], dz[1])
+    uncertified = [n for n, v in (b["meta"].get("report") or {}).items()
+                   if isinstance(v, dict) and v.get("certified") is False]
+    plot_bounds(out / "bounds.png", run.t, seqs, np.where(run.live, run.z_norm, np.nan), dense, betas, uncertified)

@@ -201,12 +201,13 @@ class Region:
     z0: float | None
     drift_points: bool
     box: tuple[np.ndarray, np.ndarray] | None
+    no_delta: str = ""  # why no slack is assumed (delta None)
 
     def lines(self) -> list[str]:
         """The region in words, one line per assumption."""
         out = [f"every slack the recursion uses >= delta = {self.delta:g} m (true position, estimate and the segment "
                "between them in their own F_k; h(u_k-1) and h(u*_k) in F(r_k))" if self.delta is not None else
-               "no slack assumption checked (the constants were given by hand: their region is the user's)",
+               f"no slack assumed ({self.no_delta or 'the constants were given by hand'})",
                "headings: all (the unicycle's c_w is the worst heading's contraction)",
                "a projected-gradient step from x_hat_k at every sample k >= 1; the optimum u*_k found; no episode ends",
                f"|x_hat_k - r_k| <= eps = {self.eps:.4g} m at every sample"]
@@ -309,7 +310,7 @@ def run_constants(run: RunArrays, geom: RunGeometry, margin: float, barrier: boo
             return np.where(s > 0, 1.0 / np.where(s > 0, s, 1.0) ** 2, np.inf)
 
     step = geom.step_min
-    if step.shape[-1] == 0:
+    if step.shape[-1] == 0 or not barrier or not np.any(lam > 0):
         zero = np.zeros((E, K1))
         return RunConstants(l_x=zero + 1, l_F=zero, l_self=zero + 1, jump=zero, min_slack=np.inf, where=(0, 0))
     with np.errstate(invalid="ignore"):
