@@ -10,14 +10,14 @@ import numpy as np
 import typer
 
 from percopt_cli.cli import bounds_view as view
+from percopt_cli.cli.bounds_inputs import eps_spec, region_of
 from percopt_cli.cli.common import ConfigArg, SeedOpt, SetOpt, err_console, handle_errors
-from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, eps_constant, resolve_inputs
+from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, resolve_inputs
 from percopt_cli.control.bounds.certificate import Certificate, certify_run, dense_errors
 from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
-from percopt_cli.control.bounds.region import Region, RunArrays
-from percopt_cli.control.controller import Box
+from percopt_cli.control.bounds.region import RunArrays
 from percopt_cli.core.config import ExperimentConfig, config_to_dict, load_config
-from percopt_cli.core.errors import ArgumentError, ConfigError, DataError, PercoptError, Verdict
+from percopt_cli.core.errors import ArgumentError, DataError, PercoptError, Verdict
 from percopt_cli.runs.experiment import Experiment
 
 DeriveOpt = Annotated[bool, typer.Option("--derive", help="Derive the constants the config leaves out from the plant, cost, perception and schedule.")]
@@ -97,40 +97,6 @@ def read_log(path: Path):
         raise DataError(f"{path}: not a percopt run log ({exc.__class__.__name__}: {exc})") from None
 
 
-def _eps_spec(cfg: ExperimentConfig, model: Path | None, from_log: bool, run: RunArrays | None) -> EpsSpec | None:
-    """The perception bound: ``--eps-from-log`` > ``bounds.constants.eps`` > ``--model`` > the perception section."""
-    kind, delta = cfg.bounds.eps.kind, cfg.bounds.eps.delta
-    if from_log and run is not None:
-        e = run.e[run.valid]
-        return EpsSpec(float(e.max()) if e.size else 0.0, "a_posteriori", "log: the largest |x_hat_k - r_k| the run saw",
-                       n_set=int(e.size))
-    given = cfg.bounds.constants.eps
-    if given is not None:
-        if kind == "conformal" and delta is None:
-            raise ConfigError("bounds.eps.delta: needed with bounds.eps.kind conformal and a hand-given "
-                              "bounds.constants.eps (the per-sample miscoverage it holds at)")
-        return EpsSpec(float(given), kind, "config: bounds.constants.eps", delta=delta if kind == "conformal" else None)
-    if model is not None:
-        from percopt_cli.io.modelmeta import eps_from_model
-
-        return eps_from_model(model, kind, delta)
-    return eps_constant(cfg.perception, None, 1.0)[0]
-
-
-def _region(cfg: ExperimentConfig, loop, inp, derive: bool, eps: EpsSpec | None) -> Region:
-    def derived(name: str) -> bool:
-        return inp.sources.get(name, "").startswith("derived")
-
-    box = (loop.uc.lower, loop.uc.upper) if isinstance(loop.uc, Box) else None
-    barrier = bool(loop.cost.psi.barrier) and loop.cost.lambda0 > 0 and loop.scene.n_obstacles > 0
-    why = ("" if derive and derived("l_x") and barrier else
-           "the constants were given by hand: their region is the user's" if not (derive and derived("l_x")) else
-           "no barrier: the derived constants hold everywhere")
-    return Region(delta=cfg.bounds.delta if not why else None, no_delta=why,
-                  eps=eps.value if eps is not None else inp.eps, drift=inp.drift if derived("drift") else None,
-                  z0=inp.z0 if derived("z0") else None, drift_points=derived("drift"), box=box)
-
-
 def _model_check(model: Path | None, runlog) -> None:
     if model is None or not runlog.model_hash:
         return
@@ -156,11 +122,11 @@ def _certify(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, mode
     _model_check(model, runlog)
     cfg = cfg_log.model_copy(update={"bounds": cfg_cli.bounds})
     loop = Experiment.from_config(cfg).loop
-    eps = _eps_spec(cfg, model, eps_from_log, run)
+    eps = eps_spec(cfg, model, eps_from_log, run)
     log_dict = {"u_star": run.u_star, "z_norm": run.z_norm}
     inp = resolve_inputs(loop, cfg.bounds, cfg.perception, derive=derive, eps=eps, log=None if derive else log_dict)
     eps = eps or EpsSpec(inp.eps, "sup", inp.sources.get("eps", "config"))
-    region = _region(cfg, loop, inp, derive, eps)
+    region = region_of(cfg, loop, inp, derive, eps)
     cert = certify_run(loop, inp, run, variant=name, region=region, eps=eps,
                        sc=loop_scales(loop, cfg.bounds.delta), x_star=x_star)
     return cert, cfg, run, x_star, loop
@@ -293,7 +259,7 @@ def main(
 def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | None, k: int | None, out: Path | None,
                 as_json: bool) -> None:
     loop = Experiment.from_config(cfg).loop
-    eps = _eps_spec(cfg, model, False, None)
+    eps = eps_spec(cfg, model, False, None)
     inp = resolve_inputs(loop, cfg.bounds, cfg.perception, derive=derive, eps=eps)
     eps = eps or EpsSpec(inp.eps, "sup", inp.sources.get("eps", "config"))
     k_seq = cfg.bounds.k if k is None else k

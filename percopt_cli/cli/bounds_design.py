@@ -57,7 +57,7 @@ def _derive_at(cfg: ExperimentConfig, outer: dict[str, float]):
 
 def check_point(cfg: ExperimentConfig, model: Path | None, episodes: int) -> tuple[list[str], dict[str, Any]]:
     """Simulate ``episodes`` of ``cfg`` (its perception) and check them against the derivation's region."""
-    from percopt_cli.cli.bounds import _eps_spec, _region
+    from percopt_cli.cli.bounds_inputs import eps_spec, region_of
     from percopt_cli.control.bounds.certificate import certify_run
     from percopt_cli.control.bounds.derive import loop_scales
     from percopt_cli.control.bounds.region import RunArrays
@@ -69,12 +69,12 @@ def check_point(cfg: ExperimentConfig, model: Path | None, episodes: int) -> tup
     run = RunArrays(t=tr.t, r=tr.r, x_hat=tr.x_hat, u=tr.u, u_star=tr.u_star, z_norm=tr.z_norm, waypoint=tr.waypoint,
                     alive=tr.alive, fault=tr.fault | (tr.held if tr.held is not None else False),
                     optimum_ok=tr.optimum_ok, lam=tr.lambda_k)
-    eps = _eps_spec(cfg, model, False, None)
+    eps = eps_spec(cfg, model, False, None)
     inp = resolve_inputs(exp.loop, cfg.bounds, cfg.perception, derive=True, eps=eps)
     from percopt_cli.control.bounds import EpsSpec
 
     eps = eps or EpsSpec(inp.eps, "sup", inp.sources.get("eps", ""))
-    region = _region(cfg, exp.loop, inp, True, eps)
+    region = region_of(cfg, exp.loop, inp, True, eps)
     cert = certify_run(exp.loop, inp, run, variant="tight", region=region, eps=eps,
                        sc=loop_scales(exp.loop, cfg.bounds.delta), x_star=tr.x_star)
     z = np.where(run.live, run.z_norm, np.nan)

@@ -1,0 +1,47 @@
+"""What ``percopt bounds`` (and ``--design``'s checks) take as given: the perception bound and the assumed region."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from percopt_cli.control.bounds import EpsSpec, eps_constant
+from percopt_cli.control.bounds.region import Region, RunArrays
+from percopt_cli.control.controller import Box
+from percopt_cli.core.config import ExperimentConfig
+from percopt_cli.core.errors import ConfigError
+
+__all__ = ["eps_spec", "region_of"]
+
+
+def eps_spec(cfg: ExperimentConfig, model: Path | None, from_log: bool, run: RunArrays | None) -> EpsSpec | None:
+    """The perception bound: ``--eps-from-log`` > ``bounds.constants.eps`` > ``--model`` > the perception section."""
+    kind, delta = cfg.bounds.eps.kind, cfg.bounds.eps.delta
+    if from_log and run is not None:
+        e = run.e[run.valid]
+        return EpsSpec(float(e.max()) if e.size else 0.0, "a_posteriori", "log: the largest |x_hat_k - r_k| the run saw",
+                       n_set=int(e.size))
+    given = cfg.bounds.constants.eps
+    if given is not None:
+        if kind == "conformal" and delta is None:
+            raise ConfigError("bounds.eps.delta: needed with bounds.eps.kind conformal and a hand-given "
+                              "bounds.constants.eps (the per-sample miscoverage it holds at)")
+        return EpsSpec(float(given), kind, "config: bounds.constants.eps", delta=delta if kind == "conformal" else None)
+    if model is not None:
+        from percopt_cli.io.modelmeta import eps_from_model
+
+        return eps_from_model(model, kind, delta)
+    return eps_constant(cfg.perception, None, 1.0)[0]
+
+
+def region_of(cfg: ExperimentConfig, loop, inp, derive: bool, eps: EpsSpec | None) -> Region:
+    def derived(name: str) -> bool:
+        return inp.sources.get(name, "").startswith("derived")
+
+    box = (loop.uc.lower, loop.uc.upper) if isinstance(loop.uc, Box) else None
+    barrier = bool(loop.cost.psi.barrier) and loop.cost.lambda0 > 0 and loop.scene.n_obstacles > 0
+    why = ("" if derive and derived("l_x") and barrier else
+           "the constants were given by hand: their region is the user's" if not (derive and derived("l_x")) else
+           "no barrier: the derived constants hold everywhere")
+    return Region(delta=cfg.bounds.delta if not why else None, no_delta=why,
+                  eps=eps.value if eps is not None else inp.eps, drift=inp.drift if derived("drift") else None,
+                  z0=inp.z0 if derived("z0") else None, drift_points=derived("drift"), box=box)
