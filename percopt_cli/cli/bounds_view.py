@@ -121,17 +121,17 @@ def print_certificate(cert: Certificate, log_path: Path) -> None:
     t.add_column("certified for this run")
     t.add_row(_f(cert.certified_apriori), _f(cert.certified_run))
     console.print(t)
-    t = Table(title="bounds against the simulated |z_k| (and |z(t)| between samples)", title_justify="left")
-    for col in ("bound", "max |z|/bound", "samples above", "dense points above", "bound at end",
-                "max |z| last half", "end / max last half"):
-        t.add_column(col, justify="right")
+    _say("bounds against the simulated |z_k| (and |z(t)| between samples):")
     for name, cmp in cert.comparisons.items():
         dn = cert.dense.get(name)
         ti = cert.ratios.get(name, {})
-        t.add_row(name, _f(cmp.max_ratio), f"{len(cmp.violations)} / {cmp.samples}",
-                  "-" if not dn else f"{dn['above']} / {dn['points']}", _f(ti.get("bound_end")),
-                  _f(ti.get("z_max_last_half")), _f(ti.get("bound_over_z_last_half")))
-    console.print(t)
+        dense = "" if not dn else f", {dn['above']} of {dn['points']} dense points above"
+        end = "" if ti.get("bound_end") is None else (
+            f"; at the end {ti['bound_end']:.4g}" + ("" if ti.get("bound_over_z_last_half") is None else
+                                                     f" ({ti['bound_over_z_last_half']:.3g}x the largest |z| over "
+                                                     "the last half)"))
+        _say(f"  {name}: max |z|/bound {_f(cmp.max_ratio)}, {len(cmp.violations)} of {cmp.samples} samples "
+             f"above{dense}{end}")
 
 
 def plot_bounds(target: Path, t: np.ndarray, sequences: dict[str, np.ndarray], z_norm: np.ndarray | None,
@@ -160,7 +160,7 @@ def plot_bounds(target: Path, t: np.ndarray, sequences: dict[str, np.ndarray], z
         bx = axes[1, 0]
         bx.plot(dt, dz, color="0.3", lw=0.7, label="|z(t)| (dense path, episode 0)")
         for name, seq in sequences.items():
-            if name != "printed":
+            if not name.endswith("printed"):  # the printed variant makes no claim between samples
                 bx.step(t[: seq.size], seq[: t.size] + betas.get(name, 0.0), where="post", color=COLORS.get(name, "k"),
                         lw=1.2, label=f"{name} between samples")
         bx.set_title("between samples (Theorem 2): |z(t)| <= bound_k + beta on [t_k, t_k+1)")

@@ -100,6 +100,10 @@ def _lookup(d, path: str):
     return node
 
 
+UNDRAWN = ("start", "waypoints")
+"""Scene fields that neither the images nor the training states depend on."""
+
+
 def check_model_matches(meta: dict, cfg, where: str) -> None:
     """Raise ModelError when the config's camera or scene differs from the model's.
 
@@ -120,7 +124,9 @@ def check_model_matches(meta: dict, cfg, where: str) -> None:
             )
     scene = meta.get("scene")
     if scene is not None:
-        want_scene = config_to_dict(cfg.scene)
+        # The route (start, waypoints) is not drawn and does not shape X_tr: a model serves any route.
+        scene = {k: v for k, v in scene.items() if k not in UNDRAWN}
+        want_scene = {k: v for k, v in config_to_dict(cfg.scene).items() if k not in UNDRAWN}
         d = _first_difference(scene, want_scene)
         if d is not None:
             problems.append(

@@ -187,7 +187,7 @@ def certify_run(loop: ControlLoop, inp: BoundInputs, run: RunArrays, *, variant:
     comps, dchecks, ratios = {}, {}, {}
     for name, seq in cert.sequences().items():
         comps[name] = compare_with_log(name, seq, np.where(live, run.z_norm, np.nan))
-        beta = 0.0 if name == "printed" else inp.beta
+        beta = 0.0 if name.endswith("printed") else inp.beta
         dchecks[name] = _dense_check(seq + beta, dense, live)
         ratios[name] = tightness(seq, run.z_norm, live)
     for name, b in posterior.items():
