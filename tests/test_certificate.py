@@ -110,3 +110,21 @@ def test_eps_from_log_is_a_posteriori(certified_run):
     d = json.loads(res.stdout)
     assert d["eps"]["kind"] == "a_posteriori" and 0 < d["eps"]["value"] <= 0.02
     assert "a posteriori" in d["guarantee"]
+
+
+def test_foxglove_layout_plots_bounds_that_bounds_mcap_has(certified_run):
+    from mcap.reader import make_reader
+
+    res = cli("bounds", CFG, "--derive", "--log", certified_run, *NOISY)
+    assert res.exit_code == 0, res.output
+    layout = json.loads((CFG.parents[1] / "docs" / "foxglove-layout.json").read_text())
+    plotted = [p["value"] for p in layout["configById"]["Plot!percopt-bounds"]["paths"]]
+    with open(certified_run.parent / "bounds.mcap", "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    channels = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
+    assert any(p.startswith("/bounds/") for p in plotted) and "/episode_0/metrics.z_norm" in plotted
+    for value in plotted:
+        if not value.startswith("/bounds/"):
+            continue
+        name, field = value.split(".", 1)
+        assert "number" in json.loads(channels[name].data)["properties"][field]["type"], value

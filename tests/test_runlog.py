@@ -328,6 +328,8 @@ def test_foxglove_layout_names_topics_and_fields_the_run_has(written):
     plotted = [p["value"] for key, cfg in panels.items() if key.startswith("Plot") for p in cfg["paths"]]
     assert "/episode_0/metrics.z_norm" in plotted and "/oracle/episode_0/metrics.z_norm" in plotted
     for value in plotted:
+        if value.startswith("/bounds/"):
+            continue  # in bounds.mcap: tests/test_certificate.py
         name, field = value.split(".", 1)
         props = json.loads(channels[name].data)["properties"]
         assert props[field]["type"] == "number", value
