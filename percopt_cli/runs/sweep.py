@@ -510,6 +510,23 @@ def _simulate_point(cfg: ExperimentConfig, sim: dict[str, Any]) -> tuple[dict[st
     return metrics, {"z_norm": np.asarray(traj.z_norm, dtype=np.float64), "u_star": np.asarray(traj.u_star)}
 
 
+def _model_eps(cfg: ExperimentConfig, model: str | None):
+    """The model's perception bound of ``bounds.eps.kind`` (None without a model; ModelError for a bad one)."""
+    if not model or cfg.bounds.constants.eps is not None:
+        return None
+    import json
+
+    from percopt_cli.control.bounds.eps import eps_from_meta
+    from percopt_cli.core.errors import ModelError
+
+    path = Path(model) / "model.json"
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelError(f"{path}: cannot read model metadata ({exc.__class__.__name__}: {exc})") from None
+    return eps_from_meta(meta if isinstance(meta, dict) else {}, str(path), cfg.bounds.eps.kind, cfg.bounds.eps.delta)
+
+
 def _bounds_point(cfg: ExperimentConfig, bnd: dict[str, Any], log: dict[str, np.ndarray] | None,
                   model: str | None) -> dict[str, Any]:
     """Theorem 1 for both variants: verdict, rho(M1), asymptotic radius, max simulated/bound.
@@ -524,8 +541,7 @@ def _bounds_point(cfg: ExperimentConfig, bnd: dict[str, Any], log: dict[str, np.
     from percopt_cli.control.loop import ControlLoop
 
     inp = bounds_mod.resolve_inputs(ControlLoop.from_config(cfg), cfg.bounds, cfg.perception,
-                                    derive=bool(bnd.get("derive", True)), model_dir=Path(model) if model else None,
-                                    log=log)
+                                    derive=bool(bnd.get("derive", True)), eps=_model_eps(cfg, model), log=log)
     rep = bounds_mod.compute_report(inp, variant="all", k=k)
     out: dict[str, Any] = {}
     for variant in BOUND_VARIANTS:
