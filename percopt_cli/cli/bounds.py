@@ -278,15 +278,17 @@ def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | No
         extra = {"eps": eps.to_dict(K), "guarantee": eps.guarantee(K),
                  "verdicts": {"variant": "corrected" if name == "all" else name, "certified": report.certified}}
         files = _write_outputs(Path(out), report, np.arange(k_seq + 1) * loop.tau, None, None, loop, cfg, None, extra)
+    region = region_of(cfg, loop, inp, derive, eps).lines()
     if as_json:
         d = report.to_dict()
-        d.update(eps=eps.to_dict(K), guarantee=eps.guarantee(K),
+        d.update(eps=eps.to_dict(K), guarantee=eps.guarantee(K), region=region,
                  scheduled={n: [float(x) for x in b] for n, b in scheduled.items()})
         if files:
             d["files"] = [str(f) for f in files]
         typer.echo(json.dumps(d, indent=2, allow_nan=False))
     else:
         view.print_report(report, eps.guarantee(K), scheduled)
+        view.print_region(region, "region the constants are valid on (percopt bounds --log checks a run):")
     if not report.certified:
         raise Verdict(*report.verdict_lines())
 

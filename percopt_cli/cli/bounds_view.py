@@ -102,12 +102,16 @@ def print_report(report: BoundReport, eps_line: str, scheduled: dict[str, np.nda
     _say(f"perception bound: {eps_line}")
 
 
+def print_region(lines: list[str], title: str) -> None:
+    _say(title)
+    for line in lines:
+        _say(f"  {line}")
+
+
 def print_certificate(cert: Certificate, log_path: Path) -> None:
     """With ``--log``: the region, the violations, the verdicts side by side, the run's constants, the checks."""
     print_report(cert.apriori, cert.eps.guarantee(cert.K), cert.scheduled)
-    _say(f"region the derivation assumed (checked on {log_path}):")
-    for line in cert.region.lines():
-        _say(f"  {line}")
+    print_region(cert.region.lines(), f"region the derivation assumed (checked on {log_path}):")
     for v in cert.violations:
         _say(f"  violated: {v.line()}")
     ri = cert.run_info
