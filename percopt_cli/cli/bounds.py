@@ -185,15 +185,24 @@ def certificate_json(cert: Certificate) -> dict[str, Any]:
     }
 
 
+def contradictions(cert: Certificate) -> list[str]:
+    """Samples above a bound whose premises the run met: none should exist (one line each bound)."""
+    premise = {"corrected": cert.certified_apriori, "tight": cert.certified_apriori,
+               "scheduled": cert.certified_apriori, "run_corrected": cert.certified_run,
+               "run_tight": cert.certified_run, "a_posteriori": not cert.hard_violations}
+    out = []
+    for name, c in cert.comparisons.items():
+        if premise.get(name) and c.violations:
+            e, k, z, b = c.violations[0]
+            out.append(f"the run exceeds the {name} bound, whose assumptions it met, at episode {e}, sample {k}: "
+                       f"|z| = {z:.4g} > {b:.4g} ({len(c.violations)} samples); please report this")
+    return out
+
+
 def _verdict_lines(cert: Certificate) -> list[str]:
     lines = [f"{cert.deciding}: {v.reason}" for n, v in cert.apriori.variants.items()
              if n == cert.deciding and not v.certified]
-    lines += [v.line() for v in cert.violations]
-    for name, c in cert.comparisons.items():
-        if c.violations and not name.startswith("printed") and cert.apriori.variants.get(name.split("_")[-1]):
-            e, k, z, b = c.violations[0]
-            lines.append(f"the run exceeds the {name} bound at episode {e}, sample {k}: |z| = {z:.4g} > {b:.4g}")
-    return lines
+    return lines + [v.line() for v in cert.violations] + contradictions(cert)
 
 
 def _check_options(derive: bool, design: bool, log: Path | None, eps_from_log: bool, model: Path | None,
@@ -305,7 +314,7 @@ def _main_log(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, mod
         typer.echo(json.dumps(d, indent=2, allow_nan=False, default=_jsonable))
     else:
         view.print_certificate(cert, log)
-    if not cert.certified_apriori:
+    if not cert.certified_apriori or contradictions(cert):
         raise Verdict(*_verdict_lines(cert))
 
 
