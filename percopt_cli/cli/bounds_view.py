@@ -117,7 +117,8 @@ def print_certificate(cert: Certificate, log_path: Path) -> None:
     ri = cert.run_info
     _say(f"the run's region: smallest slack {ri['min_slack']:.4g} m at episode {ri['min_slack_at'][0]}, sample "
          f"{ri['min_slack_at'][1]}; l_x {ri['l_x']:.4g}, l_F {ri['l_F']:.4g}, l_self {ri['l_self']:.4g}, "
-         f"jump {ri['jump']:.4g} (position units)")
+         f"jump {ri['jump']:.4g} (position units), mu {ri['mu']:.4g} (psi's Hessian >= I everywhere in F_k); "
+         f"measured drift {ri['drift']:.4g}, |z_0| {ri['z0']:.4g}, largest perception error {ri['eps']:.4g}")
     variants_table(cert.run_report, title="variants at the constants of the region the run visited (for this run)")
     d = cert.deciding
     t = Table(title=f"verdicts ({d})", title_justify="left")

@@ -179,7 +179,8 @@ def certify_run(loop: ControlLoop, inp: BoundInputs, run: RunArrays, *, variant:
     posterior = _posterior(inp, run, rc, sc, skipped)
     deciding = "corrected" if variant == "all" else variant
     cert = Certificate(apriori=apriori, region=region, violations=viol, run_report=run_report,
-                       run_info={"min_slack": rc.min_slack, "min_slack_at": list(rc.where), **sup},
+                       run_info={"min_slack": rc.min_slack, "min_slack_at": list(rc.where), **sup, "mu": inp.mu,
+                                 "drift": run_inp.drift, "z0": run_inp.z0, "eps": run_inp.eps},
                        scheduled=scheduled, posterior=posterior, comparisons={}, dense={}, eps=eps, K=K1,
                        deciding=deciding)
     dense = dense_errors(loop, run, x_star)
