@@ -434,3 +434,52 @@ def test_drift_from_u_star():
     u[0, 2:] = [0.3, 0.4]
     u[1, 3] = [np.nan, np.nan]
     assert bd.drift_from_u_star(u) == pytest.approx(0.5)
+
+
+# --------------------------------------------------------------------------- drive sequences
+
+
+def test_scheduled_bound_with_a_constant_drift_is_below_tight_and_reaches_it():
+    """sum_{j<k} M1^j <= (I - M1)^-1 elementwise: the recursion with the sup drive sits below tight, equal at the limit."""
+    inp = inputs(drift=0.3, eps=0.02, z0=0.5)
+    rep = bd.compute_report(inp, "tight", k=400)
+    seq = bd.scheduled_bound(inp, "tight", np.full(401, inp.drift))
+    assert np.all(seq <= rep.variants["tight"].bound * (1 + 1e-12))
+    assert seq[-1] == pytest.approx(rep.variants["tight"].bound[-1], rel=1e-9)
+    # A single jump at k = 5 and nothing else: the forced part is the impulse response M1^(k-5) M2 (d, 0) + eps terms.
+    drift = np.zeros(401)
+    drift[5] = 0.3
+    seq = bd.scheduled_bound(inp, "tight", drift)
+    M1, M2, _ = bd.theorem_matrices("tight", inp)
+    P, Q = bd.output_matrices(inp)
+    f = np.zeros(2)
+    for k in range(1, 12):
+        f = M1 @ f + M2 @ np.array([drift[k], inp.eps])
+        trans = np.linalg.norm(P @ np.linalg.matrix_power(M1, k) @ Q, 2) * inp.z0
+        assert seq[k] == pytest.approx(trans + np.linalg.norm(P @ f), rel=1e-12)
+
+
+def test_a_posteriori_recursion_matches_an_explicit_iteration_with_a_held_step():
+    inp = inputs(drift=0.0, eps=0.0, z0=0.0)
+    E, K1 = 2, 8
+    rng = np.random.default_rng(0)
+    l_x = 1 + rng.random((E, K1))
+    l_e = l_x + rng.random((E, K1))
+    jump = rng.random((E, K1)) * 0.01
+    drift, e = rng.random((E, K1)) * 0.1, rng.random((E, K1)) * 0.05
+    held = np.zeros((E, K1), dtype=bool)
+    held[1, 3] = True
+    x0, u0 = np.array([0.2, 0.1]), np.array([0.05, 0.3])
+    got = bd.a_posteriori_bound(inp, "tight", l_x=l_x, l_e=l_e, jump=jump, drift=drift, e=e, x_err0=x0, u_err0=u0,
+                                held=held)
+    P, Q = bd.output_matrices(inp)
+    for ep in range(E):
+        om = Q @ np.array([x0[ep], u0[ep]])
+        assert got[ep, 0] == pytest.approx(np.linalg.norm(P @ om))
+        for k in range(1, K1):
+            if held[ep, k]:  # u_k = u_{k-1}: |du| grows by the drift, W decays without a jump
+                om = np.array([om[0] + drift[ep, k], inp.e * om[1]])
+            else:
+                M1, M2, M3, M4 = bd.corrected_matrices(inp, l_x[ep, k], l_e[ep, k])
+                om = M1 @ om + M2 @ np.array([drift[ep, k], e[ep, k]]) + M4 * jump[ep, k]
+            assert got[ep, k] == pytest.approx(np.linalg.norm(P @ om), rel=1e-12)

@@ -128,3 +128,24 @@ def test_foxglove_layout_plots_bounds_that_bounds_mcap_has(certified_run):
             continue
         name, field = value.split(".", 1)
         assert "number" in json.loads(channels[name].data)["properties"][field]["type"], value
+
+
+def test_design_finds_a_certified_point_and_writes_its_overlay(tmp_path):
+    out = tmp_path / "design"
+    res = cli("bounds", CFG, "--derive", "--design", "--variant", "tight", "--tau", "0.5:1.5", "--eta", "0.3:1.2",
+              "--out", out, "--json", *NOISY)
+    assert res.exit_code == 0, res.output
+    d = json.loads(res.stdout)
+    best = d["best"]
+    assert d["evaluated"] > 50 and d["certified_points"] >= 1 and d["checks"][-1]["violations"] == []
+    assert 0.5 <= best["params"]["tau"] <= 1.5 and 0.3 <= best["params"]["eta"] <= 1.2
+    # The overlay keeps the run's duration and the RK4 step.
+    over = best["overlay"]
+    tau = best["params"]["tau"]
+    assert over["simulation"]["horizon"] == int(np.ceil(52 * 1.0 / tau - 1e-9))
+    assert over["simulation"]["substeps"] == int(np.ceil(20 * tau - 1e-9))
+    # The radius it reports is what `bounds --derive` computes at that point (an independent path).
+    res = cli("bounds", out / "design-config.yaml", "--derive", "--variant", "tight", "--json", *NOISY)
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["tight"]["asymptotic"] == pytest.approx(best["radius"], rel=1e-9)
+    assert (out / "design.yaml").read_text().startswith("# percopt bounds --design")
