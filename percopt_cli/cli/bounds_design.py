@@ -49,10 +49,10 @@ def apply(cfg: ExperimentConfig, over: dict[str, Any]) -> ExperimentConfig:
     return ExperimentConfig.model_validate(data)
 
 
-def _derive_at(cfg: ExperimentConfig, outer: dict[str, float]):
+def _derive_at(cfg: ExperimentConfig, outer: dict[str, float], eps):
     c = apply(cfg, {FIELDS[k].split(".")[0]: {FIELDS[k].split(".")[1]: v} for k, v in outer.items()}) if outer else cfg
     loop = ControlLoop.from_config(c)
-    return resolve_inputs(loop, c.bounds, c.perception, derive=True)
+    return resolve_inputs(loop, c.bounds, c.perception, derive=True, eps=eps)
 
 
 def check_point(cfg: ExperimentConfig, model: Path | None, episodes: int) -> tuple[list[str], dict[str, Any]]:
@@ -88,9 +88,12 @@ def run_design(cfg: ExperimentConfig, variant: str, ranges: dict[str, tuple[floa
     name = "corrected" if variant in ("all", "printed") else variant
     defaults = {"tau": cfg.simulation.tau, "eta": cfg.controller.eta}
     outer = int(np.prod([OUTER_POINTS for k in ("kappa", "lambda0", "safety") if k in ranges] or [1]))
+    from percopt_cli.cli.bounds_inputs import eps_spec
+
     t0 = time.perf_counter()
+    eps = eps_spec(cfg, model, False, None)
     with progress_bar("design", outer * TAU_POINTS, unit="points", enabled=not as_json) as advance:
-        res = search(lambda o: _derive_at(cfg, o), name, ranges, defaults, progress=advance)
+        res = search(lambda o: _derive_at(cfg, o, eps), name, ranges, defaults, progress=advance)
     search_s = time.perf_counter() - t0
     checks = []
     best = None
