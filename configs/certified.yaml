@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=schema.json
 # The roundabout that Theorem 1 certifies soundly (docs/theory.md, "A certified roundabout").
 #
 # Same scene, camera, rendering, dataset and network as configs/roundabout.yaml (a model trained
@@ -115,12 +116,7 @@ dataset:
   workers: 2
   cells: {nx: 20, ny: 20, min_road_fraction: 0.3}
 model:
-  preset: default
-  head: heatmap
-  width: 16
-  depth: [1, 1, 1]
-  stem: conv
-  stem_stride: 2
+  preset: default   # as configs/roundabout.yaml: a model trained there serves this route
   heading: false
 train:
   epochs: null

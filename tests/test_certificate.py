@@ -72,11 +72,13 @@ def test_bounds_mcap_carries_every_bound_on_the_run_time_axis(certified_run):
     assert b["meta"]["verdicts"]["certified_a_priori"] is True
     assert b["meta"]["report"]["constants"]["l_x"]["source"].startswith("derived")
     assert (certified_run.parent / "bounds.png").read_bytes()[:4] == b"\x89PNG"
-    # percopt report reads it back.
-    res = cli("report", certified_run.parent)
+    # percopt report reads it back (and redraws bounds.png with the other figures).
+    out = certified_run.parent.parent / "report"
+    res = cli("report", certified_run.parent, "--out", out)
     assert res.exit_code == 0, res.output
-    summary = json.loads((certified_run.parent / "summary.json").read_text())
-    assert summary["bounds"]["certified_a_priori"] is True
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["bounds"]["certified_a_priori"] is True and summary["bounds"]["violations"] == []
+    assert (out / "bounds.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_leaving_the_region_is_exit_1_naming_the_assumption_and_sample(tmp_path):

@@ -23,22 +23,22 @@ from percopt_cli.runs.experiment import Experiment
 DeriveOpt = Annotated[bool, typer.Option("--derive", help="Derive the constants the config leaves out from the plant, cost, perception and schedule.")]
 VariantOpt = Annotated[
     Optional[str],
-    typer.Option("--variant", help="printed | corrected | tight | all (default: bounds.variant, itself 'corrected')."),
+    typer.Option("--variant", metavar="NAME", help="printed | corrected | tight | all (default: bounds.variant, itself 'corrected')."),
 ]
 LogOpt = Annotated[
     Optional[Path],
-    typer.Option("--log", help="RUN_DIR/run.mcap of percopt simulate: check the run against the derivation's region and "
+    typer.Option("--log", metavar="RUN.mcap", help="RUN_DIR/run.mcap of percopt simulate: check the run against the derivation's region and "
                                "the bound; takes tau, eta, plant, cost and scene from the log; writes bounds.mcap and "
                                "bounds.png next to it."),
 ]
-ModelOpt = Annotated[Optional[Path], typer.Option("--model", help="Model directory: eps from its model.json (bounds.eps.kind).")]
+ModelOpt = Annotated[Optional[Path], typer.Option("--model", metavar="DIR", help="Model directory: eps from its model.json (bounds.eps.kind).")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of tables.")]
-KOpt = Annotated[Optional[int], typer.Option("--k", min=0, help="Length of the bound sequence (default: bounds.k).")]
+KOpt = Annotated[Optional[int], typer.Option("--k", metavar="K", min=0, help="Length of the bound sequence (default: bounds.k).")]
 EpsLogOpt = Annotated[bool, typer.Option("--eps-from-log", help="eps = the largest perception error the --log run saw "
                                                                 "(an a posteriori check).")]
 DesignOpt = Annotated[bool, typer.Option("--design", help="Search tau and eta (and the ranges given) for the smallest "
                                                           "certified asymptotic radius; needs --derive.")]
-OutOpt = Annotated[Optional[Path], typer.Option("--out", help="Directory for bounds.mcap and bounds.png (without --log); "
+OutOpt = Annotated[Optional[Path], typer.Option("--out", metavar="DIR", help="Directory for bounds.mcap and bounds.png (without --log); "
                                                              "with --design also design.yaml, the best point's overlay.")]
 
 
