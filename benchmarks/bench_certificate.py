@@ -6,11 +6,12 @@
 Runs the perception loop (the network, or ``--noise`` bounded noise in its place) and the
 oracle twin from the same initial conditions, in batches of 32 episodes so that every episode
 keeps its dense (between-samples) path, each batch with its own seed. For each loop it reports,
-per bound (a priori corrected and tight, the scheduled and a posteriori recursions, the
-constants of the region the run visited):
+per bound (a priori printed -- the paper's, for comparison --, corrected and tight, the
+scheduled and a posteriori recursions, the constants of the region the run visited):
 
 * the fraction of samples where ``|z_k|`` is above the bound, and of dense inter-sample points
-  where ``|z(t)|`` is above ``bound_k + beta`` -- it must be 0 for corrected and tight;
+  where ``|z(t)|`` is above ``bound_k + beta`` -- it must be 0 for corrected and tight (the
+  printed variant makes no claim between samples: its dense count uses ``bound_k``);
 * the tightness: ``max |z_k| / bound_k``, and the bound's largest value over the last half
   against the largest ``|z_k|`` there (for corrected and tight: their asymptotic radius);
 * the episodes whose run left the derivation's region (which assumption), and the perception
@@ -46,7 +47,7 @@ from percopt_cli.runs.experiment import Experiment  # noqa: E402
 from percopt_cli.runs.simulate import DENSE_EPISODES, simulate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-BOUNDS = ("corrected", "tight", "scheduled", "run_corrected", "run_tight", "a_posteriori")
+BOUNDS = ("printed", "corrected", "tight", "scheduled", "run_corrected", "run_tight", "a_posteriori")
 
 
 def cpu_model() -> str:
