@@ -39,7 +39,8 @@ EpsLogOpt = Annotated[bool, typer.Option("--eps-from-log", help="eps = the large
 DesignOpt = Annotated[bool, typer.Option("--design", help="Search tau and eta (and the ranges given) for the smallest "
                                                           "certified asymptotic radius; needs --derive.")]
 OutOpt = Annotated[Optional[Path], typer.Option("--out", metavar="DIR", help="Directory for bounds.mcap and bounds.png (without --log); "
-                                                             "with --design also design.yaml, the best point's overlay.")]
+                                                             "with --design: design.yaml (the best point's overlay) and "
+                                                             "design-config.yaml.")]
 
 
 def _range(opt: str) -> Any:
