@@ -122,7 +122,7 @@ def _write(out: Path, cfg: ExperimentConfig, best, summary: dict) -> list[Path]:
     point, over = best
     out.mkdir(exist_ok=True)
     head = (f"# percopt bounds --design: {summary['variant']} asymptotic radius {point.radius:.4g} "
-            f"({summary['evaluated']} points, {summary['wall_s']:.1f} s); apply with --set or merge into the config\n")
+            f"({summary['evaluated']} points evaluated); apply with --set or merge into the config\n")
     paths = []
     for fname, text in (("design.yaml", head + yaml.safe_dump(over, sort_keys=True)),
                         ("design-config.yaml", head + config_to_yaml(apply(cfg, over)))):
