@@ -72,6 +72,9 @@ def test_bounds_mcap_carries_every_bound_on_the_run_time_axis(certified_run):
     assert b["meta"]["verdicts"]["certified_a_priori"] is True
     assert b["meta"]["report"]["constants"]["l_x"]["source"].startswith("derived")
     assert (certified_run.parent / "bounds.png").read_bytes()[:4] == b"\x89PNG"
+    first = (certified_run.parent / "bounds.mcap").read_bytes()
+    assert cli("bounds", CFG, "--derive", "--log", certified_run, *NOISY).exit_code == 0
+    assert (certified_run.parent / "bounds.mcap").read_bytes() == first  # the same run gives the same bytes
     # percopt report reads it back (and redraws bounds.png with the other figures).
     out = certified_run.parent.parent / "report"
     res = cli("report", certified_run.parent, "--out", out)
