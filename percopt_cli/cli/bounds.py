@@ -11,7 +11,7 @@ import typer
 
 from percopt_cli.cli import bounds_view as view
 from percopt_cli.cli.bounds_inputs import eps_spec, region_of
-from percopt_cli.cli.common import ConfigArg, SeedOpt, SetOpt, err_console, handle_errors
+from percopt_cli.cli.common import ConfigArg, SeedOpt, SetOpt, ThreadsOpt, err_console, handle_errors, set_threads
 from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, resolve_inputs
 from percopt_cli.control.bounds.certificate import Certificate, certify_run, dense_errors
 from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
@@ -240,6 +240,7 @@ def main(
     out: OutOpt = None,
     set_: SetOpt = None,
     seed: SeedOpt = None,
+    threads: ThreadsOpt = None,
 ) -> None:
     """Theorem 1 as printed and as derived: constants, conditions, r_M1 / c_M1 and the bound on |z_k|.
 
@@ -250,6 +251,7 @@ def main(
     when it does not (one line per reason), 2 for bad input.
     """
     cfg = load_config(config, set_, seed)
+    set_threads(threads)
     name = variant if variant is not None else cfg.bounds.variant
     if name not in VARIANTS + ("all",):
         raise ArgumentError(f"--variant {name}: unknown; expected printed, corrected, tight or all")
