@@ -149,7 +149,7 @@ def _log_arrays(log: Any) -> dict | None:
     if isinstance(log, (str, Path)):
         from percopt_cli.cli.bounds import read_log
 
-        return read_log(Path(log))
+        log = read_log(Path(log))
     run = getattr(log, "run", log)
     traj = run.perception
     return {"z_norm": traj.z_norm, "u_star": traj.u_star}
@@ -168,8 +168,12 @@ def bounds(cfg: ExperimentConfig | Experiment, *, derive: bool = True, model_dir
     exp = _as_experiment(cfg, model_dir=model_dir)
     arrays = _log_arrays(log)
     c = exp.config
-    inputs = resolve_inputs(exp.loop, c.bounds, c.perception, derive=derive,
-                            model_dir=Path(model_dir) if model_dir is not None else None, log=arrays)
+    eps = None
+    if model_dir is not None and c.bounds.constants.eps is None:
+        from percopt_cli.io.modelmeta import eps_from_model
+
+        eps = eps_from_model(Path(model_dir), c.bounds.eps.kind, c.bounds.eps.delta)
+    inputs = resolve_inputs(exp.loop, c.bounds, c.perception, derive=derive, eps=eps, log=arrays)
     k_seq = c.bounds.k if k is None else k
     if arrays is not None:
         k_seq = max(k_seq, arrays["z_norm"].shape[1] - 1)

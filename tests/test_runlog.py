@@ -437,6 +437,8 @@ def test_foxglove_layout_names_topics_and_fields_the_run_has(written):
     assert "/episodes.z_norm[3]" in plotted
     double = descriptor_pb2.FieldDescriptorProto.TYPE_DOUBLE
     for value in plotted:
+        if value.startswith("/bounds/"):
+            continue  # in bounds.mcap: tests/test_certificate.py
         name, field = value.split(".", 1)
         schema = channels[name]
         if schema.encoding == "protobuf":  # an element of a repeated double: name[index]

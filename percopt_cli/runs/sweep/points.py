@@ -115,9 +115,26 @@ def _measure(config: dict[str, Any], compute: dict[str, Any], row: dict[str, Any
 
         k = cfg.bounds.k if log is None else max(cfg.bounds.k, log["z_norm"].shape[1] - 1)
         inp = bounds_mod.resolve_inputs(exp.loop, cfg.bounds, cfg.perception, derive=bool(bnd.get("derive", True)),
-                                        model_dir=model, log=log)
+                                        eps=model_eps(cfg, model), log=log)
         report = bounds_mod.compute_report(inp, variant="all", k=k)
         row["bounds"] = bound_columns(report, log)
+
+
+def model_eps(cfg: ExperimentConfig, model: Path | None):
+    """The model's perception bound of ``bounds.eps.kind`` (None without a model; ModelError for a bad one)."""
+    if model is None or cfg.bounds.constants.eps is not None:
+        return None
+    import json
+
+    from percopt_cli.control.bounds.eps import eps_from_meta
+    from percopt_cli.core.errors import ModelError
+
+    path = Path(model) / "model.json"
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelError(f"{path}: cannot read model metadata ({exc.__class__.__name__}: {exc})") from None
+    return eps_from_meta(meta if isinstance(meta, dict) else {}, str(path), cfg.bounds.eps.kind, cfg.bounds.eps.delta)
 
 
 def bound_columns(report: Any, log: dict[str, np.ndarray] | None) -> dict[str, Any]:
