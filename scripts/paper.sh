@@ -32,8 +32,10 @@ brc=0
 $P bounds "$CFG" --derive --model "$OUT/work/model" --log "$OUT/work/run/run.mcap" --variant all "${SETS[@]}" \
   > "$OUT/theorem1.txt" || brc=$?
 if [ "$brc" -gt 1 ]; then exit "$brc"; fi
+jrc=0
 $P bounds "$CFG" --derive --model "$OUT/work/model" --log "$OUT/work/run/run.mcap" --variant all --json "${SETS[@]}" \
-  > "$OUT/theorem1.json" 2>/dev/null || true
+  > "$OUT/theorem1.json" 2>/dev/null || jrc=$?
+if [ "$jrc" -gt 1 ]; then exit "$jrc"; fi
 cp "$OUT/work/run/trajectory.png" "$OUT/fig2-trajectories.png"
 cp "$OUT/work/run/error.png" "$OUT/fig3-tracking-error.png"
 cp "$OUT/work/run/bounds.png" "$OUT/theorem1-bound.png"

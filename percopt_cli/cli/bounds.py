@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -11,7 +10,16 @@ import typer
 
 from percopt_cli.cli import bounds_view as view
 from percopt_cli.cli.bounds_inputs import eps_spec, region_of
-from percopt_cli.cli.common import ConfigArg, SeedOpt, SetOpt, ThreadsOpt, err_console, handle_errors, set_threads
+from percopt_cli.cli.common import (
+    ConfigArg,
+    SeedOpt,
+    SetOpt,
+    ThreadsOpt,
+    err_console,
+    handle_errors,
+    json_text,
+    set_threads,
+)
 from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, resolve_inputs
 from percopt_cli.control.bounds.certificate import Certificate, certify_run, dense_errors
 from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
@@ -297,7 +305,7 @@ def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | No
                  scheduled={n: [float(x) for x in b] for n, b in scheduled.items()})
         if files:
             d["files"] = [str(f) for f in files]
-        typer.echo(json.dumps(d, indent=2, allow_nan=False))
+        typer.echo(json_text(d))
     else:
         view.print_report(report, eps.guarantee(K), scheduled)
         view.print_region(region, "region the constants are valid on (percopt bounds --log checks a run):")
@@ -314,16 +322,9 @@ def _main_log(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, mod
         d.update(certificate_json(cert))
         d["log"] = {"path": str(log), "figure": str(png), "bounds_mcap": str(mcap),
                     "comparisons": [c.to_dict() for c in cert.comparisons.values()]}
-        typer.echo(json.dumps(d, indent=2, allow_nan=False, default=_jsonable))
+        typer.echo(json_text(d))
     else:
         view.print_certificate(cert, log)
     if not cert.certified_apriori or contradictions(cert):
         raise Verdict(*_verdict_lines(cert))
 
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, (np.floating, np.integer)):
-        return v.item()
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    raise TypeError(type(v).__name__)

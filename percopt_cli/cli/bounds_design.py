@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
@@ -12,7 +11,7 @@ import numpy as np
 import typer
 import yaml
 
-from percopt_cli.cli.common import console, progress_bar
+from percopt_cli.cli.common import console, json_text, progress_bar
 from percopt_cli.control.bounds import resolve_inputs
 from percopt_cli.control.bounds.design import OUTER_POINTS, TAU_POINTS, search
 from percopt_cli.control.loop import ControlLoop
@@ -134,7 +133,7 @@ def _write(out: Path, cfg: ExperimentConfig, best, summary: dict) -> list[Path]:
 
 def _print(summary: dict, as_json: bool) -> None:
     if as_json:
-        typer.echo(json.dumps(summary, indent=2, allow_nan=False, default=float))
+        typer.echo(json_text(summary))
         return
     say = console.print
     say(f"design ({summary['variant']}): {summary['evaluated']} points evaluated, {summary['certified_points']} "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import os
 import sys
 from collections.abc import Callable, Iterator
@@ -113,3 +114,27 @@ def progress_bar(description: str, total: int | None, unit: str = "it", enabled:
             prog.update(task, rate=rate, info=fields["info"])
 
         yield advance
+
+
+def json_text(data: Any) -> str:
+    """``data`` as indented JSON; numpy scalars and arrays become numbers and lists, and a
+    non-finite float (an infinite constant where an assumption fails) becomes ``null``:
+    JSON has no infinity, and ``--json`` output must parse everywhere."""
+    import math
+
+    import numpy as np
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if isinstance(v, np.ndarray):
+            return clean(v.tolist())
+        if isinstance(v, (np.floating, np.integer, np.bool_)):
+            v = v.item()
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    return json.dumps(clean(data), indent=2, allow_nan=False)
