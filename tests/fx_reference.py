@@ -312,8 +312,9 @@ def occlusion(self, frame) -> None:
     u = frame.draws[self.name]
     lo, hi = self._lohi()
     s = self.s
-    # edge of the occluder at signed distance e in [-cover s, 0.5 s] ... beyond the centre: e < 0 hides it
-    edge = (0.5 - u[:, 1] * (0.5 + self.p["cover"])) * s
+    # the edge's place is a decision, not pixels: it follows the renderer (fixed in issue 13, the
+    # centre was hidden before); the pixels below are the frozen reference the kernels match
+    edge = self.edge_px(u[:, 1])
     ang = 2 * math.pi * u[:, 2]
     tree = u[:, 0] < self.p["trees"]
     bridge = (~tree) & (u[:, 0] < self.p["trees"] + self.p["bridges"])

@@ -65,6 +65,45 @@ def test_occlusion_hides_part_of_the_vehicle_and_never_moves_the_label():
     assert np.array_equal(r1.render(st, np.random.default_rng(1)), r1.render(st, np.random.default_rng(1)))
 
 
+@pytest.mark.parametrize("cover", [0.35, 0.5])
+def test_an_occluder_never_reaches_the_vehicle_centre(cover):
+    """The promise of ``occlusion``: at least ``0.5 + (0.5 - cover)`` of the vehicle stays visible.
+
+    An occluder's edge is a straight line (bridge) or a convex arc (canopy) at a distance
+    ``e >= (0.5 - cover) s`` from the vehicle centre on the occluder's side, so the visible
+    part of the square holds at least the half-plane share ``0.5 + e / s`` of its area
+    (every chord of a square through points near its centre is at least ``s`` long). The
+    share is measured as the vehicle's redness (linear in its coverage) with and without
+    the occluder over the vehicle's own pixels, on 2,000 images, the extreme draws included (tolerance 0.03: the
+    tent-filtered and anti-aliased edges). Before issue 13 the edge reached ``cover * s``
+    past the centre: at ``cover = 0.5`` as little as 9 % of the vehicle showed.
+    """
+    from percopt_cli.imaging.render import Frame, redness
+
+    only = {n: False for n in ("red_objects", "motion_blur", "shadows", "white_balance", "sensor_noise", "jpeg",
+                               "marking")}
+    cfg = _cfg("hard", {**only, "occlusion": {"trees": 0.5, "bridges": 0.5, "cover": cover}})
+    r = Renderer.from_config(cfg)
+    n = 2000
+    rng = np.random.default_rng(0)
+    m = r.vehicle_margin() + 0.1
+    st = np.column_stack([rng.uniform(-1 + m, 1 - m, (n, 2)), rng.uniform(-math.pi, math.pi, n)])
+    a = r.render(st)
+    b = a.copy()
+    occ = next(e for e in r.effects if e.name == "occlusion")
+    u = np.random.default_rng(1).random((n, occ.draws))
+    u[:200, 1] = 1.0 - 1e-12  # the deepest reach
+    frame = Frame(images=b, pixels=r.camera.world_to_pixel(st[:, :2]), theta=st[:, 2], draws={"occlusion": u})
+    frame.gain, frame.offset = np.ones(n), np.zeros(n)
+    occ.apply(frame)
+    ra, rb = np.clip(redness(a), 0, 1), np.clip(redness(b), 0, 1)
+    on = ra > 0.02  # the vehicle's pixels (concrete is slightly red itself: count only these)
+    share = (rb * on).sum(axis=(1, 2)) / (ra * on).sum(axis=(1, 2))
+    assert share.min() >= 0.5 + (0.5 - cover) - 0.03, share.min()
+    assert np.quantile(share, 0.5) < 0.95  # and the occluders do cover part of the vehicle
+    np.testing.assert_allclose(occ.edge_px(np.array([0.0, 1.0])), [0.5 * r.side_px, (0.5 - cover) * r.side_px])
+
+
 def test_hard_dataset_labels_are_the_sampled_states(tmp_path):
     from percopt_cli.io.dataset import open_dataset, write_dataset
 

@@ -107,8 +107,8 @@ SPEC: dict[str, dict[str, tuple[float, float, float, type]]] = {
     "occlusion": {
         "trees": (0.15, 0.0, 1.0, float),    # probability of a canopy over part of the vehicle
         "bridges": (0.05, 0.0, 1.0, float),  # probability of a bridge over part of the vehicle
-        "cover": (0.35, 0.0, 0.5, float),    # how far an occluder's edge reaches past the vehicle centre,
-                                             # fraction of the side (<= 0.5: the centre stays visible)
+        "cover": (0.35, 0.0, 0.5, float),    # how far an occluder's edge reaches in from the vehicle's edge,
+                                             # fraction of the side (<= 0.5: never past the centre)
     },
     "shadows": {
         "probability": (0.5, 0.0, 1.0, float),  # fraction of images in the shade of a low sun
@@ -890,8 +890,14 @@ class Occlusion(_Fx):
 
     A canopy (disc of 2.2 to 3.5 vehicle half-sides, textured dark green) or a bridge (a
     concrete band with dark rails, 1.2 to 1.8 vehicle sides wide, across the whole
-    image at a random angle) is placed so that its edge passes ``cover * side`` or less
-    beyond the vehicle's centre: part of the vehicle is hidden, its centre never.
+    image at a random angle) is placed so that its edge reaches at most ``cover * side``
+    in from the vehicle's edge (:meth:`edge_px`): part of the vehicle is hidden, its
+    centre never (``cover <= 0.5``).
+
+    Until issue 13 the edge reached up to ``cover * side`` *past* the
+    centre, ``e = (0.5 - u (0.5 + cover)) s``: in 41 % of the occluded images the centre
+    was hidden and often nothing of the vehicle could be seen. The realistic and hard
+    images changed with the fix (docs/perception-difficulty.md).
     """
 
     name = "occlusion"
@@ -916,12 +922,20 @@ class Occlusion(_Fx):
         self._tex = np.ascontiguousarray(self.tree_tex[..., 0])  # (R, P, P)
         self._k = _kernels()
 
+    def edge_px(self, u: np.ndarray) -> np.ndarray:
+        """Signed distance (px) from the vehicle centre to the occluder's near edge, from uniforms ``u``.
+
+        ``e = (0.5 - u cover) s``, uniform in ``[(0.5 - cover) s, 0.5 s]``: at ``u = 0`` the
+        occluder just touches the vehicle's edge (of an unrotated vehicle), and it never
+        reaches the centre (``e >= 0`` for ``cover <= 0.5``).
+        """
+        return (0.5 - np.asarray(u, dtype=np.float64) * self.p["cover"]) * self.s
+
     def apply(self, frame) -> None:
         u = frame.draws[self.name]
         lo, hi = self._lohi()
         s = self.s
-        # edge of the occluder at signed distance e in [-cover s, 0.5 s] ... beyond the centre: e < 0 hides it
-        edge = (0.5 - u[:, 1] * (0.5 + self.p["cover"])) * s
+        edge = self.edge_px(u[:, 1])
         ang = 2 * math.pi * u[:, 2]
         tree = u[:, 0] < self.p["trees"]
         bridge = (~tree) & (u[:, 0] < self.p["trees"] + self.p["bridges"])
