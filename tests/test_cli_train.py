@@ -99,7 +99,7 @@ def test_train_mcap_holds_the_training_curves(model):
 
 def test_evaluate_on_the_training_dataset_reproduces_the_stored_test_metrics(model, data):
     out, _ = model
-    result = invoke("evaluate", out, "--data", data / "d0", "--json")
+    result = invoke("evaluate", out, "--data", data / "d0", "--fresh", 0, "--json")
     assert result.exit_code == 0, result.stderr
     ev = json.loads(result.stdout)
     meta = json.loads((out / "model.json").read_text())
@@ -112,13 +112,21 @@ def test_evaluate_on_the_training_dataset_reproduces_the_stored_test_metrics(mod
 def test_evaluate_on_a_fresh_dataset_writes_the_error_map(model, data):
     out, _ = model
     dest = data / "eval1"
-    result = invoke("evaluate", out, "--data", data / "d1", "--out", dest)
+    result = invoke("evaluate", out, "--data", data / "d1", "--fresh", 400, "--out", dest)
     assert result.exit_code == 0, result.stderr
-    assert sorted(p.name for p in dest.iterdir()) == ["error_map.png", "error_map_centroid.png", "evaluation.json"]
-    assert (dest / "error_map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in dest.iterdir()) == ["confidence.png", "error_map.png", "error_map_centroid.png",
+                                                       "errors.png", "evaluation.json", "worst.png"]
+    for png in ("error_map.png", "errors.png", "worst.png", "confidence.png"):
+        assert (dest / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     ev = json.loads((dest / "evaluation.json").read_text())
     assert ev["subset"] == "all images" and ev["metrics"]["n"] == 300
     assert 0.0 <= ev["model_eps_hat_coverage"] <= 1.0
+    assert [s["name"] for s in ev["sets"]] == ["all images", "400 fresh images"]
+    fresh = ev["sets"][1]
+    assert fresh["tail"]["n"] == 400 and len(fresh["worst"]) == 25
+    assert fresh["worst"][0]["error_px"] == pytest.approx(fresh["tail"]["max_px"])
+    assert fresh["eps_hat_levels"]["0.01"]["needed"] == 99 and fresh["eps_hat_levels"]["0.001"]["eps_hat_m"] is None
+    assert fresh["confidence"]["tradeoff"][0]["rejected_share"] == 0.0
     again = invoke("evaluate", out, "--data", data / "d1", "--out", dest)
     assert again.exit_code == 2 and "already exists" in error_lines(again)[0]
 
@@ -194,12 +202,74 @@ def test_train_refuses_an_existing_output_without_force(model, data):
     assert (out / "model.pt").read_bytes() == before
 
 
+def test_train_without_data_renders_fresh_images_and_evaluate_reads_them_back(tmp_path):
+    out = tmp_path / "fresh"
+    sets = ["--set", "dataset.n=320", "--set", "train.calibration=150", "--set", "train.max_test=120"]
+    result = invoke("train", CONFIG, "--out", out, "--epochs", 1, *TRAIN, *sets)
+    assert result.exit_code == 0, result.stderr
+    assert "on fresh images" in result.stdout
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["training"]["mode"] == "fresh" and meta["calibration"]["n"] == 150
+    ev = invoke("evaluate", out, "--fresh", 200, "--json")
+    assert ev.exit_code == 0, ev.stderr
+    rec = json.loads(ev.stdout)
+    assert [s["name"] for s in rec["sets"]] == ["held-out test set (re-rendered)", "200 fresh images"]
+    assert rec["sets"][0]["tail"]["n"] == 120
+    # the re-rendered test set is the one training measured
+    assert rec["sets"][0]["metrics"]["mean_m"] == pytest.approx(meta["metrics"]["test"]["mean_m"], rel=1e-6)
+
+
+@pytest.mark.parametrize(
+    "extra,needle",
+    [
+        (["--set", "perception.reject_below=1.5"], "perception.reject_below"),
+        (["--set", "perception.reject_below=-0.1"], "perception.reject_below"),
+        (["--set", "train.delta=0.0001"], "needs at least 9,999 calibration images, the calibration set has 150"),
+        (["--set", "train.fresh.hard_effects={jpeg: {quality: 0}}"], "train.fresh.hard_effects.jpeg.quality"),
+    ],
+)
+def test_fresh_training_refuses_bad_input_in_one_line_and_writes_nothing(extra, needle, tmp_path):
+    result = invoke("train", CONFIG, "--out", tmp_path / "m", "--epochs", 1, *TRAIN, "--set", "dataset.n=320",
+                    "--set", "train.calibration=150", *extra)
+    assert result.exit_code == 2, result.stdout
+    lines = error_lines(result)
+    assert len(lines) == 1 and needle in lines[0], result.stderr
+    assert leftovers(tmp_path, "m") == []
+
+
+def test_evaluate_refuses_a_calibration_set_too_small_for_delta_naming_the_count(model, data, tmp_path):
+    out, _ = model
+    result = invoke("evaluate", out, "--data", data / "d1", "--fresh", 0, "--delta", 0.0001, "--out", tmp_path / "ev")
+    assert result.exit_code == 2
+    lines = error_lines(result)
+    assert len(lines) == 1 and "--delta 0.0001: eps_hat at this level needs at least 9,999 calibration images, " \
+        "the evaluated set (all images) has 300" in lines[0], result.stderr
+    assert leftovers(tmp_path, "ev") == []
+
+
+def test_evaluate_refuses_a_dataset_of_another_scene_naming_the_field(model, tmp_path):
+    from percopt_cli.io.dataset import write_dataset
+
+    out, _ = model
+    other = tmp_path / "other"
+    write_dataset(load_config(CONFIG, [*DATA_SET, "scene.obstacles[1].radius=0.06"]), other, n=64, workers=1)
+    result = invoke("evaluate", out, "--data", other, "--fresh", 0, "--out", tmp_path / "ev")
+    assert result.exit_code == 2
+    lines = error_lines(result)
+    assert len(lines) == 1 and "scene.obstacles[1].radius is 0.05 in the model's training data but 0.06" in lines[0]
+    assert leftovers(tmp_path, "ev") == []
+
+
 def test_train_refuses_cuda_on_a_machine_without_it(data, tmp_path):
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
     result = invoke("train", CONFIG, "--data", data / "d0", "--out", tmp_path / "m", "--epochs", 1, "--device", "cuda",
                     *TRAIN)
     assert result.exit_code == 2 and "no CUDA device" in error_lines(result)[0]
+    assert leftovers(tmp_path, "m") == []
+    result = invoke("train", CONFIG, "--out", tmp_path / "m", "--epochs", 1, "--set", "train.device=cuda", *TRAIN)
+    assert result.exit_code == 2
+    assert error_lines(result) == ["error: train.device: cuda: no CUDA device: use train.device: cpu or auto"]
     assert leftovers(tmp_path, "m") == []
 
 

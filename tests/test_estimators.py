@@ -96,3 +96,56 @@ def test_network_estimator_load_refuses_a_newer_model_format(tmp_path):
     (tmp_path / "model.json").write_text(json.dumps(meta))
     with pytest.raises(ModelError, match="format_version 99 is newer"):
         NetworkEstimator.load(tmp_path, cfg)
+
+
+def test_estimate_with_confidence_keeps_the_estimate_and_adds_the_peak_mass(tmp_path):
+    cfg = load_config(None, ["camera.size=32", "perception.reject_below=0.3"])
+    model = _model_dir(tmp_path, cfg)
+    est = NetworkEstimator.load(tmp_path, cfg, batch_size=7)
+    assert est.reject_below == 0.3 and est.device == "cpu" and est.batch_size == 7
+    images = np.random.default_rng(3).integers(0, 256, (20, 32, 32, 3), dtype=np.uint8)
+    pos, conf = est.estimate_with_confidence(images)
+    np.testing.assert_array_equal(pos, est.estimate(images))
+    assert conf.shape == (20,) and ((conf >= 0) & (conf <= 1)).all()
+    # the confidence is the soft-argmax weight within RADIUS_PX of the estimate, computed independently here
+    from percopt_cli.perception.confidence import RADIUS_PX
+
+    with torch.no_grad():
+        out = model(torch.from_numpy(images))
+    d = torch.linalg.norm(out["loc"] - out["pixel"][:, None], dim=-1)
+    want = (out["prob"] * (d <= RADIUS_PX)).sum(-1).double().numpy()
+    np.testing.assert_allclose(conf, want, rtol=1e-6, atol=1e-9)
+    assert conf.std() > 0  # it depends on the image
+
+
+def test_a_windowed_model_reports_the_mass_in_its_window(tmp_path):
+    arch = Architecture(head="heatmap", width=8, depth=(1,), stem="patch", stem_stride=4, image_size=32, window=1)
+    model = build_model(arch, seed=2)
+    with torch.no_grad():
+        model.head.conv.weight.normal_(generator=torch.Generator().manual_seed(1))
+    save_model_dir(tmp_path, model, {"camera": {"size": 32, "center": [0.0, 0.0], "extent": 2.0},
+                                     "normalization": {"mean": [0, 0, 0], "std": [1, 1, 1]}})
+    est = NetworkEstimator.load(tmp_path)
+    images = np.random.default_rng(4).integers(0, 256, (9, 32, 32, 3), dtype=np.uint8)
+    _, conf = est.estimate_with_confidence(images)
+    with torch.no_grad():
+        out = model.eval()(torch.from_numpy(images))
+    p = out["prob"].numpy()
+    peak = p.reshape(9, 8, 8).reshape(9, -1).argmax(1)
+    r, c = peak // 8, peak % 8
+    want = [p[i].reshape(8, 8)[max(0, r[i] - 1):r[i] + 2, max(0, c[i] - 1):c[i] + 2].sum() for i in range(9)]
+    np.testing.assert_allclose(conf, want, rtol=1e-5)
+
+
+def test_the_estimator_device_comes_from_the_config_and_cuda_without_cuda_is_refused(tmp_path):
+    from percopt_cli.core.errors import ArgumentError
+
+    cfg = load_config(None, ["camera.size=32"])
+    _model_dir(tmp_path, cfg)
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    assert NetworkEstimator.load(tmp_path, load_config(None, ["camera.size=32", "perception.device=auto"])).device \
+        == "cpu"
+    with pytest.raises(ArgumentError) as exc:
+        NetworkEstimator.load(tmp_path, load_config(None, ["camera.size=32", "perception.device=cuda"]))
+    assert list(exc.value.problems) == ["perception.device: cuda: no CUDA device: use perception.device: cpu or auto"]

@@ -86,7 +86,10 @@ def test_lr_schedule_warms_up_then_anneals_by_cosine():
 def test_device_cuda_without_cuda_is_refused():
     if torch.cuda.is_available():
         pytest.skip("this machine has CUDA")
-    with pytest.raises(ArgumentError, match="--device cuda: this machine has no CUDA"):
+    with pytest.raises(ArgumentError) as exc:
+        resolve_device("cuda", "train.device")
+    assert list(exc.value.problems) == ["train.device: cuda: no CUDA device: use train.device: cpu or auto"]
+    with pytest.raises(ArgumentError, match="--device cuda: no CUDA device: use --device cpu or auto"):
         resolve_device("cuda")
     assert resolve_device("auto") == "cpu"
 
@@ -224,3 +227,122 @@ def test_conformal_bound_of_a_trained_model_covers_fresh_images(tiny_data, tmp_p
         cover.append(np.mean(err[perm[199:]] <= eps))
     assert np.mean(cover) >= 0.9 - 0.02
     assert r.eps_hat["confidence"] == pytest.approx(0.95)
+
+
+# --------------------------------------------------------------------------- fresh images, mining, heads
+
+FRESH = [*TINY, "dataset.n=640", "train.calibration=100", "train.max_test=100"]  # 20 steps of 32 per epoch
+
+
+def test_fresh_training_is_deterministic_and_a_resumed_run_reaches_the_same_bytes(tmp_path):
+    cfg = load_config(None, FRESH)
+    full, again, part = (tmp_path / n for n in ("full", "again", "part"))
+    for d in (full, again, part):
+        d.mkdir()
+    r = train(cfg, None, full, epochs=2)
+    train(cfg, None, again, epochs=2)
+    assert (full / "model.pt").read_bytes() == (again / "model.pt").read_bytes()
+    assert r.steps == 40
+
+    def ctrl_c(**info):
+        if info["step"] == 27:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, None, part, epochs=2, progress=ctrl_c)
+    assert train(cfg, None, part, epochs=2).resumed
+    for f in ("model.pt", "model.json", "train.mcap"):
+        assert (full / f).read_bytes() == (part / f).read_bytes(), f
+    import json
+
+    meta = json.loads((full / "model.json").read_text())
+    assert meta["training"]["mode"] == "fresh" and meta["dataset"]["fresh"] is True
+    assert meta["calibration"] == {"source": "fresh", "n": 100, "seed": 0, "spawn_key": [6, 1]}
+    assert meta["split"]["sizes"] == {"train": 640, "val": 100, "calibration": 100, "test": 100}
+    assert set(meta["data_config"]) == {"scene", "camera", "render", "dataset"}
+    lv = meta["eps_hat_levels"]
+    assert list(lv) == ["0.05", "0.01", "0.001", "0.0001"]
+    assert lv["0.05"]["eps_hat_m"] == pytest.approx(meta["eps_hat"]["eps_hat_m"])
+    assert lv["0.001"]["eps_hat_m"] is None and lv["0.0001"]["needed"] == 9999
+
+
+def test_fresh_training_learns_the_paper_images(tmp_path):
+    r = train(load_config(None, FRESH), None, tmp_path, epochs=5)
+    # 100 steps of 32 fresh images: the constant guess is off by ~15 px; measured about 0.6 px
+    assert r.metrics["test"]["mean_px"] < 1.5, r.metrics["test"]
+
+
+def test_a_calibration_set_too_small_for_train_delta_is_refused_before_training(tmp_path):
+    cfg = load_config(None, [*FRESH, "train.delta=0.001"])
+    with pytest.raises(ConfigError) as exc:
+        train(cfg, None, tmp_path, epochs=1)
+    assert list(exc.value.problems) == [
+        "train.delta 0.001: eps_hat at this level needs at least 999 calibration images, the calibration set has "
+        "100; raise train.calibration (fresh images), or generate more images or raise train.split's calibration "
+        "fraction (--data)"]
+    assert not any(tmp_path.iterdir())
+
+
+def test_hard_example_mining_keeps_the_highest_losses_and_feeds_them_back():
+    from percopt_cli.perception.sources import Batch
+    from percopt_cli.perception.train import HardPool
+
+    def batch(start):
+        ids = np.arange(start, start + 8)
+        return Batch(np.repeat(ids.astype(np.uint8)[:, None, None, None], 2, 1), np.c_[ids, ids, ids] * 1.0, ids)
+
+    pool = HardPool(k=2, capacity=4)
+    b0 = batch(0)
+    assert pool.mix(b0) is b0  # an empty pool changes nothing
+    pool.add(b0, np.array([0.1, 5, 0.2, 3, 0.3, 4, 0.4, 0.5]))
+    assert sorted(pool.labels.tolist()) == [1, 3, 5, 7]  # the four largest losses
+    mixed = pool.mix(batch(10))
+    assert mixed.labels.tolist() == [10, 11, 12, 13, 14, 15, 1, 5]  # the last two: the two hardest
+    assert sorted(pool.labels.tolist()) == [3, 7]  # taken out; they come back with their new loss
+    restored = HardPool(2, 4)
+    restored.load_state_dict(pool.state_dict())
+    assert restored.labels.tolist() == pool.labels.tolist()
+
+
+def test_mining_trains_deterministically(tmp_path):
+    cfg = load_config(None, [*FRESH, "train.fresh.mine_share=0.25"])
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    train(cfg, None, tmp_path / "a", epochs=1)
+    train(cfg, None, tmp_path / "b", epochs=1)
+    assert (tmp_path / "a" / "model.pt").read_bytes() == (tmp_path / "b" / "model.pt").read_bytes()
+
+
+def test_heatmap_target_is_a_distribution_whose_mean_is_the_position():
+    from percopt_cli.perception.model import Architecture, _feature_centres
+    from percopt_cli.perception.train import heatmap_target
+
+    arch = Architecture(head="heatmap", width=8, depth=(1,), stem="patch", stem_stride=4)
+    c = _feature_centres(arch)
+    px = torch.tensor([[10.3, 20.7], [33.0, 2.2], [40.9, 55.5]])
+    t = heatmap_target(px, c, 4.0)
+    torch.testing.assert_close(t.sum(1), torch.ones(3))
+    torch.testing.assert_close(t @ c, px)
+    assert ((t > 0).sum(1) <= 4).all()
+
+
+def test_a_windowed_head_ignores_a_far_second_mode():
+    from percopt_cli.perception.model import Architecture, HeatmapHead
+
+    arch = Architecture(head="heatmap", width=8, depth=(1,), stem="patch", stem_stride=4, window=1)
+    head = HeatmapHead(arch, 8)
+    with torch.no_grad():
+        head.conv.weight.zero_()
+        head.conv.bias.zero_()
+    f = torch.zeros(1, 8, 16, 16)
+    logits = torch.full((1, 256), -20.0)
+    logits[0, 5 * 16 + 5] = 4.0  # the peak, location (row 5, column 5): centre (21.5, 21.5) px
+    logits[0, 12 * 16 + 12] = 3.5  # a second mode far away
+    head.conv.forward = lambda x: torch.stack([logits.view(1, 16, 16), torch.zeros(1, 16, 16),
+                                               torch.zeros(1, 16, 16)], 1)
+    out = head(f)
+    torch.testing.assert_close(out["pixel"], torch.tensor([[21.5, 21.5]]))
+    w = torch.softmax(logits, -1)
+    assert float(out["prob"][0] @ out["near"][0].float()) == pytest.approx(float(w[0, 5 * 16 + 5]), rel=1e-5)
+    head.window = 0  # the global soft-argmax is pulled two fifths of the way to the far mode
+    assert float(head(f)["pixel"][0, 0]) > 30

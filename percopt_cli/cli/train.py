@@ -1,4 +1,8 @@
-"""``percopt train CONFIG --data DATA_DIR --out MODEL_DIR``: fit the perception network."""
+"""``percopt train CONFIG [--data DATA_DIR] --out MODEL_DIR``: fit the perception network.
+
+Without ``--data`` the images are rendered from the config as training goes (fresh images,
+no dataset written first); with it, a dataset of ``percopt gen-data`` is read.
+"""
 
 from __future__ import annotations
 
@@ -22,7 +26,11 @@ from percopt_cli.cli.common import (
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError
 
-DataOpt = Annotated[Path, typer.Option("--data", help="Dataset directory (from `percopt gen-data`).", show_default=False)]
+DataOpt = Annotated[
+    Optional[Path],
+    typer.Option("--data", help="Dataset directory (from `percopt gen-data`); without it, fresh images are rendered "
+                 "from the config as training goes.", show_default=False),
+]
 OutOpt = Annotated[Path, typer.Option("--out", help="Model directory to write.", show_default=False)]
 
 
@@ -53,8 +61,8 @@ def print_eps(eps: dict) -> None:
 @handle_errors
 def main(
     config: ConfigArg,
-    data: DataOpt,
     out: OutOpt,
+    data: DataOpt = None,
     budget: Annotated[Optional[str], typer.Option("--budget", help="Wall-clock training budget: 90s, 5m, 1h.")] = None,
     epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Train this many epochs (deterministic).")] = None,
     device: Annotated[Optional[str], typer.Option("--device", help="auto, cpu or cuda (default: train.device).")] = None,
@@ -65,7 +73,7 @@ def main(
     threads: ThreadsOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
 ) -> None:
-    """Train p_hat (images -> position) on a dataset; write model.pt, model.json, train.mcap."""
+    """Train p_hat (images -> position) on fresh images or a dataset; write model.pt, model.json, train.mcap."""
     from percopt_cli.core.atomic import check_output_path
     from percopt_cli.io.dataset import open_dataset
 
@@ -79,21 +87,23 @@ def main(
         budget_s = None if epochs is not None else parse_budget(cfg.train.budget, "train.budget")
     else:
         budget_s = parse_budget(budget) if budget is not None else None
-    dev = resolve_device(device or cfg.train.device)
+    dev = resolve_device(device, "--device") if device else resolve_device(cfg.train.device, "train.device")
     check_output_path(out, force, "output directory")
-    ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
-    ds.check_compatible(cfg)
+    ds = None
+    if data is not None:
+        ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
+        ds.check_compatible(cfg)
 
     from percopt_cli.cli.common import set_threads
 
     n_threads = set_threads(threads or cfg.train.threads)
-    from percopt_cli.perception.model import resolve_architecture
-    from percopt_cli.perception.train import find_partial, make_split, resumable_dir, set_torch_threads, train
+    from percopt_cli.perception.sources import DatasetSource, FreshSource
+    from percopt_cli.perception.train import Trainer, find_partial, resumable_dir, set_torch_threads
 
     set_torch_threads(n_threads)
     # Every check that can fail on the input runs before the output directory exists.
-    resolve_architecture(cfg.model, ds.camera.size, ds.cells.n_classes if ds.cells is not None else 0)
-    make_split(ds.n, cfg.train.split, cfg.train.max_test, cfg.seed)
+    source = FreshSource(cfg) if ds is None else DatasetSource(ds, cfg)
+    Trainer(cfg, source, out, epochs=epochs, budget_s=budget_s, device=dev)  # architecture, calibration size
     if resume and find_partial(out) is None:
         err_console.print(f"note: no checkpoint of {out} found; starting from the beginning", markup=False)
 
@@ -121,7 +131,8 @@ def main(
         try:
             with resumable_dir(out, force=force, resume=resume) as workdir:
                 state["workdir"] = workdir
-                result = train(cfg, ds, workdir, epochs=epochs, budget_s=budget_s, device=dev, progress=progress)
+                result = Trainer(cfg, source, workdir, epochs=epochs, budget_s=budget_s, device=dev,
+                                 progress=progress).fit()
         except KeyboardInterrupt:
             stack.close()
             where = state.get("workdir")
@@ -132,7 +143,8 @@ def main(
             raise typer.Exit(130) from None
 
     console.print(
-        f"trained {result.architecture.head} model ({result.steps} steps, {result.epochs:.3g} epochs, "
+        f"trained {result.architecture.head} model on {'fresh images' if ds is None else data} "
+        f"({result.steps} steps, {result.epochs:.3g} epochs, "
         f"{result.elapsed_s:.1f} s{', resumed' if result.resumed else ''}) -> {out}"
     )
     _print_metrics("test split", result.metrics["test"])

@@ -324,6 +324,37 @@ class ModelConfig(Section):
     stem: Literal["conv", "resnet", "patch"] = Field("conv", description="custom: stem kind (docs/perception.md).")
     stem_stride: int = Field(2, ge=1, le=8, description="custom: stride of the stem.")
     heading: bool = Field(False, description="Also predict the heading (cos, sin).")
+    window: int = Field(
+        0, ge=0, le=4,
+        description="heatmap: the soft-argmax uses only the locations within this many cells of the heatmap's peak "
+        "(0: the whole map).",
+    )
+
+
+HARD_EFFECTS_DEFAULT: dict[str, Any] = {
+    "occlusion": {"trees": 0.5, "bridges": 0.3},
+    "red_objects": {"near": 0.9},
+    "shadows": {"probability": 0.9},
+}
+
+
+class FreshConfig(Section):
+    """Fresh-image training (``percopt train`` without ``--data``): where the data are spent."""
+
+    hard_share: float = Field(
+        0.25, ge=0, le=1,
+        description="Share of every fresh batch rendered with hard_effects merged over the scene's effects.",
+    )
+    hard_effects: dict[str, Any] = Field(
+        default_factory=lambda: dict(HARD_EFFECTS_DEFAULT),
+        description="Effect parameters (as render.effects) for the hard share: more bridges, canopies, shadows, "
+        "red cars beside the vehicle. Only effects the scene has on are changed.",
+    )
+    mine_share: float = Field(
+        0.0, ge=0, lt=1,
+        description="Share of every batch (either mode) replaced by the highest-loss images seen so far (hard "
+        "example mining); 0: off.",
+    )
 
 
 class TrainConfig(Section):
@@ -342,7 +373,18 @@ class TrainConfig(Section):
     delta: float = Field(0.01, gt=0, lt=1, description="Miscoverage of the conformal bound eps_hat (confidence 1 - delta).")
     augment: bool = Field(True, description="Light photometric augmentation (brightness, contrast, noise).")
     threads: int | None = Field(None, ge=1, description="torch threads; null: the number of cores.")
-    device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="Training device.")
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        "cpu", description="Training device: auto (CUDA when present), cpu or cuda (mixed precision)."
+    )
+    heatmap_loss: float = Field(
+        0.0, ge=0,
+        description="heatmap: weight of a cross-entropy that peaks the heatmap at the true position (0: off).",
+    )
+    calibration: int = Field(
+        20_000, ge=1,
+        description="Fresh-image training: calibration images for eps_hat (delta = 1e-4 needs at least 9,999).",
+    )
+    fresh: FreshConfig = Field(default_factory=FreshConfig, description="Fresh-image training (no --data).")
 
 
 # --------------------------------------------------------------------------- plant / cost / controller
@@ -489,6 +531,11 @@ class PerceptionConfig(Section):
     noise: float = Field(0.0, ge=0, description="noisy: error size, metres (bound or standard deviation).")
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
+    reject_below: float = Field(
+        0.0, ge=0, le=1,
+        description="network: an estimate whose confidence is below this is treated as missing (the step is held).",
+    )
+    device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="network: inference device.")
 
 
 # --------------------------------------------------------------------------- bounds

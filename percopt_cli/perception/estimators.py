@@ -143,22 +143,28 @@ SMALL_BATCH = 16
 
 
 class NetworkEstimator:
-    """The trained network ``p_hat``: camera images -> positions, metres.
+    """The trained network ``p_hat``: camera images -> positions, metres, and a confidence.
 
     ``estimate(images (N, H, W, 3) uint8) -> (N, 2)`` float64 world coordinates, batched
-    (``batch_size`` images per forward pass) under ``torch.inference_mode``. Load with
-    :meth:`load`; ``metrics`` and ``eps_hat`` are those stored in ``model.json``.
+    (``batch_size`` images per forward pass) under ``torch.inference_mode``;
+    ``estimate_with_confidence(images) -> (positions (N, 2), confidence (N,))`` adds how far
+    to trust each estimate, in [0, 1] (:mod:`percopt_cli.perception.confidence`; the
+    closed loop holds its step when it is below ``perception.reject_below``). Load with
+    :meth:`load`; ``metrics`` and ``eps_hat`` are those stored in ``model.json``. Every
+    forward pass goes through :meth:`forward` (one place to plug in another backend).
     """
 
     needs_images = True
 
-    def __init__(self, model, meta: dict, device: str = "cpu", batch_size: int = 1024) -> None:
+    def __init__(self, model, meta: dict, device: str = "cpu", batch_size: int = 1024,
+                 reject_below: float = 0.0) -> None:
         from percopt_cli.world.camera import Camera
 
         self.model = model
         self.meta = meta
         self.device = device
         self.batch_size = int(batch_size)
+        self.reject_below = float(reject_below)
         cam = meta["camera"]
         self.camera = dict(cam)
         self._camera = Camera(size=int(cam["size"]), center=tuple(cam["center"]), extent=float(cam["extent"]))
@@ -166,42 +172,64 @@ class NetworkEstimator:
         self.eps_hat = dict(meta.get("eps_hat", {}))
 
     @classmethod
-    def load(cls, model_dir, cfg=None, device: str = "cpu", batch_size: int = 1024) -> NetworkEstimator:
+    def load(cls, model_dir, cfg=None, device: str | None = None, batch_size: int | None = None) -> NetworkEstimator:
         """Read a model directory (``percopt train``'s output).
 
         Parameters
         ----------
         model_dir : the directory with ``model.json`` and ``model.pt``.
         cfg : an ExperimentConfig; when given, its camera (size, center, extent) and
-            scene must equal the model's, else ModelError names the differing field.
+            scene must equal the model's, else ModelError names the differing field; its
+            ``perception`` section gives the defaults of ``device``, ``batch_size`` and
+            ``reject_below``.
+        device : ``cpu``, ``cuda`` or ``auto`` (default ``perception.device``, else cpu).
 
         Raises
         ------
         ModelError
             Incomplete directory, newer format, unsafe or mismatched weights, a camera or
             scene that differs from ``cfg``.
+        ArgumentError
+            ``perception.device: cuda`` on a machine without CUDA.
         """
         from pathlib import Path
 
         from percopt_cli.perception.model import META_FILE, load_model_dir
+        from percopt_cli.perception.train import resolve_device
 
-        model, meta = load_model_dir(model_dir, device=device)
+        pc = getattr(cfg, "perception", None)
+        where = "perception.device" if device is None else "device"
+        dev = resolve_device(device or (pc.device if pc is not None else "cpu"), where)
+        model, meta = load_model_dir(model_dir, device=dev)
         if cfg is not None:
             check_model_matches(meta, cfg, str(Path(model_dir) / META_FILE))
-        return cls(model, meta, device=device, batch_size=batch_size)
+        bs = batch_size if batch_size is not None else (pc.batch_size if pc is not None else 1024)
+        return cls(model, meta, device=dev, batch_size=bs, reject_below=pc.reject_below if pc is not None else 0.0)
 
-    def estimate(self, observation: np.ndarray) -> np.ndarray:
-        """Positions ``(N, 2)`` metres from camera images ``(N, H, W, 3)`` uint8."""
-        import torch
-
+    def _check(self, observation: np.ndarray) -> np.ndarray:
         images = np.asarray(observation)
         s = self._camera.size
         if images.ndim != 4 or images.shape[1:] != (s, s, 3) or images.dtype != np.uint8:
             raise ValueError(
                 f"expected uint8 images of shape (N, {s}, {s}, 3), got {images.dtype} {list(images.shape)}"
             )
+        return images
+
+    def forward(self, images: np.ndarray) -> dict:
+        """The network's outputs for one batch of uint8 images (the one place inference runs)."""
+        import torch
+
+        x = torch.from_numpy(np.ascontiguousarray(images)).to(self.device)
+        return self.model(x)
+
+    def _run(self, images: np.ndarray, with_confidence: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        import torch
+
+        from percopt_cli.perception.confidence import confidence as confidence_of
+
         n = images.shape[0]
         pixels = np.empty((n, 2), dtype=np.float64)
+        conf = np.empty(n, dtype=np.float64) if with_confidence else None
         # A few images are too little work to share between threads: one thread avoids the
         # synchronization, which on a busy machine costs 100x the computation
         # (docs/performance-train.md). It also makes the result independent of --threads.
@@ -212,12 +240,25 @@ class NetworkEstimator:
         try:
             with torch.inference_mode():
                 for i in range(0, n, self.batch_size):
-                    x = torch.from_numpy(np.ascontiguousarray(images[i:i + self.batch_size])).to(self.device)
-                    pixels[i:i + x.shape[0]] = self.model(x)["pixel"].cpu().numpy()
+                    out = self.forward(images[i:i + self.batch_size])
+                    k = out["pixel"].shape[0]
+                    pixels[i:i + k] = out["pixel"].double().cpu().numpy()
+                    if conf is not None:
+                        conf[i:i + k] = confidence_of(out).double().cpu().numpy()
         finally:
             if single:
                 torch.set_num_threads(threads)
+        return pixels, conf
+
+    def estimate(self, observation: np.ndarray) -> np.ndarray:
+        """Positions ``(N, 2)`` metres from camera images ``(N, H, W, 3)`` uint8."""
+        pixels, _ = self._run(self._check(observation), False)
         return self._camera.pixel_to_world(pixels)
+
+    def estimate_with_confidence(self, observation: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions ``(N, 2)`` metres (as :meth:`estimate`) and a confidence ``(N,)`` in [0, 1]."""
+        pixels, conf = self._run(self._check(observation), True)
+        return self._camera.pixel_to_world(pixels), conf
 
 
 from percopt_cli.perception.centroid import CentroidEstimator  # noqa: E402,F401  (perception.kind: centroid)

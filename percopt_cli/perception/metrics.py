@@ -10,7 +10,19 @@ import math
 
 import numpy as np
 
-__all__ = ["error_summary", "conformal_bound", "position_errors"]
+__all__ = [
+    "error_summary",
+    "tail_summary",
+    "conformal_bound",
+    "conformal_levels",
+    "calibration_needed",
+    "position_errors",
+    "EPS_LEVELS",
+]
+
+EPS_LEVELS = (1e-2, 1e-3, 1e-4)
+"""Miscoverage levels ``delta`` at which ``eps_hat`` is always computed: the certificate's union bound over
+``K`` samples of an episode needs ``K delta`` small (600 samples at 1e-4: 6 %)."""
 
 
 def position_errors(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
@@ -49,6 +61,58 @@ def error_summary(errors_m: np.ndarray, metres_per_pixel: float) -> dict:
         out[f"{k}_m"] = v
     for k, v in stats.items():
         out[f"{k}_px"] = v / metres_per_pixel
+    return out
+
+
+def tail_summary(errors_m: np.ndarray, metres_per_pixel: float) -> dict:
+    """The error distribution's tail: ``n``, mean, p50, p99, p99.9, max (px and m), shares above 1 and 2 px.
+
+    Quantiles are numpy's (linear interpolation between order statistics); with fewer
+    than 1,000 errors p99.9 is interpolated between the last two and says little.
+    """
+    e = np.asarray(errors_m, dtype=np.float64).ravel()
+    out: dict = {"n": int(e.size)}
+    if e.size == 0:
+        return out
+    px = e / metres_per_pixel
+    stats = {"mean": float(px.mean()), "p50": float(np.quantile(px, 0.5)), "p99": float(np.quantile(px, 0.99)),
+             "p99.9": float(np.quantile(px, 0.999)), "max": float(px.max())}
+    for k, v in stats.items():
+        out[f"{k}_px"] = v
+    for k, v in stats.items():
+        out[f"{k}_m"] = v * metres_per_pixel
+    out["share_over_1px"] = float(np.mean(px > 1.0))
+    out["share_over_2px"] = float(np.mean(px > 2.0))
+    return out
+
+
+def calibration_needed(delta: float) -> int:
+    """The fewest calibration residuals for which :func:`conformal_bound` at ``delta`` has a value.
+
+    ``k = ceil((n + 1)(1 - delta)) <= n`` holds from ``n = ceil((1 - delta) / delta)``: 99 at
+    0.01, 999 at 1e-3, 9,999 at 1e-4 (where ``eps_hat`` is then the largest residual).
+    """
+    if not 0 < delta < 1:
+        raise ValueError(f"delta must be in (0, 1) (got {delta})")
+    n = max(1, math.ceil((1 - delta) / delta - 1e-6))
+    while math.ceil((n + 1) * (1 - delta) - 1e-9) > n:  # the exact rule of conformal_bound (float rounding)
+        n += 1
+    while n > 1 and math.ceil(n * (1 - delta) - 1e-9) <= n - 1:
+        n -= 1
+    return n
+
+
+def conformal_levels(residuals: np.ndarray, deltas, metres_per_pixel: float) -> dict:
+    """:func:`conformal_bound` at each ``delta``: ``{"0.0001": {eps_hat_m, eps_hat_px, rank, n_calibration,
+    needed, confidence}, ...}`` (``eps_hat_m`` None where the set is smaller than ``needed``)."""
+    out = {}
+    for d in deltas:
+        b = conformal_bound(residuals, float(d))
+        out[f"{float(d):g}"] = {
+            "delta": float(d), "confidence": b["confidence"], "eps_hat_m": b["eps_hat_m"],
+            "eps_hat_px": b["eps_hat_m"] / metres_per_pixel if b["eps_hat_m"] is not None else None,
+            "rank": b["rank"], "n_calibration": b["n_calibration"], "needed": calibration_needed(float(d)),
+        }
     return out
 
 

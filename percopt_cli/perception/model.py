@@ -64,6 +64,9 @@ class Architecture:
     heading : also predict the heading as ``(cos theta, sin theta)``.
     image_size : input images are ``image_size x image_size``.
     n_classes : number of road cells (``cells`` head only; 0 otherwise).
+    window : ``heatmap`` head: the soft-argmax runs over the ``(2 w + 1)^2`` locations
+        around the heatmap's peak only (0: over the whole map). Absent from model
+        directories written before it existed (read as 0).
     """
 
     head: str
@@ -74,6 +77,7 @@ class Architecture:
     heading: bool = False
     image_size: int = 64
     n_classes: int = 0
+    window: int = 0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -155,6 +159,7 @@ def resolve_architecture(model_cfg, image_size: int, n_classes: int) -> Architec
         stem=spec["stem"],
         stem_stride=int(spec["stem_stride"]),
         heading=bool(model_cfg.heading),
+        window=int(getattr(model_cfg, "window", 0)) if spec["head"] == "heatmap" else 0,
         image_size=int(image_size),
         n_classes=int(n_classes) if spec["head"] == "cells" else 0,
     )
@@ -242,7 +247,12 @@ def _feature_centres(arch: Architecture) -> torch.Tensor:
 
 
 class HeatmapHead(nn.Module):
-    """Spatial soft-argmax with sub-cell offsets: ``p = sum softmax(h)_ij (c_ij + s o_ij)``."""
+    """Spatial soft-argmax with sub-cell offsets: ``p = sum softmax(h)_ij (c_ij + s o_ij)``.
+
+    With ``window = w > 0`` the sum runs over the ``(2 w + 1)^2`` locations around the
+    peak ``argmax h`` only (softmax renormalized there): a second mode elsewhere -- a red
+    car, a bridge's edge -- no longer drags the estimate towards it.
+    """
 
     def __init__(self, arch: Architecture, channels: int) -> None:
         super().__init__()
@@ -250,13 +260,29 @@ class HeatmapHead(nn.Module):
         nn.init.zeros_(self.conv.weight)
         nn.init.zeros_(self.conv.bias)
         self.register_buffer("centres", _feature_centres(arch), persistent=False)
+        n = arch.image_size // arch.stride
+        grid = torch.stack(torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij"), -1).reshape(-1, 2)
+        self.register_buffer("grid", grid, persistent=False)  # (h*w, 2) row, column of each location
         self.stride = float(arch.stride)
+        self.window = int(arch.window)
 
     def forward(self, f: torch.Tensor) -> dict[str, torch.Tensor]:
         out = self.conv(f).flatten(2)  # (N, 3, h*w)
-        p = torch.softmax(out[:, 0], dim=-1)  # (N, h*w)
+        h = out[:, 0]
+        p = torch.softmax(h, dim=-1)  # (N, h*w)
         loc = self.centres.unsqueeze(0) + self.stride * out[:, 1:].transpose(1, 2)  # (N, h*w, 2)
-        return {"pixel": torch.einsum("nk,nkj->nj", p, loc)}
+        # "prob", "loc" and "logits" feed the confidence (perception/confidence.py) and the
+        # heatmap loss (train.heatmap_loss); unused outputs cost nothing
+        res = {"prob": p, "loc": loc, "logits": h}
+        if self.window:
+            peak = self.grid[h.argmax(dim=-1)]  # (N, 2)
+            near = (self.grid.unsqueeze(0) - peak.unsqueeze(1)).abs().amax(-1) <= self.window  # (N, h*w)
+            w = torch.softmax(h.masked_fill(~near, float("-inf")), dim=-1)
+            res["near"] = near
+        else:
+            w = p
+        res["pixel"] = torch.einsum("nk,nkj->nj", w, loc)
+        return res
 
 
 class RegressHead(nn.Module):
@@ -283,7 +309,9 @@ class CellsHead(nn.Module):
 
     def forward(self, f: torch.Tensor) -> dict[str, torch.Tensor]:
         logits = self.fc(f.mean(dim=(2, 3)))
-        return {"pixel": torch.softmax(logits, dim=-1) @ self.cell_pixels, "logits": logits}
+        p = torch.softmax(logits, dim=-1)
+        loc = self.cell_pixels.unsqueeze(0).expand(p.shape[0], -1, -1)
+        return {"pixel": p @ self.cell_pixels, "logits": logits, "prob": p, "loc": loc}
 
 
 STEMS: dict[str, tuple[int, ...]] = {"conv": (1, 2), "resnet": (4,), "patch": (2, 4, 8)}
