@@ -346,3 +346,30 @@ def test_a_windowed_head_ignores_a_far_second_mode():
     assert float(out["prob"][0] @ out["near"][0].float()) == pytest.approx(float(w[0, 5 * 16 + 5]), rel=1e-5)
     head.window = 0  # the global soft-argmax is pulled two fifths of the way to the far mode
     assert float(head(f)["pixel"][0, 0]) > 30
+
+
+def test_tail_summary_matches_numpy_quantiles_and_shares():
+    from percopt_cli.perception.metrics import tail_summary
+
+    rng = np.random.default_rng(5)
+    px = rng.gamma(1.5, 0.3, 5000)
+    px[:7] = [2.5, 3.0, 10.0, 1.5, 1.2, 2.01, 0.999]
+    t = tail_summary(px * 0.03125, 0.03125)
+    assert t["n"] == 5000 and t["max_px"] == pytest.approx(10.0)
+    assert t["p99.9_px"] == pytest.approx(np.quantile(px, 0.999)) and t["p50_px"] == pytest.approx(np.median(px))
+    assert t["share_over_2px"] == pytest.approx(np.mean(px > 2)) and t["share_over_1px"] == pytest.approx(np.mean(px > 1))
+    assert t["p99_m"] == pytest.approx(np.quantile(px, 0.99) * 0.03125)
+    assert tail_summary(np.zeros(0), 1.0) == {"n": 0}
+
+
+def test_calibration_needed_is_the_smallest_set_with_a_conformal_rank():
+    from percopt_cli.perception.metrics import calibration_needed, conformal_levels
+
+    assert [calibration_needed(d) for d in (0.1, 0.05, 0.01, 1e-3, 1e-4)] == [9, 19, 99, 999, 9999]
+    for d in (0.3, 0.07, 0.013, 0.0023, 1e-4):
+        n = calibration_needed(d)
+        assert conformal_bound(np.arange(n, dtype=float), d)["eps_hat_m"] is not None
+        assert conformal_bound(np.arange(n - 1, dtype=float), d)["eps_hat_m"] is None
+    lv = conformal_levels(np.arange(1, 1001, dtype=float) * 0.01, [1e-2, 1e-3, 1e-4], 0.01)
+    assert lv["0.01"]["eps_hat_px"] == pytest.approx(991) and lv["0.001"]["eps_hat_px"] == pytest.approx(1000)
+    assert lv["0.0001"]["eps_hat_m"] is None and lv["0.0001"]["needed"] == 9999

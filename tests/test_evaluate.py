@@ -1,0 +1,60 @@
+"""perception/evaluate.py and figures.py: the worst images kept while streaming, the confidence trade-off, the PNGs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from percopt_cli.perception.evaluate import SetResult, _keep_worst, reject_summary, tradeoff
+
+
+def test_the_worst_images_kept_while_streaming_are_the_global_worst():
+    rng = np.random.default_rng(0)
+    err = rng.gamma(1.0, 1.0, 1000)
+    err[[5, 500, 999]] = 50.0  # ties: the earlier image first
+    images = np.arange(1000, dtype=np.uint8)[:, None, None, None].repeat(2, 1)
+    best = (np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 2, 1, 1), np.uint8))
+    for i in range(0, 1000, 128):
+        best = _keep_worst(best, images[i:i + 128], err[i:i + 128], i, 25)
+    want = np.lexsort((np.arange(1000), -err))[:25]
+    np.testing.assert_array_equal(best[1], want)
+    np.testing.assert_array_equal(best[2][:, 0, 0, 0], want.astype(np.uint8))
+    assert best[1][:3].tolist() == [5, 500, 999]
+
+
+def test_tradeoff_rejects_the_least_confident_first():
+    err = np.array([0.1, 0.2, 5.0, 0.3, 9.0, 0.4, 0.2, 0.1, 0.3, 0.2])
+    conf = np.array([0.9, 0.8, 0.1, 0.7, 0.05, 0.9, 0.95, 0.8, 0.6, 0.99])
+    rows = tradeoff(err, conf, shares=(0.0, 0.1, 0.2))
+    assert rows[0]["rejected_share"] == 0 and rows[0]["max_px"] == 9.0
+    assert rows[1]["threshold"] == 0.1 and rows[1]["rejected_share"] == pytest.approx(0.1) and rows[1]["max_px"] == 5.0
+    assert rows[2]["rejected_share"] == pytest.approx(0.2) and rows[2]["max_px"] == 0.4
+    r = reject_summary(err, conf, 0.5)
+    assert r["accepted"] == 8 and r["accepted_over_2px"] == 0 and r["rejected_over_2px"] == 2
+    assert r["p99.9_px"] == pytest.approx(np.quantile(err[conf >= 0.5], 0.999))
+
+
+def test_the_figures_are_pngs(tmp_path):
+    from percopt_cli.perception.evaluate import summarize
+    from percopt_cli.perception.figures import errors_histogram, tradeoff_figure, worst_montage
+
+    rng = np.random.default_rng(1)
+    n = 300
+    true = rng.uniform(5, 59, (n, 2))
+    est = true + rng.normal(0, 0.3, (n, 2))
+    est[:3] += 20
+    conf = rng.uniform(0, 1, n)
+    err_m = np.linalg.norm(est - true, axis=1) * 0.03125
+    worst = np.argsort(-err_m)[:25]
+    res = SetResult(name="synthetic", errors_m=err_m, positions=true * 0.03125, true_px=true, est_px=est,
+                    confidence=conf, worst_images=rng.integers(0, 255, (25, 64, 64, 3), dtype=np.uint8),
+                    worst_index=worst)
+    summarize(res, 0.03125, 0.01, None, 0.2)
+    assert res.summary["tail"]["max_px"] == pytest.approx(float(np.linalg.norm(est - true, axis=1).max()))
+    for f, args in ((errors_histogram, ()), (worst_montage, ()), (tradeoff_figure, (0.2,))):
+        path = tmp_path / f"{f.__name__}.png"
+        f(path, [res], *args)
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        again = tmp_path / "again.png"
+        f(again, [res], *args)
+        assert again.read_bytes() == path.read_bytes()  # no timestamp: the same bytes
