@@ -96,6 +96,7 @@ model:
   stem: conv
   stem_stride: 2
   heading: false
+  window: 1           # soft-argmax over the 3x3 heatmap cells around the peak (docs/perception.md)
 
 train:
   epochs: null
@@ -109,6 +110,8 @@ train:
   augment: true
   threads: null
   device: cpu
+  heatmap_loss: 0.5    # cross-entropy that peaks the heatmap at the true position
+  calibration: 20000   # fresh-image training: calibration images (delta 1e-4 needs 9,999)
 
 plant:
   kind: unicycle
@@ -146,7 +149,7 @@ simulation:
   log_images: true
   log_episodes: 4
 
-perception: {kind: exact, noise: 0.0, noise_kind: bounded, batch_size: 1024}
+perception: {kind: exact, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.1, device: cpu}
 
 bounds:
   variant: corrected

@@ -98,7 +98,7 @@ def test_network_estimator_load_refuses_a_newer_model_format(tmp_path):
         NetworkEstimator.load(tmp_path, cfg)
 
 
-def test_estimate_with_confidence_keeps_the_estimate_and_adds_the_peak_mass(tmp_path):
+def test_estimate_with_confidence_keeps_the_estimate_and_adds_mass_times_consistency(tmp_path):
     cfg = load_config(None, ["camera.size=32", "perception.reject_below=0.3"])
     model = _model_dir(tmp_path, cfg)
     est = NetworkEstimator.load(tmp_path, cfg, batch_size=7)
@@ -107,15 +107,29 @@ def test_estimate_with_confidence_keeps_the_estimate_and_adds_the_peak_mass(tmp_
     pos, conf = est.estimate_with_confidence(images)
     np.testing.assert_array_equal(pos, est.estimate(images))
     assert conf.shape == (20,) and ((conf >= 0) & (conf <= 1)).all()
-    # the confidence is the soft-argmax weight within RADIUS_PX of the estimate, computed independently here
-    from percopt_cli.perception.confidence import RADIUS_PX
+    # independently: the weight within RADIUS_PX of the estimate, times exp(-d / 1 px), d the
+    # disagreement with the network on the image moved 2 px right and down (edges repeated)
+    from percopt_cli.perception.confidence import CONSISTENCY_PX, RADIUS_PX
 
+    moved = np.pad(images, ((0, 0), (2, 0), (2, 0), (0, 0)), mode="edge")[:, :32, :32]
     with torch.no_grad():
         out = model(torch.from_numpy(images))
+        out2 = model(torch.from_numpy(np.ascontiguousarray(moved)))
     d = torch.linalg.norm(out["loc"] - out["pixel"][:, None], dim=-1)
-    want = (out["prob"] * (d <= RADIUS_PX)).sum(-1).double().numpy()
-    np.testing.assert_allclose(conf, want, rtol=1e-6, atol=1e-9)
+    mass = (out["prob"] * (d <= RADIUS_PX)).sum(-1).double().numpy()
+    dis = np.linalg.norm(out["pixel"].double().numpy() - (out2["pixel"].double().numpy() - 2), axis=1)
+    np.testing.assert_allclose(conf, mass * np.exp(-dis / CONSISTENCY_PX), rtol=2e-5, atol=1e-8)  # batches of 7 vs 20
     assert conf.std() > 0  # it depends on the image
+
+
+def test_the_second_view_moves_the_content_by_the_shift():
+    from percopt_cli.perception.confidence import shifted
+
+    x = np.random.default_rng(0).integers(0, 256, (3, 10, 12, 3), dtype=np.uint8)
+    y = shifted(x, 2)
+    np.testing.assert_array_equal(y[:, 2:, 2:], x[:, :-2, :-2])
+    np.testing.assert_array_equal(y[:, :2, 2:], np.repeat(x[:, :1, :-2], 2, axis=1))
+    np.testing.assert_array_equal(y[:, 2:, :2], np.repeat(x[:, :-2, :1], 2, axis=2))
 
 
 def test_a_windowed_model_reports_the_mass_in_its_window(tmp_path):
@@ -128,13 +142,17 @@ def test_a_windowed_model_reports_the_mass_in_its_window(tmp_path):
     est = NetworkEstimator.load(tmp_path)
     images = np.random.default_rng(4).integers(0, 256, (9, 32, 32, 3), dtype=np.uint8)
     _, conf = est.estimate_with_confidence(images)
+    from percopt_cli.perception.confidence import shifted
+
     with torch.no_grad():
         out = model.eval()(torch.from_numpy(images))
+        out2 = model(torch.from_numpy(shifted(images, 2)))
     p = out["prob"].numpy()
-    peak = p.reshape(9, 8, 8).reshape(9, -1).argmax(1)
+    peak = p.argmax(1)
     r, c = peak // 8, peak % 8
-    want = [p[i].reshape(8, 8)[max(0, r[i] - 1):r[i] + 2, max(0, c[i] - 1):c[i] + 2].sum() for i in range(9)]
-    np.testing.assert_allclose(conf, want, rtol=1e-5)
+    mass = np.array([p[i].reshape(8, 8)[max(0, r[i] - 1):r[i] + 2, max(0, c[i] - 1):c[i] + 2].sum() for i in range(9)])
+    dis = np.linalg.norm(out["pixel"].double().numpy() - out2["pixel"].double().numpy() + 2, axis=1)
+    np.testing.assert_allclose(conf, mass * np.exp(-dis), rtol=1e-5)
 
 
 def test_the_estimator_device_comes_from_the_config_and_cuda_without_cuda_is_refused(tmp_path):

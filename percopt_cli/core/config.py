@@ -325,7 +325,7 @@ class ModelConfig(Section):
     stem_stride: int = Field(2, ge=1, le=8, description="custom: stride of the stem.")
     heading: bool = Field(False, description="Also predict the heading (cos, sin).")
     window: int = Field(
-        0, ge=0, le=4,
+        1, ge=0, le=4,
         description="heatmap: the soft-argmax uses only the locations within this many cells of the heatmap's peak "
         "(0: the whole map).",
     )
@@ -377,7 +377,7 @@ class TrainConfig(Section):
         "cpu", description="Training device: auto (CUDA when present), cpu or cuda (mixed precision)."
     )
     heatmap_loss: float = Field(
-        0.0, ge=0,
+        0.5, ge=0,
         description="heatmap: weight of a cross-entropy that peaks the heatmap at the true position (0: off).",
     )
     calibration: int = Field(
@@ -532,7 +532,7 @@ class PerceptionConfig(Section):
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
     reject_below: float = Field(
-        0.0, ge=0, le=1,
+        0.1, ge=0, le=1,
         description="network: an estimate whose confidence is below this is treated as missing (the step is held).",
     )
     device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="network: inference device.")

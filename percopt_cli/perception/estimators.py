@@ -148,8 +148,10 @@ class NetworkEstimator:
     ``estimate(images (N, H, W, 3) uint8) -> (N, 2)`` float64 world coordinates, batched
     (``batch_size`` images per forward pass) under ``torch.inference_mode``;
     ``estimate_with_confidence(images) -> (positions (N, 2), confidence (N,))`` adds how far
-    to trust each estimate, in [0, 1] (:mod:`percopt_cli.perception.confidence`; the
-    closed loop holds its step when it is below ``perception.reject_below``). Load with
+    to trust each estimate, in [0, 1] (:mod:`percopt_cli.perception.confidence`: the
+    heatmap's mass at the estimate and the agreement with a second, shifted view, so it
+    costs a second forward pass; the closed loop holds its step when it is below
+    ``perception.reject_below``). Load with
     :meth:`load`; ``metrics`` and ``eps_hat`` are those stored in ``model.json``. Every
     forward pass goes through :meth:`forward` (one place to plug in another backend).
     """
@@ -225,7 +227,7 @@ class NetworkEstimator:
     def _run(self, images: np.ndarray, with_confidence: bool) -> tuple[np.ndarray, np.ndarray | None]:
         import torch
 
-        from percopt_cli.perception.confidence import confidence as confidence_of
+        from percopt_cli.perception.confidence import combine, shifted, view_shift
 
         n = images.shape[0]
         pixels = np.empty((n, 2), dtype=np.float64)
@@ -240,11 +242,13 @@ class NetworkEstimator:
         try:
             with torch.inference_mode():
                 for i in range(0, n, self.batch_size):
-                    out = self.forward(images[i:i + self.batch_size])
+                    chunk = images[i:i + self.batch_size]
+                    out = self.forward(chunk)
                     k = out["pixel"].shape[0]
                     pixels[i:i + k] = out["pixel"].double().cpu().numpy()
-                    if conf is not None:
-                        conf[i:i + k] = confidence_of(out).double().cpu().numpy()
+                    if conf is not None:  # the second view (confidence.py): the image shifted by s px
+                        s = view_shift(self.model.arch)
+                        conf[i:i + k] = combine(out, self.forward(shifted(chunk, s)), s).cpu().numpy()
         finally:
             if single:
                 torch.set_num_threads(threads)
