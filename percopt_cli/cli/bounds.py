@@ -16,19 +16,20 @@ from percopt_cli.control.bounds import VARIANTS, BoundReport, compare_with_log, 
 from percopt_cli.core.atomic import atomic_file
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError, DataError, PercoptError, Verdict
+from percopt_cli.runs.experiment import Experiment
 
 DeriveOpt = Annotated[bool, typer.Option("--derive", help="Derive the constants the config leaves out from the plant, cost, perception and schedule.")]
 VariantOpt = Annotated[
     Optional[str],
-    typer.Option("--variant", help="printed | corrected | tight | all (default: bounds.variant, itself 'corrected')."),
+    typer.Option("--variant", metavar="NAME", help="printed | corrected | tight | all (default: bounds.variant, itself 'corrected')."),
 ]
 LogOpt = Annotated[
     Optional[Path],
-    typer.Option("--log", help="RUN_DIR/run.mcap of percopt simulate: compare its |z_k| with the bound; writes bounds.png next to it."),
+    typer.Option("--log", metavar="RUN.mcap", help="RUN_DIR/run.mcap of percopt simulate: compare its |z_k| with the bound; writes bounds.png next to it."),
 ]
-ModelOpt = Annotated[Optional[Path], typer.Option("--model", help="Model directory: eps is its model.json eps_hat.")]
+ModelOpt = Annotated[Optional[Path], typer.Option("--model", metavar="DIR", help="Model directory: eps is its model.json eps_hat.")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print one JSON object instead of tables.")]
-KOpt = Annotated[Optional[int], typer.Option("--k", min=0, help="Length of the bound sequence (default: bounds.k).")]
+KOpt = Annotated[Optional[int], typer.Option("--k", metavar="K", min=0, help="Length of the bound sequence (default: bounds.k).")]
 
 
 def read_log(path: Path) -> dict[str, np.ndarray]:
@@ -205,7 +206,8 @@ def main(
     if model is not None and not Path(model).is_dir():
         raise ArgumentError(f"--model {model}: not a directory; pass a model directory written by percopt train")
     arrays = read_log(log) if log is not None else None
-    inputs = resolve_inputs(cfg, derive=derive, model_dir=model, log=arrays)
+    exp = Experiment.from_config(cfg, model_dir=model)
+    inputs = resolve_inputs(exp.loop, cfg.bounds, cfg.perception, derive=derive, model_dir=model, log=arrays)
     k_seq = cfg.bounds.k if k is None else k
     if arrays is not None:
         k_seq = max(k_seq, arrays["z_norm"].shape[1] - 1)

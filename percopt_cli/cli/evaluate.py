@@ -77,26 +77,29 @@ def _sets(meta: dict, ds, model_dir: Path, fresh: int, seed: int):
 
 @handle_errors
 def main(
-    model_dir: Annotated[Path, typer.Argument(help="Model directory (from `percopt train`).", show_default=False)],
+    model_dir: Annotated[Path, typer.Argument(help="Model directory (from `percopt train`).", show_default=False,
+                                              metavar="MODEL_DIR")],
     data: Annotated[
-        Optional[Path], typer.Option("--data", help="Dataset directory to evaluate on (the held-out split of the "
-                                     "model's own dataset, else every image).", show_default=False)
+        Optional[Path], typer.Option("--data", metavar="DIR", help="Dataset directory to evaluate on (the held-out "
+                                     "split of the model's own dataset, else every image).", show_default=False)
     ] = None,
-    fresh: Annotated[int, typer.Option("--fresh", min=0, help="Also evaluate on this many fresh images rendered "
-                                       "from the model's scene (0: none).")] = FRESH_DEFAULT,
-    seed: Annotated[int, typer.Option("--seed", help="Seed of the fresh images (a stream no training uses).")] = 0,
+    fresh: Annotated[int, typer.Option("--fresh", metavar="N", min=0, help="Also evaluate on this many fresh images "
+                                       "rendered from the model's scene (0: none).")] = FRESH_DEFAULT,
+    seed: Annotated[int, typer.Option("--seed", metavar="SEED", help="Seed of the fresh images (a stream no training "
+                                      "uses).")] = 0,
     out: Annotated[
-        Optional[Path], typer.Option("--out", help="Write evaluation.json and the figures into this directory.")
+        Optional[Path], typer.Option("--out", metavar="DIR", help="Write evaluation.json and the figures into this "
+                                     "directory.")
     ] = None,
     delta: Annotated[
-        Optional[float], typer.Option("--delta", min=1e-9, max=0.999999, help="Miscoverage of eps_hat (default: the model's).")
+        Optional[float], typer.Option("--delta", metavar="DELTA", min=1e-9, max=0.999999, help="Miscoverage of eps_hat (default: the model's).")
     ] = None,
     reject_below: Annotated[
-        Optional[float], typer.Option("--reject-below", help="Confidence threshold to report (default: "
+        Optional[float], typer.Option("--reject-below", metavar="C", help="Confidence threshold to report (default: "
                                       "perception.reject_below's default).")
     ] = None,
-    batch_size: Annotated[int, typer.Option("--batch-size", min=1, help="Inference batch size.")] = 1024,
-    device: Annotated[Optional[str], typer.Option("--device", help="auto, cpu or cuda (default cpu).")] = None,
+    batch_size: Annotated[int, typer.Option("--batch-size", metavar="N", min=1, help="Inference batch size.")] = 1024,
+    device: Annotated[Optional[str], typer.Option("--device", metavar="DEVICE", help="auto, cpu or cuda (default cpu).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     force: ForceOpt = False,
     threads: ThreadsOpt = None,

@@ -14,6 +14,7 @@ from rich.table import Table
 from percopt_cli.cli.common import (
     ConfigArg,
     ForceOpt,
+    JsonOpt,
     SeedOpt,
     SetOpt,
     ThreadsOpt,
@@ -29,12 +30,12 @@ from percopt_cli.core.errors import ArgumentError
 
 ModelOpt = Annotated[
     Optional[Path],
-    typer.Option("--model", help="Model directory written by percopt train (needed by perception.kind: network)."),
+    typer.Option("--model", metavar="DIR", help="Model directory written by percopt train (needed by perception.kind: network)."),
 ]
-OutOpt = Annotated[Path, typer.Option("--out", help="Run directory to write (must not exist unless --force).")]
+OutOpt = Annotated[Path, typer.Option("--out", metavar="DIR", help="Run directory to write (must not exist unless --force).")]
 EpisodesOpt = Annotated[
     Optional[int],
-    typer.Option("--episodes", help="Episodes simulated as one batch (replaces simulation.episodes)."),
+    typer.Option("--episodes", metavar="N", help="Episodes simulated as one batch (replaces simulation.episodes)."),
 ]
 
 
@@ -55,10 +56,10 @@ def summary_table(summary: dict, title: str) -> Table:
     """A rich table of the aggregated summary: one row per loop.
 
     Columns: episodes ``E``, how many ended ok, the largest final ``|z_k|`` and ``max |z_k|``
-    over episodes, the mean RMS ``|r - r*|``, the smallest clearance, the faults."""
+    over episodes, the mean RMS ``|r - r*|``, the smallest clearance, the faults and the held steps."""
     table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
     table.add_column("loop", no_wrap=True, min_width=10)
-    for col in ("E", "ok", "|z| end", "|z| max", "rms err", "min clear", "faults"):
+    for col in ("E", "ok", "|z| end", "|z| max", "rms err", "min clear", "faults", "held"):
         table.add_column(col, justify="right", no_wrap=True)
 
     def f(v):
@@ -68,7 +69,8 @@ def summary_table(summary: dict, title: str) -> Table:
         agg = loop["aggregate"]
         clear = [v for v in agg["min_clearance"].values() if v is not None]
         table.add_row(label, str(agg["episodes"]), str(agg["ok"]), f(agg["final_z"]["max"]), f(agg["max_z"]["max"]),
-                      f(agg["r_err_rms"]["mean"]), f(min(clear) if clear else None), str(agg["faults"]))
+                      f(agg["r_err_rms"]["mean"]), f(min(clear) if clear else None), str(agg["faults"]),
+                      str(agg.get("held", 0)))
     return table
 
 
@@ -85,12 +87,16 @@ def print_statuses(summary: dict) -> None:
             err_console.print(f"{label}: {len(bad) - 10} more episodes did not end ok", markup=False)
 
 
-def finish(summary: dict, title: str, wrote: str) -> None:
-    """Print the summary table and what was written; exit 1 when an episode did not end ok."""
+def finish(summary: dict, title: str, wrote: str, as_json: bool = False, out: Path | None = None) -> None:
+    """Print the summary table (or, with ``as_json``, the summary as JSON) and what was written;
+    exit 1 when an episode did not end ok."""
     from percopt_cli.runs.report import diverged
 
-    console.print(summary_table(summary, title))
-    typer.echo(wrote)
+    if as_json:
+        typer.echo(json.dumps({"out": str(out) if out is not None else None, **summary}, indent=2, allow_nan=False))
+    else:
+        console.print(summary_table(summary, title))
+        typer.echo(wrote)
     bad = diverged(summary)
     if bad:
         print_statuses(summary)
@@ -108,6 +114,7 @@ def main(
     seed: SeedOpt = None,
     force: ForceOpt = False,
     threads: ThreadsOpt = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Run the closed loop with perception and its perfect-state twin; write run.mcap,
     summary.json, trajectory.png and error.png into RUN_DIR.
@@ -117,6 +124,7 @@ def main(
     """
     from percopt_cli.io.runlog import write_run
     from percopt_cli.runs import simulate as sim
+    from percopt_cli.runs.experiment import Experiment
     from percopt_cli.runs.report import summarize, write_figures
 
     overrides = list(set_ or [])
@@ -133,19 +141,19 @@ def main(
     if model is not None and not model.is_dir():
         raise ArgumentError(f"--model {model}: no such directory")
     set_threads(threads)
-    sim.validate_setup(cfg)  # bad input is reported before any progress bar is drawn
-    estimator = sim.make_estimator(cfg, model_dir=model)
+    exp = Experiment.from_config(cfg, model_dir=model)
+    exp.estimator  # noqa: B018 - bad input (setup, model) is reported before any progress bar is drawn
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
     # run_experiment advances once per sample of each loop: 2 (K + 1) in all.
     with progress_bar("simulate", total=2 * (cfg.simulation.horizon + 1), unit="samples") as advance:
-        run = sim.run_experiment(cfg, estimator, progress=advance, keep_images=keep_images)
+        run = sim.run_experiment(exp, progress=advance, keep_images=keep_images)
     summary = summarize(run)
     with atomic_dir(out, force=force) as tmp:
         with progress_bar("log", total=run.perception.samples, unit="samples") as advance:
             write_run(tmp / "run.mcap", run, cfg, model_hash=model_hash(model), progress=advance)
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        write_figures(run, cfg, tmp)
+        write_figures(run, exp, tmp)
     finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
                     f"{run.perception.samples - 1} samples of tau = {cfg.simulation.tau} s",
-           f"wrote {out}/run.mcap, summary.json, trajectory.png, error.png")
+           f"wrote {out}/run.mcap, summary.json, trajectory.png, error.png", as_json=as_json, out=out)

@@ -28,10 +28,10 @@ from percopt_cli.core.errors import ArgumentError
 
 DataOpt = Annotated[
     Optional[Path],
-    typer.Option("--data", help="Dataset directory (from `percopt gen-data`); without it, fresh images are rendered "
-                 "from the config as training goes.", show_default=False),
+    typer.Option("--data", metavar="DIR", help="Dataset directory (from `percopt gen-data`); without it, fresh images "
+                 "are rendered from the config as training goes.", show_default=False),
 ]
-OutOpt = Annotated[Path, typer.Option("--out", help="Model directory to write.", show_default=False)]
+OutOpt = Annotated[Path, typer.Option("--out", metavar="DIR", help="Model directory to write.", show_default=False)]
 
 
 def _print_metrics(title: str, m: dict) -> None:
@@ -63,9 +63,9 @@ def main(
     config: ConfigArg,
     out: OutOpt,
     data: DataOpt = None,
-    budget: Annotated[Optional[str], typer.Option("--budget", help="Wall-clock training budget: 90s, 5m, 1h.")] = None,
-    epochs: Annotated[Optional[int], typer.Option("--epochs", min=1, help="Train this many epochs (deterministic).")] = None,
-    device: Annotated[Optional[str], typer.Option("--device", help="auto, cpu or cuda (default: train.device).")] = None,
+    budget: Annotated[Optional[str], typer.Option("--budget", metavar="DURATION", help="Wall-clock training budget: 90s, 5m, 1h.")] = None,
+    epochs: Annotated[Optional[int], typer.Option("--epochs", metavar="N", min=1, help="Train this many epochs (deterministic).")] = None,
+    device: Annotated[Optional[str], typer.Option("--device", metavar="DEVICE", help="auto, cpu or cuda (default: train.device).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted run from its checkpoint.")] = False,
     set_: SetOpt = None,
     seed: SeedOpt = None,

@@ -501,12 +501,11 @@ def warnings_off() -> Iterator[None]:
 
 def _simulate_point(cfg: ExperimentConfig, sim: dict[str, Any]) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     from percopt_cli.runs import simulate as simulate_mod
+    from percopt_cli.runs.experiment import Experiment
 
-    if not hasattr(simulate_mod, "simulate"):
-        raise PercoptError("the closed-loop simulator is not available in this build (percopt_cli.runs.simulate.simulate)")
     model = Path(sim["model"]) if sim.get("model") else None
-    estimator = simulate_mod.make_estimator(cfg, model) if model else simulate_mod.make_estimator(cfg)
-    traj = simulate_mod.simulate(cfg, estimator, episodes=sim.get("episodes"), keep_images=0, keep_dense=False)
+    exp = Experiment.from_config(cfg, model_dir=model)
+    traj = simulate_mod.simulate(exp, episodes=sim.get("episodes"), keep_images=0, keep_dense=False)
     metrics = trajectory_metrics(traj.z_norm, traj.r_err, traj.alive, traj.fault, traj.status)
     return metrics, {"z_norm": np.asarray(traj.z_norm, dtype=np.float64), "u_star": np.asarray(traj.u_star)}
 
@@ -522,8 +521,11 @@ def _bounds_point(cfg: ExperimentConfig, bnd: dict[str, Any], log: dict[str, np.
     from percopt_cli.control import bounds as bounds_mod
 
     k = cfg.bounds.k if log is None else max(cfg.bounds.k, log["z_norm"].shape[1] - 1)
-    inp = bounds_mod.resolve_inputs(cfg, derive=bool(bnd.get("derive", True)),
-                                    model_dir=Path(model) if model else None, log=log)
+    from percopt_cli.control.loop import ControlLoop
+
+    inp = bounds_mod.resolve_inputs(ControlLoop.from_config(cfg), cfg.bounds, cfg.perception,
+                                    derive=bool(bnd.get("derive", True)), model_dir=Path(model) if model else None,
+                                    log=log)
     rep = bounds_mod.compute_report(inp, variant="all", k=k)
     out: dict[str, Any] = {}
     for variant in BOUND_VARIANTS:
