@@ -144,6 +144,15 @@ def test_shipped_configs_point_at_the_committed_schema_and_it_is_current():
         first = path.read_text().splitlines()[0]
         assert first == "# yaml-language-server: $schema=schema.json", f"{path.name}: first line is {first!r}"
         load_config(path)
+    from percopt_cli.runs.sweep import load_sweep
+
+    res = CliRunner().invoke(app, ["config", "schema", "--sweep"])
+    committed = (ROOT / "configs" / "sweep-schema.json").read_text()
+    assert json.loads(committed) == json.loads(res.stdout), "configs/sweep-schema.json is stale: run `make schema`"
+    for path in sorted((ROOT / "configs" / "sweeps").glob("*.yaml")):
+        first = path.read_text().splitlines()[0]
+        assert first == "# yaml-language-server: $schema=../sweep-schema.json", f"{path.name}: first line is {first!r}"
+        load_sweep(path)
 
 
 def test_an_empty_file_is_an_error_not_the_defaults(tmp_path):
@@ -172,3 +181,7 @@ def test_a_model_preset_fills_its_fields_and_a_conflicting_field_is_an_error(tmp
     # the resolved section loads back to itself
     again = load_config(_write(tmp_path, config_to_yaml(cfg)))
     assert config_to_dict(again) == config_to_dict(cfg)
+    # --set model.preset on a printed config replaces the architecture it spells out
+    printed = _write(tmp_path, config_to_yaml(cfg))
+    assert config_to_dict(load_config(printed, ["model.preset=tiny"])) == config_to_dict(tiny)
+    assert load_config(printed, ["model.preset=custom", "model.width=24"]).model.width == 24

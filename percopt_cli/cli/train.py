@@ -7,6 +7,7 @@ no dataset written first); with it, a dataset of ``percopt gen-data`` is read.
 from __future__ import annotations
 
 import contextlib
+import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -15,6 +16,7 @@ import typer
 from percopt_cli.cli.common import (
     ConfigArg,
     ForceOpt,
+    JsonOpt,
     SeedOpt,
     SetOpt,
     ThreadsOpt,
@@ -32,6 +34,15 @@ DataOpt = Annotated[
                  "are rendered from the config as training goes.", show_default=False),
 ]
 OutOpt = Annotated[Path, typer.Option("--out", metavar="DIR", help="Model directory to write.", show_default=False)]
+
+
+def train_summary(result, out: Path, data: Path | None) -> dict:
+    """``train --json``: what was trained, on what, for how long, and its held-out errors and eps."""
+    return {"out": str(out), "architecture": result.architecture.to_dict(),
+            "training_data": str(data) if data is not None else "fresh images",
+            "steps": result.steps, "epochs": result.epochs, "stopped_by": result.stopped_by,
+            "elapsed_s": result.elapsed_s, "resumed": result.resumed, "metrics": result.metrics,
+            "eps_hat": result.eps_hat, "eps_levels": result.eps_levels}
 
 
 def _print_metrics(title: str, m: dict) -> None:
@@ -72,6 +83,7 @@ def main(
     force: ForceOpt = False,
     threads: ThreadsOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    as_json: JsonOpt = False,
 ) -> None:
     """Train p_hat (images -> position) on fresh images or a dataset; write model.pt, model.json, train.mcap."""
     from percopt_cli.core.atomic import check_output_path
@@ -133,6 +145,9 @@ def main(
                 state["workdir"] = workdir
                 result = Trainer(cfg, source, workdir, epochs=epochs, budget_s=budget_s, device=dev,
                                  progress=progress).fit()
+                from percopt_cli.io.trainlog import train_log_metadata, write_train_log
+
+                write_train_log(workdir / "train.mcap", result.history, metadata=train_log_metadata(result, ds))
         except KeyboardInterrupt:
             stack.close()
             where = state.get("workdir")
@@ -142,6 +157,9 @@ def main(
             )
             raise typer.Exit(130) from None
 
+    if as_json:
+        typer.echo(json.dumps(train_summary(result, out, data), indent=2, allow_nan=False))
+        return
     console.print(
         f"trained {result.architecture.head} model on {'fresh images' if ds is None else data} "
         f"({result.steps} steps, {result.epochs:.3g} epochs, "

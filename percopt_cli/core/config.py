@@ -527,10 +527,19 @@ class CostConfig(Section):
     """psi_k(r) = 1/2 |r - r_d,k|^2 - lambda_k sum_i log(b_i - a_i^T r), lambda_k = lambda0 exp(-gamma k)."""
 
     phi: PhiConfig = Field(default_factory=PhiConfig, description="The input cost phi_k.")
-    lambda0: float = Field(0.002, ge=0, description="Barrier weight at k = 0, m^2 (paper: 1, in its unknown map units; see docs/dynamics.md).")
+    lambda0: float = Field(0.002, ge=0, description="Barrier weight at k = 0, in the map units of cost.units (m^2 when units is 1; the paper: 1 in image pixels, see docs/paper.md).")
     gamma: float = Field(0.002, ge=0, description="Decay rate of the barrier weight per sample (paper: 0.1; see docs/dynamics.md).")
     safety: float = Field(0.02, ge=0, description="Safety distance added to the vehicle half-size, metres.")
     barrier: bool = Field(True, description="Include the obstacle log-barrier.")
+    units: float = Field(
+        1.0, gt=0, description="Map units per metre in which psi_k is stated (1: metres; the paper's map: image "
+        "pixels, camera.size / camera.extent). Algorithm 1 and u*_k with every length in these units are the "
+        "metre problem with the barrier weight lambda_k / units^2 (docs/paper.md).")
+
+    @field_validator("units")
+    @classmethod
+    def _finite_units(cls, v: float) -> float:
+        return _finite(v)
 
 
 class UcConfig(Section):
@@ -636,6 +645,19 @@ class BoundConstants(Section):
     drift: float | None = Field(None, description="sup_k |u*_{k+1} - u*_k|.")
     eps: float | None = Field(None, description="Perception error bound eps_hat + eps_bar, metres.")
     z0: float | None = Field(None, description="Initial error |z_0|.")
+    l_F: float | None = Field(None, description="Lipschitz constant of r_hat -> grad psi(r; F(r_hat)) (0 without obstacles).")
+    l_self: float | None = Field(None, description="Lipschitz constant of r -> grad psi(r; F(r)) (default l_x).")
+    jump: float | None = Field(None, description="Largest jump of grad psi(r; F(r)) (an enclosure's medial axis; default 0).")
+
+
+class EpsBoundConfig(Section):
+    """In what sense the perception bound eps holds (docs/theory.md)."""
+
+    kind: Literal["sup", "conformal"] = Field(
+        "sup", description="sup: a supremum (by hand, the estimator's, or the largest error over a model's calibration "
+                           "set); conformal: a split-conformal eps_hat at level 1 - delta per sample.")
+    delta: float | None = Field(None, gt=0, lt=1, description="conformal: the per-sample miscoverage (default: the "
+                                                            "model's train.delta); model.json must have eps_hat at it.")
 
 
 class BoundsConfig(Section):
@@ -643,7 +665,9 @@ class BoundsConfig(Section):
 
     variant: Literal["printed", "corrected", "tight", "all"] = Field("corrected", description="Bound to report.")
     constants: BoundConstants = Field(default_factory=BoundConstants, description="Explicit constants.")
-    delta: float = Field(0.05, gt=0, description="unicycle derivation: minimum distance to every constraint, metres.")
+    eps: EpsBoundConfig = Field(default_factory=EpsBoundConfig, description="Kind and level of the perception bound.")
+    delta: float = Field(0.05, gt=0, description="derivation's region: every slack the recursion uses is at least "
+                                                 "delta, metres.")
     k: int = Field(100, ge=0, description="Length of the bound sequence.")
 
 
@@ -948,6 +972,7 @@ def load_config(
         for key in MODEL_CUSTOM_DEFAULTS:
             defaults["model"].pop(key, None)
         data = _deep_merge(defaults, data)
+    _drop_replaced_architecture(data, parsed)
     apply_overrides(data, parsed)
     overridden = {tuple(p) for _, p, _ in parsed}
     if seed is not None:
@@ -957,6 +982,21 @@ def load_config(
         return ExperimentConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(*format_validation_error(exc, source, lines, overridden)) from None
+
+
+def _drop_replaced_architecture(data: dict[str, Any], parsed: list[tuple[str, list[str | int], Any]]) -> None:
+    """An override of ``model.preset`` replaces the architecture the file spelled out.
+
+    A config printed by ``config show`` (or stored in a run) lists the fields its preset
+    filled; ``--set model.preset=tiny`` on it means "this architecture instead", so those
+    fields are dropped unless an override sets them too."""
+    paths = {tuple(p) for _, p, _ in parsed}
+    model = data.get("model")
+    if ("model", "preset") not in paths or not isinstance(model, dict):
+        return
+    for key in MODEL_CUSTOM_DEFAULTS:
+        if ("model", key) not in paths:
+            model.pop(key, None)
 
 
 def config_to_dict(cfg: BaseModel) -> dict[str, Any]:

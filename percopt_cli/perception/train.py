@@ -57,7 +57,6 @@ from percopt_cli.perception.metrics import (
 )
 from percopt_cli.perception.model import Architecture, PerceptionNet, build_model, resolve_architecture, save_model_dir
 from percopt_cli.perception.sources import Batch, DatasetSource, FreshSource, Prefetcher, Split, make_split
-from percopt_cli.perception.trainlog import write_train_mcap
 
 __all__ = [
     "parse_budget",
@@ -75,7 +74,6 @@ __all__ = [
 ]
 
 CHECKPOINT_FILE = "checkpoint.pt"
-MCAP_FILE = "train.mcap"
 LOG_EVERY = 10  # steps between /train/loss messages
 AUGMENT = {"brightness": 0.05, "contrast": 0.05, "noise": 2.0}  # fraction, fraction, grey levels
 POOL_BATCHES = 8  # hard-example mining keeps the hardest of about this many batches
@@ -647,7 +645,6 @@ class Trainer:
         stopped_by = "epochs" if self.epochs is not None else "budget"
         meta = self._meta(metrics, eps, levels, epochs_done, stopped_by)
         save_model_dir(self.workdir, self.model.cpu(), meta)
-        write_train_mcap(self.workdir / MCAP_FILE, self.history, meta)
         return TrainResult(
             directory=self.workdir, architecture=self.arch, epochs=epochs_done, steps=self.step,
             stopped_by=stopped_by, metrics=metrics, eps_hat=eps, history=self.history, elapsed_s=self.elapsed,
