@@ -82,11 +82,15 @@ def _evaluate(model_dir: Path, cfg, n: int, label: str):
     return res
 
 
+def _f(v, spec: str) -> str:
+    return format(v, spec) if v is not None else f"{'-':>{spec.split('.')[0]}}"
+
+
 def _row(name: str, s: dict) -> str:
     t, a = s["tail"], s["confidence"]["at_reject_below"]
     return (f"  {name:<22} {t['mean_px']:7.3f} {t['p50_px']:7.3f} {t['p99_px']:7.3f} {t['p99.9_px']:7.2f} "
             f"{t['max_px']:7.2f} {t['share_over_1px']:7.2%} {t['share_over_2px']:7.2%} | "
-            f"{a['rejected_share']:7.2%} {a['p99.9_px']:7.3f} {a['max_px']:7.3f}")
+            f"{a['rejected_share']:7.2%} {_f(a['p99.9_px'], '7.3f')} {_f(a['max_px'], '7.3f')}")
 
 
 def _table(rows: list[tuple[str, dict]], reject_below: float) -> None:
@@ -117,8 +121,8 @@ def _loop(model_dir: Path, args, work: Path) -> None:
     from percopt_cli.world.camera import Camera
 
     mpp = Camera.from_config(load_config(args.config, args.set).camera).metres_per_pixel
-    held = agg.get("held")  # the closed loop's rejections (issue 13; reported by simulate once it holds steps)
-    acted = agg.get("perception_error_acted_max")
+    held = agg.get("held")  # steps held for a low confidence (perception.reject_below)
+    acted = (agg.get("perception_error_acted_max") or {}).get("max")
     print(f"  diverged {agg['diverged']} of {agg['episodes']} (target 0); faults {agg['faults']} "
           f"({agg['faults'] / max(steps, 1):.2%} of {steps:,} steps)"
           + (f", held {held} ({(agg['faults'] + held) / max(steps, 1):.2%} with the faults; target <= 1%)"
@@ -176,10 +180,12 @@ def main(argv: list[str] | None = None) -> int:
         _table(rows, cfg.perception.reject_below)
         s = rows[0][1]
         t, a = s["tail"], s["confidence"]["at_reject_below"]
+        acc999, accmax = a["p99.9_px"], a["max_px"]
         print(f"  targets (fresh-image training): mean {t['mean_px']:.3f} <= 0.15: {t['mean_px'] <= 0.15}; p99 "
               f"{t['p99_px']:.3f} <= 1.0: {t['p99_px'] <= 1.0}; held {a['rejected_share']:.2%} <= 1%: "
-              f"{a['rejected_share'] <= 0.01}; accepted p99.9 {a['p99.9_px']:.3f} <= 1.0: {a['p99.9_px'] <= 1.0}; "
-              f"accepted max {a['max_px']:.3f} <= 2.0: {a['max_px'] <= 2.0}")
+              f"{a['rejected_share'] <= 0.01}; accepted p99.9 {_f(acc999, '.3f')} <= 1.0: "
+              f"{acc999 is not None and acc999 <= 1.0}; accepted max {_f(accmax, '.3f')} <= 2.0: "
+              f"{accmax is not None and accmax <= 2.0}")
         lv = s["eps_hat_levels"]
         print("  eps_hat on these images: " + "; ".join(
             f"delta {k}: {v['eps_hat_px']:.3f} px" if v["eps_hat_m"] is not None else f"delta {k}: needs {v['needed']:,}"
