@@ -107,6 +107,8 @@ train:
   augment: true
   threads: null
   device: cpu
+  heatmap_loss: 0.5    # cross-entropy that peaks the heatmap at the true position
+  calibration: 20000   # fresh-image training: calibration images (delta 1e-4 needs 9,999)
 
 plant:
   kind: unicycle
@@ -145,7 +147,7 @@ simulation:
   log_images: true
   log_episodes: 4
 
-perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024}
+perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.0}  # the paper acts on every estimate
 
 bounds:
   variant: corrected

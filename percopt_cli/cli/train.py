@@ -1,8 +1,13 @@
-"""``percopt train CONFIG --data DATA_DIR --out MODEL_DIR``: fit the perception network."""
+"""``percopt train CONFIG [--data DATA_DIR] --out MODEL_DIR``: fit the perception network.
+
+Without ``--data`` the images are rendered from the config as training goes (fresh images,
+no dataset written first); with it, a dataset of ``percopt gen-data`` is read.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -11,6 +16,7 @@ import typer
 from percopt_cli.cli.common import (
     ConfigArg,
     ForceOpt,
+    JsonOpt,
     SeedOpt,
     SetOpt,
     ThreadsOpt,
@@ -22,8 +28,21 @@ from percopt_cli.cli.common import (
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError
 
-DataOpt = Annotated[Path, typer.Option("--data", metavar="DIR", help="Dataset directory (from `percopt gen-data`).", show_default=False)]
+DataOpt = Annotated[
+    Optional[Path],
+    typer.Option("--data", metavar="DIR", help="Dataset directory (from `percopt gen-data`); without it, fresh images "
+                 "are rendered from the config as training goes.", show_default=False),
+]
 OutOpt = Annotated[Path, typer.Option("--out", metavar="DIR", help="Model directory to write.", show_default=False)]
+
+
+def train_summary(result, out: Path, data: Path | None) -> dict:
+    """``train --json``: what was trained, on what, for how long, and its held-out errors and eps."""
+    return {"out": str(out), "architecture": result.architecture.to_dict(),
+            "training_data": str(data) if data is not None else "fresh images",
+            "steps": result.steps, "epochs": result.epochs, "stopped_by": result.stopped_by,
+            "elapsed_s": result.elapsed_s, "resumed": result.resumed, "metrics": result.metrics,
+            "eps_hat": result.eps_hat, "eps_levels": result.eps_levels}
 
 
 def _print_metrics(title: str, m: dict) -> None:
@@ -53,8 +72,8 @@ def print_eps(eps: dict) -> None:
 @handle_errors
 def main(
     config: ConfigArg,
-    data: DataOpt,
     out: OutOpt,
+    data: DataOpt = None,
     budget: Annotated[Optional[str], typer.Option("--budget", metavar="DURATION", help="Wall-clock training budget: 90s, 5m, 1h.")] = None,
     epochs: Annotated[Optional[int], typer.Option("--epochs", metavar="N", min=1, help="Train this many epochs (deterministic).")] = None,
     device: Annotated[Optional[str], typer.Option("--device", metavar="DEVICE", help="auto, cpu or cuda (default: train.device).")] = None,
@@ -64,8 +83,9 @@ def main(
     force: ForceOpt = False,
     threads: ThreadsOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    as_json: JsonOpt = False,
 ) -> None:
-    """Train p_hat (images -> position) on a dataset; write model.pt, model.json, train.mcap."""
+    """Train p_hat (images -> position) on fresh images or a dataset; write model.pt, model.json, train.mcap."""
     from percopt_cli.core.atomic import check_output_path
     from percopt_cli.io.dataset import open_dataset
 
@@ -79,21 +99,23 @@ def main(
         budget_s = None if epochs is not None else parse_budget(cfg.train.budget, "train.budget")
     else:
         budget_s = parse_budget(budget) if budget is not None else None
-    dev = resolve_device(device or cfg.train.device)
+    dev = resolve_device(device, "--device") if device else resolve_device(cfg.train.device, "train.device")
     check_output_path(out, force, "output directory")
-    ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
-    ds.check_compatible(cfg)
+    ds = None
+    if data is not None:
+        ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
+        ds.check_compatible(cfg)
 
     from percopt_cli.cli.common import set_threads
 
     n_threads = set_threads(threads or cfg.train.threads)
-    from percopt_cli.perception.model import resolve_architecture
-    from percopt_cli.perception.train import find_partial, make_split, resumable_dir, set_torch_threads, train
+    from percopt_cli.perception.sources import DatasetSource, FreshSource
+    from percopt_cli.perception.train import Trainer, find_partial, resumable_dir, set_torch_threads
 
     set_torch_threads(n_threads)
     # Every check that can fail on the input runs before the output directory exists.
-    resolve_architecture(cfg.model, ds.camera.size, ds.cells.n_classes if ds.cells is not None else 0)
-    make_split(ds.n, cfg.train.split, cfg.train.max_test, cfg.seed)
+    source = FreshSource(cfg) if ds is None else DatasetSource(ds, cfg)
+    Trainer(cfg, source, out, epochs=epochs, budget_s=budget_s, device=dev)  # architecture, calibration size
     if resume and find_partial(out) is None:
         err_console.print(f"note: no checkpoint of {out} found; starting from the beginning", markup=False)
 
@@ -121,13 +143,11 @@ def main(
         try:
             with resumable_dir(out, force=force, resume=resume) as workdir:
                 state["workdir"] = workdir
-                result = train(cfg, ds, workdir, epochs=epochs, budget_s=budget_s, device=dev, progress=progress)
-                from percopt_cli.io.trainlog import write_train_log
+                result = Trainer(cfg, source, workdir, epochs=epochs, budget_s=budget_s, device=dev,
+                                 progress=progress).fit()
+                from percopt_cli.io.trainlog import train_log_metadata, write_train_log
 
-                # train.mcap as protobuf curves that Foxglove plots (replaces the trainer's JSON one).
-                write_train_log(workdir / "train.mcap", result.history,
-                                metadata={"architecture": result.architecture.to_dict(),
-                                          "dataset_manifest_hash": ds.manifest_hash})
+                write_train_log(workdir / "train.mcap", result.history, metadata=train_log_metadata(result, ds))
         except KeyboardInterrupt:
             stack.close()
             where = state.get("workdir")
@@ -137,8 +157,12 @@ def main(
             )
             raise typer.Exit(130) from None
 
+    if as_json:
+        typer.echo(json.dumps(train_summary(result, out, data), indent=2, allow_nan=False))
+        return
     console.print(
-        f"trained {result.architecture.head} model ({result.steps} steps, {result.epochs:.3g} epochs, "
+        f"trained {result.architecture.head} model on {'fresh images' if ds is None else data} "
+        f"({result.steps} steps, {result.epochs:.3g} epochs, "
         f"{result.elapsed_s:.1f} s{', resumed' if result.resumed else ''}) -> {out}"
     )
     _print_metrics("test split", result.metrics["test"])

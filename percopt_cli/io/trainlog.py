@@ -60,6 +60,15 @@ def curve_fields(records: Sequence[Mapping[str, Any]]) -> list[str]:
     return list(seen)
 
 
+def train_log_metadata(result: Any, dataset: Any = None) -> dict[str, Any]:
+    """The ``percopt`` metadata of a training's train.mcap: its architecture and what it trained on."""
+    meta: dict[str, Any] = {"architecture": result.architecture.to_dict(),
+                            "training_data": "dataset" if dataset is not None else "fresh images"}
+    if dataset is not None:
+        meta["dataset_manifest_hash"] = dataset.manifest_hash
+    return meta
+
+
 def write_train_log(path: str | Path, history: Mapping[str, Sequence[Mapping[str, Any]]], *,
                     metadata: Mapping[str, Any] | None = None) -> Path:
     """Write ``history`` to ``path`` (atomically); ``metadata`` goes, as JSON strings, into a
