@@ -84,10 +84,10 @@ def test_train_and_evaluate_work_on_imported_data(folder, tmp_path, one_torch_th
     assert _run("import-data", imgs, labels, "--out", data, "--config", cfg_path).exit_code == 0
     model = tmp_path / "model"
     res = _run("train", cfg_path, "--data", data, "--out", model, "--epochs", 1, "--threads", 1,
-               "--set", "model.preset=tiny", "--quiet")
+               "--set", "model.preset=tiny", "--set", "train.delta=0.1", "--quiet")  # 15 calibration images
     assert res.exit_code == 0, res.stderr
     assert (model / "model.pt").is_file() and (model / "train.mcap").is_file()
-    res = _run("evaluate", model, "--data", data, "--json", "--threads", 1)
+    res = _run("evaluate", model, "--data", data, "--fresh", 0, "--json", "--threads", 1)
     assert res.exit_code == 0, res.stderr
     ev = json.loads(res.stdout)
     assert ev["subset"].startswith("test split") and ev["metrics"]["n"] > 0
