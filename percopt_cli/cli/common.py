@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import re
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -33,10 +34,24 @@ SetOpt = Annotated[
 ]
 SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="Root seed (replaces the config's seed).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Replace an existing output.")]
+NoSpaceCheckOpt = Annotated[
+    bool,
+    typer.Option("--no-space-check", help="Start even if the output's volume has less free space than the job "
+                 "needs (a shared volume's free space is a soft limit)."),
+]
 ThreadsOpt = Annotated[
     Optional[int],
     typer.Option("--threads", min=1, help="Threads for numpy/torch/OpenCV (default: the number of cores)."),
 ]
+
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+
+def one_line(text: str) -> str:
+    """``text`` with control characters (newlines, escape sequences) written as escapes:
+    a problem quoted from a user's file stays one line and cannot drive the terminal."""
+    return _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
 
 
 def fail(*problems: str, code: int = 2) -> None:
@@ -47,17 +62,45 @@ def fail(*problems: str, code: int = 2) -> None:
     """
     prefix = "verdict" if code == 1 else "error"
     for p in problems:
-        err_console.print(f"{prefix}: {p}", markup=False, highlight=False)
+        err_console.print(f"{prefix}: {one_line(p)}", markup=False, highlight=False)
     raise typer.Exit(code)
 
 
+_CLAIMS: list[contextlib.ExitStack] = []  # the running command's held output locks
+
+
+def claim(target: Path, force: bool, what: str = "output directory") -> None:
+    """Lock ``target`` and check it, for the rest of the command (:func:`~percopt_cli.core.atomic.claim_output`):
+    a second writer of the same --out is refused, and the check cannot race another writer."""
+    from percopt_cli.core.atomic import claim_output
+
+    if not _CLAIMS:
+        raise RuntimeError("claim() holds a lock for a command: call it inside one wrapped by handle_errors")
+    _CLAIMS[-1].enter_context(claim_output(target, force, what))
+
+
+def check_resources(footprint: Any, no_space_check: bool = False) -> None:
+    """Refuse a job whose memory or disk (unless ``no_space_check``) does not fit; before any progress bar."""
+    from percopt_cli.core.resources import check
+
+    check(footprint, space_check=not no_space_check)
+
+
 def handle_errors(fn: Callable) -> Callable:
-    """Turn PercoptError into one line per problem + its exit code, Ctrl-C into 130."""
+    """Turn PercoptError into one line per problem + its exit code, Ctrl-C into 130.
+
+    Output locks taken with :func:`claim` are released when the command ends, however it ends.
+    """
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
-            return fn(*args, **kwargs)
+            with contextlib.ExitStack() as stack:
+                _CLAIMS.append(stack)
+                try:
+                    return fn(*args, **kwargs)
+                finally:
+                    _CLAIMS.remove(stack)
         except PercoptError as exc:
             fail(*exc.problems, code=exc.exit_code)
         except KeyboardInterrupt:

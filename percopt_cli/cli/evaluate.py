@@ -8,7 +8,16 @@ from typing import Annotated, Optional
 
 import typer
 
-from percopt_cli.cli.common import ForceOpt, ThreadsOpt, console, handle_errors, progress_bar
+from percopt_cli.cli.common import (
+    ForceOpt,
+    NoSpaceCheckOpt,
+    ThreadsOpt,
+    check_resources,
+    claim,
+    console,
+    handle_errors,
+    progress_bar,
+)
 from percopt_cli.cli.train import _print_metrics, print_eps
 
 
@@ -26,17 +35,18 @@ def main(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     force: ForceOpt = False,
     threads: ThreadsOpt = None,
+    no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Position errors (mean, median, p95, p99, max; m and px) and a conformal eps_hat on a dataset."""
     from percopt_cli.cli.common import set_threads
-    from percopt_cli.core.atomic import atomic_dir, check_output_path
+    from percopt_cli.core.atomic import atomic_dir
     from percopt_cli.core.errors import ModelError
     from percopt_cli.io.dataset import open_dataset
     from percopt_cli.perception.estimators import _first_difference, json_short
     from percopt_cli.perception.model import META_FILE, load_model_dir
 
     if out is not None:
-        check_output_path(out, force, "output directory")
+        claim(out, force)
     n_threads = set_threads(threads)
     from percopt_cli.perception.train import set_torch_threads
 
@@ -51,6 +61,13 @@ def main(
                 f"{where}: camera.{key} is {json_short(meta['camera'].get(key))} but the dataset {data} has "
                 f"{json_short(cam[key])}; evaluate on data rendered with the model's camera"
             )
+
+    from percopt_cli.core import resources
+    from percopt_cli.perception.footprint import model_footprint
+
+    net = model_footprint(model)
+    check_resources(resources.evaluate_footprint(n_images=ds.n, image_shape=ds.image_shape, batch=batch_size,
+                                                 infer_per_image=net.infer_per_image, out=out), no_space_check)
 
     from percopt_cli.perception.metrics import error_map_figure
     from percopt_cli.perception.train import evaluate

@@ -11,9 +11,11 @@ import typer
 
 from percopt_cli.cli.common import (
     ForceOpt,
+    NoSpaceCheckOpt,
     SeedOpt,
     SetOpt,
     ThreadsOpt,
+    claim,
     console,
     handle_errors,
     progress_bar,
@@ -41,6 +43,7 @@ def main(
     verify: Annotated[
         Optional[Path], typer.Option("--verify", help="Re-check every SHA-256 and shape of DATA_DIR instead.")
     ] = None,
+    no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Render the training set X_tr: images of the vehicle near the road, labelled with state and road cell."""
     from percopt_cli.io.dataset import check_compatible, verify_dataset, write_dataset
@@ -64,6 +67,7 @@ def main(
     if workers is not None and workers < 1:
         raise ArgumentError(f"--workers: must be at least 1 (got {workers})")
     cfg = load_config(config, set_, seed)
+    claim(out, force)
     set_threads(threads)
     total = cfg.dataset.n if n is None else n
     t0 = time.perf_counter()
@@ -76,7 +80,8 @@ def main(
                 bar.append(stack.enter_context(progress_bar("rendering", total=total, unit="images")))
             bar[0](k)
 
-        manifest = write_dataset(cfg, out, n=n, workers=workers, force=force, preview=preview, progress=advance)
+        manifest = write_dataset(cfg, out, n=n, workers=workers, force=force, preview=preview, progress=advance,
+                                 space_check=not no_space_check)
     dt = time.perf_counter() - t0
     h, w, _ = manifest.image_shape
     typer.echo(f"wrote {out}")

@@ -14,16 +14,19 @@ from rich.table import Table
 from percopt_cli.cli.common import (
     ConfigArg,
     ForceOpt,
+    NoSpaceCheckOpt,
     SeedOpt,
     SetOpt,
     ThreadsOpt,
+    check_resources,
+    claim,
     console,
     err_console,
     handle_errors,
     progress_bar,
     set_threads,
 )
-from percopt_cli.core.atomic import atomic_dir, check_output_path
+from percopt_cli.core.atomic import atomic_dir
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError
 
@@ -109,6 +112,7 @@ def main(
     seed: SeedOpt = None,
     force: ForceOpt = False,
     threads: ThreadsOpt = None,
+    no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Run the closed loop with perception and its perfect-state twin; write run.mcap,
     summary.json, trajectory.png and error.png into RUN_DIR.
@@ -127,7 +131,7 @@ def main(
             raise ArgumentError(f"--episodes {episodes}: must be at least 1")
         overrides.append(f"simulation.episodes={episodes}")
     cfg = load_config(config, overrides, seed)
-    check_output_path(out, force, "output directory")
+    claim(out, force)
     if cfg.perception.kind == "network":
         if model is None:
             raise ArgumentError("perception.kind is network: pass --model MODEL_DIR (a directory from percopt train)"
@@ -139,6 +143,7 @@ def main(
     exp.estimator  # noqa: B018 - bad input (setup, model) is reported before any progress bar is drawn
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
+    check_resources(sim.footprint(exp, keep_images=keep_images, out=out), no_space_check)
     # run_experiment advances once per sample of each loop: 2 (K + 1) in all.
     with progress_bar("simulate", total=2 * (cfg.simulation.horizon + 1), unit="samples") as advance:
         run = sim.run_experiment(exp, progress=advance, keep_images=keep_images)

@@ -11,9 +11,12 @@ import typer
 from percopt_cli.cli.common import (
     ConfigArg,
     ForceOpt,
+    NoSpaceCheckOpt,
     SeedOpt,
     SetOpt,
     ThreadsOpt,
+    check_resources,
+    claim,
     console,
     err_console,
     handle_errors,
@@ -50,6 +53,17 @@ def print_eps(eps: dict) -> None:
     )
 
 
+def train_footprint(cfg, ds, arch, out: Path):
+    """Memory and disk of training ``arch`` on ``ds`` (:func:`percopt_cli.core.resources.train_footprint`)."""
+    from percopt_cli.core import resources
+    from percopt_cli.perception.footprint import network_footprint
+
+    net = network_footprint(arch)
+    return resources.train_footprint(n_images=ds.n, image_shape=ds.image_shape, batch=cfg.train.batch_size,
+                                     params=net.params, train_per_image=net.train_per_image,
+                                     infer_per_image=net.infer_per_image, out=out)
+
+
 @handle_errors
 def main(
     config: ConfigArg,
@@ -64,9 +78,9 @@ def main(
     force: ForceOpt = False,
     threads: ThreadsOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Train p_hat (images -> position) on a dataset; write model.pt, model.json, train.mcap."""
-    from percopt_cli.core.atomic import check_output_path
     from percopt_cli.io.dataset import open_dataset
 
     cfg = load_config(config, set_, seed)
@@ -80,7 +94,7 @@ def main(
     else:
         budget_s = parse_budget(budget) if budget is not None else None
     dev = resolve_device(device or cfg.train.device)
-    check_output_path(out, force, "output directory")
+    claim(out, force)
     ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
     ds.check_compatible(cfg)
 
@@ -92,8 +106,9 @@ def main(
 
     set_torch_threads(n_threads)
     # Every check that can fail on the input runs before the output directory exists.
-    resolve_architecture(cfg.model, ds.camera.size, ds.cells.n_classes if ds.cells is not None else 0)
+    arch = resolve_architecture(cfg.model, ds.camera.size, ds.cells.n_classes if ds.cells is not None else 0)
     make_split(ds.n, cfg.train.split, cfg.train.max_test, cfg.seed)
+    check_resources(train_footprint(cfg, ds, arch, out), no_space_check)
     if resume and find_partial(out) is None:
         err_console.print(f"note: no checkpoint of {out} found; starting from the beginning", markup=False)
 

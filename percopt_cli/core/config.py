@@ -18,6 +18,7 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from percopt_cli.core import numerics
 from percopt_cli.core.errors import ConfigError
 
 Vec2 = tuple[float, float]
@@ -33,15 +34,15 @@ __all__ = [
 
 
 class Section(BaseModel):
-    """Base of every config section: unknown keys are errors, values validated on assignment."""
+    """Base of every config section: unknown keys are errors, values validated on assignment.
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    Every float field, in tuples and lists too, rejects NaN and +-inf (``allow_inf_nan``):
+    one rule for the whole file, so a new field cannot forget it. A field that accepts
+    them would say so with ``Annotated[float, pydantic.AllowInfNan(True)]`` (none does);
+    tests/test_config_numbers.py walks the schema and proves every float field is covered.
+    """
 
-
-def _finite(v: float) -> float:
-    if not math.isfinite(v):
-        raise ValueError(f"must be finite (got {v})")
-    return v
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------- scene
@@ -481,6 +482,13 @@ class SimulationConfig(Section):
     log_images: bool = Field(True, description="Log the camera images to run.mcap.")
     log_episodes: int = Field(4, ge=0, description="Episodes logged in full to run.mcap (0: all).")
 
+    @model_validator(mode="after")
+    def _arithmetic(self) -> "SimulationConfig":
+        problems = numerics.time_problems(self.tau, self.horizon, self.substeps)
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
 
 class PerceptionConfig(Section):
     """How x_hat_k is obtained: exact, noisy, a trained network or a colour-centroid."""
@@ -585,6 +593,11 @@ class ExperimentConfig(Section):
                             f"{name}: {list(p)} lies inside obstacles[{j}]{label} inflated by the margin "
                             f"{margin:.3g} m (vehicle half-size + cost.safety); distance {d:.3g} m"
                         )
+        sim = self.simulation
+        problems += numerics.schedule_problems(sim.tau * sim.horizon, self.controller.schedule.kind,
+                                               self.controller.schedule.period)
+        if sim.integrator == "rk4":
+            problems += numerics.rk4_problems(self.plant.kind, self.plant.kappa, self.plant.A, sim.tau, sim.substeps)
         if problems:
             raise ValueError("; ".join(problems))
         return self
@@ -704,6 +717,8 @@ def _num(value: Any) -> str:
 
 
 def _short(value: Any) -> str:
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)  # inf, -inf, nan (JSON would say Infinity)
     text = json.dumps(value, default=str) if not isinstance(value, str) else value
     return text if len(text) <= 60 else text[:57] + "..."
 
@@ -728,6 +743,8 @@ def format_validation_error(
             msg = "required key is missing"
         elif typ == "value_error":
             msg = msg.removeprefix("Value error, ")
+        elif typ == "finite_number":
+            msg = f"must be a finite number (got {_short(err.get('input'))})"
         elif typ == "union_tag_invalid":
             msg = f"unknown kind {_short(err.get('input', {}).get('kind') if isinstance(err.get('input'), dict) else err.get('input'))}; expected one of disc, polygon, enclosure"
         elif typ in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):

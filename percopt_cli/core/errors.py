@@ -39,6 +39,14 @@ class ArgumentError(PercoptError):
     """A command-line argument is invalid."""
 
 
+class ResourceError(PercoptError):
+    """A job needs more memory or disk than the machine has (raised before it allocates or writes)."""
+
+
+class BusyError(ArgumentError):
+    """Another percopt process is writing the same output right now."""
+
+
 class Verdict(PercoptError):
     """The job ran and its verdict is negative (exit code 1): not an input error."""
 

@@ -35,7 +35,8 @@ from typing import Any
 import numpy as np
 
 from percopt_cli import __version__
-from percopt_cli.core.atomic import PARTIAL_TAG, atomic_dir, check_output_path
+from percopt_cli.core import resources
+from percopt_cli.core.atomic import PARTIAL_TAG, atomic_dir, check_output_path, output_lock
 from percopt_cli.core.config import ExperimentConfig, config_hash, config_to_dict
 from percopt_cli.core.errors import ArgumentError, ConfigError, DataError
 from percopt_cli.imaging.render import Renderer
@@ -382,6 +383,7 @@ def write_dataset(
     force: bool = False,
     preview: bool = False,
     progress: Progress | None = None,
+    space_check: bool = True,
 ) -> DatasetManifest:
     """Draw the dataset of ``cfg`` into the directory ``out`` (atomically) and return its manifest.
 
@@ -394,12 +396,20 @@ def write_dataset(
         ``dataset.workers``; the bytes do not depend on it).
     force : replace an existing ``out``.  preview : also write ``preview.png``.
     progress : called with the number of images finished since the last call.
+    space_check : refuse a dataset larger than the free space of ``out``'s volume.
 
     Raises
     ------
-    ArgumentError, ConfigError
-        Before anything is written.
+    ArgumentError, ConfigError, ResourceError
+        Before anything is written (another writer of ``out``, a dataset that does not fit).
     """
+    with output_lock(out):  # one writer: held from the first check of ``out`` to its rename
+        return _write_dataset(cfg, Path(out), n=n, workers=workers, force=force, preview=preview,
+                              progress=progress, space_check=space_check)
+
+
+def _write_dataset(cfg: ExperimentConfig, out: Path, *, n: int | None, workers: int | None, force: bool,
+                   preview: bool, progress: Progress | None, space_check: bool) -> DatasetManifest:
     n = cfg.dataset.n if n is None else n
     workers = cfg.dataset.workers if workers is None else workers
     if not isinstance(n, int) or n < 1:
@@ -408,6 +418,13 @@ def write_dataset(
         raise ArgumentError(f"--workers: must be at least 1 (got {workers})")
     out = Path(out)
     check_output_path(out, force, "output directory")
+
+    def fits(shard_size: int, acceptance: float) -> None:
+        resources.check(resources.dataset_footprint(
+            n, (cfg.camera.size, cfg.camera.size, 3), shard_size=shard_size, chunk_size=cfg.dataset.chunk_size,
+            workers=workers, acceptance=acceptance, out=out, preview=preview), space_check=space_check)
+
+    fits(cfg.dataset.shard_size, 1.0)  # a lower bound, from the config alone: before the renderer is built
     renderer = Renderer.from_config(cfg)
     scene, camera = renderer.scene, renderer.camera
     cells = road_cells(scene, camera, cfg.dataset.cells)
@@ -427,6 +444,7 @@ def write_dataset(
         )
     per_shard = max(1, MAX_SHARD_BYTES // renderer.image_bytes)
     shard_size = min(cfg.dataset.shard_size, per_shard)
+    fits(shard_size, acc)
     plan = _Plan(n=n, seed=cfg.seed, chunk_size=cfg.dataset.chunk_size, shard_size=shard_size, box=box,
                  r_tr=cfg.dataset.r_tr, acceptance=acc)
     seeds = np.random.SeedSequence(cfg.seed).spawn(plan.n_chunks)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import re
 import shutil
 import signal
@@ -35,7 +34,14 @@ import torch
 from torch import nn
 
 from percopt_cli import __version__
-from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, check_output_path, partial_name
+from percopt_cli.core.atomic import (
+    PARTIAL_TAG,
+    atomic_file,
+    claim_output,
+    partial_name,
+    remove_stale_partials,
+    replace_onto,
+)
 from percopt_cli.core.config import config_hash, config_to_dict
 from percopt_cli.core.errors import ArgumentError, ConfigError, DataError
 from percopt_cli.perception.metrics import conformal_bound, error_summary, position_errors
@@ -299,25 +305,20 @@ def resumable_dir(target: Path, force: bool = False, resume: bool = False) -> It
     looks complete and ``--resume`` can continue from it; one without is removed.
     """
     target = Path(target)
-    check_output_path(target, force, "output directory")
-    tmp = find_partial(target) if resume else None
-    if tmp is None:
-        tmp = partial_name(target)
-        tmp.mkdir()
-    try:
-        yield tmp
-    except BaseException:
-        if not (tmp / CHECKPOINT_FILE).is_file():  # nothing to resume: leave nothing behind
-            shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    (tmp / CHECKPOINT_FILE).unlink(missing_ok=True)
-    if target.exists() or target.is_symlink():
-        old = partial_name(target)
-        os.replace(target, old)
-        os.replace(tmp, target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, target)
+    with claim_output(target, force):
+        remove_stale_partials(target, keep=lambda p: (p / CHECKPOINT_FILE).is_file())
+        tmp = find_partial(target) if resume else None
+        if tmp is None:
+            tmp = partial_name(target)
+            tmp.mkdir()
+        try:
+            yield tmp
+        except BaseException:
+            if not (tmp / CHECKPOINT_FILE).is_file():  # nothing to resume: leave nothing behind
+                shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        (tmp / CHECKPOINT_FILE).unlink(missing_ok=True)
+        replace_onto(tmp, target)
 
 
 # --------------------------------------------------------------------------- training

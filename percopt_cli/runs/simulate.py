@@ -28,6 +28,7 @@ import numpy as np
 from percopt_cli.control.controller import step
 from percopt_cli.control.optimum import build_problem, solve_optimum
 from percopt_cli.control.plant import integrate_interval
+from percopt_cli.core import resources
 from percopt_cli.core.config import ExperimentConfig, config_to_dict
 from percopt_cli.core.errors import SimulationError
 from percopt_cli.perception.estimators import Estimator, ExactEstimator
@@ -41,9 +42,10 @@ __all__ = [
     "run_experiment",
     "as_experiment",
     "DENSE_EPISODES",
+    "footprint",
 ]
 
-DENSE_EPISODES = 32
+DENSE_EPISODES = resources.DENSE_EPISODES
 """The continuous-time path (``dense_x``) is kept for at most this many leading episodes."""
 
 
@@ -323,6 +325,24 @@ def flow(exp: Experiment, state: LoopState, u: np.ndarray, k: int, rec: _Recorde
 # --------------------------------------------------------------------------- the loop
 
 
+def _estimator_traits(est: Estimator) -> dict:
+    """What the memory estimate needs to know of an estimator (:func:`resources.loop_parts`)."""
+    infer = 0
+    model = getattr(est, "model", None)
+    if model is not None and hasattr(model, "arch"):
+        from percopt_cli.perception.footprint import model_footprint
+
+        infer = model_footprint(model).infer_per_image
+    return {"confidence": hasattr(est, "estimate_with_confidence"),
+            "needs_images": bool(getattr(est, "needs_images", False)), "inference_per_image": infer}
+
+
+def footprint(exp: Experiment, *, keep_images: int = 0, out=None) -> resources.Footprint:
+    """Memory and disk of :func:`run_experiment` plus its run directory (``percopt simulate``)."""
+    return resources.simulate_footprint(exp.config, keep_images=keep_images, out=out,
+                                        **_estimator_traits(exp.estimator))
+
+
 def as_experiment(obj: Experiment | ExperimentConfig, estimator: Estimator | None = None) -> Experiment:
     """An :class:`Experiment` from a built one or a config (built with ``estimator`` when given)."""
     if isinstance(obj, Experiment):
@@ -372,6 +392,9 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
     renderer = exp.renderer if (needs_images or keep_images) else None
     if rng is None:
         rng = np.random.default_rng(exp.streams()[STREAM_RENDER])
+    # Before anything is allocated: one loop of this size must fit (a sweep point, the API).
+    parts = resources.loop_parts(exp.config, episodes=E, keep_images=keep_images, **_estimator_traits(est))
+    resources.check(resources.Footprint(f"the {label} loop", f"{E:,} episodes x {S:,} samples", tuple(parts)))
     rec = _Recorder(E, S, plant.n, plant.m, exp.loop.scene.n_obstacles,
                     min(E, DENSE_EPISODES) if keep_dense else 0, exp.loop.substeps)
     timings = {"render": 0.0, "inference": 0.0, "control": 0.0, "optimum": 0.0, "dynamics": 0.0}
