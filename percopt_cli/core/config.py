@@ -313,18 +313,64 @@ class DatasetConfig(Section):
 # --------------------------------------------------------------------------- perception model
 
 
+#: Named architectures: the fields each preset fills (``model.heading`` always comes from the section).
+MODEL_PRESETS: dict[str, dict[str, Any]] = {
+    # For tests: trains in seconds on a few hundred images.
+    "tiny": {"head": "heatmap", "width": 8, "depth": [1], "stem": "patch", "stem_stride": 4},
+    # The measured best per CPU minute (docs/performance-train.md): a 4x4 patch stem (small
+    # channel counts at full resolution are memory-bound on a CPU) and two blocks whose
+    # soft-argmax with sub-cell offsets sits on the stride-4 map.
+    "default": {"head": "heatmap", "width": 32, "depth": [2], "stem": "patch", "stem_stride": 4},
+    # The paper's choice at CPU scale: a ResNet-18 body (four stages of two basic blocks,
+    # stride-2 stem + max pool) with the road-cell classifier.
+    "paper": {"head": "cells", "width": 16, "depth": [2, 2, 2, 2], "stem": "resnet", "stem_stride": 4},
+}
+#: The values ``preset: custom`` starts from.
+MODEL_CUSTOM_DEFAULTS: dict[str, Any] = {"head": "heatmap", "width": 16, "depth": [1, 1, 1], "stem": "conv",
+                                         "stem_stride": 2}
+
+
 class ModelConfig(Section):
-    """The perception network p_hat: a ResNet body and a head."""
+    """The perception network p_hat: a ResNet body and a head.
+
+    A named ``preset`` fills head, width, depth, stem and stem_stride; a field given beside
+    it must agree with the preset (or the preset must be ``custom``), so the resolved
+    config never shows a value that is not used.
+    """
 
     preset: Literal["default", "paper", "tiny", "custom"] = Field(
-        "default", description="Named architecture; 'custom' uses the fields below."
+        "default", description="Named architecture (fills head, width, depth, stem, stem_stride); 'custom': the fields below."
     )
-    head: Literal["cells", "regress", "heatmap"] = Field("heatmap", description="custom: output head.")
-    width: int = Field(16, ge=4, le=512, description="custom: channels of the first stage.")
-    depth: list[int] = Field(default_factory=lambda: [1, 1, 1], description="custom: residual blocks per stage.")
-    stem: Literal["conv", "resnet", "patch"] = Field("conv", description="custom: stem kind (docs/perception.md).")
-    stem_stride: int = Field(2, ge=1, le=8, description="custom: stride of the stem.")
+    head: Literal["cells", "regress", "heatmap"] = Field("heatmap", description="Output head (set by the preset).")
+    width: int = Field(16, ge=4, le=512, description="Channels of the first stage (set by the preset).")
+    depth: list[int] = Field(default_factory=lambda: [1, 1, 1], description="Residual blocks per stage (set by the preset).")
+    stem: Literal["conv", "resnet", "patch"] = Field("conv", description="Stem kind, docs/perception.md (set by the preset).")
+    stem_stride: int = Field(2, ge=1, le=8, description="Stride of the stem (set by the preset).")
     heading: bool = Field(False, description="Also predict the heading (cos, sin).")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_preset(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        preset = data.get("preset", "default")
+        spec = MODEL_PRESETS.get(preset) if isinstance(preset, str) else None
+        if spec is None:
+            if preset == "custom":
+                return {**MODEL_CUSTOM_DEFAULTS, **data}
+            return data  # an unknown preset is reported by the field's own check
+        conflicts = [
+            f"{key} {json.dumps(data[key])} conflicts with preset {preset} ({key} {json.dumps(value)}); "
+            f"remove model.{key} or set model.preset: custom"
+            for key, value in spec.items() if key in data and _as_list(data[key]) != _as_list(value)
+        ]
+        if conflicts:
+            raise ValueError("; ".join(conflicts))
+        return {**data, **spec}
+
+
+def _as_list(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
 
 
 class TrainConfig(Section):
@@ -358,10 +404,25 @@ class DisturbanceConfig(Section):
     phase: float = Field(0.0, description="Phase of the sinusoid, radians.")
 
 
-class PlantConfig(Section):
-    """The plant x' = f(x, u, w): the stabilized unicycle of the paper or an LTI system."""
+_FACTORY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
 
-    kind: Literal["unicycle", "lti"] = Field("unicycle", description="Plant model.")
+
+def _factory_spec(v: str | None) -> str | None:
+    if v is not None and not _FACTORY.match(v):
+        raise ValueError(f"must be 'package.module:function' (got {json.dumps(v)[:80]})")
+    return v
+
+
+class PlantConfig(Section):
+    """The plant x' = f(x, u, w): the stabilized unicycle of the paper, an LTI system, or your own (python)."""
+
+    kind: Literal["unicycle", "lti", "python"] = Field(
+        "unicycle", description="Plant model; 'python': the object plant.factory returns (runs that code; docs/api.md)."
+    )
+    factory: str | None = Field(
+        None, description="python: 'package.module:function' returning an object with the Plant protocol (docs/api.md)."
+    )
+    params: dict[str, Any] = Field(default_factory=dict, description="python: keyword arguments of plant.factory.")
     kappa: float = Field(4.0, gt=0, description="Gain of the unicycle's stabilizer, 1/second (the paper gives none; 4 tracks the default waypoints).")
     A: list[list[float]] | None = Field(None, description="lti: Hurwitz state matrix (n x n).")
     B: list[list[float]] | None = Field(None, description="lti: input matrix (n x m).")
@@ -372,8 +433,12 @@ class PlantConfig(Section):
     x0: list[float] | None = Field(None, description="lti: initial state; default the steady state of u0.")
     disturbance: DisturbanceConfig = Field(default_factory=DisturbanceConfig, description="w(t).")
 
+    _check_factory = field_validator("factory")(_factory_spec)
+
     @model_validator(mode="after")
     def _lti(self) -> "PlantConfig":
+        if self.kind == "python" and self.factory is None:
+            raise ValueError("a python plant needs plant.factory: 'package.module:function'")
         if self.kind != "lti":
             return self
         import numpy as np
@@ -493,7 +558,13 @@ class SimulationConfig(Section):
 class PerceptionConfig(Section):
     """How x_hat_k is obtained: exact, noisy, a trained network or a colour-centroid."""
 
-    kind: Literal["exact", "noisy", "network", "centroid"] = Field("exact", description="Estimator.")
+    kind: Literal["exact", "noisy", "network", "centroid", "python"] = Field(
+        "exact", description="Estimator; 'python': the object perception.factory returns (runs that code; docs/api.md)."
+    )
+    factory: str | None = Field(
+        None, description="python: 'package.module:function' called as function(config, **params), returning an estimator."
+    )
+    params: dict[str, Any] = Field(default_factory=dict, description="python: keyword arguments of perception.factory.")
     noise: float = Field(0.0, ge=0, description="noisy: error size, metres (bound or standard deviation).")
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
@@ -502,6 +573,14 @@ class PerceptionConfig(Section):
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
         "confidence is below this value; 0: never (estimators without a confidence are never held).",
     )
+
+    _check_factory = field_validator("factory")(_factory_spec)
+
+    @model_validator(mode="after")
+    def _python(self) -> "PerceptionConfig":
+        if self.kind == "python" and self.factory is None:
+            raise ValueError("a python estimator needs perception.factory: 'package.module:function'")
+        return self
 
 
 # --------------------------------------------------------------------------- bounds
@@ -831,13 +910,17 @@ def load_config(
     else:
         data, lines = read_yaml(Path(path))
     if data is None:
-        data = {}
+        raise ConfigError(f"{source}: empty file; write `{{}}` for the built-in defaults")
     if not isinstance(data, dict):
         raise ConfigError(f"{source}:1: the config must be a mapping of sections (got {type(data).__name__})")
     parsed = parse_overrides(overrides)
     if parsed:
-        # Overrides may address defaults the file does not spell out (a list item, say).
-        data = _deep_merge(config_to_dict(ExperimentConfig()), data)
+        # Overrides may address defaults the file does not spell out (a list item, say). The
+        # fields a model preset fills are left to the preset (an override may change it).
+        defaults = config_to_dict(ExperimentConfig())
+        for key in MODEL_CUSTOM_DEFAULTS:
+            defaults["model"].pop(key, None)
+        data = _deep_merge(defaults, data)
     apply_overrides(data, parsed)
     overridden = {tuple(p) for _, p, _ in parsed}
     if seed is not None:

@@ -191,14 +191,22 @@ def dense_bytes(E: int, S: int, n: int, substeps: int) -> int:
     return 8 * steps * (L * n + 1)
 
 
-# Measured with tracemalloc on small runs (tests/test_resources.py): arrays of one sample
-# of one episode that live while the loop runs (the optimum's problem, the free space,
-# the integrator's stages), and what summarize/the log writer keep per episode.
-WORK_PER_EPISODE = 6_000
-SUMMARY_PER_EPISODE = 4_000
+# Measured with tracemalloc on small runs (tests/test_resources.py checks them): the arrays
+# of one sample of one episode that live while a loop runs (the optimum's problem, the free
+# space, the integrator's stages), and what summarize and the log writer hold per episode
+# (about 5 KB in all for both loops).
+WORK_PER_EPISODE = 2_500
+SUMMARY_PER_EPISODE = 1_500
 IMAGES_FIX = "lower simulation.log_episodes or set simulation.log_images: false"
 IMAGE_WORK = 2  # an estimator that reads images: the rendered frames and the estimator's copy
-FIXED = 64 << 20  # figures, the log writer's chunk and buffers, the scene
+RENDER_SETUP_PER_PIXEL = 32_000  # the renderer draws its background 4x4-supersampled: ~29 KB per pixel at peak
+FIGURES = 192 << 20  # matplotlib drawing trajectory.png and error.png
+FIXED = 16 << 20  # the scene, the log writer's chunk and buffers
+
+
+def render_setup_bytes(camera_size: int) -> int:
+    """Peak bytes of building the renderer (its background, drawn once, supersampled)."""
+    return RENDER_SETUP_PER_PIXEL * camera_size * camera_size
 
 
 def loop_parts(cfg, *, episodes: int | None = None, keep_images: int = 0, confidence: bool = False,
@@ -238,8 +246,11 @@ def simulate_footprint(cfg, *, keep_images: int, confidence: bool = False, needs
     oracle = loop_parts(cfg)
     mem = _merge(perception + oracle) + [
         Part("summary", E * SUMMARY_PER_EPISODE, "lower --episodes"),
+        Part("figures", FIGURES, ""),
         Part("fixed", FIXED, ""),
     ]
+    if needs_images or keep_images:
+        mem.append(Part("renderer", render_setup_bytes(cfg.camera.size), "lower camera.size"))
     job = f"{E:,} episode{'s' if E != 1 else ''} x {S:,} samples"
     return Footprint("simulate", job, tuple(mem), run_disk(cfg, keep_images), out)
 
@@ -303,7 +314,8 @@ def dataset_footprint(n: int, image_shape: tuple[int, int, int], *, shard_size: 
         Part("render buffers", workers * RENDER_BUFFERS, "use fewer --workers"),
         Part("labels and candidates", workers * (per_worker - RENDER_BUFFERS),
              "lower dataset.chunk_size or dataset.shard_size"),
-        Part("fixed", 128 << 20, ""),
+        Part("renderer", render_setup_bytes(image_shape[0]), "lower camera.size"),
+        Part("fixed", FIXED, ""),
     )
     disk = (
         Part("images", n * img + shards * 128, "lower --n (dataset.n) or camera.size"),
