@@ -166,7 +166,8 @@ def check(fp: Footprint, *, space_check: bool = True, memory: int | None = None,
 
 
 def plant_dims(cfg) -> tuple[int, int]:
-    """``(n, m)``: state and input dimensions of the configured plant."""
+    """``(n, m)``: state and input dimensions of the configured plant (a ``python`` plant's
+    are only known once built: pass ``dims`` from it)."""
     p = cfg.plant
     if p.kind == "lti" and p.A is not None and p.B is not None:
         return len(p.A), (len(p.B[0]) if p.B else 0)
@@ -210,12 +211,16 @@ def render_setup_bytes(camera_size: int) -> int:
 
 
 def loop_parts(cfg, *, episodes: int | None = None, keep_images: int = 0, confidence: bool = False,
-               needs_images: bool = False, inference_per_image: int = 0) -> list[Part]:
+               needs_images: bool = False, inference_per_image: int = 0,
+               dims: tuple[int, int] | None = None) -> list[Part]:
     """Memory of one closed loop (``runs.simulate.simulate``): its recorded arrays, the images
-    it keeps, its continuous-time path and the per-sample work of its episodes."""
+    it keeps, its continuous-time path and the per-sample work of its episodes.
+
+    ``dims``: the built plant's ``(n, m)`` (default: from the config, :func:`plant_dims`).
+    """
     sim = cfg.simulation
     E, S = int(sim.episodes if episodes is None else episodes), int(sim.horizon) + 1
-    n, m = plant_dims(cfg)
+    n, m = dims or plant_dims(cfg)
     img = 3 * cfg.camera.size ** 2
     parts = [
         Part("recorded samples", recorder_bytes(E, S, n, m, len(cfg.scene.obstacles), confidence=confidence),
@@ -232,7 +237,8 @@ def loop_parts(cfg, *, episodes: int | None = None, keep_images: int = 0, confid
 
 
 def simulate_footprint(cfg, *, keep_images: int, confidence: bool = False, needs_images: bool = False,
-                       inference_per_image: int = 0, out: Path | None = None) -> Footprint:
+                       inference_per_image: int = 0, out: Path | None = None,
+                       dims: tuple[int, int] | None = None) -> Footprint:
     """Memory and disk of ``percopt simulate`` (both loops, run.mcap, summary, figures) for ``cfg``.
 
     ``keep_images``: episodes whose camera images are kept; ``confidence``: the estimator
@@ -242,8 +248,8 @@ def simulate_footprint(cfg, *, keep_images: int, confidence: bool = False, needs
     sim = cfg.simulation
     E, S = int(sim.episodes), int(sim.horizon) + 1
     perception = loop_parts(cfg, keep_images=keep_images, confidence=confidence, needs_images=needs_images,
-                            inference_per_image=inference_per_image)
-    oracle = loop_parts(cfg)
+                            inference_per_image=inference_per_image, dims=dims)
+    oracle = loop_parts(cfg, dims=dims)
     mem = _merge(perception + oracle) + [
         Part("summary", E * SUMMARY_PER_EPISODE, "lower --episodes"),
         Part("figures", FIGURES, ""),

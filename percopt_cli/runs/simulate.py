@@ -337,9 +337,13 @@ def _estimator_traits(est: Estimator) -> dict:
             "needs_images": bool(getattr(est, "needs_images", False)), "inference_per_image": infer}
 
 
+def _dims(exp: Experiment) -> tuple[int, int]:
+    return int(exp.loop.plant.n), int(exp.loop.plant.m)
+
+
 def footprint(exp: Experiment, *, keep_images: int = 0, out=None) -> resources.Footprint:
     """Memory and disk of :func:`run_experiment` plus its run directory (``percopt simulate``)."""
-    return resources.simulate_footprint(exp.config, keep_images=keep_images, out=out,
+    return resources.simulate_footprint(exp.config, keep_images=keep_images, out=out, dims=_dims(exp),
                                         **_estimator_traits(exp.estimator))
 
 
@@ -393,7 +397,8 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
     if rng is None:
         rng = np.random.default_rng(exp.streams()[STREAM_RENDER])
     # Before anything is allocated: one loop of this size must fit (a sweep point, the API).
-    parts = resources.loop_parts(exp.config, episodes=E, keep_images=keep_images, **_estimator_traits(est))
+    parts = resources.loop_parts(exp.config, episodes=E, keep_images=keep_images, dims=(plant.n, plant.m),
+                                 **_estimator_traits(est))
     resources.check(resources.Footprint(f"the {label} loop", f"{E:,} episodes x {S:,} samples", tuple(parts)))
     rec = _Recorder(E, S, plant.n, plant.m, exp.loop.scene.n_obstacles,
                     min(E, DENSE_EPISODES) if keep_dense else 0, exp.loop.substeps)

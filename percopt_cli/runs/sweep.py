@@ -52,6 +52,7 @@ from percopt_cli.core.config import (
     read_yaml,
 )
 from percopt_cli.core.errors import ArgumentError, ConfigError, DataError, PercoptError
+from percopt_cli.runs import dask_peer
 
 __all__ = [
     "SweepSpec",
@@ -773,16 +774,12 @@ class DaskExecutor:
             self.client = Client(self.cluster, direct_to_workers=True)
             self.client.run(_preload)
             return
-        try:
-            self.client = Client(spec.address, timeout=connect_timeout)
-        except (OSError, TimeoutError, ValueError) as exc:
-            raise ArgumentError(
-                f"--scheduler {spec.address}: cannot reach a Dask scheduler within {connect_timeout:g} s "
-                f"({type(exc).__name__}); check the address or start one with `dask scheduler`"
-            ) from None
+        # Every failure of the handshake (refused, silent, garbage, a huge frame length, TLS)
+        # is one line naming the address, within connect_timeout (runs/dask_peer.py).
+        self.client = dask_peer.connect(spec.address, connect_timeout)
         try:
             self.client.wait_for_workers(1, timeout=connect_timeout)
-        except (TimeoutError, OSError):
+        except Exception:  # noqa: BLE001 - a timeout, or the scheduler went away
             self.client.close()
             raise ArgumentError(
                 f"--scheduler {spec.address}: the scheduler has no workers after {connect_timeout:g} s; "
