@@ -6,8 +6,8 @@ job starts (``train``'s mini-batch, ``evaluate``'s and ``simulate``'s inference 
 * *training*: the bytes autograd saves for the backward pass (every tensor the forward
   pass keeps, counted once per storage, the weights excluded), plus the activations'
   gradients of the same size;
-* *inference*: the bytes of every module's output in one forward pass (an upper bound on
-  what is alive at once under ``inference_mode``).
+* *inference*: the most bytes of module outputs alive at once in one forward pass under
+  ``inference_mode`` (outputs are tracked until they are freed).
 
 Both are the difference between a 2-image and a 1-image pass, so per-batch constants
 (the weights, BatchNorm's statistics) do not count per image.
@@ -15,6 +15,7 @@ Both are the difference between a 2-image and a 1-image pass, so per-batch const
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -48,14 +49,20 @@ def _saved_bytes(model: PerceptionNet, n: int, size: int) -> int:
     return sum(seen.values())
 
 
-def _output_bytes(model: PerceptionNet, n: int, size: int) -> int:
-    total = 0
+def _live_peak(model: PerceptionNet, n: int, size: int) -> int:
+    """The most bytes of module outputs alive at once in one inference pass (freed ones drop out)."""
+    state = {"live": 0, "peak": 0}
+
+    def freed(nbytes: int) -> None:
+        state["live"] -= nbytes
 
     def hook(mod, inp, out):
-        nonlocal total
         for t in out.values() if isinstance(out, dict) else (out if isinstance(out, tuple) else (out,)):
             if isinstance(t, torch.Tensor):
-                total += t.numel() * t.element_size()
+                nbytes = t.untyped_storage().nbytes()
+                state["live"] += nbytes
+                weakref.finalize(t, freed, nbytes)
+        state["peak"] = max(state["peak"], state["live"])
 
     hooks = [m.register_forward_hook(hook) for m in model.modules() if not list(m.children())]
     try:
@@ -64,7 +71,7 @@ def _output_bytes(model: PerceptionNet, n: int, size: int) -> int:
     finally:
         for h in hooks:
             h.remove()
-    return total
+    return state["peak"]
 
 
 def network_footprint(arch: Architecture) -> NetworkFootprint:
@@ -77,7 +84,7 @@ def network_footprint(arch: Architecture) -> NetworkFootprint:
         model.train()
         saved = _saved_bytes(model, 2, size) - _saved_bytes(model, 1, size)
         model.eval()
-        outputs = _output_bytes(model, 2, size) - _output_bytes(model, 1, size)
+        outputs = _live_peak(model, 2, size) - _live_peak(model, 1, size)
     finally:
         torch.set_num_threads(threads)
     return NetworkFootprint(train_per_image=2 * max(saved, 0), infer_per_image=max(outputs, 0),

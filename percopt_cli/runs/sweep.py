@@ -638,6 +638,19 @@ def _error_row(task: dict[str, Any], message: str) -> dict[str, Any]:
             "error": message.replace("\n", " "), "metrics": {}, "bounds": {}, "seconds": 0.0}
 
 
+def _checked(row: Any, task: dict[str, Any]) -> dict[str, Any]:
+    """The row a worker returned for ``task``, or an error row when it is not one (garbage, another point's)."""
+    ok = (isinstance(row, dict) and row.get("hash") == task["hash"] and row.get("index") == task["index"]
+          and row.get("status") in ("ok", "error") and isinstance(row.get("metrics", {}), dict))
+    if ok:
+        try:
+            _json_line(row)
+        except (TypeError, ValueError):
+            ok = False
+    return row if ok else _error_row(task, f"the worker returned {type(row).__name__} {str(row)[:80]!r}, "
+                                           "not this point's row")
+
+
 class SequentialExecutor:
     """Every point in this process, one after the other (the reference for the others)."""
 
@@ -650,7 +663,7 @@ class SequentialExecutor:
                 row = fn(task)
             except Exception as exc:  # noqa: BLE001 - as the pools do: a raising point function is a failed row
                 row = _error_row(task, f"{type(exc).__name__}: {exc}")
-            yield row
+            yield _checked(row, task)
 
     def close(self, abort: bool = False) -> None:
         pass
@@ -712,7 +725,7 @@ class LocalPoolExecutor:
                 row = _error_row(futures[fut], f"worker process died ({type(exc).__name__}); rerun with --resume")
             except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable result
                 row = _error_row(futures[fut], f"{type(exc).__name__}: {exc}")
-            yield row
+            yield _checked(row, futures[fut])
 
     def close(self, abort: bool = False) -> None:
         if self.pool is None:
@@ -808,7 +821,7 @@ class DaskExecutor:
             # instead of a blocking round trip from this thread per future (fut.result()).
             for fut, result in as_completed(futures, with_results=True, raise_errors=False):
                 if fut.status == "finished":
-                    row = result
+                    row = _checked(result, by_key[fut.key])
                 else:  # an exception in the point function, a lost worker (KilledWorker), ...
                     exc = result[1] if isinstance(result, tuple) and len(result) == 3 else result
                     row = _error_row(by_key[fut.key], f"{type(exc).__name__}: {exc}")
