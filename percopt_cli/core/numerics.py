@@ -57,8 +57,8 @@ def rk4_problems(kind: str, kappa: float, A: list[list[float]] | None, tau: floa
 
     The unicycle's heading error obeys ``phi' = -kappa (phi + sin phi)`` (rate ``2 kappa``
     near 0), its distance ``xi' = -kappa xi cos^2 phi``; an LTI plant's modes are the
-    eigenvalues of ``A``. Outside the region the integrator itself blows up at the first
-    sample whatever the controller does.
+    eigenvalues of ``A``. Outside the region RK4 amplifies that mode at every step whatever
+    the controller does (tests/test_config_numbers.py checks both sides of the limit).
     """
     if kind == "unicycle":
         modes = np.array([-2.0 * kappa, -kappa])
@@ -79,5 +79,5 @@ def rk4_problems(kind: str, kappa: float, A: list[list[float]] | None, tau: floa
     need = tau * fastest / (0.9 * RK4_REAL_LIMIT)
     fix = f"raise simulation.substeps to {math.ceil(need):,} or more, or " if need <= max_substeps else ""
     slower = "lower plant.kappa" if kind == "unicycle" else "use a plant with slower modes"
-    return [f"{what} is past RK4's stability limit at the step tau / substeps = {h:.4g} s (the integrator, not "
-            f"the loop, would diverge at the first sample); {fix}{slower}"]
+    return [f"{what} is past RK4's stability limit at the step tau / substeps = {h:.4g} s (the integrator itself "
+            f"would be unstable, whatever the loop does); {fix}{slower}"]
