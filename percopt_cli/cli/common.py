@@ -70,14 +70,15 @@ def fail(*problems: str, code: int = 2) -> None:
 _CLAIMS: list[contextlib.ExitStack] = []  # the running command's held output locks
 
 
-def claim(target: Path, force: bool, what: str = "output directory") -> None:
+def claim(target: Path, force: bool, what: str = "output directory", check: bool = True) -> None:
     """Lock ``target`` and check it, for the rest of the command (:func:`~percopt_cli.core.atomic.claim_output`):
-    a second writer of the same --out is refused, and the check cannot race another writer."""
-    from percopt_cli.core.atomic import claim_output
+    a second writer of the same --out is refused, and the check cannot race another writer.
+    ``check=False``: only the lock (a command with its own rules for an existing target)."""
+    from percopt_cli.core.atomic import claim_output, output_lock
 
     if not _CLAIMS:
         raise RuntimeError("claim() holds a lock for a command: call it inside one wrapped by handle_errors")
-    _CLAIMS[-1].enter_context(claim_output(target, force, what))
+    _CLAIMS[-1].enter_context(claim_output(target, force, what) if check else output_lock(target))
 
 
 def check_resources(footprint: Any, no_space_check: bool = False) -> None:

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from percopt_cli.cli.common import ForceOpt, SeedOpt, SetOpt, err_console, handle_errors, progress_bar
+from percopt_cli.cli.common import ForceOpt, SeedOpt, SetOpt, claim, err_console, handle_errors, progress_bar
 from percopt_cli.core.errors import ArgumentError
 from percopt_cli.runs import sweep as sweep_mod
 
@@ -57,6 +57,7 @@ def main(
         return
     if out is None:
         raise ArgumentError("--out SWEEP_DIR is required (or pass --dry-run)")
+    claim(out, force, check=False)  # one writer of --out, before its state is looked at
     sweep_mod.check_target(plan, out, resume=resume, force=force)
     prepared = None
     try:
