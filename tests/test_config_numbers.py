@@ -228,21 +228,36 @@ def test_the_rk4_limit_is_where_the_integrator_itself_blows_up():
 
 def test_a_unicycle_past_the_limit_diverges_and_is_refused():
     h = 0.05 / 4
-    limit = numerics.RK4_REAL_LIMIT / (2 * h)  # its heading error's rate is 2 kappa (docs in core/numerics)
+    limit = numerics.RK4_REAL_LIMIT / h  # its distance's rate is up to kappa (core/numerics.rk4_problems)
     unicycle = load_config(CONFIG).plant
     calm = _final_state(unicycle.model_copy(update={"kappa": 0.9 * limit}), [-0.1, 0.0, 0.3], [0.0, 0.0], 4)
-    wild = _final_state(unicycle.model_copy(update={"kappa": 3 * limit}), [-0.1, 0.0, 0.3], [0.0, 0.0], 4)
+    wild = _final_state(unicycle.model_copy(update={"kappa": 1.5 * limit}), [-0.1, 0.0, 0.3], [0.0, 0.0], 4)
     assert np.hypot(*calm[:2]) < 1e-6 and not np.hypot(*wild[:2]) < 1.0
     assert numerics.rk4_problems("unicycle", 0.9 * limit, None, 0.05, 4) == []
     assert numerics.rk4_problems("unicycle", 1.05 * limit, None, 0.05, 4)
-    (p,) = problems("plant.kappa=1e6")
-    assert "plant.kappa = 1e+06 is past RK4's stability limit" in p and p.endswith("lower plant.kappa")
-    load_config(CONFIG, ["plant.kappa=1e6", "simulation.integrator=scipy"])  # an adaptive integrator: accepted
 
 
-def test_an_lti_plant_past_the_limit_is_refused():
-    lti = ["plant.kind=lti", "plant.A=[[-400.0, 0.0], [0.0, -1.0]]", "plant.B=[[1.0, 0.0], [0.0, 1.0]]",
+def simulate_lines(tmp_path, *sets: str) -> tuple[int, list[str]]:
+    res = CliRunner().invoke(app, ["simulate", str(CONFIG), "--out", str(tmp_path / "r"),
+                                   *[a for s in sets for a in ("--set", s)]])
+    assert list(tmp_path.iterdir()) == []
+    return res.exit_code, res.stderr.strip().splitlines()
+
+
+def test_simulate_refuses_a_plant_past_the_limit_before_it_starts(tmp_path):
+    """The issue's plant.kappa=.inf, finite: it was 'diverged at the first sample', exit 1, as a verdict."""
+    code, lines = simulate_lines(tmp_path, "plant.kappa=1e6")
+    assert code == 2 and len(lines) == 1
+    assert lines[0].startswith("error: plant.kappa = 1e+06 is past RK4's stability limit at the step tau / "
+                               "substeps = 0.0125 s") and lines[0].endswith("lower plant.kappa")
+    lti = ["plant.kind=lti", "plant.A=[[-400.0, 0.0], [0.0, -1.0]]", "plant.B=[[400.0, 0.0], [0.0, 1.0]]",
            "cost.barrier=false"]
-    (p,) = problems(*lti)
-    assert "plant.A's fastest mode |lambda| = 400/s is past RK4's stability limit" in p
-    load_config(CONFIG, [*lti, "simulation.substeps=10"])  # h = 0.005: 400 h = 2 < 2.785
+    code, lines = simulate_lines(tmp_path, *lti)
+    assert code == 2 and "plant.A's fastest mode |lambda| = 400/s is past RK4's stability limit" in lines[0]
+    assert "raise simulation.substeps to 8 or more" in lines[0]
+    load_config(CONFIG, ["plant.kappa=1e6"])  # the config itself is fine: bounds, config show, gen-data use it
+    from percopt_cli.runs.experiment import Experiment
+    from percopt_cli.runs.simulate import check_integrator
+
+    check_integrator(Experiment.from_config(load_config(CONFIG, [*lti, "simulation.substeps=10"])))  # 400 h = 2
+    check_integrator(Experiment.from_config(load_config(CONFIG, ["plant.kappa=1e6", "simulation.integrator=scipy"])))

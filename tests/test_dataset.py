@@ -169,8 +169,10 @@ def test_an_interrupted_write_leaves_nothing_that_looks_complete(tmp_path):
         proc.wait(timeout=60)
         assert proc.returncode != 0
         assert not out.exists()
-        left = list(tmp_path.iterdir())
-        for p in left:  # SIGKILL cannot clean up: what is left is named partial and has no manifest
+        # SIGKILL cannot clean up: what is left is named partial and has no manifest, and the
+        # killed writer's lock file (unlocked: the next writer takes it over; tests/test_locks.py)
+        left = [p for p in tmp_path.iterdir() if p.name != ".data.lock"]
+        for p in left:
             assert PARTIAL_TAG in p.name and not (p / "manifest.json").exists()
         if sig == signal.SIGINT:
             assert left == [] and proc.returncode == 130

@@ -149,6 +149,7 @@ def main(
     exp.estimator  # noqa: B018 - bad input (setup, model) is reported before any progress bar is drawn
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
+    sim.check_integrator(exp)
     check_resources(sim.footprint(exp, keep_images=keep_images, out=out), no_space_check)
     # run_experiment advances once per sample of each loop: 2 (K + 1) in all.
     with progress_bar("simulate", total=2 * (cfg.simulation.horizon + 1), unit="samples") as advance:

@@ -675,8 +675,6 @@ class ExperimentConfig(Section):
         sim = self.simulation
         problems += numerics.schedule_problems(sim.tau * sim.horizon, self.controller.schedule.kind,
                                                self.controller.schedule.period)
-        if sim.integrator == "rk4":
-            problems += numerics.rk4_problems(self.plant.kind, self.plant.kappa, self.plant.A, sim.tau, sim.substeps)
         if problems:
             raise ValueError("; ".join(problems))
         return self

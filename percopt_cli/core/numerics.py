@@ -1,12 +1,12 @@
-"""Arithmetic that valid inputs can still break, checked once at the config.
+"""Arithmetic that valid inputs can still break.
 
 Every float field of the experiment file is finite (pydantic's ``allow_inf_nan=False`` on
 the sections' base, :class:`percopt_cli.core.config.Section`). Finite values can still
-combine into nonsense: ``tau * horizon`` overflows to inf, ``t / period`` makes the
-waypoint index inf, and a stabilizer gain past the integrator's stability limit makes
-the *integrator* diverge at the first sample, which would read as a verdict on the loop.
-The checks here return one problem line each (empty when fine); the config's validators
-raise them.
+combine into nonsense: ``tau * horizon`` overflows to inf and ``t / period`` makes the
+waypoint index inf (checked at the config, for every command); and a plant faster than
+the integrator's stability limit makes the *integrator* blow up, which would read as a
+verdict on the loop (checked before a simulation starts: ``runs.simulate``). Each check
+returns one problem line per problem (empty when fine).
 """
 
 from __future__ import annotations
@@ -53,15 +53,18 @@ def rk4_gain(z: complex) -> float:
 
 def rk4_problems(kind: str, kappa: float, A: list[list[float]] | None, tau: float, substeps: int,
                  max_substeps: int = 10_000) -> list[str]:
-    """The plant's fastest modes must be inside RK4's stability region at the step ``tau / substeps``.
+    """The plant's modes must be inside RK4's stability region at the step ``tau / substeps``.
 
-    The unicycle's heading error obeys ``phi' = -kappa (phi + sin phi)`` (rate ``2 kappa``
-    near 0), its distance ``xi' = -kappa xi cos^2 phi``; an LTI plant's modes are the
-    eigenvalues of ``A``. Outside the region RK4 amplifies that mode at every step whatever
-    the controller does (tests/test_config_numbers.py checks both sides of the limit).
+    An LTI plant's modes are the eigenvalues of ``A``: outside the region RK4 amplifies a
+    mode at every step, whatever the controller does, and the state overflows. The
+    unicycle's distance to its target obeys ``xi' = -kappa xi cos^2 phi`` (rate up to
+    ``kappa``): past ``kappa h = 2.785`` its position blows up. (Its heading error,
+    ``phi' = -kappa (phi + sin phi)``, rate ``2 kappa`` near 0, leaves the region first, at
+    ``kappa h = 1.39``, but stays bounded by the nonlinearity; that is not refused.)
+    tests/test_config_numbers.py checks both sides of the limit.
     """
     if kind == "unicycle":
-        modes = np.array([-2.0 * kappa, -kappa])
+        modes = np.array([-kappa])
     elif A is not None:
         try:
             modes = np.linalg.eigvals(np.asarray(A, dtype=float))

@@ -319,6 +319,7 @@ def resumable_dir(target: Path, force: bool = False, resume: bool = False) -> It
             raise
         (tmp / CHECKPOINT_FILE).unlink(missing_ok=True)
         replace_onto(tmp, target)
+        remove_stale_partials(target)  # killed runs' checkpoints: the finished model supersedes them
 
 
 # --------------------------------------------------------------------------- training

@@ -28,7 +28,7 @@ import numpy as np
 from percopt_cli.control.controller import step
 from percopt_cli.control.optimum import build_problem, solve_optimum
 from percopt_cli.control.plant import integrate_interval
-from percopt_cli.core import resources
+from percopt_cli.core import numerics, resources
 from percopt_cli.core.config import ExperimentConfig, config_to_dict
 from percopt_cli.core.errors import SimulationError
 from percopt_cli.perception.estimators import Estimator, ExactEstimator
@@ -43,6 +43,7 @@ __all__ = [
     "as_experiment",
     "DENSE_EPISODES",
     "footprint",
+    "check_integrator",
 ]
 
 DENSE_EPISODES = resources.DENSE_EPISODES
@@ -341,6 +342,18 @@ def _dims(exp: Experiment) -> tuple[int, int]:
     return int(exp.loop.plant.n), int(exp.loop.plant.m)
 
 
+def check_integrator(exp: Experiment) -> None:
+    """Refuse a plant whose modes are past RK4's stability limit at ``tau / substeps``
+    (:func:`percopt_cli.core.numerics.rk4_problems`): the integrator, not the loop, would blow up."""
+    cfg = exp.config
+    if cfg.simulation.integrator != "rk4":
+        return
+    problems = numerics.rk4_problems(cfg.plant.kind, cfg.plant.kappa, cfg.plant.A, cfg.simulation.tau,
+                                     cfg.simulation.substeps)
+    if problems:
+        raise SimulationError(*problems)
+
+
 def footprint(exp: Experiment, *, keep_images: int = 0, out=None) -> resources.Footprint:
     """Memory and disk of :func:`run_experiment` plus its run directory (``percopt simulate``)."""
     return resources.simulate_footprint(exp.config, keep_images=keep_images, out=out, dims=_dims(exp),
@@ -396,7 +409,9 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
     renderer = exp.renderer if (needs_images or keep_images) else None
     if rng is None:
         rng = np.random.default_rng(exp.streams()[STREAM_RENDER])
-    # Before anything is allocated: one loop of this size must fit (a sweep point, the API).
+    # Before anything is allocated: a stable integrator, and one loop of this size must fit
+    # (a sweep point, the API).
+    check_integrator(exp)
     parts = resources.loop_parts(exp.config, episodes=E, keep_images=keep_images, dims=(plant.n, plant.m),
                                  **_estimator_traits(est))
     resources.check(resources.Footprint(f"the {label} loop", f"{E:,} episodes x {S:,} samples", tuple(parts)))
