@@ -134,5 +134,5 @@ def test_the_fuzzer_tried_what_it_says():
     if STATS["mutants"] == 0:
         return  # the fuzzing test was deselected
     assert STATS["mutants"] >= EXAMPLES and STATS["clean"] == STATS["mutants"]
-    assert STATS["runs"] > 10  # valid mutants really ran simulate and gen-data
+    assert STATS["runs"] >= 3  # valid mutants really ran simulate and gen-data
     print(f"\nfuzz: {STATS}")

@@ -40,6 +40,17 @@ app.command("sweep")(sweep.main)
 app.add_typer(config_cmd.app, name="config")
 
 
+_COMMAND: list = []
+
+
+def command():
+    """The click command of :data:`app`, built once per process (building it takes ~0.05 s
+    of a command's start, and repeated in-process calls, such as the config fuzzer's, add up)."""
+    if not _COMMAND:
+        _COMMAND.append(typer.main.get_command(app))
+    return _COMMAND[0]
+
+
 def main() -> None:
     """Entry point: usage errors become one ``error:`` line and exit code 2."""
     import sys
@@ -50,7 +61,7 @@ def main() -> None:
         import click
 
     try:
-        rv = app(standalone_mode=False)
+        rv = command()(standalone_mode=False)
     except click.exceptions.UsageError as exc:
         if type(exc).__name__ == "NoArgsIsHelpError":
             click.echo(exc.format_message())

@@ -123,7 +123,7 @@ class PolygonObstacle(MovingMixin):
     @classmethod
     def _convex(cls, v: list[Vec2]) -> list[Vec2]:
         if _polygon_area(v) == 0.0 or not _is_convex(v):
-            raise ValueError("vertices must form a convex polygon with non-zero area")
+            raise ValueError("vertices must form a convex polygon with non-zero area and no repeated vertex")
         return v
 
 
@@ -137,7 +137,7 @@ class EnclosureObstacle(MovingMixin):
     @classmethod
     def _convex(cls, v: list[Vec2]) -> list[Vec2]:
         if _polygon_area(v) == 0.0 or not _is_convex(v):
-            raise ValueError("vertices must form a convex polygon with non-zero area")
+            raise ValueError("vertices must form a convex polygon with non-zero area and no repeated vertex")
         return v
 
 
@@ -154,6 +154,10 @@ def _polygon_area(v: list[Vec2]) -> float:
 
 
 def _is_convex(v: list[Vec2]) -> bool:
+    """Convex, with every edge of non-zero length (a repeated vertex would make an edge of
+    length 0, on which distances divide by zero)."""
+    if any(v[i] == v[(i + 1) % len(v)] for i in range(len(v))):
+        return False
     sign = 0
     n = len(v)
     for i in range(n):
@@ -512,7 +516,7 @@ class UcConfig(Section):
             if not self.vertices or len(self.vertices) < 3:
                 raise ValueError("a polygon U_c needs at least 3 vertices")
             if _polygon_area(self.vertices) == 0.0 or not _is_convex(self.vertices):
-                raise ValueError("U_c vertices must form a convex polygon with non-zero area")
+                raise ValueError("U_c vertices must form a convex polygon with non-zero area and no repeated vertex")
         return self
 
 
