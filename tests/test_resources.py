@@ -286,3 +286,47 @@ def test_estimates_are_plain_numbers_of_the_config():
     cfg = load_config(CONFIG, ["simulation.episodes=1000000000000", "simulation.horizon=1000000000"])
     fp = resources.simulate_footprint(cfg, keep_images=4)
     assert fp.memory_bytes > 10**20 and json.dumps([p.nbytes for p in fp.memory])
+
+
+def test_sweep_refuses_points_that_cannot_fit_before_anything_exists(tmp_path):
+    spec = tmp_path / "big.yaml"
+    spec.write_text(f"base: {CONFIG}\nset: {{simulation.horizon: 1000000}}\naxes:\n  controller.eta: [0.1, 0.2]\n"
+                    "compute:\n  simulate: {episodes: 100000}\n")
+    res = invoke("sweep", spec, "--out", tmp_path / "o", "--scheduler", "sequential")
+    assert res.exit_code == 2
+    (line,) = _only_errors(res)
+    assert line.startswith("error: sweep needs about ") and "of memory for 2 points 1 at a time (the largest, " \
+        "controller.eta=0.1: 100,000 episodes x 1,000,001 samples)" in line
+    assert line.endswith("lower compute.simulate.episodes or simulation.horizon")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["big.yaml"]
+
+
+def test_sweep_points_add_up_over_the_pool_and_fit_each_dask_worker():
+    base = load_config(CONFIG, ["simulation.horizon=1000"])
+    from percopt_cli.core.config import config_to_dict
+
+    small, big = config_to_dict(base), config_to_dict(load_config(CONFIG, ["simulation.horizon=9000"]))
+    one = resources.sweep_point_bytes(big, 100)
+    assert one == sum(p.nbytes for p in resources.loop_parts(base.model_copy(update={
+        "simulation": base.simulation.model_copy(update={"horizon": 9000})}), episodes=100, dense=False))
+    fp = resources.sweep_footprint([small, big, big], 100, 2, ["a", "b", "c"])
+    parts = {p.name: p.nbytes for p in fp.memory}
+    assert parts["points running at once"] == 2 * one  # the two largest run together
+    assert parts["worker processes"] == 2 * resources.WORKER_PROCESS
+    assert "(the largest, b: 100 episodes x 9,001 samples)" in fp.job
+
+    class FakeClient:
+        def scheduler_info(self):
+            return {"workers": {"tcp://w1": {"memory_limit": 8 << 30}, "tcp://w2": {"memory_limit": one // 2}}}
+
+    class FakeExecutor:
+        client = FakeClient()
+        spec = type("S", (), {"kind": "dask"})()
+
+    from percopt_cli.cli.sweep import check_points_fit_workers
+    from percopt_cli.runs.sweep import Point, SweepPlan
+
+    plan = SweepPlan(Path("s.yaml"), None, (), (Point(0, {"x": 1}, big, "h"),), {"simulate": {"episodes": 100}},
+                     {}, "hash")
+    with pytest.raises(ResourceError, match=r"on the smallest Dask worker\); lower compute.simulate.episodes"):
+        check_points_fit_workers(plan, FakeExecutor())

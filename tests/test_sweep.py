@@ -322,13 +322,23 @@ def test_an_output_dir_holding_a_different_sweep_is_refused(tmp_path):
 
 
 def test_a_second_writer_on_the_same_partial_dir_is_refused(tmp_path):
+    """The sweep holds its output's lock (core/atomic.py) from prepare_output to the end; another
+    process's prepare_output of the same --out is refused (tests/test_locks.py: the lock itself)."""
+    import subprocess
+    import sys
+
     plan = grid_plan(tmp_path)
     sweep.prepare_output(plan, tmp_path / "out")
+    other = ("import sys; from percopt_cli.runs import sweep; from percopt_cli.core.errors import BusyError\n"
+             "try:\n    sweep.prepare_output(sweep.load_sweep(sys.argv[1]), sys.argv[2], resume=True)\n"
+             "except BusyError as e:\n    print(e.problems[0])")
     try:
-        with pytest.raises(ArgumentError, match="another percopt sweep is writing there"):
-            sweep.prepare_output(plan, tmp_path / "out", resume=True)
+        got = subprocess.run([sys.executable, "-c", other, str(plan.source), str(tmp_path / "out")],
+                             capture_output=True, text=True, check=True)
+        assert "is being written by another percopt process" in got.stdout, got.stderr
     finally:
         sweep._unlock(sweep.partial_dir(tmp_path / "out"))
+    assert not (tmp_path / ".out.lock").exists()
 
 
 # ------------------------------------------------------------------ metrics, CSV, figures

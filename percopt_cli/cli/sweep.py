@@ -2,14 +2,61 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from percopt_cli.cli.common import ForceOpt, SeedOpt, SetOpt, claim, err_console, handle_errors, progress_bar
+from percopt_cli.cli.common import (
+    ForceOpt,
+    SeedOpt,
+    SetOpt,
+    check_resources,
+    claim,
+    err_console,
+    handle_errors,
+    progress_bar,
+)
 from percopt_cli.core.errors import ArgumentError
 from percopt_cli.runs import sweep as sweep_mod
+
+
+def _simulated(plan) -> tuple[list[dict], int | None, list[str]] | None:
+    sim = plan.compute.get("simulate")
+    if sim is None:
+        return None
+    return [p.config for p in plan.points], sim.get("episodes"), [sweep_mod._label(p.values) for p in plan.points]
+
+
+def check_points_fit(plan, spec) -> None:
+    """Refuse a sweep whose points, as many at a time as the pool runs, do not fit in memory
+    (before any output exists; each point's simulate() checks itself again on its worker)."""
+    from percopt_cli.core import resources
+
+    got = _simulated(plan)
+    if got is None or spec.kind == "dask":
+        return  # a remote cluster: per worker, once connected
+    at_once = {"sequential": 1, "local": spec.workers or os.cpu_count() or 1, "dask-local": spec.workers}[spec.kind]
+    check_resources(resources.sweep_footprint(*got[:2], at_once, got[2]))
+
+
+def check_points_fit_workers(plan, executor) -> None:
+    """On a Dask cluster: the largest point must fit the smallest worker's memory limit."""
+    from percopt_cli.core import resources
+
+    got = _simulated(plan)
+    client = getattr(executor, "client", None)
+    if got is None or client is None or executor.spec.kind != "dask":
+        return
+    try:
+        limits = [int(w.get("memory_limit") or 0) for w in client.scheduler_info()["workers"].values()]
+    except Exception:  # noqa: BLE001 - a scheduler that does not say: nothing to check against
+        return
+    limits = [m for m in limits if m > 0]
+    if limits:
+        resources.check(resources.sweep_footprint(*got[:2], 1, got[2]), memory=min(limits),
+                        memory_is="on the smallest Dask worker")
 
 
 @handle_errors
@@ -59,10 +106,12 @@ def main(
         raise ArgumentError("--out SWEEP_DIR is required (or pass --dry-run)")
     claim(out, force, check=False)  # one writer of --out, before its state is looked at
     sweep_mod.check_target(plan, out, resume=resume, force=force)
+    check_points_fit(plan, spec)
     prepared = None
     try:
         # Connect first: an unreachable scheduler fails before any output exists.
         with sweep_mod.open_executor(spec, connect_timeout) as executor:
+            check_points_fit_workers(plan, executor)
             prepared = sweep_mod.prepare_output(plan, out, resume=resume, force=force)
             if prepared.resumed_from is not None:
                 err_console.print(f"resuming from {prepared.resumed_from}: {len(prepared.done)} of "

@@ -22,6 +22,7 @@ from percopt_cli.core import numerics
 from percopt_cli.core.errors import ConfigError
 
 Vec2 = tuple[float, float]
+Channel = Annotated[int, Field(ge=0, le=255)]  # a colour channel of an 8-bit image
 
 __all__ = [
     "ExperimentConfig",
@@ -285,7 +286,7 @@ class RenderConfig(Section):
         "or 'paper' (the paper's easy images; configs/paper.yaml).",
     )
     vehicle_size: float = Field(0.1, gt=0, description="Side of the red square vehicle, metres.")
-    vehicle_color: tuple[int, int, int] = Field((220, 30, 30), description="Vehicle colour, RGB 0-255.")
+    vehicle_color: tuple[Channel, Channel, Channel] = Field((220, 30, 30), description="Vehicle colour, RGB 0-255.")
     texture_seed: int = Field(7, ge=0, description="Seed of the background texture (grass, asphalt).")
     randomize: RandomizeConfig = Field(default_factory=RandomizeConfig, description="Per-image randomization.")
     effects: dict[str, Any] = Field(

@@ -139,18 +139,20 @@ def _fixes(parts: Iterable[Part]) -> str:
     return "; or ".join(out) if out else "make the job smaller"
 
 
-def check(fp: Footprint, *, space_check: bool = True, memory: int | None = None, disk: int | None = None) -> None:
+def check(fp: Footprint, *, space_check: bool = True, memory: int | None = None, disk: int | None = None,
+          memory_is: str = "available") -> None:
     """Refuse ``fp`` when it needs more memory than is available, or more disk than is free.
 
     ``memory`` and ``disk`` replace what the machine reports (a worker's memory limit, a
-    test). Raises :class:`ResourceError` with one line per resource that does not fit.
+    test; ``memory_is`` then says what it is). Raises :class:`ResourceError` with one line
+    per resource that does not fit.
     """
     problems = []
     have = available_memory() if memory is None else int(memory)
     need = fp.memory_bytes
     if need > have:
         problems.append(f"{fp.command} needs about {format_bytes(need)} of memory for {fp.job} "
-                        f"({format_bytes(have)} available); {_fixes(fp.memory)}")
+                        f"({format_bytes(have)} {memory_is}); {_fixes(fp.memory)}")
     if space_check and fp.disk and fp.disk_at is not None:
         free = free_disk(fp.disk_at) if disk is None else int(disk)
         need = fp.disk_bytes
@@ -212,9 +214,9 @@ def render_setup_bytes(camera_size: int) -> int:
 
 def loop_parts(cfg, *, episodes: int | None = None, keep_images: int = 0, confidence: bool = False,
                needs_images: bool = False, inference_per_image: int = 0,
-               dims: tuple[int, int] | None = None) -> list[Part]:
+               dims: tuple[int, int] | None = None, dense: bool = True) -> list[Part]:
     """Memory of one closed loop (``runs.simulate.simulate``): its recorded arrays, the images
-    it keeps, its continuous-time path and the per-sample work of its episodes.
+    it keeps, its continuous-time path (``dense``) and the per-sample work of its episodes.
 
     ``dims``: the built plant's ``(n, m)`` (default: from the config, :func:`plant_dims`).
     """
@@ -226,7 +228,7 @@ def loop_parts(cfg, *, episodes: int | None = None, keep_images: int = 0, confid
         Part("recorded samples", recorder_bytes(E, S, n, m, len(cfg.scene.obstacles), confidence=confidence),
              "lower --episodes or simulation.horizon"),
         Part("camera images kept", min(int(keep_images), E) * S * img, IMAGES_FIX),
-        Part("continuous-time path", dense_bytes(E, S, n, sim.substeps), "lower simulation.substeps"),
+        Part("continuous-time path", dense_bytes(E, S, n, sim.substeps) if dense else 0, "lower simulation.substeps"),
         Part("per-sample work", E * WORK_PER_EPISODE, "lower --episodes"),
     ]
     if needs_images:
@@ -293,6 +295,48 @@ def run_disk(cfg, keep_images: int) -> tuple[Part, ...]:
         Part("summary.json", E * 2 * 1200 + 4096, "lower --episodes"),
         Part("figures", 1 << 20, ""),
     )
+
+
+# --------------------------------------------------------------------------- sweep
+
+
+WORKER_PROCESS = 256 << 20  # a pool worker's interpreter with percopt, numpy and numba imported
+
+
+def _attrs(data: dict):
+    """A resolved config (plain data) with attribute access, for :func:`loop_parts` (no validation)."""
+    import json
+    from types import SimpleNamespace
+
+    return json.loads(json.dumps(data), object_hook=lambda o: SimpleNamespace(**o))
+
+
+def sweep_point_bytes(config: dict, episodes: int | None) -> int:
+    """Memory of one sweep point's simulation (one loop, no continuous-time path)."""
+    cfg = _attrs(config)
+    images = cfg.perception.kind in ("network", "centroid")
+    return sum(p.nbytes for p in loop_parts(cfg, episodes=episodes, needs_images=images, dense=False))
+
+
+def sweep_footprint(configs: list[dict], episodes: int | None, workers: int, labels: list[str]) -> Footprint:
+    """Memory of a sweep run ``workers`` points at a time: the largest points together, and
+    the worker processes. ``labels`` name the points (the largest is named in the job)."""
+    sizes = [sweep_point_bytes(c, episodes) for c in configs]
+    order = sorted(range(len(sizes)), key=lambda i: -sizes[i])
+    workers = max(1, min(workers, len(sizes)))
+    big = order[0] if order else 0
+    cfg = _attrs(configs[big]) if configs else None
+    E = episodes or (cfg.simulation.episodes if cfg else 0)
+    S = (cfg.simulation.horizon + 1) if cfg else 0
+    job = (f"{len(sizes):,} points {workers} at a time (the largest, {labels[big] if labels else ''}: {E:,} episodes "
+           f"x {S:,} samples)")
+    mem = (
+        Part("points running at once", sum(sizes[i] for i in order[:workers]),
+             "lower compute.simulate.episodes or simulation.horizon"),
+        Part("worker processes", (workers if workers > 1 else 0) * WORKER_PROCESS, "use fewer --workers"),
+        Part("fixed", FIXED, ""),
+    )
+    return Footprint("sweep", job, mem)
 
 
 # --------------------------------------------------------------------------- gen-data

@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import csv
-import fcntl
 import hashlib
 import io
 import itertools
@@ -42,7 +41,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from percopt_cli import __version__
-from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, check_output_path, sigterm_as_interrupt
+from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, check_output_path, output_lock, sigterm_as_interrupt
 from percopt_cli.core.config import (
     ExperimentConfig,
     apply_overrides,
@@ -84,7 +83,7 @@ MAX_LISTED_PROBLEMS = 50
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class SimulateCompute(_Section):
@@ -984,7 +983,7 @@ def prepare_output(plan: SweepPlan, target: Path, resume: bool = False, force: b
         if work.exists():
             shutil.rmtree(work)
         work.mkdir()
-    _lock(work)
+    _lock(target, work)
     done: dict[str, dict[str, Any]] = {}
     if source is not None:
         wanted = {p.hash for p in plan.points}
@@ -1006,21 +1005,17 @@ def prepare_output(plan: SweepPlan, target: Path, resume: bool = False, force: b
 _LOCKS: dict[str, Any] = {}
 
 
-def _lock(work: Path) -> None:
-    fh = open(work / ".lock", "a+")  # noqa: SIM115 - held for the life of the sweep
-    try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        fh.close()
-        raise ArgumentError(f"{work}: another percopt sweep is writing there right now; wait for it or "
-                            "choose another --out") from None
-    _LOCKS[str(work)] = fh
+def _lock(target: Path, work: Path) -> None:
+    """Hold ``target``'s output lock (core/atomic.py: one writer, beside the target) until :func:`_unlock`."""
+    stack = contextlib.ExitStack()
+    stack.enter_context(output_lock(target))  # re-entrant: the CLI took it before check_target
+    _LOCKS[str(work)] = stack
 
 
 def _unlock(work: Path) -> None:
-    fh = _LOCKS.pop(str(work), None)
-    if fh is not None:
-        fh.close()
+    stack = _LOCKS.pop(str(work), None)
+    if stack is not None:
+        stack.close()
 
 
 def _json_line(row: dict[str, Any]) -> str:
