@@ -330,3 +330,23 @@ def test_sweep_points_add_up_over_the_pool_and_fit_each_dask_worker():
                      {}, "hash")
     with pytest.raises(ResourceError, match=r"on the smallest Dask worker\); lower compute.simulate.episodes"):
         check_points_fit_workers(plan, FakeExecutor())
+
+
+def test_a_large_network_is_measured_on_the_meta_device_to_the_same_bytes(monkeypatch):
+    """The passes run on torch's meta device when they would be expensive: shapes only, the same
+    bytes as the real passes (within 2%: a tensor saved twice may count twice there)."""
+    from percopt_cli.perception import footprint
+    from percopt_cli.perception.model import resolve_architecture
+
+    for preset in ("default", "paper", "tiny"):
+        arch = resolve_architecture(load_config(CONFIG, [f"model.preset={preset}"]).model, 64, 100)
+        footprint.network_footprint.cache_clear()
+        real = footprint.network_footprint(arch)
+        monkeypatch.setattr(footprint, "CPU_FLOPS", 0.0)
+        footprint.network_footprint.cache_clear()
+        meta = footprint.network_footprint(arch)
+        monkeypatch.undo()
+        assert meta.params == real.params
+        assert meta.train_per_image == pytest.approx(real.train_per_image, rel=0.02)
+        assert meta.infer_per_image == pytest.approx(real.infer_per_image, rel=0.02)
+    footprint.network_footprint.cache_clear()

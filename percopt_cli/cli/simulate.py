@@ -147,6 +147,7 @@ def main(
     set_threads(threads)
     exp = Experiment.from_config(cfg, model_dir=model)
     exp.estimator  # noqa: B018 - bad input (setup, model) is reported before any progress bar is drawn
+    exp.renderer  # noqa: B018 - and render.effects (the figures draw its background, whatever the estimator)
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
     sim.check_integrator(exp)

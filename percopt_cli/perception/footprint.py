@@ -10,11 +10,15 @@ job starts (``train``'s mini-batch, ``evaluate``'s and ``simulate``'s inference 
   ``inference_mode`` (outputs are tracked until they are freed).
 
 Both are the difference between a 2-image and a 1-image pass, so per-batch constants
-(the weights, BatchNorm's statistics) do not count per image.
+(the weights, BatchNorm's statistics) do not count per image. A small network runs the
+passes for real (tens of milliseconds); one whose passes would cost more than
+:data:`CPU_FLOPS` runs them on torch's ``meta`` device, which propagates shapes without
+computing (the same bytes, about a second of set-up: tests/test_resources.py).
 """
 
 from __future__ import annotations
 
+import functools
 import weakref
 from dataclasses import dataclass
 
@@ -33,17 +37,33 @@ class NetworkFootprint:
     params: int
 
 
+CPU_FLOPS = 2e9
+"""Passes cheaper than this (multiply-adds x 2, one image) run on the CPU; others on ``meta``."""
+
+
+def _nbytes(t: torch.Tensor) -> int:
+    return t.numel() * t.element_size() if t.device.type == "meta" else t.untyped_storage().nbytes()
+
+
+def _key(t: torch.Tensor) -> int:
+    """A tensor's storage (meta tensors have none: the tensor object itself)."""
+    return id(t) if t.device.type == "meta" else t.untyped_storage().data_ptr()
+
+
+def _device(model: nn.Module) -> torch.device:
+    return next(model.parameters()).device
+
+
 def _saved_bytes(model: PerceptionNet, n: int, size: int) -> int:
-    weights = {p.untyped_storage().data_ptr() for p in model.parameters()}
+    weights = {_key(p) for p in model.parameters()}
     seen: dict[int, int] = {}
 
     def pack(t: torch.Tensor) -> torch.Tensor:
-        st = t.untyped_storage()
-        if st.data_ptr() not in weights:
-            seen[st.data_ptr()] = st.nbytes()
+        if _key(t) not in weights:
+            seen[_key(t)] = _nbytes(t)
         return t
 
-    x = torch.zeros(n, 3, size, size, requires_grad=False)
+    x = torch.zeros(n, 3, size, size, requires_grad=False, device=_device(model))
     with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
         model.forward_float(x)
     return sum(seen.values())
@@ -59,7 +79,7 @@ def _live_peak(model: PerceptionNet, n: int, size: int) -> int:
     def hook(mod, inp, out):
         for t in out.values() if isinstance(out, dict) else (out if isinstance(out, tuple) else (out,)):
             if isinstance(t, torch.Tensor):
-                nbytes = t.untyped_storage().nbytes()
+                nbytes = _nbytes(t)
                 state["live"] += nbytes
                 weakref.finalize(t, freed, nbytes)
         state["peak"] = max(state["peak"], state["live"])
@@ -67,19 +87,36 @@ def _live_peak(model: PerceptionNet, n: int, size: int) -> int:
     hooks = [m.register_forward_hook(hook) for m in model.modules() if not list(m.children())]
     try:
         with torch.inference_mode():
-            model.forward_float(torch.zeros(n, 3, size, size))
+            model.forward_float(torch.zeros(n, 3, size, size, device=_device(model)))
     finally:
         for h in hooks:
             h.remove()
     return state["peak"]
 
 
+def _flops(arch: Architecture) -> float:
+    """About the multiply-adds x 2 of one image through the body (its 3x3 convolutions): only
+    to choose where the passes run."""
+    side = arch.image_size / arch.stem_stride
+    total = 2.0 * 27 * arch.width * side * side  # the stem
+    cin = arch.width
+    for i, blocks in enumerate(arch.depth):
+        c = arch.width * 2**i
+        side = arch.image_size / (arch.stem_stride * 2**i)
+        total += 2.0 * 9 * side * side * (cin * c + (2 * blocks - 1) * c * c)
+        cin = c
+    return total
+
+
+@functools.lru_cache(maxsize=64)
 def network_footprint(arch: Architecture) -> NetworkFootprint:
-    """Measure ``arch``'s working bytes per image on a fresh model (batches of 1 and 2; milliseconds)."""
+    """Measure ``arch``'s working bytes per image on a fresh model (batches of 1 and 2)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a few tiny passes: sharing them between threads only costs (seconds when busy)
     try:
-        model = PerceptionNet(arch)
+        device = "cpu" if _flops(arch) <= CPU_FLOPS else "meta"
+        with torch.device(device):
+            model = PerceptionNet(arch)
         size = arch.image_size
         model.train()
         saved = _saved_bytes(model, 2, size) - _saved_bytes(model, 1, size)
