@@ -31,7 +31,7 @@ from fuzz_harness import (
     run_cli,
     to_yaml,
 )
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 EXAMPLES = int(os.environ.get("PERCOPT_FUZZ_EXAMPLES", "300"))
@@ -122,8 +122,9 @@ def _check_run(label: str, d: Path, sim, gen) -> None:
     assert leftovers(d, expect) == [], (label, leftovers(d, expect))
 
 
+# No shrinking: a mutant is one mutation already, and shrinking reruns the commands for minutes.
 @settings(max_examples=EXAMPLES, derandomize=True, deadline=None, database=None, print_blob=True,
-          suppress_health_check=list(HealthCheck))
+          suppress_health_check=list(HealthCheck), phases=[Phase.explicit, Phase.generate])
 @given(mutants())
 def test_every_mutant_of_the_shipped_configs_answers_cleanly(m):
     check_mutant(*m)
