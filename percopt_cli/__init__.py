@@ -32,6 +32,7 @@ __all__ = [
     "simulate",
     "bounds",
     "read_run",
+    "sweep",
     "trajectory_figure",
     "error_figure",
     "save_figure",
@@ -97,15 +98,17 @@ def open_dataset(path: str | Path, verify: bool = False) -> Any:
     return _open(Path(path), verify=verify)
 
 
-def train(cfg: ExperimentConfig, *, data: str | Path, out: str | Path, epochs: int | None = None,
+def train(cfg: ExperimentConfig, *, out: str | Path, data: str | Path | None = None, epochs: int | None = None,
           budget: str | float | None = None, device: str | None = None, force: bool = False,
           resume: bool = False, progress: Any = None) -> Any:
-    """Train the perception network on a dataset and write the model directory ``out`` (as ``percopt train``).
+    """Train the perception network and write the model directory ``out`` (as ``percopt train``).
 
-    Exactly one of ``epochs`` and ``budget`` (seconds, or text such as ``'5m'``); neither: the
-    config's ``train.epochs`` / ``train.budget``. Returns the
+    ``data``: a dataset directory; None trains on fresh images rendered from ``cfg`` as it
+    trains. Exactly one of ``epochs`` and ``budget`` (seconds, or text such as ``'5m'``);
+    neither: the config's ``train.epochs`` / ``train.budget``. Returns the
     :class:`~percopt_cli.perception.train.TrainResult`.
     """
+    from percopt_cli.io.trainlog import train_log_metadata, write_train_log
     from percopt_cli.perception.train import parse_budget, resolve_device, resumable_dir
     from percopt_cli.perception.train import train as _train
 
@@ -113,11 +116,15 @@ def train(cfg: ExperimentConfig, *, data: str | Path, out: str | Path, epochs: i
         epochs = cfg.train.epochs
         budget = None if epochs is not None else cfg.train.budget
     budget_s = parse_budget(str(budget)) if budget is not None else None
-    ds = open_dataset(data, verify=True)
-    ds.check_compatible(cfg)
+    ds = None
+    if data is not None:
+        ds = open_dataset(data, verify=True)
+        ds.check_compatible(cfg)
     with resumable_dir(Path(out), force=force, resume=resume) as workdir:
-        return _train(cfg, ds, workdir, epochs=epochs, budget_s=budget_s,
-                      device=resolve_device(device or cfg.train.device), progress=progress)
+        result = _train(cfg, ds, workdir, epochs=epochs, budget_s=budget_s,
+                        device=resolve_device(device or cfg.train.device), progress=progress)
+        write_train_log(workdir / "train.mcap", result.history, metadata=train_log_metadata(result, ds))
+    return result
 
 
 def simulate(cfg: ExperimentConfig | Experiment, estimator: Any = None, *, model_dir: str | Path | None = None,
@@ -143,7 +150,7 @@ def _log_arrays(log: Any) -> dict | None:
     if isinstance(log, (str, Path)):
         from percopt_cli.cli.bounds import read_log
 
-        return read_log(Path(log))
+        log = read_log(Path(log))
     run = getattr(log, "run", log)
     traj = run.perception
     return {"z_norm": traj.z_norm, "u_star": traj.u_star}
@@ -162,8 +169,12 @@ def bounds(cfg: ExperimentConfig | Experiment, *, derive: bool = True, model_dir
     exp = _as_experiment(cfg, model_dir=model_dir)
     arrays = _log_arrays(log)
     c = exp.config
-    inputs = resolve_inputs(exp.loop, c.bounds, c.perception, derive=derive,
-                            model_dir=Path(model_dir) if model_dir is not None else None, log=arrays)
+    eps = None
+    if model_dir is not None and c.bounds.constants.eps is None:
+        from percopt_cli.io.modelmeta import eps_from_model
+
+        eps = eps_from_model(Path(model_dir), c.bounds.eps.kind, c.bounds.eps.delta)
+    inputs = resolve_inputs(exp.loop, c.bounds, c.perception, derive=derive, eps=eps, log=arrays)
     k_seq = c.bounds.k if k is None else k
     if arrays is not None:
         k_seq = max(k_seq, arrays["z_norm"].shape[1] - 1)
@@ -175,6 +186,26 @@ def read_run(path: str | Path, *, salvage: bool = False) -> Any:
     from percopt_cli.io.runlog import read_run as _read
 
     return _read(Path(path), salvage=salvage)
+
+
+def sweep(sweep_file: str | Path, out: str | Path, *, scheduler: str = "local", workers: int | None = None,
+          overrides: list[str] | None = None, seed: int | None = None, resume: bool = False, force: bool = False,
+          figures: bool = True, progress: Any = None) -> Any:
+    """Run a parameter study (as ``percopt sweep``) into ``out``; returns its ``SweepOutcome``.
+
+    ``scheduler``: ``sequential``, ``local`` (a process pool), ``local:N`` (a Dask LocalCluster)
+    or ``tcp://HOST:PORT``. The rows are in ``out/results.csv`` and ``out/results.jsonl``
+    (``percopt_cli.runs.sweep.read_results``).
+    """
+    from percopt_cli.runs import sweep as sw
+
+    spec = sw.parse_scheduler(scheduler, workers)
+    plan = sw.load_sweep(Path(sweep_file), overrides, seed)
+    out = Path(out)
+    sw.check_target(plan, out, resume=resume, force=force)
+    with sw.open_executor(spec) as executor:
+        prepared = sw.prepare_output(plan, out, resume=resume, force=force)
+        return sw.run_sweep(plan, prepared, executor, progress=progress, figures=figures)
 
 
 def trajectory_figure(run: RunResult, cfg: ExperimentConfig | Experiment) -> Any:

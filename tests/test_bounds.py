@@ -20,8 +20,9 @@ def _derive(cfg, **kw):
     """derive_constants on the config's built loop (as ``percopt bounds --derive`` does)."""
     from percopt_cli.control.loop import ControlLoop
 
-    return bd.derive_constants(ControlLoop.from_config(cfg), delta=cfg.bounds.delta, perception=cfg.perception,
-                               given_eps=cfg.bounds.constants.eps, **kw)
+    vals, src, kappa, _ = bd.derive_constants(ControlLoop.from_config(cfg), delta=cfg.bounds.delta,
+                                              perception=cfg.perception, given_eps=cfg.bounds.constants.eps, **kw)
+    return vals, src, kappa
 
 
 def _resolve(cfg, **kw):
@@ -348,23 +349,58 @@ def test_unicycle_derivation_from_config():
     assert math.exp(-bd.unicycle_J(kappa * tmin)) == pytest.approx(g / (1 + g), rel=1e-6)
 
 
-def test_eps_from_model_json_both_layouts(tmp_path):
+def _model_dir(tmp_path, name, meta):
+    d = tmp_path / name
+    d.mkdir()
+    (d / "model.json").write_text(json.dumps(meta))
+    return d
+
+
+def test_eps_from_model_json_kinds_and_levels(tmp_path):
+    """sup: the calibration set's largest error; conformal: eps_hat at the level asked for, else a clear error."""
+    from percopt_cli.io.modelmeta import eps_from_model
+
+    levels = {"0.01": {"delta": 0.01, "eps_hat_m": 0.02, "n_calibration": 2000, "needed": 99},
+              "0.001": {"delta": 0.001, "eps_hat_m": 0.05, "n_calibration": 2000, "needed": 999},
+              "0.0001": {"delta": 0.0001, "eps_hat_m": None, "n_calibration": 2000, "needed": 9999}}
+    meta = {"eps_hat": {"delta": 0.01, "eps_hat_m": 0.02, "value": 0.02, "n_calibration": 2000},
+            "eps_hat_levels": levels, "metrics": {"calibration": {"n": 2000, "max_m": 0.31}},
+            "calibration": {"n": 2000, "seed": 7}}
+    d = _model_dir(tmp_path, "issue13", meta)
+    sup = eps_from_model(d, "sup", None)
+    assert (sup.kind, sup.value, sup.n_set) == ("sup", 0.31, 2000) and "2000 calibration images" in sup.source
+    assert "seed 7" in sup.source and "finite set" in sup.guarantee(53)
+    c = eps_from_model(d, "conformal", 0.001)
+    assert (c.value, c.delta, c.level) == (0.05, 0.001, pytest.approx(0.999))
+    assert "1 - K delta = 0.947" in c.guarantee(53)
+    assert eps_from_model(d, "conformal", None).delta == 0.01  # the model's own train.delta
+    with pytest.raises(ModelError, match="too few"):
+        eps_from_model(d, "conformal", 1e-4)
+    with pytest.raises(ModelError, match=r"no eps_hat at bounds.eps.delta = 1e-05 \(levels in the file: 0.01, 0.001"):
+        eps_from_model(d, "conformal", 1e-5)
+    # main's layout: one level, no eps_hat_levels
+    old = _model_dir(tmp_path, "main", {"eps_hat": {"delta": 0.01, "eps_hat_m": 0.04, "n_calibration": 500},
+                                         "metrics": {"calibration": {"n": 500, "max_m": 0.2}}})
+    assert eps_from_model(old, "conformal", None).value == 0.04
+    with pytest.raises(ModelError, match="levels in the file: 0.01"):
+        eps_from_model(old, "conformal", 1e-3)
+    bare = _model_dir(tmp_path, "bare", {"eps_hat": 0.031})
+    with pytest.raises(ModelError, match="no conformal level"):
+        eps_from_model(bare, "conformal", None)
+    with pytest.raises(ModelError, match="metrics.calibration.max_m"):
+        eps_from_model(bare, "sup", None)
+    with pytest.raises(ModelError, match="not found"):
+        eps_from_model(tmp_path, "sup", None)
+
+
+def test_eps_without_a_model():
     cfg = load_config(None, ["perception.kind=network"])
-    for i, meta in enumerate([{"eps_hat": 0.031}, {"metrics": {"eps_hat": 0.042}}]):
-        d = tmp_path / f"m{i}"
-        d.mkdir()
-        (d / "model.json").write_text(json.dumps(meta))
-        vals, src, _ = _derive(cfg, model_dir=d, names=("eps",))
-        assert vals["eps"] == [0.031, 0.042][i] and "model.json" in src["eps"]
     with pytest.raises(ConfigError, match="needs --model"):
         _derive(cfg, names=("eps",))
-    (tmp_path / "bad").mkdir()
-    (tmp_path / "bad" / "model.json").write_text("{}")
-    with pytest.raises(ModelError, match="eps_hat"):
-        _derive(cfg, model_dir=tmp_path / "bad", names=("eps",))
     with pytest.raises(ConfigError, match="gaussian"):
-        _derive(load_config(None, ["perception.kind=noisy", "perception.noise_kind=gaussian"]),
-                            names=("eps",))
+        _derive(load_config(None, ["perception.kind=noisy", "perception.noise_kind=gaussian"]), names=("eps",))
+    vals, src, _ = _derive(load_config(None, ["perception.kind=noisy", "perception.noise=0.02"]), names=("eps",))
+    assert vals["eps"] == 0.02 and "perception.noise" in src["eps"]
 
 
 def test_lti_sinusoidal_disturbance_derivation():
@@ -398,3 +434,52 @@ def test_drift_from_u_star():
     u[0, 2:] = [0.3, 0.4]
     u[1, 3] = [np.nan, np.nan]
     assert bd.drift_from_u_star(u) == pytest.approx(0.5)
+
+
+# --------------------------------------------------------------------------- drive sequences
+
+
+def test_scheduled_bound_with_a_constant_drift_is_below_tight_and_reaches_it():
+    """sum_{j<k} M1^j <= (I - M1)^-1 elementwise: the recursion with the sup drive sits below tight, equal at the limit."""
+    inp = inputs(drift=0.3, eps=0.02, z0=0.5)
+    rep = bd.compute_report(inp, "tight", k=400)
+    seq = bd.scheduled_bound(inp, "tight", np.full(401, inp.drift))
+    assert np.all(seq <= rep.variants["tight"].bound * (1 + 1e-12))
+    assert seq[-1] == pytest.approx(rep.variants["tight"].bound[-1], rel=1e-9)
+    # A single jump at k = 5 and nothing else: the forced part is the impulse response M1^(k-5) M2 (d, 0) + eps terms.
+    drift = np.zeros(401)
+    drift[5] = 0.3
+    seq = bd.scheduled_bound(inp, "tight", drift)
+    M1, M2, _ = bd.theorem_matrices("tight", inp)
+    P, Q = bd.output_matrices(inp)
+    f = np.zeros(2)
+    for k in range(1, 12):
+        f = M1 @ f + M2 @ np.array([drift[k], inp.eps])
+        trans = np.linalg.norm(P @ np.linalg.matrix_power(M1, k) @ Q, 2) * inp.z0
+        assert seq[k] == pytest.approx(trans + np.linalg.norm(P @ f), rel=1e-12)
+
+
+def test_a_posteriori_recursion_matches_an_explicit_iteration_with_a_held_step():
+    inp = inputs(drift=0.0, eps=0.0, z0=0.0)
+    E, K1 = 2, 8
+    rng = np.random.default_rng(0)
+    l_x = 1 + rng.random((E, K1))
+    l_e = l_x + rng.random((E, K1))
+    jump = rng.random((E, K1)) * 0.01
+    drift, e = rng.random((E, K1)) * 0.1, rng.random((E, K1)) * 0.05
+    held = np.zeros((E, K1), dtype=bool)
+    held[1, 3] = True
+    x0, u0 = np.array([0.2, 0.1]), np.array([0.05, 0.3])
+    got = bd.a_posteriori_bound(inp, "tight", l_x=l_x, l_e=l_e, jump=jump, drift=drift, e=e, x_err0=x0, u_err0=u0,
+                                held=held)
+    P, Q = bd.output_matrices(inp)
+    for ep in range(E):
+        om = Q @ np.array([x0[ep], u0[ep]])
+        assert got[ep, 0] == pytest.approx(np.linalg.norm(P @ om))
+        for k in range(1, K1):
+            if held[ep, k]:  # u_k = u_{k-1}: |du| grows by the drift, W decays without a jump
+                om = np.array([om[0] + drift[ep, k], inp.e * om[1]])
+            else:
+                M1, M2, M3, M4 = bd.corrected_matrices(inp, l_x[ep, k], l_e[ep, k])
+                om = M1 @ om + M2 @ np.array([drift[ep, k], e[ep, k]]) + M4 * jump[ep, k]
+            assert got[ep, k] == pytest.approx(np.linalg.norm(P @ om), rel=1e-12)

@@ -6,7 +6,9 @@ import math
 
 import pytest
 
-from percopt_cli.runs import sweep
+from percopt_cli.runs.sweep.executors import SchedulerSpec, open_executor, stream_rows
+from percopt_cli.runs.sweep.points import checked_row
+from percopt_cli.runs.sweep.results import json_line
 
 TASK = {"index": 3, "hash": "abc", "values": {"x": 1}, "config": {}, "compute": {}}
 GOOD = {"index": 3, "hash": "abc", "values": {"x": 1}, "status": "ok", "error": None, "metrics": {}, "bounds": {},
@@ -17,17 +19,17 @@ GOOD = {"index": 3, "hash": "abc", "values": {"x": 1}, "status": "ok", "error": 
                                  {**GOOD, "status": "fine"}, {**GOOD, "metrics": [1]}, {"index": 3},
                                  {**GOOD, "metrics": {"z": math.nan}}, {**GOOD, "metrics": {"z": object()}}])
 def test_garbage_from_a_worker_is_an_error_row(row):
-    got = sweep._checked(row, TASK)
+    got = checked_row(row, TASK)
     assert got["status"] == "error" and got["index"] == 3 and got["hash"] == "abc"
     assert "not this point's row" in got["error"] and "\n" not in got["error"]
-    sweep._json_line(got)  # it can be written
+    json_line(got)  # it can be written
 
 
 def test_a_real_row_passes_unchanged():
-    assert sweep._checked(dict(GOOD), TASK) == GOOD
+    assert checked_row(dict(GOOD), TASK) == GOOD
 
 
 def test_the_sequential_executor_checks_what_the_point_function_returns():
-    ex = sweep.SequentialExecutor(sweep.SchedulerSpec("sequential"))
-    (row,) = list(ex.run(lambda task: "garbage", [TASK]))
+    with open_executor(SchedulerSpec("sequential")) as ex:
+        (row,) = list(stream_rows(ex, lambda task: "garbage", [TASK]))
     assert row["status"] == "error" and "the worker returned str 'garbage'" in row["error"]

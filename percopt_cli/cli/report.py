@@ -11,7 +11,7 @@ import typer
 from percopt_cli.cli.common import ForceOpt, JsonOpt, ThreadsOpt, err_console, handle_errors, set_threads
 from percopt_cli.cli.simulate import finish
 from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, output_lock, remove_stale_partials
-from percopt_cli.core.errors import ArgumentError
+from percopt_cli.core.errors import ArgumentError, PercoptError
 
 RunDirArg = Annotated[Path, typer.Argument(metavar="RUN_DIR", help="Run directory written by percopt simulate (or its run.mcap).",
                                            show_default=False)]
@@ -78,10 +78,11 @@ def main(run_dir: RunDirArg, salvage: SalvageOpt = False,
     mcap, target = _targets(Path(run_dir), out, salvage)
     # One writer of the report's directory (not beside a simulate --force of it or another
     # report), taken before the outputs are checked.
+    outputs = OUTPUTS + (("bounds.png",) if (mcap.parent / "bounds.mcap").is_file() else ())
     with output_lock(target):
-        for name in OUTPUTS:
+        for name in outputs:
             remove_stale_partials(target / name)  # a killed report's half-written files
-        existing = [name for name in OUTPUTS if (target / name).exists()]
+        existing = [name for name in outputs if (target / name).exists()]
         if existing and not force:
             raise ArgumentError(f"{target / existing[0]}: exists (report outputs: {', '.join(existing)}); pass --force "
                                 "to rewrite the report, or --out DIR to write it elsewhere")
@@ -105,14 +106,65 @@ def _report(mcap: Path, target: Path, salvage: bool, as_json: bool) -> None:
     if not log.complete:
         summary["salvaged"] = {"samples_read": log.samples_read, "samples_total": log.samples_total,
                                "problem": log.problem}
+    bounds = _read_bounds(mcap.parent, log)
+    if bounds is not None:
+        summary["bounds"] = bounds[0]
+    exp = Experiment.from_config(cfg, estimator=ExactEstimator())
     try:
         target.mkdir(exist_ok=True)
         with atomic_file(target / "summary.json") as tmp:
             tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        write_figures(log.run, Experiment.from_config(cfg, estimator=ExactEstimator()), target)
+        write_figures(log.run, exp, target)
+        if bounds is not None:
+            _redraw_bounds(mcap, target, log, bounds[1], exp.loop)
     except OSError as exc:
         raise ArgumentError(f"{target}: cannot write the report there ({exc.strerror or exc})") from None
     run = log.run
     finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
                     f"{run.perception.samples - 1} samples (percopt {log.version})",
-           f"wrote {target}/summary.json, trajectory.png, error.png", as_json=as_json, out=target)
+           f"wrote {target}/summary.json, trajectory.png, error.png" + (", bounds.png (from bounds.mcap)" if bounds
+                                                                        else ""), as_json=as_json, out=target)
+
+
+def _read_bounds(out: Path, log):
+    """``(summary entry, BoundsLog)`` from ``out/bounds.mcap`` when it is there and belongs to this run, else None."""
+    from percopt_cli.io.boundslog import BOUNDS_FILE, read_bounds
+
+    path = out / BOUNDS_FILE
+    if not path.is_file():
+        return None
+    try:
+        b = read_bounds(path)
+    except PercoptError as exc:
+        err_console.print(f"warning: {exc.problems[0]}; bounds.png not redrawn", markup=False)
+        return None
+    if b["t"].shape != log.run.perception.t.shape:
+        err_console.print(f"warning: {path}: its samples do not match this run's; not used", markup=False)
+        return None
+    meta = b["meta"]
+    entry = {"file": str(path), **(meta.get("verdicts") or {}), "guarantee": meta.get("guarantee"),
+             "violations": [v["line"] for v in meta.get("violations") or []],
+             "tightness": meta.get("tightness"), "variants": {
+                 n: {"certified": v.get("certified"), "asymptotic": v.get("asymptotic")}
+                 for n, v in (meta.get("report") or {}).items() if isinstance(v, dict) and "certified" in v}}
+    return entry, b
+
+
+def _redraw_bounds(mcap: Path, out: Path, log, b, loop) -> None:
+    """bounds.png again from bounds.mcap and run.mcap (the dense path from the run)."""
+    import numpy as np
+
+    from percopt_cli.cli.bounds_view import plot_bounds
+    from percopt_cli.control.bounds.certificate import dense_errors
+    from percopt_cli.io.boundslog import run_arrays
+
+    run, x_star = run_arrays(mcap, log)
+    seqs = {n: v for n, v in b["sequences"].items() if "/" not in n and n != "simulated"}
+    beta = float((b["meta"].get("report") or {}).get("tight", {}).get("between_samples", {}).get("beta") or 0.0)
+    betas = {n: (0.0 if n == "printed" else beta) for n in seqs}
+    dz = dense_errors(loop, run, x_star)
+    dense = None if dz is None else (run.dense_t, dz[0][0], dz[1])
+    uncertified = [n for n, v in (b["meta"].get("report") or {}).items()
+                   if isinstance(v, dict) and v.get("certified") is False]
+    plot_bounds(out / "bounds.png", run.t, seqs, np.where(run.live, run.z_norm, np.nan), dense, betas, uncertified)
+

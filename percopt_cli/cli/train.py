@@ -1,8 +1,13 @@
-"""``percopt train CONFIG --data DATA_DIR --out MODEL_DIR``: fit the perception network."""
+"""``percopt train CONFIG [--data DATA_DIR] --out MODEL_DIR``: fit the perception network.
+
+Without ``--data`` the images are rendered from the config as training goes (fresh images,
+no dataset written first); with it, a dataset of ``percopt gen-data`` is read.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -11,6 +16,7 @@ import typer
 from percopt_cli.cli.common import (
     ConfigArg,
     ForceOpt,
+    JsonOpt,
     NoSpaceCheckOpt,
     SeedOpt,
     SetOpt,
@@ -25,8 +31,21 @@ from percopt_cli.cli.common import (
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError
 
-DataOpt = Annotated[Path, typer.Option("--data", metavar="DIR", help="Dataset directory (from `percopt gen-data`).", show_default=False)]
+DataOpt = Annotated[
+    Optional[Path],
+    typer.Option("--data", metavar="DIR", help="Dataset directory (from `percopt gen-data`); without it, fresh images "
+                 "are rendered from the config as training goes.", show_default=False),
+]
 OutOpt = Annotated[Path, typer.Option("--out", metavar="DIR", help="Model directory to write.", show_default=False)]
+
+
+def train_summary(result, out: Path, data: Path | None) -> dict:
+    """``train --json``: what was trained, on what, for how long, and its held-out errors and eps."""
+    return {"out": str(out), "architecture": result.architecture.to_dict(),
+            "training_data": str(data) if data is not None else "fresh images",
+            "steps": result.steps, "epochs": result.epochs, "stopped_by": result.stopped_by,
+            "elapsed_s": result.elapsed_s, "resumed": result.resumed, "metrics": result.metrics,
+            "eps_hat": result.eps_hat, "eps_levels": result.eps_levels}
 
 
 def _print_metrics(title: str, m: dict) -> None:
@@ -53,13 +72,16 @@ def print_eps(eps: dict) -> None:
     )
 
 
-def train_footprint(cfg, ds, arch, out: Path):
-    """Memory and disk of training ``arch`` on ``ds`` (:func:`percopt_cli.core.resources.train_footprint`)."""
+def train_footprint(cfg, source, arch, out: Path):
+    """Memory and disk of training ``arch`` on ``source`` (a dataset, or fresh images: their
+    labels and held-out sets; :func:`percopt_cli.core.resources.train_footprint`)."""
     from percopt_cli.core import resources
     from percopt_cli.perception.footprint import network_footprint
 
     net = network_footprint(arch)
-    return resources.train_footprint(n_images=ds.n, image_shape=ds.image_shape, batch=cfg.train.batch_size,
+    size = int(source.camera.size)
+    return resources.train_footprint(n_images=sum(source.sizes().values()), image_shape=(size, size, 3),
+                                     batch=cfg.train.batch_size,
                                      params=net.params, train_per_image=net.train_per_image,
                                      infer_per_image=net.infer_per_image, out=out)
 
@@ -67,8 +89,8 @@ def train_footprint(cfg, ds, arch, out: Path):
 @handle_errors
 def main(
     config: ConfigArg,
-    data: DataOpt,
     out: OutOpt,
+    data: DataOpt = None,
     budget: Annotated[Optional[str], typer.Option("--budget", metavar="DURATION", help="Wall-clock training budget: 90s, 5m, 1h.")] = None,
     epochs: Annotated[Optional[int], typer.Option("--epochs", metavar="N", min=1, help="Train this many epochs (deterministic).")] = None,
     device: Annotated[Optional[str], typer.Option("--device", metavar="DEVICE", help="auto, cpu or cuda (default: train.device).")] = None,
@@ -79,8 +101,9 @@ def main(
     threads: ThreadsOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
     no_space_check: NoSpaceCheckOpt = False,
+    as_json: JsonOpt = False,
 ) -> None:
-    """Train p_hat (images -> position) on a dataset; write model.pt, model.json, train.mcap."""
+    """Train p_hat (images -> position) on fresh images or a dataset; write model.pt, model.json, train.mcap."""
     from percopt_cli.io.dataset import open_dataset
 
     cfg = load_config(config, set_, seed)
@@ -93,22 +116,24 @@ def main(
         budget_s = None if epochs is not None else parse_budget(cfg.train.budget, "train.budget")
     else:
         budget_s = parse_budget(budget) if budget is not None else None
-    dev = resolve_device(device or cfg.train.device)
-    claim(out, force)
-    ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
-    ds.check_compatible(cfg)
+    dev = resolve_device(device, "--device") if device else resolve_device(cfg.train.device, "train.device")
+    claim(out, force)  # one writer of --out, before it is checked
+    ds = None
+    if data is not None:
+        ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
+        ds.check_compatible(cfg)
 
     from percopt_cli.cli.common import set_threads
 
     n_threads = set_threads(threads or cfg.train.threads)
-    from percopt_cli.perception.model import resolve_architecture
-    from percopt_cli.perception.train import find_partial, make_split, resumable_dir, set_torch_threads, train
+    from percopt_cli.perception.sources import DatasetSource, FreshSource
+    from percopt_cli.perception.train import Trainer, find_partial, resumable_dir, set_torch_threads
 
     set_torch_threads(n_threads)
     # Every check that can fail on the input runs before the output directory exists.
-    arch = resolve_architecture(cfg.model, ds.camera.size, ds.cells.n_classes if ds.cells is not None else 0)
-    make_split(ds.n, cfg.train.split, cfg.train.max_test, cfg.seed)
-    check_resources(train_footprint(cfg, ds, arch, out), no_space_check)
+    source = FreshSource(cfg) if ds is None else DatasetSource(ds, cfg)
+    trainer = Trainer(cfg, source, out, epochs=epochs, budget_s=budget_s, device=dev)  # architecture, calibration size
+    check_resources(train_footprint(cfg, source, trainer.arch, out), no_space_check)
     if resume and find_partial(out) is None:
         err_console.print(f"note: no checkpoint of {out} found; starting from the beginning", markup=False)
 
@@ -136,7 +161,11 @@ def main(
         try:
             with resumable_dir(out, force=force, resume=resume) as workdir:
                 state["workdir"] = workdir
-                result = train(cfg, ds, workdir, epochs=epochs, budget_s=budget_s, device=dev, progress=progress)
+                result = Trainer(cfg, source, workdir, epochs=epochs, budget_s=budget_s, device=dev,
+                                 progress=progress).fit()
+                from percopt_cli.io.trainlog import train_log_metadata, write_train_log
+
+                write_train_log(workdir / "train.mcap", result.history, metadata=train_log_metadata(result, ds))
         except KeyboardInterrupt:
             stack.close()
             where = state.get("workdir")
@@ -146,8 +175,12 @@ def main(
             )
             raise typer.Exit(130) from None
 
+    if as_json:
+        typer.echo(json.dumps(train_summary(result, out, data), indent=2, allow_nan=False))
+        return
     console.print(
-        f"trained {result.architecture.head} model ({result.steps} steps, {result.epochs:.3g} epochs, "
+        f"trained {result.architecture.head} model on {'fresh images' if ds is None else data} "
+        f"({result.steps} steps, {result.epochs:.3g} epochs, "
         f"{result.elapsed_s:.1f} s{', resumed' if result.resumed else ''}) -> {out}"
     )
     _print_metrics("test split", result.metrics["test"])

@@ -352,6 +352,11 @@ class ModelConfig(Section):
     stem: Literal["conv", "resnet", "patch"] = Field("conv", description="Stem kind, docs/perception.md (set by the preset).")
     stem_stride: int = Field(2, ge=1, le=8, description="Stride of the stem (set by the preset).")
     heading: bool = Field(False, description="Also predict the heading (cos, sin).")
+    window: int = Field(
+        1, ge=0, le=4,
+        description="heatmap: the soft-argmax uses only the locations within this many cells of the heatmap's peak "
+        "(0: the whole map).",
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -378,6 +383,32 @@ def _as_list(v: Any) -> Any:
     return list(v) if isinstance(v, tuple) else v
 
 
+HARD_EFFECTS_DEFAULT: dict[str, Any] = {
+    "occlusion": {"trees": 0.5, "bridges": 0.3},
+    "red_objects": {"near": 0.9},
+    "shadows": {"probability": 0.9},
+}
+
+
+class FreshConfig(Section):
+    """Fresh-image training (``percopt train`` without ``--data``): where the data are spent."""
+
+    hard_share: float = Field(
+        0.25, ge=0, le=1,
+        description="Share of every fresh batch rendered with hard_effects merged over the scene's effects.",
+    )
+    hard_effects: dict[str, Any] = Field(
+        default_factory=lambda: dict(HARD_EFFECTS_DEFAULT),
+        description="Effect parameters (as render.effects) for the hard share: more bridges, canopies, shadows, "
+        "red cars beside the vehicle. Only effects the scene has on are changed.",
+    )
+    mine_share: float = Field(
+        0.0, ge=0, lt=1,
+        description="Share of every batch (either mode) replaced by the highest-loss images seen so far (hard "
+        "example mining); 0: off.",
+    )
+
+
 class TrainConfig(Section):
     """Training of the perception network (AdamW, one-cycle cosine schedule)."""
 
@@ -394,7 +425,18 @@ class TrainConfig(Section):
     delta: float = Field(0.01, gt=0, lt=1, description="Miscoverage of the conformal bound eps_hat (confidence 1 - delta).")
     augment: bool = Field(True, description="Light photometric augmentation (brightness, contrast, noise).")
     threads: int | None = Field(None, ge=1, description="torch threads; null: the number of cores.")
-    device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="Training device.")
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        "cpu", description="Training device: auto (CUDA when present), cpu or cuda (mixed precision)."
+    )
+    heatmap_loss: float = Field(
+        0.5, ge=0,
+        description="heatmap: weight of a cross-entropy that peaks the heatmap at the true position (0: off).",
+    )
+    calibration: int = Field(
+        20_000, ge=1,
+        description="Fresh-image training: calibration images for eps_hat (delta = 1e-4 needs at least 9,999).",
+    )
+    fresh: FreshConfig = Field(default_factory=FreshConfig, description="Fresh-image training (no --data).")
 
 
 # --------------------------------------------------------------------------- plant / cost / controller
@@ -491,11 +533,14 @@ class CostConfig(Section):
     """psi_k(r) = 1/2 |r - r_d,k|^2 - lambda_k sum_i log(b_i - a_i^T r), lambda_k = lambda0 exp(-gamma k)."""
 
     phi: PhiConfig = Field(default_factory=PhiConfig, description="The input cost phi_k.")
-    lambda0: float = Field(0.002, ge=0, description="Barrier weight at k = 0, m^2 (paper: 1, in its unknown map units; see docs/dynamics.md).")
+    lambda0: float = Field(0.002, ge=0, description="Barrier weight at k = 0, in the map units of cost.units (m^2 when units is 1; the paper: 1 in image pixels, see docs/paper.md).")
     gamma: float = Field(0.002, ge=0, description="Decay rate of the barrier weight per sample (paper: 0.1; see docs/dynamics.md).")
     safety: float = Field(0.02, ge=0, description="Safety distance added to the vehicle half-size, metres.")
     barrier: bool = Field(True, description="Include the obstacle log-barrier.")
-
+    units: float = Field(
+        1.0, gt=0, description="Map units per metre in which psi_k is stated (1: metres; the paper's map: image "
+        "pixels, camera.size / camera.extent). Algorithm 1 and u*_k with every length in these units are the "
+        "metre problem with the barrier weight lambda_k / units^2 (docs/paper.md).")
 
 class UcConfig(Section):
     """The input constraint set U_c: a box or a convex polygon."""
@@ -574,10 +619,12 @@ class PerceptionConfig(Section):
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
     reject_below: float = Field(
-        0.0, ge=0, le=1,
+        0.1, ge=0, le=1,
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
-        "confidence is below this value; 0: never (estimators without a confidence are never held).",
+        "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
+        "holds about 1 % of the default scene's images (docs/perception.md, Confidence).",
     )
+    device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="network: inference device.")
 
     _check_factory = field_validator("factory")(_factory_spec)
 
@@ -605,6 +652,19 @@ class BoundConstants(Section):
     drift: float | None = Field(None, description="sup_k |u*_{k+1} - u*_k|.")
     eps: float | None = Field(None, description="Perception error bound eps_hat + eps_bar, metres.")
     z0: float | None = Field(None, description="Initial error |z_0|.")
+    l_F: float | None = Field(None, description="Lipschitz constant of r_hat -> grad psi(r; F(r_hat)) (0 without obstacles).")
+    l_self: float | None = Field(None, description="Lipschitz constant of r -> grad psi(r; F(r)) (default l_x).")
+    jump: float | None = Field(None, description="Largest jump of grad psi(r; F(r)) (an enclosure's medial axis; default 0).")
+
+
+class EpsBoundConfig(Section):
+    """In what sense the perception bound eps holds (docs/theory.md)."""
+
+    kind: Literal["sup", "conformal"] = Field(
+        "sup", description="sup: a supremum (by hand, the estimator's, or the largest error over a model's calibration "
+                           "set); conformal: a split-conformal eps_hat at level 1 - delta per sample.")
+    delta: float | None = Field(None, gt=0, lt=1, description="conformal: the per-sample miscoverage (default: the "
+                                                            "model's train.delta); model.json must have eps_hat at it.")
 
 
 class BoundsConfig(Section):
@@ -612,7 +672,9 @@ class BoundsConfig(Section):
 
     variant: Literal["printed", "corrected", "tight", "all"] = Field("corrected", description="Bound to report.")
     constants: BoundConstants = Field(default_factory=BoundConstants, description="Explicit constants.")
-    delta: float = Field(0.05, gt=0, description="unicycle derivation: minimum distance to every constraint, metres.")
+    eps: EpsBoundConfig = Field(default_factory=EpsBoundConfig, description="Kind and level of the perception bound.")
+    delta: float = Field(0.05, gt=0, description="derivation's region: every slack the recursion uses is at least "
+                                                 "delta, metres.")
     k: int = Field(100, ge=0, description="Length of the bound sequence.")
 
 
@@ -926,6 +988,7 @@ def load_config(
         for key in MODEL_CUSTOM_DEFAULTS:
             defaults["model"].pop(key, None)
         data = _deep_merge(defaults, data)
+    _drop_replaced_architecture(data, parsed)
     apply_overrides(data, parsed)
     overridden = {tuple(p) for _, p, _ in parsed}
     if seed is not None:
@@ -935,6 +998,21 @@ def load_config(
         return ExperimentConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(*format_validation_error(exc, source, lines, overridden)) from None
+
+
+def _drop_replaced_architecture(data: dict[str, Any], parsed: list[tuple[str, list[str | int], Any]]) -> None:
+    """An override of ``model.preset`` replaces the architecture the file spelled out.
+
+    A config printed by ``config show`` (or stored in a run) lists the fields its preset
+    filled; ``--set model.preset=tiny`` on it means "this architecture instead", so those
+    fields are dropped unless an override sets them too."""
+    paths = {tuple(p) for _, p, _ in parsed}
+    model = data.get("model")
+    if ("model", "preset") not in paths or not isinstance(model, dict):
+        return
+    for key in MODEL_CUSTOM_DEFAULTS:
+        if ("model", key) not in paths:
+            model.pop(key, None)
 
 
 def config_to_dict(cfg: BaseModel) -> dict[str, Any]:
