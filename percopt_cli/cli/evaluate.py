@@ -9,7 +9,16 @@ from typing import Annotated, Optional
 
 import typer
 
-from percopt_cli.cli.common import ForceOpt, ThreadsOpt, console, handle_errors, progress_bar
+from percopt_cli.cli.common import (
+    ForceOpt,
+    NoSpaceCheckOpt,
+    ThreadsOpt,
+    check_resources,
+    claim,
+    console,
+    handle_errors,
+    progress_bar,
+)
 from percopt_cli.cli.train import _print_metrics, print_eps
 
 FRESH_DEFAULT = 20_000
@@ -103,10 +112,10 @@ def main(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     force: ForceOpt = False,
     threads: ThreadsOpt = None,
+    no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Error tail (mean, p50, p99, p99.9, max, share > 1 and > 2 px), eps_hat per level and the confidence."""
     from percopt_cli.cli.common import set_threads
-    from percopt_cli.core.atomic import check_output_path
     from percopt_cli.core.config import PerceptionConfig
     from percopt_cli.core.errors import ArgumentError
     from percopt_cli.io.dataset import open_dataset
@@ -115,7 +124,7 @@ def main(
     from percopt_cli.perception.train import check_calibration_size, resolve_device, set_torch_threads
 
     if out is not None:
-        check_output_path(out, force, "output directory")
+        claim(out, force)  # one writer of --out, before it is checked
     if data is None and fresh == 0:
         raise ArgumentError("--fresh 0 without --data: nothing to evaluate; give --data DIR or --fresh N")
     thr = PerceptionConfig().reject_below if reject_below is None else float(reject_below)
@@ -133,6 +142,7 @@ def main(
     for name, _b, _n, cal, n_cal in plan:
         check_calibration_size(n_cal, dl, "--delta", "the calibration split" if cal is not None
                                else f"the evaluated set ({name})")
+    _check_fits(est, meta, plan, batch_size, out, no_space_check)
     results = _run(est, plan, dl, thr, quiet=as_json)
     record = _record(model_dir, data, ds, results, meta)
     base = _baseline(record, ds, meta, results[0][0], dl, quiet=as_json) if ds is not None else None
@@ -141,6 +151,18 @@ def main(
         typer.echo(json.dumps(record, indent=1))
         return
     _print(record, [r for r, _ in results], model_dir, out, written)
+
+
+def _check_fits(est, meta: dict, plan, batch_size: int, out: Path | None, no_space_check: bool) -> None:
+    """Refuse an evaluation whose memory (or, with --out, disk) does not fit, before any progress bar."""
+    from percopt_cli.core import resources
+    from percopt_cli.perception.footprint import model_footprint
+
+    size = int(meta["camera"]["size"])
+    n_images = sum(n + (n_cal if cal is not None else 0) for _, _, n, cal, n_cal in plan)
+    check_resources(resources.evaluate_footprint(
+        n_images=n_images, image_shape=(size, size, 3), batch=batch_size,
+        infer_per_image=model_footprint(est.model).infer_per_image, out=out), no_space_check)
 
 
 def _run(est, plan, delta: float, thr: float, quiet: bool):

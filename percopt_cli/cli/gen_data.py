@@ -13,9 +13,11 @@ import typer
 from percopt_cli.cli.common import (
     ForceOpt,
     JsonOpt,
+    NoSpaceCheckOpt,
     SeedOpt,
     SetOpt,
     ThreadsOpt,
+    claim,
     console,
     handle_errors,
     progress_bar,
@@ -44,6 +46,7 @@ def main(
         Optional[Path], typer.Option("--verify", metavar="DIR", help="Re-check every SHA-256 and shape of DATA_DIR instead.")
     ] = None,
     as_json: JsonOpt = False,
+    no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Render the training set X_tr: images of the vehicle near the road, labelled with state and road cell."""
     from percopt_cli.io.dataset import check_compatible, verify_dataset, write_dataset
@@ -71,6 +74,7 @@ def main(
     if workers is not None and workers < 1:
         raise ArgumentError(f"--workers: must be at least 1 (got {workers})")
     cfg = load_config(config, set_, seed)
+    claim(out, force)
     set_threads(threads)
     total = cfg.dataset.n if n is None else n
     t0 = time.perf_counter()
@@ -83,7 +87,8 @@ def main(
                 bar.append(stack.enter_context(progress_bar("rendering", total=total, unit="images")))
             bar[0](k)
 
-        manifest = write_dataset(cfg, out, n=n, workers=workers, force=force, preview=preview, progress=advance)
+        manifest = write_dataset(cfg, out, n=n, workers=workers, force=force, preview=preview, progress=advance,
+                                 space_check=not no_space_check)
     dt = time.perf_counter() - t0
     h, w, _ = manifest.image_shape
     if as_json:

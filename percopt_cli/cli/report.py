@@ -10,7 +10,7 @@ import typer
 
 from percopt_cli.cli.common import ForceOpt, JsonOpt, ThreadsOpt, err_console, handle_errors, set_threads
 from percopt_cli.cli.simulate import finish
-from percopt_cli.core.atomic import atomic_file
+from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, output_lock, remove_stale_partials
 from percopt_cli.core.errors import ArgumentError, PercoptError
 
 RunDirArg = Annotated[Path, typer.Argument(metavar="RUN_DIR", help="Run directory written by percopt simulate (or its run.mcap).",
@@ -38,10 +38,19 @@ OUTPUTS = ("summary.json", "trajectory.png", "error.png")
 """What ``percopt report`` writes (into RUN_DIR, or --out)."""
 
 
-def _targets(run_dir: Path, out: Path | None) -> tuple[Path, Path]:
-    """``(run.mcap, output directory)`` of a RUN_DIR (or a .mcap file) and ``--out``."""
-    if run_dir.is_file() and run_dir.suffix == ".mcap":
+def _targets(run_dir: Path, out: Path | None, salvage: bool = False) -> tuple[Path, Path]:
+    """``(run.mcap, output directory)`` of a RUN_DIR (or a .mcap file) and ``--out``.
+
+    With ``salvage``, a directory without run.mcap whose log a killed simulate left half
+    written (``.run.mcap.partial-*``, in the run's ``.RUN.partial-*`` directory) is read.
+    """
+    partials = sorted(run_dir.glob(".run.mcap" + PARTIAL_TAG + "*")) if run_dir.is_dir() else []
+    if run_dir.is_file() and (run_dir.suffix == ".mcap" or (salvage and ".mcap" + PARTIAL_TAG in run_dir.name)):
         mcap, default = run_dir, run_dir.parent
+    elif run_dir.is_dir() and salvage and not (run_dir / "run.mcap").exists() and partials:
+        err_console.print(f"note: {run_dir} has no run.mcap; reading the log a killed simulate left, "
+                          f"{partials[-1].name}", markup=False)
+        mcap, default = partials[-1], run_dir
     elif run_dir.is_dir():
         mcap, default = run_dir / "run.mcap", run_dir
     elif not run_dir.exists():
@@ -66,18 +75,27 @@ def main(run_dir: RunDirArg, salvage: SalvageOpt = False,
     the summary table. Existing report files are replaced only with --force. Exit 0 when
     every episode ended ok, 1 otherwise, 2 when the file is missing, not MCAP, truncated
     or corrupt (unless --salvage), or the report exists without --force."""
+    mcap, target = _targets(Path(run_dir), out, salvage)
+    # One writer of the report's directory (not beside a simulate --force of it or another
+    # report), taken before the outputs are checked.
+    outputs = OUTPUTS + (("bounds.png",) if (mcap.parent / "bounds.mcap").is_file() else ())
+    with output_lock(target):
+        for name in outputs:
+            remove_stale_partials(target / name)  # a killed report's half-written files
+        existing = [name for name in outputs if (target / name).exists()]
+        if existing and not force:
+            raise ArgumentError(f"{target / existing[0]}: exists (report outputs: {', '.join(existing)}); pass --force "
+                                "to rewrite the report, or --out DIR to write it elsewhere")
+        set_threads(threads)
+        _report(mcap, target, salvage, as_json)
+
+
+def _report(mcap: Path, target: Path, salvage: bool, as_json: bool) -> None:
     from percopt_cli.io.runlog import read_run
     from percopt_cli.perception.estimators import ExactEstimator
     from percopt_cli.runs.experiment import Experiment
     from percopt_cli.runs.report import summarize, write_figures
 
-    mcap, target = _targets(Path(run_dir), out)
-    outputs = OUTPUTS + (("bounds.png",) if (mcap.parent / "bounds.mcap").is_file() else ())
-    existing = [name for name in outputs if (target / name).exists()]
-    if existing and not force:
-        raise ArgumentError(f"{target / existing[0]}: exists (report outputs: {', '.join(existing)}); pass --force to "
-                            "rewrite the report, or --out DIR to write it elsewhere")
-    set_threads(threads)
     log = read_run(mcap, salvage=salvage)
     if not log.complete:
         err_console.print(f"warning: {log.problem}: redrawing from {log.samples_read} of {log.samples_total} "

@@ -17,9 +17,12 @@ from percopt_cli.cli.common import (
     ConfigArg,
     ForceOpt,
     JsonOpt,
+    NoSpaceCheckOpt,
     SeedOpt,
     SetOpt,
     ThreadsOpt,
+    check_resources,
+    claim,
     console,
     err_console,
     handle_errors,
@@ -69,6 +72,20 @@ def print_eps(eps: dict) -> None:
     )
 
 
+def train_footprint(cfg, source, arch, out: Path):
+    """Memory and disk of training ``arch`` on ``source`` (a dataset, or fresh images: their
+    labels and held-out sets; :func:`percopt_cli.core.resources.train_footprint`)."""
+    from percopt_cli.core import resources
+    from percopt_cli.perception.footprint import network_footprint
+
+    net = network_footprint(arch)
+    size = int(source.camera.size)
+    return resources.train_footprint(n_images=sum(source.sizes().values()), image_shape=(size, size, 3),
+                                     batch=cfg.train.batch_size,
+                                     params=net.params, train_per_image=net.train_per_image,
+                                     infer_per_image=net.infer_per_image, out=out)
+
+
 @handle_errors
 def main(
     config: ConfigArg,
@@ -83,10 +100,10 @@ def main(
     force: ForceOpt = False,
     threads: ThreadsOpt = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    no_space_check: NoSpaceCheckOpt = False,
     as_json: JsonOpt = False,
 ) -> None:
     """Train p_hat (images -> position) on fresh images or a dataset; write model.pt, model.json, train.mcap."""
-    from percopt_cli.core.atomic import check_output_path
     from percopt_cli.io.dataset import open_dataset
 
     cfg = load_config(config, set_, seed)
@@ -100,7 +117,7 @@ def main(
     else:
         budget_s = parse_budget(budget) if budget is not None else None
     dev = resolve_device(device, "--device") if device else resolve_device(cfg.train.device, "train.device")
-    check_output_path(out, force, "output directory")
+    claim(out, force)  # one writer of --out, before it is checked
     ds = None
     if data is not None:
         ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
@@ -115,7 +132,8 @@ def main(
     set_torch_threads(n_threads)
     # Every check that can fail on the input runs before the output directory exists.
     source = FreshSource(cfg) if ds is None else DatasetSource(ds, cfg)
-    Trainer(cfg, source, out, epochs=epochs, budget_s=budget_s, device=dev)  # architecture, calibration size
+    trainer = Trainer(cfg, source, out, epochs=epochs, budget_s=budget_s, device=dev)  # architecture, calibration size
+    check_resources(train_footprint(cfg, source, trainer.arch, out), no_space_check)
     if resume and find_partial(out) is None:
         err_console.print(f"note: no checkpoint of {out} found; starting from the beginning", markup=False)
 

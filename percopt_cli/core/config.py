@@ -18,9 +18,11 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from percopt_cli.core import numerics
 from percopt_cli.core.errors import ConfigError
 
 Vec2 = tuple[float, float]
+Channel = Annotated[int, Field(ge=0, le=255)]  # a colour channel of an 8-bit image
 
 __all__ = [
     "ExperimentConfig",
@@ -33,15 +35,15 @@ __all__ = [
 
 
 class Section(BaseModel):
-    """Base of every config section: unknown keys are errors, values validated on assignment."""
+    """Base of every config section: unknown keys are errors, values validated on assignment.
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    Every float field, in tuples and lists too, rejects NaN and +-inf (``allow_inf_nan``):
+    one rule for the whole file, so a new field cannot forget it. A field that accepts
+    them would say so with ``Annotated[float, pydantic.AllowInfNan(True)]`` (none does);
+    tests/test_config_numbers.py walks the schema and proves every float field is covered.
+    """
 
-
-def _finite(v: float) -> float:
-    if not math.isfinite(v):
-        raise ValueError(f"must be finite (got {v})")
-    return v
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------- scene
@@ -122,7 +124,7 @@ class PolygonObstacle(MovingMixin):
     @classmethod
     def _convex(cls, v: list[Vec2]) -> list[Vec2]:
         if _polygon_area(v) == 0.0 or not _is_convex(v):
-            raise ValueError("vertices must form a convex polygon with non-zero area")
+            raise ValueError("vertices must form a convex polygon with non-zero area and no repeated vertex")
         return v
 
 
@@ -136,7 +138,7 @@ class EnclosureObstacle(MovingMixin):
     @classmethod
     def _convex(cls, v: list[Vec2]) -> list[Vec2]:
         if _polygon_area(v) == 0.0 or not _is_convex(v):
-            raise ValueError("vertices must form a convex polygon with non-zero area")
+            raise ValueError("vertices must form a convex polygon with non-zero area and no repeated vertex")
         return v
 
 
@@ -153,6 +155,10 @@ def _polygon_area(v: list[Vec2]) -> float:
 
 
 def _is_convex(v: list[Vec2]) -> bool:
+    """Convex, with every edge of non-zero length (a repeated vertex would make an edge of
+    length 0, on which distances divide by zero)."""
+    if any(v[i] == v[(i + 1) % len(v)] for i in range(len(v))):
+        return False
     sign = 0
     n = len(v)
     for i in range(n):
@@ -280,7 +286,7 @@ class RenderConfig(Section):
         "or 'paper' (the paper's easy images; configs/paper.yaml).",
     )
     vehicle_size: float = Field(0.1, gt=0, description="Side of the red square vehicle, metres.")
-    vehicle_color: tuple[int, int, int] = Field((220, 30, 30), description="Vehicle colour, RGB 0-255.")
+    vehicle_color: tuple[Channel, Channel, Channel] = Field((220, 30, 30), description="Vehicle colour, RGB 0-255.")
     texture_seed: int = Field(7, ge=0, description="Seed of the background texture (grass, asphalt).")
     randomize: RandomizeConfig = Field(default_factory=RandomizeConfig, description="Per-image randomization.")
     effects: dict[str, Any] = Field(
@@ -536,12 +542,6 @@ class CostConfig(Section):
         "pixels, camera.size / camera.extent). Algorithm 1 and u*_k with every length in these units are the "
         "metre problem with the barrier weight lambda_k / units^2 (docs/paper.md).")
 
-    @field_validator("units")
-    @classmethod
-    def _finite_units(cls, v: float) -> float:
-        return _finite(v)
-
-
 class UcConfig(Section):
     """The input constraint set U_c: a box or a convex polygon."""
 
@@ -562,7 +562,7 @@ class UcConfig(Section):
             if not self.vertices or len(self.vertices) < 3:
                 raise ValueError("a polygon U_c needs at least 3 vertices")
             if _polygon_area(self.vertices) == 0.0 or not _is_convex(self.vertices):
-                raise ValueError("U_c vertices must form a convex polygon with non-zero area")
+                raise ValueError("U_c vertices must form a convex polygon with non-zero area and no repeated vertex")
         return self
 
 
@@ -596,6 +596,13 @@ class SimulationConfig(Section):
     )
     log_images: bool = Field(True, description="Log the camera images to run.mcap.")
     log_episodes: int = Field(4, ge=0, description="Episodes logged in full to run.mcap (0: all).")
+
+    @model_validator(mode="after")
+    def _arithmetic(self) -> "SimulationConfig":
+        problems = numerics.time_problems(self.tau, self.horizon, self.substeps)
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
 
 
 class PerceptionConfig(Section):
@@ -732,6 +739,9 @@ class ExperimentConfig(Section):
                             f"{name}: {list(p)} lies inside obstacles[{j}]{label} inflated by the margin "
                             f"{margin:.3g} m (vehicle half-size + cost.safety); distance {d:.3g} m"
                         )
+        sim = self.simulation
+        problems += numerics.schedule_problems(sim.tau * sim.horizon, self.controller.schedule.kind,
+                                               self.controller.schedule.period)
         if problems:
             raise ValueError("; ".join(problems))
         return self
@@ -851,6 +861,8 @@ def _num(value: Any) -> str:
 
 
 def _short(value: Any) -> str:
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)  # inf, -inf, nan (JSON would say Infinity)
     text = json.dumps(value, default=str) if not isinstance(value, str) else value
     return text if len(text) <= 60 else text[:57] + "..."
 
@@ -875,6 +887,8 @@ def format_validation_error(
             msg = "required key is missing"
         elif typ == "value_error":
             msg = msg.removeprefix("Value error, ")
+        elif typ == "finite_number":
+            msg = f"must be a finite number (got {_short(err.get('input'))})"
         elif typ == "union_tag_invalid":
             msg = f"unknown kind {_short(err.get('input', {}).get('kind') if isinstance(err.get('input'), dict) else err.get('input'))}; expected one of disc, polygon, enclosure"
         elif typ in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
@@ -915,9 +929,11 @@ def read_yaml(path: Path) -> tuple[Any, dict[tuple, int]]:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read config file ({exc.__class__.__name__}: {exc})") from None
+    # libyaml's parser where PyYAML has it (3-10x faster; the same safe constructors and marks)
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
+        node = yaml.compose(text, Loader=loader)
+        data = yaml.load(text, Loader=loader)  # noqa: S506 - a safe loader (CSafeLoader or SafeLoader)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         where = f":{mark.line + 1}:{mark.column + 1}" if mark else ""

@@ -29,7 +29,6 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import os
 import re
 import shutil
 import signal
@@ -44,7 +43,14 @@ import torch
 from torch import nn
 
 from percopt_cli import __version__
-from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, check_output_path, partial_name
+from percopt_cli.core.atomic import (
+    PARTIAL_TAG,
+    atomic_file,
+    claim_output,
+    partial_name,
+    remove_stale_partials,
+    replace_onto,
+)
 from percopt_cli.core.config import config_hash, config_to_dict
 from percopt_cli.core.errors import ArgumentError, ConfigError
 from percopt_cli.perception.metrics import (
@@ -335,25 +341,21 @@ def resumable_dir(target: Path, force: bool = False, resume: bool = False) -> It
     looks complete and ``--resume`` can continue from it; one without is removed.
     """
     target = Path(target)
-    check_output_path(target, force, "output directory")
-    tmp = find_partial(target) if resume else None
-    if tmp is None:
-        tmp = partial_name(target)
-        tmp.mkdir()
-    try:
-        yield tmp
-    except BaseException:
-        if not (tmp / CHECKPOINT_FILE).is_file():  # nothing to resume: leave nothing behind
-            shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    (tmp / CHECKPOINT_FILE).unlink(missing_ok=True)
-    if target.exists() or target.is_symlink():
-        old = partial_name(target)
-        os.replace(target, old)
-        os.replace(tmp, target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, target)
+    with claim_output(target, force):
+        remove_stale_partials(target, keep=lambda p: (p / CHECKPOINT_FILE).is_file())
+        tmp = find_partial(target) if resume else None
+        if tmp is None:
+            tmp = partial_name(target)
+            tmp.mkdir()
+        try:
+            yield tmp
+        except BaseException:
+            if not (tmp / CHECKPOINT_FILE).is_file():  # nothing to resume: leave nothing behind
+                shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        (tmp / CHECKPOINT_FILE).unlink(missing_ok=True)
+        replace_onto(tmp, target)
+        remove_stale_partials(target)  # killed runs' checkpoints: the finished model supersedes them
 
 
 # --------------------------------------------------------------------------- hard examples

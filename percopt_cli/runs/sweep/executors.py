@@ -30,7 +30,7 @@ from typing import Any
 
 from percopt_cli.core.errors import ArgumentError, PercoptError
 
-from .points import error_row
+from .points import checked_row, error_row
 
 PointFn = Callable[[dict[str, Any]], dict[str, Any]]
 
@@ -112,6 +112,7 @@ class SweepExecutor:
     executor: cf.Executor
     in_flight: int | None
     stop: Callable[[bool], None]
+    client: Any = None  #: the Dask client (``local:N``, ``tcp://``): its workers' memory limits
 
     def close(self, abort: bool = False) -> None:
         """Stop the executor; ``abort``: cancel the points not yet run, all at once, without waiting."""
@@ -145,9 +146,9 @@ def stream_rows(ex: SweepExecutor, fn: PointFn, tasks: list[dict[str, Any]]) -> 
 
 
 def _row_of(fut: cf.Future, task: dict[str, Any]) -> dict[str, Any]:
-    """The finished future's row, or the error row of its task."""
+    """The finished future's row (checked: garbage is an error row), or the error row of its task."""
     try:
-        return fut.result()
+        return checked_row(fut.result(), task)
     except BrokenProcessPool as exc:
         return error_row(task, f"worker process died ({type(exc).__name__}); rerun with --resume")
     except Exception as exc:  # noqa: BLE001 - a raising point function, an unpicklable result, a lost worker
@@ -250,7 +251,7 @@ def _open_dask(spec: SchedulerSpec, connect_timeout: float) -> SweepExecutor:
             with contextlib.suppress(Exception):
                 cluster.close()
 
-    return SweepExecutor(spec, executor, None, stop)
+    return SweepExecutor(spec, executor, None, stop, client)
 
 
 def _local_cluster(spec: SchedulerSpec) -> tuple[Any, Any]:
@@ -276,18 +277,14 @@ def _local_cluster(spec: SchedulerSpec) -> tuple[Any, Any]:
 
 def _connect(spec: SchedulerSpec, connect_timeout: float) -> Any:
     """A client of the scheduler at ``spec.address`` that has at least one worker."""
-    from distributed import Client
+    from percopt_cli.runs import dask_peer
 
-    try:
-        client = Client(spec.address, timeout=connect_timeout)
-    except (OSError, TimeoutError, ValueError) as exc:
-        raise ArgumentError(
-            f"--scheduler {spec.address}: cannot reach a Dask scheduler within {connect_timeout:g} s "
-            f"({type(exc).__name__}); check the address or start one with `dask scheduler`"
-        ) from None
+    # Every failure of the handshake (refused, silent, garbage, a huge frame length, TLS)
+    # is one line naming the address, within connect_timeout (runs/dask_peer.py).
+    client = dask_peer.connect(spec.address, connect_timeout)
     try:
         client.wait_for_workers(1, timeout=connect_timeout)
-    except (TimeoutError, OSError):
+    except Exception:  # noqa: BLE001 - a timeout, or the scheduler went away
         client.close()
         raise ArgumentError(
             f"--scheduler {spec.address}: the scheduler has no workers after {connect_timeout:g} s; "

@@ -9,6 +9,7 @@ completion order. :func:`_measure` is the one place where a point's config becom
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import time
 import traceback
@@ -50,6 +51,19 @@ def error_row(task: dict[str, Any], message: str) -> dict[str, Any]:
     function, a worker that died)."""
     return {"index": task["index"], "hash": task["hash"], "values": task["values"], "status": "error",
             "error": message.replace("\n", " "), "metrics": {}, "bounds": {}, "seconds": 0.0}
+
+
+def checked_row(row: Any, task: dict[str, Any]) -> dict[str, Any]:
+    """The row a worker returned for ``task``, or an error row when it is not one (garbage, another point's)."""
+    ok = (isinstance(row, dict) and row.get("hash") == task["hash"] and row.get("index") == task["index"]
+          and row.get("status") in ("ok", "error") and isinstance(row.get("metrics", {}), dict))
+    if ok:
+        try:
+            json.dumps(row, sort_keys=True, allow_nan=False)  # what results.jsonl will hold
+        except (TypeError, ValueError):
+            ok = False
+    return row if ok else error_row(task, f"the worker returned {type(row).__name__} {str(row)[:80]!r}, "
+                                          "not this point's row")
 
 
 def evaluate_point(task: dict[str, Any]) -> dict[str, Any]:

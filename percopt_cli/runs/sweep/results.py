@@ -8,8 +8,8 @@ every point has a row.
 
 from __future__ import annotations
 
+import contextlib
 import csv
-import fcntl
 import io
 import json
 import os
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, check_output_path
+from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, check_output_path, output_lock
 from percopt_cli.core.errors import ArgumentError, DataError
 
 from .points import BOUND_FIELDS, BOUND_VARIANTS, METRIC_COLUMNS
@@ -146,7 +146,7 @@ def prepare_output(plan: SweepPlan, target: Path, resume: bool = False, force: b
         if work.exists():
             shutil.rmtree(work)
         work.mkdir()
-    lock(work)
+    lock(target, work)
     done: dict[str, dict[str, Any]] = {}
     if source is not None:
         wanted = {p.hash for p in plan.points}
@@ -168,22 +168,17 @@ def prepare_output(plan: SweepPlan, target: Path, resume: bool = False, force: b
 _LOCKS: dict[str, Any] = {}
 
 
-def lock(work: Path) -> None:
-    """Hold ``work/.lock`` (``flock``) until :func:`unlock`: one writer per directory."""
-    fh = open(work / ".lock", "a+")  # noqa: SIM115 - held for the life of the sweep
-    try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        fh.close()
-        raise ArgumentError(f"{work}: another percopt sweep is writing there right now; wait for it or "
-                            "choose another --out") from None
-    _LOCKS[str(work)] = fh
+def lock(target: Path, work: Path) -> None:
+    """Hold ``target``'s output lock (core/atomic.py: one writer, beside the target) until :func:`unlock`."""
+    stack = contextlib.ExitStack()
+    stack.enter_context(output_lock(target))  # re-entrant: the CLI took it before check_target
+    _LOCKS[str(work)] = stack
 
 
 def unlock(work: Path) -> None:
-    fh = _LOCKS.pop(str(work), None)
-    if fh is not None:
-        fh.close()
+    stack = _LOCKS.pop(str(work), None)
+    if stack is not None:
+        stack.close()
 
 
 def final_rows(plan: SweepPlan, work: Path) -> list[dict[str, Any]]:

@@ -43,7 +43,7 @@ Where = Callable[..., str]
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class SimulateCompute(_Section):
