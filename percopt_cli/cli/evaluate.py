@@ -109,6 +109,9 @@ def main(
     ] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", metavar="N", min=1, help="Inference batch size.")] = 1024,
     device: Annotated[Optional[str], typer.Option("--device", metavar="DEVICE", help="auto, cpu or cuda (default cpu).")] = None,
+    backend: Annotated[str, typer.Option("--backend", metavar="NAME", help="Inference backend to evaluate (eager: the "
+                                         "fp32 reference; int8 shows quantization's cost on the tail; "
+                                         "docs/perception.md).")] = "eager",
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     force: ForceOpt = False,
     threads: ThreadsOpt = None,
@@ -131,7 +134,12 @@ def main(
     if not 0.0 <= thr <= 1.0:
         raise ArgumentError(f"--reject-below {thr:g}: must be in [0, 1]")
     set_torch_threads(set_threads(threads))
-    est = NetworkEstimator.load(model_dir, device=resolve_device(device or "cpu", "--device"), batch_size=batch_size)
+    from percopt_cli.perception.backends import CHOICES
+
+    if backend not in CHOICES:
+        raise ArgumentError(f"--backend {backend!r}: expected one of {', '.join(CHOICES)}")
+    est = NetworkEstimator.load(model_dir, device=resolve_device(device or "cpu", "--device"), batch_size=batch_size,
+                                backend=backend)
     meta = est.meta
     ds = None
     if data is not None:

@@ -146,7 +146,10 @@ def main(
         raise ArgumentError(f"--model {model}: no such directory")
     set_threads(threads)
     exp = Experiment.from_config(cfg, model_dir=model)
-    exp.estimator  # noqa: B018 - bad input (setup, model) is reported before any progress bar is drawn
+    with err_console.status("loading the estimator (perception.backend: auto times the inference backends)"):
+        est = exp.estimator  # bad input (setup, model) is reported before any progress bar is drawn
+    if getattr(est, "choice", None) is not None:
+        err_console.print(est.choice.line(), markup=False)
     exp.renderer  # noqa: B018 - and render.effects (the figures draw its background, whatever the estimator)
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0

@@ -625,6 +625,10 @@ class PerceptionConfig(Section):
         "holds about 1 % of the default scene's images (docs/perception.md, Confidence).",
     )
     device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="network: inference device.")
+    backend: Literal["auto", "eager", "channels_last", "jit", "onnx", "int8", "bf16"] = Field(
+        "auto", description="network: how the forward pass runs on a CPU (docs/perception.md, Inference backends); "
+        "auto: the fastest lossless backend measured at load that agrees with eager fp32 (never int8 or bf16).",
+    )
 
     _check_factory = field_validator("factory")(_factory_spec)
 

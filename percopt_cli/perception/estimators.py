@@ -159,16 +159,21 @@ class NetworkEstimator:
     costs a second forward pass; the closed loop holds its step when it is below
     ``perception.reject_below``). Load with
     :meth:`load`; ``metrics`` and ``eps_hat`` are those stored in ``model.json``. Every
-    forward pass goes through :meth:`forward` (one place to plug in another backend).
+    forward pass goes through :meth:`forward`, which runs the inference backend
+    (:mod:`percopt_cli.perception.backends`; ``backend`` names it, ``choice`` holds what
+    ``auto`` measured).
     """
 
     needs_images = True
 
     def __init__(self, model, meta: dict, device: str = "cpu", batch_size: int = 1024,
-                 reject_below: float = 0.0) -> None:
+                 reject_below: float = 0.0, backend=None, choice=None) -> None:
+        from percopt_cli.perception.backends import build
         from percopt_cli.world.camera import Camera
 
         self.model = model
+        self._backend = backend if backend is not None else build("eager", model, device)
+        self.choice = choice  # backends.Choice when perception.backend was auto
         self.meta = meta
         self.device = device
         self.batch_size = int(batch_size)
@@ -180,7 +185,8 @@ class NetworkEstimator:
         self.eps_hat = dict(meta.get("eps_hat", {}))
 
     @classmethod
-    def load(cls, model_dir, cfg=None, device: str | None = None, batch_size: int | None = None) -> NetworkEstimator:
+    def load(cls, model_dir, cfg=None, device: str | None = None, batch_size: int | None = None,
+             backend: str | None = None, tune_batch: int | None = None) -> NetworkEstimator:
         """Read a model directory (``percopt train``'s output).
 
         Parameters
@@ -191,6 +197,10 @@ class NetworkEstimator:
             ``perception`` section gives the defaults of ``device``, ``batch_size`` and
             ``reject_below``.
         device : ``cpu``, ``cuda`` or ``auto`` (default ``perception.device``, else cpu).
+        backend : the inference backend, one of :data:`~percopt_cli.perception.backends.CHOICES`
+            (default ``perception.backend``, else ``auto``): ``auto`` times the lossless
+            backends here on ``tune_batch`` images (default and at most 128) and
+            keeps the fastest that agrees with eager (:func:`~percopt_cli.perception.backends.choose`).
 
         Raises
         ------
@@ -199,6 +209,9 @@ class NetworkEstimator:
             scene that differs from ``cfg``.
         ArgumentError
             ``perception.device: cuda`` on a machine without CUDA.
+        ConfigError
+            A backend that cannot run here (onnx without onnxruntime, bf16 without bf16
+            instructions, int8 without calibration images).
         """
         from pathlib import Path
 
@@ -212,7 +225,15 @@ class NetworkEstimator:
         if cfg is not None:
             check_model_matches(meta, cfg, str(Path(model_dir) / META_FILE))
         bs = batch_size if batch_size is not None else (pc.batch_size if pc is not None else 1024)
-        return cls(model, meta, device=dev, batch_size=bs, reject_below=pc.reject_below if pc is not None else 0.0)
+        name = backend or (pc.backend if pc is not None else "auto")
+        run, choice = _backend(model, meta, name, dev, tune_batch or bs, Path(model_dir) / META_FILE)
+        return cls(model, meta, device=dev, batch_size=bs, reject_below=pc.reject_below if pc is not None else 0.0,
+                   backend=run, choice=choice)
+
+    @property
+    def backend(self) -> str:
+        """The inference backend's name (what ``auto`` chose)."""
+        return self._backend.name
 
     def _check(self, observation: np.ndarray) -> np.ndarray:
         images = np.asarray(observation)
@@ -225,10 +246,7 @@ class NetworkEstimator:
 
     def forward(self, images: np.ndarray) -> dict:
         """The network's outputs for one batch of uint8 images (the one place inference runs)."""
-        import torch
-
-        x = torch.from_numpy(np.ascontiguousarray(images)).to(self.device)
-        return self.model(x)
+        return self._backend(images)
 
     def _run(self, images: np.ndarray, with_confidence: bool) -> tuple[np.ndarray, np.ndarray | None]:
         import torch
@@ -269,6 +287,33 @@ class NetworkEstimator:
         """Positions ``(N, 2)`` metres (as :meth:`estimate`) and a confidence ``(N,)`` in [0, 1]."""
         pixels, conf = self._run(self._check(observation), True)
         return self._camera.pixel_to_world(pixels), conf
+
+
+INT8_CALIBRATION = 512
+"""Fresh images the int8 backend's observers see (``SeedSequence(0, spawn_key=(8, 0|1))``)."""
+
+
+def _backend(model, meta: dict, name: str, device: str, tune_batch: int, where):
+    """``(backend, auto's Choice or None)`` for ``perception.backend: name``."""
+    from percopt_cli.perception import backends
+
+    if name == "auto":
+        if device != "cpu":
+            return backends.build("eager", model, device), None
+        choice = backends.choose(model, tune_batch, device)
+        return choice.backend, choice
+    calibration = None
+    if name == "int8" and backends.unavailable(name, device) is None:
+        calibration = _calibration_images(meta, where)
+    return backends.build(name, model, device, calibration=calibration), None
+
+
+def _calibration_images(meta: dict, where) -> np.ndarray:
+    """Fresh images of the model's own data config for int8's observers (ModelError without one)."""
+    from percopt_cli.perception.sources import Sampler, config_from_meta, stream
+
+    sampler = Sampler(config_from_meta(meta, str(where)))
+    return np.concatenate([b.images for b in stream(sampler, INT8_CALIBRATION, 0, 8)])
 
 
 from percopt_cli.perception.centroid import CentroidEstimator  # noqa: E402,F401  (perception.kind: centroid)

@@ -148,7 +148,8 @@ def summarize(run: RunResult) -> dict:
     and of held steps (the estimate's confidence was below ``perception.reject_below``),
     the largest perception error of a step that was taken (``acted_max``); the waypoint
     switch times; the status. The
-    aggregate takes the mean, min and max over episodes; ``timings`` is seconds per phase.
+    aggregate takes the mean, min and max over episodes; ``timings`` is seconds per phase
+    (:func:`timings`: with the loop's share of time in inference and the inference backend).
     Non-finite values are ``null``.
     """
     n_obs = run.perception.clearance.shape[-1]
@@ -166,12 +167,27 @@ def summarize(run: RunResult) -> dict:
         eps = [_episode(tr, e, names) for e in range(tr.episodes)]
         out["loops"][label] = {
             "aggregate": _aggregate(eps, names),
-            "timings": {k: float(v) for k, v in sorted(tr.timings.items())},
+            "timings": timings(tr),
             "episodes": eps,
         }
     bad = sum(out["loops"][label]["aggregate"]["diverged"] for label in out["loops"])
     out["verdict"] = {"diverged_episodes": bad, "ok": bad == 0}
     return _clean(out)
+
+
+def timings(tr) -> dict:
+    """Seconds per phase; ``inference_share`` (inference over all timed phases) and ``inference_backend``.
+
+    Wall-clock facts of the run, so summary.json has them and run.mcap does not (an empty
+    dict for a loop rebuilt from run.mcap).
+    """
+    out: dict[str, Any] = {k: float(v) for k, v in sorted(tr.timings.items())}
+    total = sum(out.values())
+    if "inference" in out and total > 0:
+        out["inference_share"] = out["inference"] / total
+    if getattr(tr, "backend", None) and out:
+        out["inference_backend"] = str(tr.backend)
+    return out
 
 
 def diverged(summary: dict) -> int:

@@ -21,7 +21,7 @@ frozen, ``alive`` False, ``status`` says why); the others go on.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -75,6 +75,8 @@ class Trajectory:
     held : optional (E, K+1) bool: the step was held because the estimator's confidence was below
         ``perception.reject_below`` (the estimate was treated as missing; not a fault).
     confidence : optional (E, K+1) the estimator's confidence in ``x_hat_k`` (estimators that give one).
+    backend : the inference backend the estimator ran on (a network's ``perception.backend``, as
+        ``auto`` chose it), else None; like ``timings``, a fact of this run not kept in run.mcap.
     clearance : (E, K+1, n_obs) signed distance of the true position to each obstacle.
     alive : (E, K+1) bool: the episode is still running at sample k.
     status : (E,) 'ok' or the reason the episode ended ('diverged: ...', 'left workspace').
@@ -114,6 +116,7 @@ class Trajectory:
     x0: np.ndarray | None = None
     held: np.ndarray | None = None
     confidence: np.ndarray | None = None
+    backend: str | None = None
 
     @property
     def episodes(self) -> int:
@@ -449,7 +452,9 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
         for name, dt in (("render", t1 - t0), ("inference", t2 - t1), ("control", t3 - t2), ("optimum", t4 - t3),
                          ("dynamics", time.perf_counter() - t4)):
             timings[name] += dt
-    return rec.trajectory(exp, state, x0, label, timings)
+    tr = rec.trajectory(exp, state, x0, label, timings)
+    backend = getattr(est, "backend", None)
+    return replace(tr, backend=backend) if isinstance(backend, str) else tr
 
 
 def run_experiment(exp: Experiment | ExperimentConfig, estimator: Estimator | None = None, *,

@@ -1,0 +1,369 @@
+"""Inference backends: ways to run a loaded network's forward pass, behind one interface.
+
+A backend is a callable ``backend(images (N, H, W, 3) uint8 numpy) -> dict`` of torch
+tensors with the keys the estimator and the confidence read (:func:`output_keys`:
+``pixel``, and ``prob``, ``loc``, ``near`` where the head has them), the same as the
+eager network's. Every backend is built here from our own module: nothing is ever read
+from a file but the state dict (no ``torch.jit.load``, no user ``.onnx``).
+
+``eager``
+    The network as trained, fp32 (the reference; the estimator's outputs before backends).
+``channels_last``
+    The same modules with NHWC weights (the camera's NHWC images need no transpose).
+``jit``
+    ``torch.jit.trace`` + ``torch.jit.freeze`` of the channels_last network: batch norms
+    folded into the convolutions, oneDNN-fused convolution + ReLU (+ add).
+``onnx``
+    ONNX Runtime (optional extra ``percopt[onnx]``), exported in memory by
+    ``torch.onnx.export``: fused NCHWc convolutions; its outputs are bit-identical for
+    any thread count and any batch split (measured, tests/test_backends.py).
+``int8``
+    x86 post-training quantization (``torch.ao`` FX mode, ``x86`` engine) of the body,
+    calibrated on fresh rendered images; the head stays fp32. Lossy.
+``bf16``
+    ``torch.autocast`` bfloat16 on the channels_last network; only on a CPU with bf16
+    instructions (``avx512_bf16`` or ``amx_bf16``): without them it runs many times
+    slower, so it is refused there. Lossy.
+
+:func:`choose` is ``perception.backend: auto``: the lossless candidates available here
+(:data:`LOSSLESS`) are timed on the actual network and batch in interleaved rounds for a
+bounded time; a candidate whose positions differ from eager's by more than
+:data:`AGREE_PX` on a fixed image set is dropped; the fastest median wins, and only when
+it beats eager's by :data:`MARGIN` (eager wins ties, so auto is never slower than eager
+as measured). Lossy backends (int8, bf16) are never chosen by auto: they run only when
+named (docs/perception.md, "Inference backends").
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from percopt_cli.core.errors import ConfigError
+
+__all__ = [
+    "NAMES", "CHOICES", "LOSSLESS", "AGREE_PX", "MARGIN", "Choice", "output_keys", "unavailable", "build",
+    "candidates", "choose", "cpu_flags", "check_images",
+]
+
+NAMES = ("eager", "channels_last", "jit", "onnx", "int8", "bf16")
+CHOICES = ("auto", *NAMES)
+LOSSLESS = ("eager", "channels_last", "jit", "onnx")
+"""fp32 backends: the same arithmetic up to summation order (auto chooses among these only)."""
+
+AGREE_PX = 1e-3
+"""Largest |position - eager's| (px, either axis) a lossless backend may show on :func:`check_images`."""
+
+MARGIN = 0.95
+"""auto takes a candidate only when its median time is at most this fraction of eager's."""
+
+BUDGET_S = 0.5
+"""auto's timing budget (seconds, all candidates together, after one warm-up call each)."""
+
+MIN_ROUNDS, MAX_ROUNDS = 3, 15
+TUNE_BATCH = 128
+"""auto times batches of at most this many images (``min(perception.batch_size, TUNE_BATCH)`` unless told the
+batch): enough for a stable ratio within :data:`BUDGET_S`."""
+
+BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags (``/proc/cpuinfo``; empty where it cannot be read)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def output_keys(arch) -> tuple[str, ...]:
+    """The outputs inference keeps: the position and what the confidence reads (perception/confidence.py)."""
+    if arch.head == "regress":
+        return ("pixel",)
+    if arch.head == "heatmap" and arch.window:
+        return ("pixel", "prob", "loc", "near")
+    return ("pixel", "prob", "loc")
+
+
+def unavailable(name: str, device: str = "cpu", flags: frozenset[str] | None = None) -> str | None:
+    """Why backend ``name`` cannot run here, or None when it can."""
+    if name not in NAMES:
+        return f"unknown backend {name!r}; expected one of {', '.join(CHOICES)}"
+    if device != "cpu" and name != "eager":
+        return f"{name} is a CPU backend; on {device} only eager runs"
+    if name == "bf16":
+        have = cpu_flags() if flags is None else flags
+        if not any(f in have for f in BF16_FLAGS):
+            return ("bf16 needs a CPU with bf16 instructions (avx512_bf16 or amx_bf16); this one has none, and "
+                    "bf16 would run many times slower than eager here")
+    if name == "onnx":
+        try:
+            import onnxruntime  # noqa: F401
+        except ImportError:
+            return "onnx needs onnxruntime: pip install 'percopt[onnx]'"
+    if name == "int8" and "x86" not in torch.backends.quantized.supported_engines:
+        return "int8 needs torch's x86 quantization engine, which this torch build lacks"
+    return None
+
+
+# --------------------------------------------------------------------------- the backends
+
+
+def _float_nchw(images: np.ndarray) -> torch.Tensor:
+    """uint8 NHWC -> float32 NCHW view with channels_last strides (numpy converts faster than torch)."""
+    return torch.from_numpy(np.ascontiguousarray(images).astype(np.float32)).permute(0, 3, 1, 2)
+
+
+class _Core(torch.nn.Module):
+    """The network from float NCHW grey levels (or uint8 NHWC, ``from_uint8``) to a tuple of outputs."""
+
+    def __init__(self, model, keys: tuple[str, ...], from_uint8: bool = False) -> None:
+        super().__init__()
+        self.model, self.keys, self.from_uint8 = model, keys, from_uint8
+
+    def forward(self, x: torch.Tensor):
+        if self.from_uint8:
+            x = x.permute(0, 3, 1, 2).float()
+        m = self.model
+        out = m.forward_float(torch.addcmul(-m.mean / m.std, x, 1.0 / m.std))
+        return tuple(out[k] for k in self.keys)
+
+
+class _Eager:
+    name = "eager"
+
+    def __init__(self, model, device: str = "cpu") -> None:
+        self.model, self.device = model, device
+
+    def __call__(self, images: np.ndarray) -> dict:
+        return self.model(torch.from_numpy(np.ascontiguousarray(images)).to(self.device))
+
+
+class _Torch:
+    """channels_last, jit, int8 and bf16: a module on float NCHW input returning a tuple."""
+
+    def __init__(self, name: str, module, keys: tuple[str, ...], autocast: bool = False) -> None:
+        self.name, self.module, self.keys, self.autocast = name, module, keys, autocast
+
+    def __call__(self, images: np.ndarray) -> dict:
+        x = _float_nchw(images)
+        if self.autocast:
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                out = self.module(x)
+            out = tuple(o.float() if o.is_floating_point() else o for o in out)
+        else:
+            out = self.module(x)
+        return dict(zip(self.keys, out, strict=True))
+
+
+class _Onnx:
+    """ONNX Runtime on an in-memory export; one session per torch thread count (spinning off)."""
+
+    name = "onnx"
+
+    def __init__(self, blob: bytes, keys: tuple[str, ...]) -> None:
+        self.blob, self.keys, self._sessions = blob, keys, {}
+
+    def _session(self):
+        import onnxruntime as ort
+
+        n = torch.get_num_threads()
+        if n not in self._sessions:
+            so = ort.SessionOptions()
+            so.intra_op_num_threads, so.inter_op_num_threads = n, 1
+            # Waiting threads sleep instead of spinning: the loop's other work (and a neighbour) keeps its cores.
+            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            so.log_severity_level = 3
+            self._sessions[n] = ort.InferenceSession(self.blob, so, providers=["CPUExecutionProvider"])
+        return self._sessions[n]
+
+    def __call__(self, images: np.ndarray) -> dict:
+        out = self._session().run(list(self.keys), {"images": np.ascontiguousarray(images)})
+        return {k: torch.from_numpy(v) for k, v in zip(self.keys, out, strict=True)}
+
+
+def _example(model, n: int = 2) -> np.ndarray:
+    s = int(model.arch.image_size)
+    return np.random.default_rng(0).integers(0, 256, (n, s, s, 3), dtype=np.uint8)
+
+
+def _channels_last(model):
+    return copy.deepcopy(model).to(memory_format=torch.channels_last).eval()
+
+
+def _jit(model, keys):
+    core = _Core(_channels_last(model), keys).eval()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        traced = torch.jit.trace(core, (_float_nchw(_example(model)),), check_trace=False)
+        return torch.jit.freeze(traced)
+
+
+def _onnx_blob(model, keys) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    core = _Core(copy.deepcopy(model).eval(), keys, from_uint8=True)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(core, (torch.from_numpy(_example(model)),), buf, input_names=["images"],
+                          output_names=list(keys), dynamic_axes={"images": {0: "n"}}, dynamo=False,
+                          opset_version=17)
+    return buf.getvalue()
+
+
+def _int8(model, keys, calibration: np.ndarray):
+    """The body quantized (x86 engine, per-channel weights, observers on ``calibration``), the rest fp32."""
+    from torch.ao.quantization import get_default_qconfig_mapping
+    from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
+
+    core = _Core(copy.deepcopy(model).eval(), keys).eval()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.backends.quantized.engine = "x86"
+        body = prepare_fx(core.model.body, get_default_qconfig_mapping("x86"),
+                          example_inputs=(_float_nchw(calibration[:2]),))
+        m = core.model
+        with torch.no_grad():
+            for i in range(0, calibration.shape[0], 64):
+                body(torch.addcmul(-m.mean / m.std, _float_nchw(calibration[i:i + 64]), 1.0 / m.std))
+        core.model.body = convert_fx(body)
+    return core
+
+
+def build(name: str, model, device: str = "cpu", calibration: np.ndarray | None = None,
+          flags: frozenset[str] | None = None):
+    """Backend ``name`` for a loaded network (eval mode); ``calibration`` images for int8.
+
+    Raises
+    ------
+    ConfigError
+        The backend cannot run here (:func:`unavailable` says why), or int8 without calibration images.
+    """
+    why = unavailable(name, device, flags)
+    if why is not None:
+        raise ConfigError(f"perception.backend: {why}")
+    keys = output_keys(model.arch)
+    if name == "eager":
+        return _Eager(model, device)
+    if name == "channels_last":
+        return _Torch(name, _Core(_channels_last(model), keys).eval(), keys)
+    if name == "jit":
+        return _Torch(name, _jit(model, keys), keys)
+    if name == "onnx":
+        return _Onnx(_onnx_blob(model, keys), keys)
+    if name == "bf16":
+        return _Torch(name, _Core(_channels_last(model), keys).eval(), keys, autocast=True)
+    if calibration is None or len(calibration) == 0:
+        raise ConfigError("perception.backend: int8 needs calibration images (a model with a data_config)")
+    return _Torch(name, _int8(model, keys, calibration), keys)
+
+
+# --------------------------------------------------------------------------- auto
+
+
+def check_images(model, n: int = 32) -> np.ndarray:
+    """The fixed image set auto's agreement check runs on: ``n`` seeded uint8 images (seed 20260 + size)."""
+    s = int(model.arch.image_size)
+    return np.random.default_rng(20260 + s).integers(0, 256, (n, s, s, 3), dtype=np.uint8)
+
+
+def _max_diff(a: dict, b: dict) -> float:
+    return float((a["pixel"].double() - b["pixel"].double()).abs().max())
+
+
+def _timer(fn, images) -> float:
+    t0 = time.perf_counter()
+    fn(images)
+    return time.perf_counter() - t0
+
+
+@dataclass
+class Choice:
+    """What auto measured and chose: median seconds per batch, agreement (px) and why others lost."""
+
+    name: str
+    backend: object
+    batch: int
+    median_s: dict[str, float] = field(default_factory=dict)
+    diff_px: dict[str, float] = field(default_factory=dict)
+    dropped: dict[str, str] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def line(self) -> str:
+        """One line for the user: the choice and every candidate's time."""
+        times = ", ".join(f"{k} {v * 1e3:.2g} ms" for k, v in sorted(self.median_s.items(), key=lambda kv: kv[1]))
+        gone = "".join(f"; {k}: {v}" for k, v in self.dropped.items())
+        return (f"inference backend: {self.name} (auto, {self.batch} images per batch: {times}; "
+                f"{self.seconds:.1f} s){gone}")
+
+
+def candidates(device: str = "cpu", flags: frozenset[str] | None = None) -> tuple[tuple[str, ...], dict[str, str]]:
+    """The lossless backends that can run here, and why each other one is left out."""
+    keep, left = [], {}
+    for name in LOSSLESS:
+        why = unavailable(name, device, flags)
+        if why is None:
+            keep.append(name)
+        else:
+            left[name] = why
+    return tuple(keep), left
+
+
+def choose(model, batch: int, device: str = "cpu", names: Sequence[str] | None = None,
+           time_call: Callable[[Callable, np.ndarray], float] | None = None, budget_s: float = BUDGET_S,
+           builders: dict[str, Callable] | None = None) -> Choice:
+    """``perception.backend: auto``: build, check and time the candidates; the fastest that agrees wins.
+
+    ``time_call(backend, images) -> seconds`` (default: wall clock) and ``builders``
+    (name -> ``() -> backend``) are injectable for tests. Eager is always a candidate and
+    wins ties: another backend must take at most :data:`MARGIN` of eager's median.
+    """
+    t_start = time.perf_counter()
+    time_call = time_call or _timer
+    if names is None:
+        names, dropped = candidates(device)
+    else:
+        dropped = {}
+    names = ("eager", *[n for n in names if n != "eager"])
+    ref_images, images = check_images(model), _example(model, max(1, min(int(batch), TUNE_BATCH)))
+    built: dict[str, object] = {}
+    diffs: dict[str, float] = {}
+    with torch.inference_mode():
+        ref = build("eager", model, device)(ref_images)
+        for name in names:
+            try:
+                backend = builders[name]() if builders and name in builders else build(name, model, device)
+                d = 0.0 if name == "eager" else _max_diff(backend(ref_images), ref)
+            except Exception as exc:  # noqa: BLE001 - any failure of an optional backend drops it, never the run
+                dropped[name] = f"failed ({exc.__class__.__name__}: {str(exc).splitlines()[0][:80] if str(exc) else ''})"
+                continue
+            diffs[name] = d
+            if not d <= AGREE_PX:
+                dropped[name] = f"differs from eager by {d:.2g} px (> {AGREE_PX:g})"
+                continue
+            backend(images)  # warm-up: the first call of jit and onnx optimizes the graph
+            built[name] = backend
+        samples: dict[str, list[float]] = {n: [] for n in built}
+        t0 = time.perf_counter()
+        for r in range(MAX_ROUNDS):
+            if r >= MIN_ROUNDS and time.perf_counter() - t0 > budget_s:
+                break
+            for name, backend in built.items():  # interleaved: a busy spell hits every candidate
+                samples[name].append(time_call(backend, images))
+    med = {n: float(np.median(s)) for n, s in samples.items()}
+    best = "eager"
+    for name in built:
+        if name != "eager" and med[name] <= MARGIN * med["eager"] and med[name] < med[best]:
+            best = name
+    return Choice(best, built[best], int(images.shape[0]), med, diffs, dropped, time.perf_counter() - t_start)
