@@ -107,10 +107,11 @@ def unavailable(name: str, device: str = "cpu", flags: frozenset[str] | None = N
             return ("bf16 needs a CPU with bf16 instructions (avx512_bf16 or amx_bf16); this one has none, and "
                     "bf16 would run many times slower than eager here")
     if name == "onnx":
-        try:
-            import onnxruntime  # noqa: F401
-        except ImportError:
-            return "onnx needs onnxruntime: pip install 'percopt[onnx]'"
+        import importlib.util
+
+        missing = [m for m in ("onnxruntime", "onnx") if importlib.util.find_spec(m) is None]
+        if missing:  # onnx: torch.onnx.export writes the graph with it
+            return f"onnx needs {' and '.join(missing)}: pip install 'percopt[onnx]'"
     if name == "int8" and "x86" not in torch.backends.quantized.supported_engines:
         return "int8 needs torch's x86 quantization engine, which this torch build lacks"
     return None
@@ -334,8 +335,8 @@ def choose(model, batch: int, device: str = "cpu", names: Sequence[str] | None =
     if names is None:
         names, dropped = candidates(device)
     else:
-        dropped = {}
-    names = ("eager", *[n for n in names if n != "eager"])
+        dropped = {n: "lossy: never chosen by auto" for n in names if n not in LOSSLESS}
+    names = ("eager", *[n for n in names if n != "eager" and n in LOSSLESS])
     ref_images, images = check_images(model), _example(model, max(1, min(int(batch), TUNE_BATCH)))
     built: dict[str, object] = {}
     diffs: dict[str, float] = {}

@@ -1,0 +1,302 @@
+"""perception/backends.py: every inference backend against eager fp32, and auto's rule."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from typer.testing import CliRunner
+
+from percopt_cli.cli.main import app
+from percopt_cli.core.config import PerceptionConfig, config_to_dict, load_config
+from percopt_cli.core.errors import ConfigError
+from percopt_cli.perception import backends as B
+from percopt_cli.perception.estimators import NetworkEstimator
+from percopt_cli.perception.model import Architecture, build_model, save_model_dir
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+HAVE_ORT = B.unavailable("onnx") is None
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _net(head: str = "heatmap", window: int = 0, size: int = 32, seed: int = 3):
+    """A small network whose outputs depend on the image (random heatmap weights, trained-like BN stats)."""
+    n_classes = 5 if head == "cells" else 0
+    arch = Architecture(head=head, width=8, depth=(1, 1), stem="patch", stem_stride=4, image_size=size,
+                        n_classes=n_classes, window=window)
+    model = build_model(arch, seed=seed)
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):  # non-trivial batch norms, so freezing them is tested
+                m.weight.uniform_(0.5, 1.5, generator=g)
+                m.bias.uniform_(-0.2, 0.2, generator=g)
+                m.running_mean.uniform_(-0.5, 0.5, generator=g)
+                m.running_var.uniform_(0.5, 2.0, generator=g)
+        for p in model.head.parameters():
+            p.normal_(0.0, 0.5, generator=g)
+        if head == "cells":
+            model.set_cells(np.random.default_rng(seed).uniform(0, size, (n_classes, 2)))
+    model.set_normalization([100.0, 90.0, 80.0], [50.0, 40.0, 30.0])
+    return model.eval()
+
+
+def _images(n: int, size: int = 32, seed: int = 0) -> np.ndarray:
+    """Blobby images (smoothed noise), closer to a camera's than white noise."""
+    x = np.random.default_rng(seed).uniform(0, 255, (n, size // 4, size // 4, 3))
+    x = np.repeat(np.repeat(x, 4, axis=1), 4, axis=2)
+    return np.clip(x + np.random.default_rng(seed + 1).normal(0, 12, x.shape), 0, 255).astype(np.uint8)
+
+
+def _eager(model, images):
+    with torch.inference_mode():
+        return model(torch.from_numpy(images))
+
+
+@pytest.mark.parametrize("head,window", [("heatmap", 0), ("heatmap", 1), ("cells", 0), ("regress", 0)])
+@pytest.mark.parametrize("name", [n for n in B.LOSSLESS if n != "eager"])
+def test_lossless_backends_agree_with_eager_on_every_output_and_batch_size(name, head, window):
+    if B.unavailable(name):
+        pytest.skip(B.unavailable(name))
+    model = _net(head, window)
+    backend = B.build(name, model)
+    for n in (1, 37):  # traced and exported with 2 images: other batch sizes must run the same graph
+        images = _images(n, seed=n)
+        ref = _eager(model, images)
+        with torch.inference_mode():
+            got = backend(images)
+        assert set(got) == set(B.output_keys(model.arch))
+        # Summation order only: fp32 rounding, far below AGREE_PX (1e-3 px) on positions in [0, 32).
+        np.testing.assert_allclose(got["pixel"].numpy(), ref["pixel"].numpy(), atol=1e-4, rtol=0)
+        for key in set(got) - {"pixel", "near"}:
+            np.testing.assert_allclose(got[key].numpy(), ref[key].numpy(), atol=1e-5, rtol=1e-5, err_msg=key)
+        if "near" in got:
+            np.testing.assert_array_equal(got["near"].numpy(), ref["near"].numpy())
+
+
+def test_estimator_on_each_lossless_backend_gives_eagers_positions_and_confidence(tmp_path):
+    cfg = load_config(None, ["camera.size=32"])
+    model = _net("heatmap", 1)
+    save_model_dir(tmp_path, model, {
+        "camera": {"size": 32, "center": list(cfg.camera.center), "extent": cfg.camera.extent},
+        "scene": config_to_dict(cfg.scene), "normalization": {"mean": [100.0, 90.0, 80.0], "std": [50.0, 40.0, 30.0]},
+    })
+    images = _images(40)
+    ref = NetworkEstimator.load(tmp_path, backend="eager", batch_size=16)
+    assert ref.backend == "eager"
+    p0, c0 = ref.estimate_with_confidence(images)
+    m_per_px = cfg.camera.extent / 32
+    for name in B.LOSSLESS:
+        if B.unavailable(name):
+            continue
+        est = NetworkEstimator.load(tmp_path, backend=name, batch_size=16)
+        assert est.backend == name
+        p, c = est.estimate_with_confidence(images)
+        np.testing.assert_allclose(p, p0, atol=1e-4 * m_per_px, rtol=0)
+        # confidence = mass * exp(-d / 1 px): a 1e-4 px change in d moves it by at most 1e-4
+        np.testing.assert_allclose(c, c0, atol=2e-4, rtol=0)
+        np.testing.assert_allclose(est.estimate(images[:3]), p0[:3], atol=1e-4 * m_per_px, rtol=0)
+
+
+@pytest.mark.skipif(not HAVE_ORT, reason="onnxruntime not installed")
+def test_onnx_gives_the_same_bits_for_any_thread_count_and_batch_split():
+    model = _net("heatmap", 1)
+    backend = B.build("onnx", model)
+    images = _images(50)
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        two = backend(images)["pixel"].numpy()
+    finally:
+        torch.set_num_threads(old)
+    one = np.concatenate([backend(images[i:i + 7])["pixel"].numpy() for i in range(0, 50, 7)])
+    np.testing.assert_array_equal(one, two)
+
+
+def test_int8_is_quantized_and_close_to_eager_on_images_like_its_calibration():
+    if B.unavailable("int8"):
+        pytest.skip(B.unavailable("int8"))
+    model = _net("heatmap", 0)
+    backend = B.build("int8", model, calibration=_images(128, seed=5))
+    kinds = {type(m).__module__ for m in backend.module.modules()}
+    assert any("quantized" in k for k in kinds), kinds  # the body runs int8 kernels, not fp32
+    images = _images(64, seed=9)
+    with torch.inference_mode():
+        got, ref = backend(images)["pixel"].numpy(), _eager(model, images)["pixel"].numpy()
+    d = np.abs(got - ref)
+    # 8-bit activations: a small, nonzero shift (on the default trained network: max 0.19 px at 4,096
+    # fresh images, benchmarks/bench_inference.py); here a loose bound of half a pixel on a 32 px image.
+    assert 0 < d.max() < 0.5
+    with pytest.raises(ConfigError, match="calibration"):
+        B.build("int8", model)
+
+
+def test_bf16_is_refused_without_the_cpu_flag_and_runs_with_it():
+    model = _net("heatmap", 0)
+    with pytest.raises(ConfigError) as exc:
+        B.build("bf16", model, flags=frozenset({"avx2", "fma"}))
+    assert "bf16 instructions" in str(exc.value)
+    backend = B.build("bf16", model, flags=frozenset({"avx2", "avx512_bf16"}))
+    images = _images(4)
+    with torch.inference_mode():
+        got, ref = backend(images)["pixel"].numpy(), _eager(model, images)["pixel"].numpy()
+    assert got.dtype == np.float32 and np.abs(got - ref).max() < 1.0  # bfloat16: ~3 significant digits
+    # bf16 and int8 are lossy: never auto's candidates, whatever the CPU has
+    names, _ = B.candidates(flags=frozenset({"avx512_bf16", "amx_bf16"}))
+    assert "bf16" not in names and "int8" not in names
+
+
+def _scripted(times: dict[str, float]):
+    """A time_call that reports a fixed time per backend (by name), whatever the wall clock says."""
+    def time_call(backend, images):
+        return times[backend.name]
+    return time_call
+
+
+class _Fake:
+    def __init__(self, name, model):
+        self.name, self.ref = name, B.build("eager", model)
+
+    def __call__(self, images):
+        return self.ref(images)
+
+
+def _fakes(model, names):
+    return {n: (lambda n=n: _Fake(n, model)) for n in names if n != "eager"}
+
+
+@pytest.mark.parametrize("times,want", [
+    ({"eager": 1.0, "channels_last": 1.5, "jit": 1.2, "onnx": 1.1}, "eager"),  # all slower
+    ({"eager": 1.0, "channels_last": 0.97, "jit": 0.99, "onnx": 1.1}, "eager"),  # within the margin: a tie
+    ({"eager": 1.0, "channels_last": 0.9, "jit": 0.5, "onnx": 0.6}, "jit"),
+    ({"eager": 1.0, "channels_last": 0.9, "jit": 0.7, "onnx": 0.45}, "onnx"),
+])
+def test_auto_takes_the_fastest_and_never_one_slower_than_eager(times, want):
+    model = _net()
+    names = tuple(times)
+    choice = B.choose(model, 8, names=names, time_call=_scripted(times), builders=_fakes(model, names))
+    assert choice.name == want and choice.backend.name == want
+    assert choice.median_s == times
+    assert want in choice.line() and "auto" in choice.line()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.dictionaries(st.sampled_from(["channels_last", "jit", "onnx", "bf16", "int8"]),
+                       st.floats(0.01, 10.0), min_size=1), st.floats(0.01, 10.0))
+def test_auto_never_picks_slower_than_eager_nor_a_lossy_backend(others, eager):
+    model = _NET
+    times = {"eager": eager, **others}
+    choice = B.choose(model, 4, names=tuple(times), time_call=_scripted(times), builders=_fakes(model, times))
+    assert choice.name in B.LOSSLESS  # bf16, int8 offered and fastest: still never chosen
+    assert times[choice.name] <= eager
+    faster = [n for n in choice.median_s if times[n] <= B.MARGIN * eager]
+    assert choice.name == (min(faster, key=times.get) if faster else "eager")
+
+
+_NET = _net()
+
+
+def test_auto_drops_a_backend_that_disagrees_or_fails():
+    model = _net()
+
+    class Off(_Fake):
+        def __call__(self, images):
+            out = dict(super().__call__(images))
+            out["pixel"] = out["pixel"] + 0.01  # ten times AGREE_PX
+            return out
+
+    def broken():
+        raise RuntimeError("no kernel for this CPU")
+
+    times = {"eager": 1.0, "jit": 0.1, "onnx": 0.2, "channels_last": 0.5}
+    choice = B.choose(model, 4, names=tuple(times), time_call=_scripted(times),
+                      builders={"jit": lambda: Off("jit", model), "onnx": broken,
+                                "channels_last": lambda: _Fake("channels_last", model)})
+    assert choice.name == "channels_last"
+    assert "differs from eager" in choice.dropped["jit"] and "RuntimeError" in choice.dropped["onnx"]
+
+
+def test_without_onnxruntime_auto_and_the_estimator_fall_back_and_onnx_is_one_line(monkeypatch, tmp_path):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "onnxruntime" else real(name, *a))
+    assert "pip install 'percopt[onnx]'" in B.unavailable("onnx")
+    names, left = B.candidates()
+    assert "onnx" not in names and "eager" in names and "onnxruntime" in left["onnx"]
+    choice = B.choose(_net(), 4, budget_s=0.0)  # the real builders and clock
+    assert choice.name in names
+    with pytest.raises(ConfigError, match=r"perception.backend: onnx needs onnxruntime"):
+        B.build("onnx", _net())
+
+
+def test_config_names_exactly_the_backends():
+    field = PerceptionConfig.model_fields["backend"]
+    assert tuple(field.annotation.__args__) == B.CHOICES and field.default == "auto"
+
+
+@pytest.mark.parametrize("value,expect", [("fast", "perception.backend: Input should be 'auto'"),
+                                          ("bf16", None)])
+def test_bad_backend_is_one_config_line_exit_2_and_nothing_written(tmp_path, value, expect):
+    if value == "bf16" and any(f in B.cpu_flags() for f in B.BF16_FLAGS):
+        pytest.skip("this CPU has bf16 instructions")
+    model = tmp_path / "model"
+    model.mkdir()
+    cfg = load_config(ROOT / "configs" / "roundabout.yaml", ["camera.size=32"])
+    save_model_dir(model, _net(), {
+        "camera": {"size": 32, "center": list(cfg.camera.center), "extent": cfg.camera.extent},
+        "scene": config_to_dict(cfg.scene), "normalization": {"mean": [0, 0, 0], "std": [1, 1, 1]},
+    })
+    out = tmp_path / "run"
+    r = CliRunner().invoke(app, ["simulate", str(ROOT / "configs" / "roundabout.yaml"), "--out", str(out),
+                                 "--model", str(model), "--set", "perception.kind=network", "--set", "camera.size=32",
+                                 "--set", f"perception.backend={value}", "--set", "simulation.horizon=2"],
+                           catch_exceptions=False)
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    assert r.exit_code == 2 and len(errors) == 1, r.stderr
+    assert (expect or "perception.backend: bf16 needs a CPU with bf16 instructions") in errors[0]
+    assert not out.exists()
+
+
+def test_simulate_reports_the_backend_and_the_inference_share_and_is_reproducible_given_it(tmp_path):
+    import json
+
+    model = tmp_path / "model"
+    model.mkdir()
+    cfg = load_config(ROOT / "configs" / "roundabout.yaml", ["camera.size=32"])
+    save_model_dir(model, _net("heatmap", 1), {
+        "camera": {"size": 32, "center": list(cfg.camera.center), "extent": cfg.camera.extent},
+        "scene": config_to_dict(cfg.scene), "normalization": {"mean": [100.0, 90.0, 80.0], "std": [50.0, 40.0, 30.0]},
+    })
+
+    def run(out, backend):
+        r = CliRunner().invoke(app, ["simulate", str(ROOT / "configs" / "roundabout.yaml"), "--out", str(out),
+                                     "--model", str(model), "--threads", "1", "--episodes", "3",
+                                     "--set", "perception.kind=network", "--set", "camera.size=32",
+                                     "--set", f"perception.backend={backend}", "--set", "simulation.horizon=4"],
+                               catch_exceptions=False)
+        assert r.exit_code in (0, 1), r.stderr
+        return r, json.loads((out / "summary.json").read_text())["loops"]
+
+    r, loops = run(tmp_path / "auto", "auto")
+    timings = loops["perception"]["timings"]
+    chosen = timings["inference_backend"]
+    assert chosen in B.LOSSLESS and f"inference backend: {chosen} (auto" in r.stderr
+    assert 0 < timings["inference_share"] < 1
+    assert timings["inference_share"] == pytest.approx(timings["inference"] / sum(
+        v for k, v in timings.items() if k not in ("inference_share", "inference_backend")))
+    assert "inference_backend" not in loops["oracle"]["timings"]  # the exact twin runs no network
+    # auto's choice named explicitly reproduces the run (run.mcap differs only in the config it stores) ...
+    from percopt_cli.io.runread import read_run
+
+    run(tmp_path / "pinned", chosen)
+    a, p = (read_run(tmp_path / d / "run.mcap").run.perception for d in ("auto", "pinned"))
+    for name in ("x", "x_hat", "u", "confidence", "held", "fault"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(p, name), err_msg=name)
+    # ... and the same config, seed and backend give the same bytes
+    run(tmp_path / "again", chosen)
+    assert (tmp_path / "again" / "run.mcap").read_bytes() == (tmp_path / "pinned" / "run.mcap").read_bytes()
