@@ -125,18 +125,46 @@ def _float_nchw(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(images).astype(np.float32)).permute(0, 3, 1, 2)
 
 
+def _fold_normalization(model) -> bool:
+    """Fold ``(x - mean) / std`` into a patch stem's convolution, in place; False where it is not exact.
+
+    A patch stem has no padding, so every output sees only image pixels:
+    ``W * ((x - m) / s) = (W / s) * x - sum(W m / s)`` (a bias). A padded stem would see
+    normalized zeros at the border, which raw zeros are not: it keeps the normalization.
+    """
+    conv = model.body.stem[0]
+    if model.arch.stem != "patch" or conv.padding != (0, 0) or conv.bias is not None:
+        return False
+    with torch.no_grad():
+        scale = (1.0 / model.std).view(1, 3, 1, 1)
+        w = conv.weight * scale
+        bias = -(w * model.mean.view(1, 3, 1, 1)).sum(dim=(1, 2, 3))
+        folded = torch.nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size, conv.stride, 0, bias=True)
+        folded.weight.copy_(w)
+        folded.bias.copy_(bias)
+    model.body.stem[0] = folded.to(conv.weight.device)
+    return True
+
+
 class _Core(torch.nn.Module):
-    """The network from float NCHW grey levels (or uint8 NHWC, ``from_uint8``) to a tuple of outputs."""
+    """The network from float NCHW grey levels (or uint8 NHWC, ``from_uint8``) to a tuple of outputs.
+
+    Works on its own copy of the model, with the input normalization folded into the
+    stem where that is exact (:func:`_fold_normalization`).
+    """
 
     def __init__(self, model, keys: tuple[str, ...], from_uint8: bool = False) -> None:
         super().__init__()
-        self.model, self.keys, self.from_uint8 = model, keys, from_uint8
+        self.model, self.keys, self.from_uint8 = copy.deepcopy(model).eval(), keys, from_uint8
+        self.folded = _fold_normalization(self.model)
 
     def forward(self, x: torch.Tensor):
         if self.from_uint8:
             x = x.permute(0, 3, 1, 2).float()
         m = self.model
-        out = m.forward_float(torch.addcmul(-m.mean / m.std, x, 1.0 / m.std))
+        if not self.folded:
+            x = torch.addcmul(-m.mean / m.std, x, 1.0 / m.std)
+        out = m.forward_float(x)
         return tuple(out[k] for k in self.keys)
 
 
@@ -198,12 +226,12 @@ def _example(model, n: int = 2) -> np.ndarray:
     return np.random.default_rng(0).integers(0, 256, (n, s, s, 3), dtype=np.uint8)
 
 
-def _channels_last(model):
-    return copy.deepcopy(model).to(memory_format=torch.channels_last).eval()
+def _channels_last(model, keys):
+    return _Core(model, keys).to(memory_format=torch.channels_last).eval()
 
 
 def _jit(model, keys):
-    core = _Core(_channels_last(model), keys).eval()
+    core = _channels_last(model, keys)
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         traced = torch.jit.trace(core, (_float_nchw(_example(model)),), check_trace=False)
@@ -214,7 +242,7 @@ def _onnx_blob(model, keys) -> bytes:
     import io
 
     buf = io.BytesIO()
-    core = _Core(copy.deepcopy(model).eval(), keys, from_uint8=True)
+    core = _Core(model, keys, from_uint8=True).eval()
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(core, (torch.from_numpy(_example(model)),), buf, input_names=["images"],
@@ -228,7 +256,7 @@ def _int8(model, keys, calibration: np.ndarray):
     from torch.ao.quantization import get_default_qconfig_mapping
     from torch.ao.quantization.quantize_fx import convert_fx, prepare_fx
 
-    core = _Core(copy.deepcopy(model).eval(), keys).eval()
+    core = _Core(model, keys).eval()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.backends.quantized.engine = "x86"
@@ -237,7 +265,8 @@ def _int8(model, keys, calibration: np.ndarray):
         m = core.model
         with torch.no_grad():
             for i in range(0, calibration.shape[0], 64):
-                body(torch.addcmul(-m.mean / m.std, _float_nchw(calibration[i:i + 64]), 1.0 / m.std))
+                x = _float_nchw(calibration[i:i + 64])
+                body(x if core.folded else torch.addcmul(-m.mean / m.std, x, 1.0 / m.std))
         core.model.body = convert_fx(body)
     return core
 
@@ -258,13 +287,13 @@ def build(name: str, model, device: str = "cpu", calibration: np.ndarray | None 
     if name == "eager":
         return _Eager(model, device)
     if name == "channels_last":
-        return _Torch(name, _Core(_channels_last(model), keys).eval(), keys)
+        return _Torch(name, _channels_last(model, keys), keys)
     if name == "jit":
         return _Torch(name, _jit(model, keys), keys)
     if name == "onnx":
         return _Onnx(_onnx_blob(model, keys), keys)
     if name == "bf16":
-        return _Torch(name, _Core(_channels_last(model), keys).eval(), keys, autocast=True)
+        return _Torch(name, _channels_last(model, keys), keys, autocast=True)
     if calibration is None or len(calibration) == 0:
         raise ConfigError("perception.backend: int8 needs calibration images (a model with a data_config)")
     return _Torch(name, _int8(model, keys, calibration), keys)
