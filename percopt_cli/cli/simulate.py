@@ -144,7 +144,11 @@ def main(
                                 " or choose --set perception.kind=exact")
     if model is not None and not model.is_dir():
         raise ArgumentError(f"--model {model}: no such directory")
-    set_threads(threads)
+    n_threads = set_threads(threads)
+    if cfg.perception.kind == "network":  # torch is not loaded yet, so set_threads could not reach it
+        from percopt_cli.perception.train import set_torch_threads
+
+        set_torch_threads(n_threads)
     exp = Experiment.from_config(cfg, model_dir=model)
     with err_console.status("loading the estimator (perception.backend: auto times the inference backends)"):
         est = exp.estimator  # bad input (setup, model) is reported before any progress bar is drawn
