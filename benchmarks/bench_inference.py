@@ -15,7 +15,7 @@ Usage: python benchmarks/bench_inference.py [--model DIR | --budget 60s] [--thre
 3. Accuracy: ``--fresh`` fresh images of the model's own scene (the evaluate stream,
    seed 0) through ``NetworkEstimator.estimate_with_confidence`` on each backend: mean,
    p99, p99.9 and max error (px) against the true position, the shift of each against
-   eager's, and the largest position difference to eager.
+   eager's, and the largest position difference to eager (``--fresh 0``: skipped).
 4. What ``perception.backend: auto`` chooses here at batch 256, and its line.
 
 Prints the CPU model, its AVX-512 / bf16 flags, torch's CPU capability and the
@@ -176,9 +176,10 @@ def main() -> None:
         torch.set_num_threads(args.threads)
         choice = B.choose(model, 256)
         print(f"\n[auto, perception.batch_size 256, {args.threads} threads] {choice.line()}")
-        print(f"\n[accuracy] {_load()}")
-        _accuracy(model_dir, list(backends), args.fresh, args.threads)
-        print(f"  {_load()}")
+        if args.fresh > 0:
+            print(f"\n[accuracy] {_load()}")
+            _accuracy(model_dir, list(backends), args.fresh, args.threads)
+            print(f"  {_load()}")
 
 
 if __name__ == "__main__":

@@ -68,7 +68,7 @@ BUDGET_S = 0.5
 """auto's timing budget (seconds, all candidates together, after one warm-up call each)."""
 
 MIN_ROUNDS, MAX_ROUNDS = 3, 15
-TUNE_BATCH = 128
+TUNE_BATCH = 64
 """auto times batches of at most this many images (``min(perception.batch_size, TUNE_BATCH)`` unless told the
 batch): enough for a stable ratio within :data:`BUDGET_S`."""
 
@@ -332,7 +332,7 @@ class Choice:
 
     def line(self) -> str:
         """One line for the user: the choice and every candidate's time."""
-        times = ", ".join(f"{k} {v * 1e3:.2g} ms" for k, v in sorted(self.median_s.items(), key=lambda kv: kv[1]))
+        times = ", ".join(f"{k} {v * 1e3:.3g} ms" for k, v in sorted(self.median_s.items(), key=lambda kv: kv[1]))
         gone = "".join(f"; {k}: {v}" for k, v in self.dropped.items())
         return (f"inference backend: {self.name} (auto, {self.batch} images per batch: {times}; "
                 f"{self.seconds:.1f} s){gone}")

@@ -199,7 +199,7 @@ class NetworkEstimator:
         device : ``cpu``, ``cuda`` or ``auto`` (default ``perception.device``, else cpu).
         backend : the inference backend, one of :data:`~percopt_cli.perception.backends.CHOICES`
             (default ``perception.backend``, else ``auto``): ``auto`` times the lossless
-            backends here on ``tune_batch`` images (default and at most 128) and
+            backends here on ``tune_batch`` images (default and at most 64) and
             keeps the fastest that agrees with eager (:func:`~percopt_cli.perception.backends.choose`).
 
         Raises
