@@ -186,6 +186,22 @@ def test_auto_takes_the_fastest_and_never_one_slower_than_eager(times, want):
     assert want in choice.line() and "auto" in choice.line()
 
 
+def test_auto_stops_timing_a_candidate_that_cannot_win():
+    model = _net()
+    times = {"eager": 1.0, "channels_last": 3.0, "jit": 0.4, "onnx": 0.5}
+    calls = dict.fromkeys(times, 0)
+
+    def time_call(backend, images):
+        calls[backend.name] += 1
+        return times[backend.name]
+
+    choice = B.choose(model, 4, names=tuple(times), time_call=time_call, builders=_fakes(model, times),
+                      budget_s=0.0)
+    assert choice.name == "jit"
+    # eager (2.5 x jit) and channels_last (7.5 x) run one round; the two within 2 x of the leader run MIN_ROUNDS
+    assert calls == {"eager": 1, "channels_last": 1, "jit": B.MIN_ROUNDS, "onnx": B.MIN_ROUNDS}
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.dictionaries(st.sampled_from(["channels_last", "jit", "onnx", "bf16", "int8"]),
                        st.floats(0.01, 10.0), min_size=1), st.floats(0.01, 10.0))

@@ -68,6 +68,8 @@ BUDGET_S = 0.5
 """auto's timing budget (seconds, all candidates together, after one warm-up call each)."""
 
 MIN_ROUNDS, MAX_ROUNDS = 3, 15
+OUT_OF_RACE = 2.0
+"""After a round, a candidate slower in every call than this many times the fastest median stops being timed."""
 TUNE_BATCH = 64
 """auto times batches of at most this many images (``min(perception.batch_size, TUNE_BATCH)`` unless told the
 batch): enough for a stable ratio within :data:`BUDGET_S`."""
@@ -385,12 +387,17 @@ def choose(model, batch: int, device: str = "cpu", names: Sequence[str] | None =
             backend(images)  # warm-up: the first call of jit and onnx optimizes the graph
             built[name] = backend
         samples: dict[str, list[float]] = {n: [] for n in built}
+        racing = dict(built)
         t0 = time.perf_counter()
         for r in range(MAX_ROUNDS):
             if r >= MIN_ROUNDS and time.perf_counter() - t0 > budget_s:
                 break
-            for name, backend in built.items():  # interleaved: a busy spell hits every candidate
+            for name, backend in racing.items():  # interleaved: a busy spell hits every candidate
                 samples[name].append(time_call(backend, images))
+            lead = min(float(np.median(samples[n])) for n in racing)
+            # A candidate whose fastest call took more than OUT_OF_RACE x the leader's median
+            # cannot win (nor, being eager, tie): it stops running, which bounds the step on a busy machine.
+            racing = {n: b for n, b in racing.items() if min(samples[n]) <= OUT_OF_RACE * lead}
     med = {n: float(np.median(s)) for n, s in samples.items()}
     best = "eager"
     for name in built:
