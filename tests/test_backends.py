@@ -316,3 +316,30 @@ def test_simulate_reports_the_backend_and_the_inference_share_and_is_reproducibl
     # ... and the same config, seed and backend give the same bytes
     run(tmp_path / "again", chosen)
     assert (tmp_path / "again" / "run.mcap").read_bytes() == (tmp_path / "pinned" / "run.mcap").read_bytes()
+
+
+def test_simulate_threads_reach_torch_loaded_after_the_option(tmp_path):
+    """--threads is set before torch is imported; the network loop must still run on that many threads."""
+    import subprocess
+    import sys
+
+    model = tmp_path / "model"
+    model.mkdir()
+    cfg = load_config(ROOT / "configs" / "roundabout.yaml", ["camera.size=32"])
+    save_model_dir(model, _net(), {
+        "camera": {"size": 32, "center": list(cfg.camera.center), "extent": cfg.camera.extent},
+        "scene": config_to_dict(cfg.scene), "normalization": {"mean": [0, 0, 0], "std": [1, 1, 1]},
+    })
+    code = (
+        "import sys; from percopt_cli.cli.main import app\n"
+        "assert 'torch' not in sys.modules\n"
+        "try:\n"
+        f"    app([\"simulate\", {str(ROOT / 'configs' / 'roundabout.yaml')!r}, \"--out\", {str(tmp_path / 'run')!r},"
+        f" \"--model\", {str(model)!r}, \"--threads\", \"1\", \"--episodes\", \"1\", \"--set\", \"perception.kind=network\","
+        " \"--set\", \"camera.size=32\", \"--set\", \"perception.backend=eager\", \"--set\", \"simulation.horizon=1\"],"
+        " standalone_mode=False)\n"
+        "finally:\n"
+        "    import torch; print('threads', torch.get_num_threads())\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert "threads 1" in out.stdout, out.stdout + out.stderr
