@@ -31,7 +31,8 @@ bounded time; a candidate whose positions differ from eager's by more than
 :data:`AGREE_PX` on a fixed image set is dropped; the fastest median wins, and only when
 it beats eager's by :data:`MARGIN` (eager wins ties, so auto is never slower than eager
 as measured). Lossy backends (int8, bf16) are never chosen by auto: they run only when
-named (docs/perception.md, "Inference backends").
+named (docs/perception.md, "Inference backends"). Every backend but eager folds the
+input normalization into a patch stem (:func:`_fold_normalization`).
 """
 
 from __future__ import annotations
