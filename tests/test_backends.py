@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import numpy as np
@@ -343,3 +344,36 @@ def test_simulate_threads_reach_torch_loaded_after_the_option(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert "threads 1" in out.stdout, out.stdout + out.stderr
+
+
+def test_auto_decides_once_per_machine_and_reuses_the_decision(tmp_path, monkeypatch):
+    """Two runs of one config on one machine must not choose differently (same bytes): the first
+    decision is kept, keyed by what the speed depends on, and reused without timing."""
+    from percopt_cli.perception import backend_memory as M
+
+    model, store = _net(), tmp_path / "backends.json"
+    first = M.remembered_choice(model, 8, path=store)
+    assert first.median_s and first.remembered == str(store) and store.is_file()
+    key = M.choice_key(model, 8, "cpu")
+    assert json.loads(store.read_text())[key]["backend"] == first.name
+
+    def no_timing(*a, **k):
+        raise AssertionError("a remembered decision is not measured again")
+
+    monkeypatch.setattr(B, "choose", no_timing)
+    again = M.remembered_choice(model, 8, path=store)
+    assert again.name == first.name and not again.median_s and "as measured before" in again.line()
+    images = B.check_images(model)
+    np.testing.assert_array_equal(again.backend(images)["pixel"].numpy(), first.backend(images)["pixel"].numpy())
+    # another batch, thread count or architecture is another key: measured again
+    assert M.choice_key(model, 16, "cpu") != key and M.choice_key(_net(head="regress"), 8, "cpu") != key
+    monkeypatch.undo()
+    data = json.loads(store.read_text())
+    data[key]["backend"] = "int8"  # a lossy (or unknown) name in the file is never used
+    store.write_text(json.dumps(data))
+    assert M.remembered_choice(model, 8, path=store).median_s  # measured again
+    # no writable folder: auto still works, measured each time, and says so
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")  # its "folder" cannot be created (chmod would not stop root)
+    c = M.remembered_choice(model, 8, path=blocked / "backends.json")
+    assert c.remembered is None and "not kept" in c.line()

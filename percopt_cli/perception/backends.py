@@ -51,7 +51,7 @@ from percopt_cli.core.errors import ConfigError
 
 __all__ = [
     "NAMES", "CHOICES", "LOSSLESS", "AGREE_PX", "MARGIN", "Choice", "output_keys", "unavailable", "build",
-    "candidates", "choose", "cpu_flags", "check_images",
+    "candidates", "choose", "cpu_flags", "check_images", "max_diff",
 ]
 
 NAMES = ("eager", "channels_last", "jit", "onnx", "int8", "bf16")
@@ -311,7 +311,7 @@ def check_images(model, n: int = 32) -> np.ndarray:
     return np.random.default_rng(20260 + s).integers(0, 256, (n, s, s, 3), dtype=np.uint8)
 
 
-def _max_diff(a: dict, b: dict) -> float:
+def max_diff(a: dict, b: dict) -> float:
     return float((a["pixel"].double() - b["pixel"].double()).abs().max())
 
 
@@ -332,13 +332,17 @@ class Choice:
     diff_px: dict[str, float] = field(default_factory=dict)
     dropped: dict[str, str] = field(default_factory=dict)
     seconds: float = 0.0
+    remembered: str | None = None  #: the file that keeps this machine's decision (perception/backend_memory.py)
 
     def line(self) -> str:
-        """One line for the user: the choice and every candidate's time."""
+        """One line for the user: the choice and every candidate's time (or where it was remembered)."""
+        if not self.median_s:
+            return f"inference backend: {self.name} (auto, as measured before on this machine: {self.remembered})"
         times = ", ".join(f"{k} {v * 1e3:.3g} ms" for k, v in sorted(self.median_s.items(), key=lambda kv: kv[1]))
         gone = "".join(f"; {k}: {v}" for k, v in self.dropped.items())
+        kept = f"; kept in {self.remembered}" if self.remembered else "; not kept: no writable cache folder"
         return (f"inference backend: {self.name} (auto, {self.batch} images per batch: {times}; "
-                f"{self.seconds:.1f} s){gone}")
+                f"{self.seconds:.1f} s{kept}){gone}")
 
 
 def candidates(device: str = "cpu", flags: frozenset[str] | None = None) -> tuple[tuple[str, ...], dict[str, str]]:
@@ -377,7 +381,7 @@ def choose(model, batch: int, device: str = "cpu", names: Sequence[str] | None =
         for name in names:
             try:
                 backend = builders[name]() if builders and name in builders else build(name, model, device)
-                d = 0.0 if name == "eager" else _max_diff(backend(ref_images), ref)
+                d = 0.0 if name == "eager" else max_diff(backend(ref_images), ref)
             except Exception as exc:  # noqa: BLE001 - any failure of an optional backend drops it, never the run
                 dropped[name] = f"failed ({exc.__class__.__name__}: {str(exc).splitlines()[0][:80] if str(exc) else ''})"
                 continue

@@ -300,7 +300,9 @@ def _backend(model, meta: dict, name: str, device: str, tune_batch: int, where):
     if name == "auto":
         if device != "cpu":
             return backends.build("eager", model, device), None
-        choice = backends.choose(model, tune_batch, device)
+        from percopt_cli.perception.backend_memory import remembered_choice
+
+        choice = remembered_choice(model, tune_batch, device)  # measured once per machine: same bytes after
         return choice.backend, choice
     calibration = None
     if name == "int8" and backends.unavailable(name, device) is None:
