@@ -177,3 +177,15 @@ def test_a_label_outside_the_camera_view_and_bad_headers_are_refused(small, tmp_
         csv.writer(fh).writerows(rows)
     res = _run("import-data", imgs, labels, "--out", out, "--config", CONFIG)
     _bad(tmp_path, res, "unknown column 'heading'", "missing column 'theta'")
+
+
+def test_an_import_too_large_for_the_disk_is_refused_before_any_output(folder, tmp_path, monkeypatch):
+    from percopt_cli.core import resources
+
+    _, imgs, labels, cfg_path = folder
+    monkeypatch.setattr(resources, "free_disk", lambda path: 1000)  # a nearly full volume
+    out = tmp_path / "imported"
+    res = _run("import-data", imgs, labels, "--out", out, "--config", cfg_path)
+    assert res.exit_code == 2 and res.stderr.startswith("error: import-data needs about"), res.stderr
+    assert "--no-space-check" in res.stderr and not out.exists() and list(tmp_path.iterdir()) == []
+    assert _run("import-data", imgs, labels, "--out", out, "--config", cfg_path, "--no-space-check").exit_code == 0

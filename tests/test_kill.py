@@ -230,7 +230,7 @@ def test_train_killed_anywhere_and_resume_keeps_the_finished_epochs(tiny_dataset
 
     out = tmp_path / "M"
     args = ["train", PAPER, "--data", tiny_dataset, "--out", out, "--epochs", "6", "--quiet", "--threads", "1",
-            "--set", "model.preset=tiny", "--set", "train.batch_size=16"]
+            "--set", "model.preset=tiny", "--set", "train.batch_size=16", "--set", "train.delta=0.1"]
 
     def checkpoints():
         return [p / "checkpoint.pt" for p in tmp_path.glob(f".M{PARTIAL_TAG}*") if (p / "checkpoint.pt").exists()]
@@ -242,6 +242,9 @@ def test_train_killed_anywhere_and_resume_keeps_the_finished_epochs(tiny_dataset
         count("train", killed, out.exists() and not model_ok(out))
         if out.exists():
             shutil.rmtree(out)
+    if not checkpoints():  # a later run finished (and removed the killed runs' checkpoints): one kill more,
+        killed, _ = kill_after(spawn(args, tmp_path), lambda: bool(checkpoints()), 0.0)  # at the first one
+        count("train", killed, out.exists() and not model_ok(out))
     cks = checkpoints()
     assert cks, "no kill left a checkpoint"
     newest = max(cks, key=lambda p: p.stat().st_mtime)
@@ -254,10 +257,14 @@ def test_train_killed_anywhere_and_resume_keeps_the_finished_epochs(tiny_dataset
     assert names(tmp_path) == ["M"]  # the other checkpoints went with the finished run
     # every epoch finished before the kill is in the final curves, as it was
     from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
 
     with open(out / "train.mcap", "rb") as fh:
-        val = [json.loads(m.data) for _, ch, m in make_reader(fh).iter_messages() if ch.topic == "/val/error"]
-    assert len(val) == 6 and val[:len(kept["val"])] == kept["val"] and finished == len(kept["val"])
+        val = [m for _, ch, _, m in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
+               if ch.topic == "/val/error"]
+    assert len(val) == 6 and finished == len(kept["val"])
+    for rec, msg in zip(kept["val"], val):  # protobuf doubles hold the checkpoint's numbers exactly
+        assert {k: getattr(msg, k) for k in rec} == rec
     assert KILLS["train"]["false_complete"] == 0
 
 

@@ -26,9 +26,13 @@ HOLD = """
 import os, sys, time
 from percopt_cli.core.atomic import output_lock
 with output_lock(sys.argv[1]):
-    if len(sys.argv) > 2 and os.fork() == 0:  # a forked child (a gen-data worker) outlives its parent
-        time.sleep(60)
-        os._exit(0)
+    if len(sys.argv) > 2:
+        r, w = os.pipe()
+        if os.fork() == 0:  # a forked child (a gen-data worker) outlives its parent
+            os.write(w, b"1")  # past fork(): its at-fork hooks have run
+            time.sleep(60)
+            os._exit(0)
+        os.read(r, 1)  # the child runs (on a loaded machine it may start late)
     print("held", flush=True)
     time.sleep(60)
 """

@@ -256,7 +256,8 @@ def test_gen_data_refuses_a_dataset_no_disk_holds_and_no_space_check_lets_it_sta
 
 def test_train_and_evaluate_refuse_before_their_output_exists(tiny_dataset, tmp_path, monkeypatch):
     paper = ROOT / "configs" / "paper.yaml"
-    quick = ["--set", "model.preset=tiny", "--set", "train.batch_size=32", "--threads", "1", "--quiet"]
+    quick = ["--set", "model.preset=tiny", "--set", "train.batch_size=32", "--set", "train.delta=0.1", "--threads", "1",
+             "--quiet"]
     res = invoke("train", paper, "--data", tiny_dataset, "--out", tmp_path / "m", "--epochs", "1", *quick)
     assert res.exit_code == 0, res.stderr
     monkeypatch.setattr(resources, "available_memory", lambda: 64 << 20)  # now a 64 MiB machine

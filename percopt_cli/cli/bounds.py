@@ -15,6 +15,7 @@ from percopt_cli.cli.common import (
     SeedOpt,
     SetOpt,
     ThreadsOpt,
+    claim,
     err_console,
     handle_errors,
     json_text,
@@ -145,6 +146,7 @@ def _write_outputs(where: Path, cert_or_report, t: np.ndarray, run: RunArrays | 
                    log: Path | None, extra: dict | None = None) -> tuple[Path, Path]:
     from percopt_cli.io.boundslog import BOUNDS_FILE, write_bounds
 
+    claim(where / BOUNDS_FILE, True, check=False)  # one writer of bounds.mcap (and bounds.png beside it)
     if isinstance(cert_or_report, Certificate):
         cert = cert_or_report
         seqs, report = cert.sequences(), cert.apriori

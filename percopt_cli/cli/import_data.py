@@ -9,7 +9,28 @@ from typing import Annotated, Optional
 
 import typer
 
-from percopt_cli.cli.common import ForceOpt, SeedOpt, SetOpt, handle_errors, progress_bar
+from percopt_cli.cli.common import (
+    ForceOpt,
+    NoSpaceCheckOpt,
+    SeedOpt,
+    SetOpt,
+    check_resources,
+    claim,
+    handle_errors,
+    progress_bar,
+)
+
+
+def _footprint(cfg, n: int, out: Path):
+    """The dataset's files for ``n`` images of the config's camera (the shards' exact size)."""
+    import dataclasses
+
+    from percopt_cli.core.resources import dataset_footprint
+
+    size = int(cfg.camera.size)
+    fp = dataset_footprint(n, (size, size, 3), shard_size=cfg.dataset.shard_size, chunk_size=1, workers=1,
+                           acceptance=1.0, out=out)
+    return dataclasses.replace(fp, command="import-data", memory=fp.memory[-1:])
 
 
 @handle_errors
@@ -26,13 +47,16 @@ def main(
     set_: SetOpt = None,
     seed: SeedOpt = None,
     force: ForceOpt = False,
+    no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Turn a folder of images and a CSV of their states into a dataset that train and evaluate read."""
     from percopt_cli.core.config import load_config
     from percopt_cli.io.import_images import import_images, read_labels
 
     cfg = load_config(config, set_, seed)
+    claim(out, force)  # one writer of --out, before it is checked
     total = len(read_labels(labels).names)  # bad labels are reported before a bar is drawn
+    check_resources(_footprint(cfg, total, out), no_space_check)
     t0 = time.perf_counter()
     with contextlib.ExitStack() as stack:
         bar: list = []
