@@ -7,10 +7,9 @@ other (each effect's own ``apply``; render.py's paper noise by the paper kernel)
 stages against independent formulas. (Each effect's ``apply`` is checked against the numpy
 implementation it replaced in tests/test_effects.py.)
 
-Two kernels draw the pass: ``photometric`` (float32, any CPU) and ``photometric_vbmi``
-(integer formulas and byte tables on 64-byte vectors, where the CPU has AVX-512 VBMI); the
-tests run on both (the ``kernel`` fixture), and the integer formulas are checked against the
-float32 ones on every input they can take.
+The pass is float32 arithmetic on integers in [0, 255]; the last tests check, on every
+input the shadow and sensor-noise steps can take, that its float32 roundings are the exact
+ones (the integer formulas are the independent reference).
 """
 
 from __future__ import annotations
@@ -22,20 +21,9 @@ import pytest
 
 from percopt_cli.core.config import load_config
 from percopt_cli.imaging import effects as fx
-from percopt_cli.imaging import fx_kernels as K
 from percopt_cli.imaging import render as R
 
 PHOTO = ("shadows", "white_balance", "noise", "sensor_noise")
-VBMI = pytest.mark.skipif(not K.VBMI, reason="the byte-vector kernel needs AVX-512 VBMI")
-
-
-@pytest.fixture(params=["vbmi", "float32"])
-def kernel(request, monkeypatch):
-    """Which kernel ``fx.photometric`` (and so every effect and the renderer) draws with."""
-    if request.param == "vbmi" and not K.VBMI:
-        pytest.skip("the byte-vector kernel needs AVX-512 VBMI")
-    monkeypatch.setattr(K, "VBMI", request.param == "vbmi")
-    return request.param
 
 
 def _cfg(difficulty, effects=None, noise=None):
@@ -83,7 +71,7 @@ CASES = [
 
 
 @pytest.mark.parametrize(("difficulty", "effects", "noise"), CASES)
-def test_the_fused_run_draws_the_bytes_of_the_effects_one_by_one(difficulty, effects, noise, kernel):
+def test_the_fused_run_draws_the_bytes_of_the_effects_one_by_one(difficulty, effects, noise):
     r = R.Renderer.from_config(_cfg(difficulty, effects, noise))
     names = [e.name for e in r.effects]
     runs = [(kind, [e.name for e in run]) for kind, run in R._runs(r.effects)]
@@ -137,7 +125,7 @@ def _sigma(read, shot):
     (4.685413206095355, 1.6172707164631817, 11, 13),  # 429 bytes: two chunks and a part
     (32.0, 4.0, 16, 16),  # 768 bytes: four whole chunks
 ])
-def test_each_stage_is_its_formula_and_the_pass_is_the_stages_in_turn(read, shot, h, w, kernel):
+def test_each_stage_is_its_formula_and_the_pass_is_the_stages_in_turn(read, shot, h, w):
     rng = np.random.default_rng(3)
     n = 40
     x0 = rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8)  # the whole range: the noise wraps, the clips bite
@@ -178,90 +166,17 @@ def test_each_stage_is_its_formula_and_the_pass_is_the_stages_in_turn(read, shot
     assert np.array_equal(b, ref_sn)
 
 
-# --------------------------------------------------------------------------- the integer formulas, on every input
-def test_the_integer_shadow_formula_is_the_float32_one_for_every_pixel_and_mask_value():
+# --------------------------------------------------------------------------- the float32 roundings, on every input
+def test_the_float32_shadow_rounding_is_exact_for_every_pixel_and_mask_value():
     x, m = (a.ravel() for a in np.meshgrid(np.arange(256), np.arange(256)))
     f32 = np.rint(x.astype(np.float32) * m.astype(np.float32) * np.float32(1.0 / 255.0))  # photometric's
-    assert np.array_equal(f32, (x * m + 127) // 255)  # photometric_vbmi's
-    assert np.array_equal(f32, np.rint(x * m / 255.0))  # and x m / 255 rounded (never a half)
+    assert np.array_equal(f32, (x * m + 127) // 255)  # round(x m / 255) in integers: x m / 255 is never a half
+    assert np.array_equal(f32, np.rint(x * m / 255.0))
 
 
-def test_the_integer_sensor_noise_rounding_is_float32_rint_for_every_sigma_and_noise_value():
+def test_the_float32_sensor_noise_rounding_is_half_to_even_for_every_sigma_and_noise_value():
     s, z = (a.ravel() for a in np.meshgrid(np.arange(256), np.arange(-128, 128)))
     p = s * z
-    f32 = np.rint(s.astype(np.float32) * z.astype(np.float32) * np.float32(1.0 / 256.0))  # half to even
-    assert np.array_equal(f32, (p + 127 + ((p >> 8) & 1)) >> 8)
-    assert np.array_equal(p.astype(np.int16), p)  # the product is exact in a 16-bit word
-    x = np.arange(256)[:, None]  # clip(x + r, 0, 255) as the signed saturating add of x - 128 and r, plus 128
-    r = np.arange(-128, 128)[None, :]
-    assert np.array_equal(np.clip(x - 128 + r, -128, 127) + 128, np.clip(x + r, 0, 255))
+    f32 = np.rint(s.astype(np.float32) * z.astype(np.float32) * np.float32(1.0 / 256.0))  # photometric's
+    assert np.array_equal(f32, (p + 127 + ((p >> 8) & 1)) >> 8)  # p / 256 rounded half to even, in integers
 
-
-def _both(x, given):
-    """``x`` drawn by the float32 kernel and by the byte-vector kernel (monkeypatch-free: the kernels directly)."""
-    out = []
-    for kern in (K.photometric, K.photometric_vbmi):
-        args = []
-        for slot, names in fx.PHOTO_SLOTS.items():
-            prep = given.get(slot)
-            args.append(prep is not None)
-            args.extend(prep[k] if prep is not None else fx._PHOTO_ABSENT[k] for k in names)
-        y = x.copy()
-        kern(y.reshape(y.shape[0], -1), *args)
-        out.append(y)
-    return out
-
-
-def _layouts(flat):
-    """A byte stream as one image (vector steps and a tail) and as images of 189 bytes (the tail only)."""
-    one = flat[None, :]
-    k = -(-flat.size // 189)
-    small = np.resize(flat, k * 189).reshape(k, 189)
-    return one, small
-
-
-@VBMI
-@pytest.mark.parametrize("lo", [0, 11])
-def test_the_vbmi_shadows_are_the_float32_ones_for_every_pixel_and_mask_value(lo):
-    x, m = np.meshgrid(np.arange(256, dtype=np.uint8), np.arange(256, dtype=np.uint8))
-    for xs, ms in zip(_layouts(x.ravel()), _layouts(m.ravel())):
-        masks = np.concatenate([ms, np.full((1, ms.shape[1]), 255, np.uint8)])
-        k = np.arange(xs.shape[0])
-        k[::7] = masks.shape[0] - 1  # some images under the identity mask: only clipped
-        st = {"shadows": {"masks": masks, "sh_k": k, "sh_identity": masks.shape[0] - 1, "sh_lo": np.float32(lo)}}
-        a, b = _both(xs, st)
-        assert np.array_equal(a, b)
-
-
-@VBMI
-@pytest.mark.parametrize(("lo", "hi"), [(0, 255), (11, 244)])
-def test_the_vbmi_white_balance_is_the_float32_one_for_every_grey_level(lo, hi):
-    rng = np.random.default_rng(5)
-    # exact ties (t g a half for some t: rint to even) and random gains, each a table of 256 levels x 3 channels
-    ties = np.array([[0.5, 1.5, 2.5], [1.0, 0.75, 1.25], [1.125, 0.625, 3.0], [0.0, 4.0, 0.25]], np.float32)
-    gains = np.concatenate([ties, rng.uniform(0.3, 3.0, (60, 3)).astype(np.float32)])
-    grey = np.repeat(np.arange(256, dtype=np.uint8), 3)  # pixel t has the level t in every channel
-    x = np.tile(grey, (gains.shape[0], 1))
-    st = {"white_balance": {"gains": gains, "wb_lo": np.float32(lo), "wb_hi": np.float32(hi)}}
-    a, b = _both(x, st)
-    assert np.array_equal(a, b)
-    for xs in _layouts(grey)[1:]:  # the tail formula: images of 189 bytes, the channel of each byte kept
-        g = np.repeat(gains[:1], xs.shape[0], axis=0)
-        a, b = _both(xs, {"white_balance": {**st["white_balance"], "gains": g}})
-        assert np.array_equal(a, b)
-
-
-@VBMI
-def test_the_vbmi_sensor_noise_is_the_float32_one_for_every_level_sigma_and_noise_value():
-    x, z = np.meshgrid(np.arange(256, dtype=np.uint8), np.arange(-128, 128).astype(np.int8))
-    z = z.ravel()
-    for xs in _layouts(x.ravel()):
-        nb = xs.shape[1]
-        off = np.arange(xs.shape[0]) * nb  # image i reads z[i nb:(i + 1) nb]: the pairs of the layout
-        bank = np.resize(z, xs.size + nb)
-        for shift in range(256):  # every sigma at every level: the table rotated
-            sig = ((np.arange(256) + shift) % 256).astype(np.float32)
-            st = {"sensor_noise": {"z8": bank, "sn_off": off, "sn_a2": np.float32(0), "sn_b": np.float32(0),
-                                   "sn_lut": sig, "sn_table": True}}
-            a, b = _both(xs, st)
-            assert np.array_equal(a, b), shift

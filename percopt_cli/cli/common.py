@@ -112,3 +112,29 @@ def progress_bar(description: str, total: int | None, unit: str = "it", enabled:
             prog.update(task, rate=rate, info=fields["info"])
 
         yield advance
+
+
+def prepare_kernels(renderer: Any) -> None:
+    """Compile (first use on this machine) or load the renderer's numba kernels, before any clock starts.
+
+    While numba compiles, a spinner says "compiling kernels (first use on this machine)";
+    afterwards one line gives the time. When every kernel comes from numba's cache (a
+    second or so), nothing is shown. Rates printed after this never include compile time.
+    """
+    from percopt_cli.imaging.warm import prepare
+
+    status = err_console.status("compiling kernels (first use on this machine) ...")
+    shown: list[bool] = []
+
+    def started() -> None:
+        shown.append(True)
+        status.start()
+
+    try:
+        done = prepare(renderer, on_compile=started)
+    finally:
+        if shown:
+            status.stop()
+    if done.compiled:
+        err_console.print(f"compiled kernels in {done.seconds:.1f} s (first use on this machine; "
+                          "later runs load them from numba's cache)", markup=False)

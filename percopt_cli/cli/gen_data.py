@@ -16,9 +16,11 @@ from percopt_cli.cli.common import (
     ThreadsOpt,
     console,
     handle_errors,
+    prepare_kernels,
     progress_bar,
     set_threads,
 )
+from percopt_cli.core.atomic import check_output_path
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError
 
@@ -65,6 +67,10 @@ def main(
         raise ArgumentError(f"--workers: must be at least 1 (got {workers})")
     cfg = load_config(config, set_, seed)
     set_threads(threads)
+    check_output_path(out, force, "output directory")
+    from percopt_cli.imaging.render import Renderer
+
+    prepare_kernels(Renderer.from_config(cfg))  # compiling is a step of its own: not in the rate below
     total = cfg.dataset.n if n is None else n
     t0 = time.perf_counter()
     with contextlib.ExitStack() as stack:

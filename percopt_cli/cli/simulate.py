@@ -20,6 +20,7 @@ from percopt_cli.cli.common import (
     console,
     err_console,
     handle_errors,
+    prepare_kernels,
     progress_bar,
     set_threads,
 )
@@ -137,6 +138,10 @@ def main(
     estimator = sim.make_estimator(cfg, model_dir=model)
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
+    if getattr(estimator, "needs_images", False) or keep_images:  # the loop renders: compile first, apart
+        from percopt_cli.imaging.render import Renderer
+
+        prepare_kernels(Renderer.from_config(cfg))
     # run_experiment advances once per sample of each loop: 2 (K + 1) in all.
     with progress_bar("simulate", total=2 * (cfg.simulation.horizon + 1), unit="samples") as advance:
         run = sim.run_experiment(cfg, estimator, progress=advance, keep_images=keep_images)

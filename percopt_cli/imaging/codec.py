@@ -220,18 +220,18 @@ F3072 = 25172
 def _transpose8(typingctx, dst, src):  # pragma: no cover - compiled
     """Store at address ``dst`` the 8 x 8 byte transpose of the 64 bytes at address ``src``: ``dst[8 c + j] = src[8 j + c]``.
 
-    One LLVM ``shufflevector`` of a 64-byte vector (x86 with AVX-512 VBMI: one ``vpermb``;
-    other targets: whatever shuffles LLVM lowers it to, the same bytes). ``dst`` and
-    ``src`` do not overlap.
+    One generic LLVM ``shufflevector`` of a 64-byte vector, which LLVM lowers for the CPU it
+    compiles for (AVX2: byte shuffles and blends of 32-byte halves; a CPU with AVX-512 VBMI:
+    one ``vpermb``), the same bytes on every target. ``dst`` and ``src`` do not overlap.
     """
     sig = types.void(types.intp, types.intp)
 
     def codegen(context, builder, signature, args):
         d, s = args
         vec = ir.VectorType(ir.IntType(8), 64)
-        x = builder.load(builder.inttoptr(s, vec.as_pointer()), align=1)
+        x = builder.load(builder.inttoptr(s, ir.PointerType()), align=1, typ=vec)
         mask = ir.Constant(ir.VectorType(ir.IntType(32), 64), [8 * (p % 8) + p // 8 for p in range(64)])
-        builder.store(builder.shuffle_vector(x, x, mask), builder.inttoptr(d, vec.as_pointer()), align=1)
+        builder.store(builder.shuffle_vector(x, x, mask), builder.inttoptr(d, ir.PointerType()), align=1)
 
     return sig, codegen
 
@@ -304,12 +304,6 @@ def _idct8(i0, i1, i2, i3, i4, i5, i6, i7):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _out(x):  # pragma: no cover - compiled
-    """Final IDCT output: ``DESCALE(x, 18) + 128`` clamped to 0..255 (the saturating packs of the SIMD path)."""
-    return np.int32(min(max((np.int32(x + 131072) >> 18) + 128, 0), 255))
-
-
-@njit(cache=True, nogil=True)
 def _block_row(plane, pw, y0, x0, qt, bias, rcp, ws, tb):  # pragma: no cover - compiled
     """Code and decode the 8 blocks ``plane[y0:y0 + 8, x0:x0 + 64]`` in place (flat uint8 ``plane``, rows of ``pw``).
 
@@ -326,7 +320,7 @@ def _block_row(plane, pw, y0, x0, qt, bias, rcp, ws, tb):  # pragma: no cover - 
     for r in range(8):
         _transpose8(dst + 64 * r, src + pw * r)
     for k in range(512):
-        ws[k] = _i32(tb[k]) - 128
+        ws[k] = np.int32(tb[k]) - 128
     # forward DCT, pass 1: rows, PASS1_BITS = 2 up, CONST_BITS - PASS1_BITS = 11 down
     for r in range(8):
         b = r * 64
@@ -363,7 +357,7 @@ def _block_row(plane, pw, y0, x0, qt, bias, rcp, ws, tb):  # pragma: no cover - 
     for k in range(512):
         x = ws[k]
         t = np.int32(np.floor((np.float32(abs(x)) + bias[k]) * rcp[k]) * qt[k])
-        ws[k] = t if x >= 0 else _i32(-t)
+        ws[k] = t if x >= 0 else np.int32(-t)
     # inverse DCT, pass 1: columns, CONST_BITS - PASS1_BITS = 11 down
     for c in range(8):
         b = c * 8
@@ -379,24 +373,24 @@ def _block_row(plane, pw, y0, x0, qt, bias, rcp, ws, tb):  # pragma: no cover - 
             ws[b + 320 + j] = np.int32(o5 + 1024) >> 11
             ws[b + 384 + j] = np.int32(o6 + 1024) >> 11
             ws[b + 448 + j] = np.int32(o7 + 1024) >> 11
-    # pass 2: rows, CONST_BITS + PASS1_BITS + 3 = 18 down, + 128, clamped
+    # pass 2: rows, CONST_BITS + PASS1_BITS + 3 = 18 down (the + 128 and the clamp in the scatter)
     for r in range(8):
         b = r * 64
         for j in range(8):
             o0, o1, o2, o3, o4, o5, o6, o7 = _idct8(
                 ws[b + j], ws[b + 8 + j], ws[b + 16 + j], ws[b + 24 + j],
                 ws[b + 32 + j], ws[b + 40 + j], ws[b + 48 + j], ws[b + 56 + j])
-            ws[b + j] = _out(o0)
-            ws[b + 8 + j] = _out(o1)
-            ws[b + 16 + j] = _out(o2)
-            ws[b + 24 + j] = _out(o3)
-            ws[b + 32 + j] = _out(o4)
-            ws[b + 40 + j] = _out(o5)
-            ws[b + 48 + j] = _out(o6)
-            ws[b + 56 + j] = _out(o7)
+            ws[b + j] = np.int32(o0 + 131072) >> 18
+            ws[b + 8 + j] = np.int32(o1 + 131072) >> 18
+            ws[b + 16 + j] = np.int32(o2 + 131072) >> 18
+            ws[b + 24 + j] = np.int32(o3 + 131072) >> 18
+            ws[b + 32 + j] = np.int32(o4 + 131072) >> 18
+            ws[b + 40 + j] = np.int32(o5 + 131072) >> 18
+            ws[b + 48 + j] = np.int32(o6 + 131072) >> 18
+            ws[b + 56 + j] = np.int32(o7 + 131072) >> 18
     # scatter back into the plane (the transpose is its own inverse)
-    for k in range(512):
-        tb[k] = np.uint8(ws[k])
+    for k in range(512):  # + 128, clamped to 0..255 (the saturating packs of the SIMD path)
+        tb[k] = np.uint8(np.int32(min(max(ws[k] + 128, 0), 255)))
     for r in range(8):
         _transpose8(src + pw * r, dst + 64 * r)
 
@@ -463,14 +457,14 @@ def _downsample_row(c0, c1, out, w, n):  # pragma: no cover - compiled
     """
     m = w // 2  # outputs whose two columns lie inside the row
     for x in range(m):
-        s = _i32(_i32(_i32(c0[2 * x]) + _i32(c0[2 * x + 1])) + _i32(_i32(c1[2 * x]) + _i32(c1[2 * x + 1])))
-        out[x] = np.uint8(_i32(_i32(s + _i32(1 + (_i32(x) & 1))) >> 2))
+        s = np.int32(np.int32(np.int32(c0[2 * x]) + np.int32(c0[2 * x + 1])) + np.int32(np.int32(c1[2 * x]) + np.int32(c1[2 * x + 1])))
+        out[x] = np.uint8(np.int32(np.int32(s + np.int32(1 + (np.int32(x) & 1))) >> 2))
     for x in range(m, n):
         a, b = min(2 * x, w - 1), min(2 * x + 1, w - 1)
-        out[x] = np.uint8(_i32(_i32(_i32(c0[a]) + c0[b] + c1[a] + c1[b] + 1 + (x & 1)) >> 2))
+        out[x] = np.uint8(np.int32(np.int32(np.int32(c0[a]) + c0[b] + c1[a] + c1[b] + 1 + (x & 1)) >> 2))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _encode_planes(img, h, w, lum, lw, ph, chrm, cw, crx, ch, rgb, yf, cbf, crf):  # pragma: no cover - compiled
     """Colour conversion and downsampling of one flat image into the sample planes.
 
@@ -483,10 +477,9 @@ def _encode_planes(img, h, w, lum, lw, ph, chrm, cw, crx, ch, rgb, yf, cbf, crf)
     """
     npx = h * w
     sw = 2 * crx
-    if lw == w:  # the luma plane is the image's rows (then sw == w): Y straight into it
-        _ycc_flat(img, rgb[:npx], rgb[npx:], rgb[2 * npx:], lum, cbf, crf, npx)
-    else:
-        _ycc_flat(img, rgb[:npx], rgb[npx:], rgb[2 * npx:], yf, cbf, crf, npx)
+    direct = lw == w  # the luma plane is the image's rows (then sw == w): Y straight into it
+    _ycc_flat(img, rgb[:npx], rgb[npx:], rgb[2 * npx:], lum if direct else yf, cbf, crf, npx)
+    if not direct:
         for y in range(h):
             row = lum[y * lw:]
             src = yf[y * w:]
@@ -495,17 +488,17 @@ def _encode_planes(img, h, w, lum, lw, ph, chrm, cw, crx, ch, rgb, yf, cbf, crf)
             for x in range(w, sw):
                 row[x] = src[w - 1]
     hc = (h + 1) // 2
-    for cy in range(hc):
-        y0 = 2 * cy * w
-        y1 = min(2 * cy + 1, h - 1) * w
-        _downsample_row(cbf[y0:], cbf[y1:], chrm[cy * cw:], w, crx)
-        _downsample_row(crf[y0:], crf[y1:], chrm[cy * cw + crx:], w, crx)
-    last = lum[(h - 1) * lw:h * lw]
+    for k in range(2 * hc):  # Cb rows, then Cr rows
+        cy = k % hc
+        src = cbf if k < hc else crf
+        _downsample_row(src[2 * cy * w:], src[min(2 * cy + 1, h - 1) * w:], chrm[cy * cw + (k // hc) * crx:], w, crx)
+    # (copies by loops: a slice assignment of an array compiles numba's broadcasting, seconds of compile)
     for y in range(h, ph):
-        lum[y * lw:(y + 1) * lw] = last
-    lastc = chrm[(hc - 1) * cw:hc * cw]
+        for x in range(lw):
+            lum[y * lw + x] = lum[(h - 1) * lw + x]
     for cy in range(hc, ch):
-        chrm[cy * cw:(cy + 1) * cw] = lastc
+        for x in range(cw):
+            chrm[cy * cw + x] = chrm[(hc - 1) * cw + x]
 
 
 @njit(cache=True, nogil=True)
@@ -519,10 +512,10 @@ def _blocks(plane, pw, nby, nbx, qt, bias, rcp, ws, tb):  # pragma: no cover - c
 @njit(cache=True, nogil=True, inline="always")
 def _sat(x):  # pragma: no cover - compiled
     """``x`` clamped to 0..255 as uint8 (jdmaster.c's sample_range_limit)."""
-    return np.uint8(_i32(min(max(x, 0), 255)))
+    return np.uint8(np.int32(min(max(x, 0), 255)))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _upsample_planes(chrm, cw, crx, h, w, se, so, ue, uo):  # pragma: no cover - compiled
     """Chroma upsampled 2 x 2 (jdsample.c; jdmainct.c's context rows) for the even output rows into ``ue``, the odd into ``uo``.
 
@@ -555,45 +548,45 @@ def _upsample_planes(chrm, cw, crx, h, w, se, so, ue, uo):  # pragma: no cover -
     first, rest, last = chrm[:cw], chrm[cw:nm], chrm[nm - cw:nm]
     se1, so1 = se[1:], so[1:]
     for m in range(cw):  # the first row is its own upper neighbour, the last its own lower one
-        se1[m] = _i32(4 * _i32(first[m]))
+        se1[m] = np.int32(4 * np.int32(first[m]))
     below = se1[cw:]
     for m in range(nm - cw):
-        below[m] = _i32(3 * _i32(rest[m]) + chrm[m])
+        below[m] = np.int32(3 * np.int32(rest[m]) + chrm[m])
     for m in range(nm - cw):
-        so1[m] = _i32(3 * _i32(chrm[m]) + rest[m])
+        so1[m] = np.int32(3 * np.int32(chrm[m]) + rest[m])
     tail = so1[nm - cw:]
     for m in range(cw):
-        tail[m] = _i32(4 * _i32(last[m]))
+        tail[m] = np.int32(4 * np.int32(last[m]))
     for m in range(nm):
-        t = _i32(3 * se1[m])
-        ue[2 * m] = _i32(_i32(t + se[m] + 8) >> 4)
-        ue[2 * m + 1] = _i32(_i32(t + se[m + 2] + 7) >> 4)
+        t = np.int32(3 * se1[m])
+        ue[2 * m] = np.int32(np.int32(t + se[m] + 8) >> 4)
+        ue[2 * m + 1] = np.int32(np.int32(t + se[m + 2] + 7) >> 4)
     for m in range(nm):
-        t = _i32(3 * so1[m])
-        uo[2 * m] = _i32(_i32(t + so[m] + 8) >> 4)
-        uo[2 * m + 1] = _i32(_i32(t + so[m + 2] + 7) >> 4)
+        t = np.int32(3 * so1[m])
+        uo[2 * m] = np.int32(np.int32(t + so[m] + 8) >> 4)
+        uo[2 * m + 1] = np.int32(np.int32(t + so[m + 2] + 7) >> 4)
     for ci in range(hc):  # the edge columns: their own neighbours
         for m0 in (ci * cw, ci * cw + crx):
             m1 = m0 + wc - 1
-            ue[2 * m0] = _i32(_i32(4 * se[1 + m0] + 8) >> 4)
-            uo[2 * m0] = _i32(_i32(4 * so[1 + m0] + 8) >> 4)
-            ue[2 * m1 + 1] = _i32(_i32(4 * se[1 + m1] + 7) >> 4)
-            uo[2 * m1 + 1] = _i32(_i32(4 * so[1 + m1] + 7) >> 4)
+            ue[2 * m0] = np.int32(np.int32(4 * se[1 + m0] + 8) >> 4)
+            uo[2 * m0] = np.int32(np.int32(4 * so[1 + m0] + 8) >> 4)
+            ue[2 * m1 + 1] = np.int32(np.int32(4 * se[1 + m1] + 7) >> 4)
+            uo[2 * m1 + 1] = np.int32(np.int32(4 * so[1 + m1] + 7) >> 4)
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _ycc_rgb(o, ly, ub, ur, w):  # pragma: no cover - compiled
     """YCbCr -> RGB (jdcolor.c ``ycc_rgb_convert``) of one row: ``o[:3 w]`` from ``ly[:w]``, ``ub``, ``ur``."""
     for x in range(w):
-        yy = _i32(ly[x])
-        cb = _i32(ub[x] - 128)
-        cr = _i32(ur[x] - 128)
-        o[3 * x] = _sat(_i32(yy + _i32(_i32(_i32(91881 * cr) + 32768) >> 16)))
-        o[3 * x + 1] = _sat(_i32(yy + _i32(_i32(_i32(_i32(-22554 * cb) - _i32(46802 * cr)) + 32768) >> 16)))
-        o[3 * x + 2] = _sat(_i32(yy + _i32(_i32(_i32(116130 * cb) + 32768) >> 16)))
+        yy = np.int32(ly[x])
+        cb = np.int32(ub[x] - 128)
+        cr = np.int32(ur[x] - 128)
+        o[3 * x] = _sat(np.int32(yy + np.int32(np.int32(np.int32(91881 * cr) + 32768) >> 16)))
+        o[3 * x + 1] = _sat(np.int32(yy + np.int32(np.int32(np.int32(np.int32(-22554 * cb) - np.int32(46802 * cr)) + 32768) >> 16)))
+        o[3 * x + 2] = _sat(np.int32(yy + np.int32(np.int32(np.int32(116130 * cb) + 32768) >> 16)))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _ycc_rgb_planes(lum, lw, ue, uo, cw, crx, h, w, o):  # pragma: no cover - compiled
     """:func:`_ycc_rgb` of every row into the flat RGB image ``o`` (chroma of :func:`_upsample_planes`)."""
     for y in range(h):

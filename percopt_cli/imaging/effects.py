@@ -277,7 +277,8 @@ def _c_flat(images: np.ndarray) -> np.ndarray:
 
 
 #: argument order of :func:`percopt_cli.imaging.fx_kernels.photometric`, by photometric slot (fixed order:
-#: the pipeline order of :data:`ORDER`; ``noise`` is render.py's paper noise)
+#: the pipeline order of :data:`ORDER`; ``noise`` is render.py's paper noise). An absent slot's first
+#: argument is None (the kernel is compiled per set of stages), the others are placeholders.
 PHOTO_SLOTS: dict[str, tuple[str, ...]] = {
     "shadows": ("masks", "sh_k", "sh_identity", "sh_lo"),
     "white_balance": ("gains", "wb_lo", "wb_hi"),
@@ -286,10 +287,10 @@ PHOTO_SLOTS: dict[str, tuple[str, ...]] = {
 }
 _I64 = np.zeros(1, np.int64)
 _PHOTO_ABSENT: dict[str, Any] = {
-    "masks": np.zeros((1, 1), np.uint8), "sh_k": _I64, "sh_identity": -1, "sh_lo": np.float32(0),
-    "gains": np.zeros((1, 3), np.float32), "wb_lo": np.float32(0), "wb_hi": np.float32(255),
-    "noise_bank": np.zeros(1, np.uint8), "noise_off": _I64,
-    "z8": np.zeros(1, np.int8), "sn_off": _I64, "sn_a2": np.float32(0), "sn_b": np.float32(0),
+    "masks": None, "sh_k": _I64, "sh_identity": -1, "sh_lo": np.float32(0),
+    "gains": None, "wb_lo": np.float32(0), "wb_hi": np.float32(255),
+    "noise_bank": None, "noise_off": _I64,
+    "z8": None, "sn_off": _I64, "sn_a2": np.float32(0), "sn_b": np.float32(0),
     "sn_lut": np.zeros(256, np.float32), "sn_table": False,
 }
 
@@ -300,9 +301,12 @@ def photometric(images: np.ndarray, given: dict[str, dict[str, Any]]) -> None:
     ``images (n, H, W, 3)`` uint8, C-contiguous, in place. The slots are those of
     :data:`PHOTO_SLOTS`, in that order; each image is read and written once
     (:func:`percopt_cli.imaging.fx_kernels.photometric`), with the same bytes as applying the
-    stages one after the other. Where the CPU has AVX-512 VBMI the pass is
-    :func:`percopt_cli.imaging.fx_kernels.photometric_vbmi` (integer steps and byte tables on 64-byte
-    vectors, the same bytes, about twice as fast).
+    stages one after the other.
+
+    With sensor noise the images are visited in the order of their noise windows
+    (``sn_off``): consecutive windows of the 2 MB bank then overlap (682 windows of 12 kB
+    per block), so the bank is read from the cache, not from memory. Every image is
+    independent: the order changes no byte.
     """
     order = list(PHOTO_SLOTS)
     if [order.index(k) for k in given] != sorted(order.index(k) for k in given):  # pragma: no cover
@@ -312,10 +316,10 @@ def photometric(images: np.ndarray, given: dict[str, dict[str, Any]]) -> None:
     args: list[Any] = []
     for slot, names in PHOTO_SLOTS.items():
         prep = given.get(slot)
-        args.append(prep is not None)
         args.extend(prep[k] if prep is not None else _PHOTO_ABSENT[k] for k in names)
-    k = _kernels()
-    (k.photometric_vbmi if k.VBMI else k.photometric)(_c_flat(images), *args)
+    sn = given.get("sensor_noise")
+    order = np.argsort(sn["sn_off"]) if sn is not None else np.arange(images.shape[0])
+    _kernels().photometric(_c_flat(images), order.astype(np.int64, copy=False), *args)
 
 
 def photo_slot(eff: Any) -> str | None:

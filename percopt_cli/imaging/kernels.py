@@ -29,22 +29,30 @@ __all__ = ["draw_fused"]
 LINE = 64  # bytes per streaming store (one cache line)
 
 
+_VEC = ir.VectorType(ir.IntType(8), LINE)  # one line as LLVM's <64 x i8>: any target splits it into its registers
+
+
+def _nontemporal(builder, value, addr):
+    """Store the line ``value`` at the 64-byte-aligned address ``addr`` with LLVM's ``!nontemporal`` hint."""
+    store = builder.store(value, builder.inttoptr(addr, ir.PointerType()), align=LINE)
+    store.set_metadata("nontemporal", builder.module.add_metadata([ir.Constant(ir.IntType(32), 1)]))
+
+
 @intrinsic
 def _stream_line(typingctx, dst, src):  # pragma: no cover - compiled
     """Copy one 64-byte line from address ``src`` to the 64-byte-aligned address ``dst``, non-temporal.
 
     A streaming store writes the line to memory without first reading it into the cache
-    (x86 ``movntdq``; on other targets whatever LLVM's ``!nontemporal`` gives): an output
-    that is written once and not read back soon costs one memory transfer instead of two.
+    (x86: ``movntdq``, two 32-byte ones with AVX2, four 16-byte ones with SSE2 only; on other
+    targets whatever LLVM's ``!nontemporal`` gives): an output that is written once and not
+    read back soon costs one memory transfer instead of two. Generic LLVM IR (a ``<64 x i8>``
+    load and store), no CPU-specific intrinsic.
     """
     sig = types.void(types.intp, types.intp)
 
     def codegen(context, builder, signature, args):
         d, s = args
-        vec = ir.VectorType(ir.IntType(8), LINE)
-        value = builder.load(builder.inttoptr(s, vec.as_pointer()), align=1)
-        store = builder.store(value, builder.inttoptr(d, vec.as_pointer()), align=LINE)
-        store.set_metadata("nontemporal", builder.module.add_metadata([ir.Constant(ir.IntType(32), 1)]))
+        _nontemporal(builder, builder.load(builder.inttoptr(s, ir.PointerType()), align=1, typ=_VEC), d)
 
     return sig, codegen
 
@@ -56,11 +64,9 @@ def _stream_add_line(typingctx, dst, src, add):  # pragma: no cover - compiled
 
     def codegen(context, builder, signature, args):
         d, s, a = args
-        vec = ir.VectorType(ir.IntType(8), LINE)
-        x = builder.load(builder.inttoptr(s, vec.as_pointer()), align=1)
-        y = builder.load(builder.inttoptr(a, vec.as_pointer()), align=1)
-        store = builder.store(builder.add(x, y), builder.inttoptr(d, vec.as_pointer()), align=LINE)
-        store.set_metadata("nontemporal", builder.module.add_metadata([ir.Constant(ir.IntType(32), 1)]))
+        x = builder.load(builder.inttoptr(s, ir.PointerType()), align=1, typ=_VEC)
+        y = builder.load(builder.inttoptr(a, ir.PointerType()), align=1, typ=_VEC)
+        _nontemporal(builder, builder.add(x, y), d)
 
     return sig, codegen
 
@@ -75,7 +81,7 @@ def _fence(typingctx):  # pragma: no cover - compiled
     return types.void(), codegen
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _write_row(dst, src, add, has_add, stream):  # pragma: no cover - compiled
     """``dst[:] = src (+ add)`` (1-D uint8, contiguous, wrapping); with ``stream``, the aligned lines by streaming stores."""
     nb = dst.shape[0]
@@ -96,7 +102,7 @@ def _write_row(dst, src, add, has_add, stream):  # pragma: no cover - compiled
         dst[j] = np.uint8(src[j] + add[j]) if has_add else src[j]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _blobs(u, k, palette, gain, offset, pu, pv, keepout, rmin, rmax, margin, h, w,
            row, col, radius, colour):  # pragma: no cover - compiled
     """One image's distractor blobs from its uniforms ``u`` (see ``render.Distractors.prepare``).
@@ -123,7 +129,7 @@ def _blobs(u, k, palette, gain, offset, pu, pv, keepout, rmin, rmax, margin, h, 
     return m
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _discs(im, crow, ccol, radius, colour, dist, half, m0, m1):  # pragma: no cover - compiled
     """Discs ``m0:m1`` into one image ``im (H, W, 3)``: ``x += clip(radius + 0.5 - d, 0, 1) (colour - x)``.
 
@@ -159,7 +165,7 @@ def _discs(im, crow, ccol, radius, colour, dist, half, m0, m1):  # pragma: no co
                     im[y, x, c] = np.uint8(v)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _coverage(im, table, b0, du, dv, u1, v1, r0, c0, colour):  # pragma: no cover - compiled
     """The vehicle into one image ``im (H, W, 3)``: coverage bilinear in the table, blended.
 
