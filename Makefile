@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO := demo-out
 
-.PHONY: install demo test lint bench clean
+.PHONY: install warm demo test lint bench clean
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PY) -m venv $(VENV)
@@ -14,9 +14,16 @@ $(STAMP): pyproject.toml requirements.lock
 	$(BIN)/python -m pip install -q torch==2.13.0
 	$(BIN)/python -m pip install -q -r requirements.lock
 	$(BIN)/python -m pip install -q --no-deps -e .
+	# numba compiles the renderer's kernels once per machine (cached beside the modules): now,
+	# as a step of its own, not inside the first command's timings
+	$(BIN)/python -m percopt_cli.imaging.warm
 	touch $(STAMP)
 
 install: $(STAMP)
+
+# after editing a kernel module: compile again now rather than in the next command
+warm: $(STAMP)
+	$(BIN)/python -m percopt_cli.imaging.warm
 
 demo: $(STAMP)
 	bash scripts/demo.sh $(DEMO)

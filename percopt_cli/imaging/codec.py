@@ -304,6 +304,12 @@ def _idct8(i0, i1, i2, i3, i4, i5, i6, i7):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _out(x):  # pragma: no cover - compiled
+    """Final IDCT output: ``DESCALE(x, 18) + 128`` clamped to 0..255 (the saturating packs of the SIMD path)."""
+    return np.int32(min(max((np.int32(x + 131072) >> 18) + 128, 0), 255))
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _block_row(plane, pw, y0, x0, qt, bias, rcp, ws, tb):  # pragma: no cover - compiled
     """Code and decode the 8 blocks ``plane[y0:y0 + 8, x0:x0 + 64]`` in place (flat uint8 ``plane``, rows of ``pw``).
 
@@ -373,24 +379,24 @@ def _block_row(plane, pw, y0, x0, qt, bias, rcp, ws, tb):  # pragma: no cover - 
             ws[b + 320 + j] = np.int32(o5 + 1024) >> 11
             ws[b + 384 + j] = np.int32(o6 + 1024) >> 11
             ws[b + 448 + j] = np.int32(o7 + 1024) >> 11
-    # pass 2: rows, CONST_BITS + PASS1_BITS + 3 = 18 down (the + 128 and the clamp in the scatter)
+    # pass 2: rows, CONST_BITS + PASS1_BITS + 3 = 18 down, + 128, clamped
     for r in range(8):
         b = r * 64
         for j in range(8):
             o0, o1, o2, o3, o4, o5, o6, o7 = _idct8(
                 ws[b + j], ws[b + 8 + j], ws[b + 16 + j], ws[b + 24 + j],
                 ws[b + 32 + j], ws[b + 40 + j], ws[b + 48 + j], ws[b + 56 + j])
-            ws[b + j] = np.int32(o0 + 131072) >> 18
-            ws[b + 8 + j] = np.int32(o1 + 131072) >> 18
-            ws[b + 16 + j] = np.int32(o2 + 131072) >> 18
-            ws[b + 24 + j] = np.int32(o3 + 131072) >> 18
-            ws[b + 32 + j] = np.int32(o4 + 131072) >> 18
-            ws[b + 40 + j] = np.int32(o5 + 131072) >> 18
-            ws[b + 48 + j] = np.int32(o6 + 131072) >> 18
-            ws[b + 56 + j] = np.int32(o7 + 131072) >> 18
+            ws[b + j] = _out(o0)
+            ws[b + 8 + j] = _out(o1)
+            ws[b + 16 + j] = _out(o2)
+            ws[b + 24 + j] = _out(o3)
+            ws[b + 32 + j] = _out(o4)
+            ws[b + 40 + j] = _out(o5)
+            ws[b + 48 + j] = _out(o6)
+            ws[b + 56 + j] = _out(o7)
     # scatter back into the plane (the transpose is its own inverse)
-    for k in range(512):  # + 128, clamped to 0..255 (the saturating packs of the SIMD path)
-        tb[k] = np.uint8(np.int32(min(max(ws[k] + 128, 0), 255)))
+    for k in range(512):
+        tb[k] = np.uint8(ws[k])
     for r in range(8):
         _transpose8(src + pw * r, dst + 64 * r)
 

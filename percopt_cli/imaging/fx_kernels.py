@@ -75,16 +75,18 @@ def _rows3(im, r0, c0, a3, e3, has_extra, col3, d3, lo, hi):  # pragma: no cover
 
 @njit(cache=True, nogil=True, inline="always")
 def _stamp3(im, row0, col0, a3, e3, has_extra, colour, diff, lo, hi, ta, te, col3, d3):  # pragma: no cover - compiled
-    """:func:`percopt_cli.imaging.effects.stamp` of one patch with top-left ``(row0, col0)``, in float32 as stamp.
+    """:func:`percopt_cli.effects.stamp` of one patch with top-left ``(row0, col0)``, in float32 as stamp.
 
     ``x <- clip(x + a (col - x) + f32(e diff), lo, hi)``, rounded, with the coverage spread
     over the channels: ``a3, e3 (P, 3 P)``, each value three times (banks are built so once).
     As stamp, the window is moved inside the image (``clip(row0, 0, H - P)``) and every
     window pixel is blended (those with zero coverage are only clipped); a patch cut by the
-    border is first re-read from the moved origin into the flat work arrays ``ta, te``
-    (zeros outside). ``col3, d3`` are work arrays for the colour patterns (all at least
-    ``3 P`` wide, ``ta, te`` at least ``3 P^2``). Each kernel calls this once (one inlined
-    copy of the blend loops per kernel: each copy is compile time).
+    border is first re-read from the moved origin into the work arrays ``ta, te`` (zeros
+    outside). ``col3, d3`` are work arrays for the colour patterns (all at least ``3 P`` wide).
+
+    Each kernel calls it once (one inlined copy per kernel: every copy is compile time).
+    The two :func:`_rows3` calls stay: one call on either window (a view chosen at run
+    time) measured 7% slower for ``red_objects``.
     """
     h, w = im.shape[0], im.shape[1]
     p = a3.shape[0]
@@ -96,21 +98,21 @@ def _stamp3(im, row0, col0, a3, e3, has_extra, colour, diff, lo, hi, ta, te, col
     for k in range(n3):
         col3[k] = colour[k % 3]
         d3[k] = diff[k % 3]
-    sa = a3
-    se = e3
-    if dr != 0 or dk != 0:
-        sa = ta[:p * n3].reshape((p, n3))
-        se = te[:p * n3].reshape((p, n3))
-        for y in range(p):
-            sy = y + dr
-            for k in range(n3):
-                sk = k + dk
-                if sy >= 0 and sy < p and sk >= 0 and sk < n3:
-                    sa[y, k] = a3[sy, sk]
-                    se[y, k] = e3[sy, sk]
-                else:
-                    sa[y, k] = _F0
-                    se[y, k] = _F0
+    if dr == 0 and dk == 0:
+        _rows3(im, r0, c0, a3, e3, has_extra, col3, d3, lo, hi)
+        return
+    sa = ta[:p, :n3]
+    se = te[:p, :n3]
+    for y in range(p):
+        sy = y + dr
+        for k in range(n3):
+            sk = k + dk
+            if sy >= 0 and sy < p and sk >= 0 and sk < n3:
+                sa[y, k] = a3[sy, sk]
+                se[y, k] = e3[sy, sk]
+            else:
+                sa[y, k] = _F0
+                se[y, k] = _F0
     _rows3(im, r0, c0, sa, se, has_extra, col3, d3, lo, hi)
 
 
@@ -133,12 +135,11 @@ def _prefetch(typingctx, addr):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _prefetch_window(images, img, row0, col0, p):  # pragma: no cover - compiled
-    """Prefetch the ``p x p`` pixel window at ``(row0, col0)`` of ``images[img]`` (moved inside it, as stamp)."""
-    h, w = images.shape[1], images.shape[2]
+def _prefetch_window(base, img, h, w, row0, col0, p):  # pragma: no cover - compiled
+    """Prefetch the ``p x p`` pixel window at ``(row0, col0)`` of image ``img`` of the block at address ``base``
+    (``(n, h, w, 3)`` uint8; the window moved inside the image, as stamp)."""
     r0 = min(max(row0, 0), h - p)
     c0 = min(max(col0, 0), w - p)
-    base = images.ctypes.data
     for y in range(p):
         o = ((img * h + r0 + y) * w + c0) * 3
         _prefetch(base + o)
@@ -162,14 +163,16 @@ def red_objects(images, img, kind, row0, col0, ai, colour, diff, cars, roofs, ri
     lo, hi : float32 clip range.
     """
     pmax = max(cars.shape[1], roofs.shape[1])
-    ta = np.empty(3 * pmax * pmax, np.float32)
-    te = np.empty(3 * pmax * pmax, np.float32)
+    ta = np.empty((pmax, 3 * pmax), np.float32)
+    te = np.empty((pmax, 3 * pmax), np.float32)
     col3 = np.empty(3 * pmax, np.float32)
     d3 = np.empty(3 * pmax, np.float64)
     m = img.shape[0]
+    h, w = images.shape[1], images.shape[2]
+    base = images.ctypes.data  # (once: each .ctypes is a reference count taken and dropped)
     for j in range(m):
         if j + 1 < m:  # the next object's window, from memory while this one is drawn
-            _prefetch_window(images, img[j + 1], row0[j + 1], col0[j + 1],
+            _prefetch_window(base, img[j + 1], h, w, row0[j + 1], col0[j + 1],
                              roofs.shape[1] if kind[j + 1] == 1 else cars.shape[1])
         b = ai[j]
         kd = kind[j]
@@ -234,17 +237,19 @@ def marked_vehicle(images, pixels, d, length, ai, ts, scale, body, q, na, kmin, 
     mbuf = np.zeros((bigm, bigm), np.float32)
     al = np.zeros((big, 3 * big), np.float32)  # the coverage spread over the channels
     xl = np.zeros((big, 3 * big), np.float32)
-    ta = np.empty(3 * big * big, np.float32)
-    te = np.empty(3 * big * big, np.float32)
+    ta = np.empty((big, 3 * big), np.float32)
+    te = np.empty((big, 3 * big), np.float32)
     col3 = np.empty(3 * big, np.float32)
     d3 = np.empty(3 * big, np.float64)
+    h, w = images.shape[1], images.shape[2]
+    base = images.ctypes.data
     for i in range(n):
         pu0 = pixels[i, 0]
         pv0 = pixels[i, 1]
         row0 = np.int64(np.floor(pv0)) + kmin - pad
         col0 = np.int64(np.floor(pu0)) + kmin - pad
         if i + 1 < n:  # the next image's window, from memory while this one is drawn
-            _prefetch_window(images, i + 1, np.int64(np.floor(pixels[i + 1, 1])) + kmin - pad,
+            _prefetch_window(base, i + 1, h, w, np.int64(np.floor(pixels[i + 1, 1])) + kmin - pad,
                              np.int64(np.floor(pixels[i + 1, 0])) + kmin - pad, big)
         # the body's coverage into buf and spread into al, then the mark's into mbuf and xl (one
         # copy of the loops for both: each copy is compile time)
