@@ -60,12 +60,26 @@ def test_prepare_leaves_what_the_renderer_draws_unchanged():
 
 ENTRY_POINTS = """
 import json
+import numpy as np
+from percopt_cli.core.config import ExperimentConfig
 from percopt_cli.imaging import codec, fx_kernels, kernels, warm
+from percopt_cli.imaging.render import Renderer
 warm.warm()
 entry = {"kernels": ["draw_fused"], "codec": ["_roundtrip"],
          "fx_kernels": ["red_objects", "marked_vehicle", "trees", "bridges", "photometric"]}
 mods = {"kernels": kernels, "codec": codec, "fx_kernels": fx_kernels}
-print(json.dumps({m: [f for f in fs if not getattr(mods[m], f).signatures] for m, fs in entry.items()}))
+missing = {m: [f for f in fs if not getattr(mods[m], f).signatures] for m, fs in entry.items()}
+# afterwards nothing a preset draws compiles: clean images, blocks of any size, other seeds
+with warm.CompileWatch() as w:
+    for preset in warm.PRESETS:
+        cfg = ExperimentConfig()
+        cfg.render.difficulty = preset
+        r = Renderer.from_config(cfg)
+        rng = np.random.default_rng(8)
+        states = np.column_stack([rng.uniform(-0.9, 0.9, (1500, 2)), rng.uniform(-np.pi, np.pi, 1500)])
+        r.render(states[:3])
+        r.render(states, np.random.default_rng(5), out=np.empty((1500,) + r.image_shape, np.uint8))
+print(json.dumps({"missing": missing, "compiled_after": w.result.compiled}))
 """
 
 
@@ -73,8 +87,9 @@ print(json.dumps({m: [f for f in fs if not getattr(mods[m], f).signatures] for m
 def test_warm_compiles_every_kernel_the_presets_call():
     res = _run(ENTRY_POINTS)  # the tree's cache: loads what make install compiled (compiles what it did not)
     assert res.returncode == 0, res.stderr[-2000:]
-    missing = json.loads(res.stdout.strip().splitlines()[-1])
-    assert missing == {"kernels": [], "codec": [], "fx_kernels": []}
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["missing"] == {"kernels": [], "codec": [], "fx_kernels": []}
+    assert out["compiled_after"] == 0
 
 
 @pytest.mark.slow
