@@ -4,8 +4,13 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO := demo-out
+# make paper: the paper's Sec. 5 (configs/paper.yaml) into $(PAPER_OUT); quick variant for a
+# try: make paper PAPER_N=2000 PAPER_BUDGET=30s
+PAPER_OUT ?= paper-out
+PAPER_N ?= 94500
+PAPER_BUDGET ?= 5m
 
-.PHONY: install warm demo test lint bench clean
+.PHONY: install warm demo paper test lint bench clean schema install-check
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PY) -m venv $(VENV)
@@ -28,8 +33,23 @@ warm: $(STAMP)
 demo: $(STAMP)
 	bash scripts/demo.sh $(DEMO)
 
+paper: $(STAMP)
+	PERCOPT=$(BIN)/percopt bash scripts/paper.sh $(PAPER_OUT) $(PAPER_N) $(PAPER_BUDGET)
+
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests
+
+# The documented install without the Makefile, from nothing, into a throw-away venv (minutes).
+install-check:
+	rm -rf build/install-check && $(PY) -m venv build/install-check
+	build/install-check/bin/python -m pip install -q torch==2.13.0
+	build/install-check/bin/python -m pip install -q '.[dask]'
+	cd build && install-check/bin/percopt --version && install-check/bin/percopt config show ../configs/roundabout.yaml > /dev/null
+	cd build && install-check/bin/python -c "import percopt_cli as pc; r = pc.simulate(pc.load_config(None, ['simulation.horizon=5'])); print('install-check: ok', r.perception.samples, 'samples')"
+
+schema: $(STAMP)
+	$(BIN)/percopt config schema > configs/schema.json
+	$(BIN)/percopt config schema --sweep > configs/sweep-schema.json
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -38,4 +58,4 @@ bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
 
 clean:
-	rm -rf $(DEMO) build *.egg-info
+	rm -rf $(DEMO) $(PAPER_OUT) build *.egg-info

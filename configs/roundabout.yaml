@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=schema.json
 # The paper's example (Cothren et al., IFAC 2023, Sec. 5): a unicycle behind a
 # low-level stabilizer drives through a roundabout to five waypoints, avoiding the
 # island and a parked object, with a camera image read by a neural network.
@@ -89,13 +90,9 @@ dataset:
   cells: {nx: 20, ny: 20, min_road_fraction: 0.3}
 
 model:
-  preset: default
-  head: heatmap
-  width: 16
-  depth: [1, 1, 1]
-  stem: conv
-  stem_stride: 2
+  preset: default   # fills head, width, depth, stem, stem_stride (`percopt config show` prints them)
   heading: false
+  window: 1           # soft-argmax over the 3x3 heatmap cells around the peak (docs/perception.md)
 
 train:
   epochs: null
@@ -109,6 +106,8 @@ train:
   augment: true
   threads: null
   device: cpu
+  heatmap_loss: 0.5    # cross-entropy that peaks the heatmap at the true position
+  calibration: 20000   # fresh-image training: calibration images (delta 1e-4 needs 9,999)
 
 plant:
   kind: unicycle
@@ -146,7 +145,7 @@ simulation:
   log_images: true
   log_episodes: 4
 
-perception: {kind: exact, noise: 0.0, noise_kind: bounded, batch_size: 1024}
+perception: {kind: exact, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.1, device: cpu}
 
 bounds:
   variant: corrected

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import json
 import os
+import re
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -26,17 +28,32 @@ from percopt_cli.core.errors import PercoptError
 console = Console()
 err_console = Console(stderr=True, highlight=False, soft_wrap=True)
 
-ConfigArg = Annotated[Path, typer.Argument(help="Experiment YAML file.", show_default=False)]
+ConfigArg = Annotated[Path, typer.Argument(help="Experiment YAML file.", show_default=False, metavar="CONFIG")]
 SetOpt = Annotated[
     Optional[list[str]],
-    typer.Option("--set", help="Override a config value: section.key=value (value parsed as YAML). Repeatable."),
+    typer.Option("--set", metavar="KEY=VALUE", help="Override a config value: section.key=value (value parsed as YAML). Repeatable."),
 ]
-SeedOpt = Annotated[Optional[int], typer.Option("--seed", help="Root seed (replaces the config's seed).")]
+SeedOpt = Annotated[Optional[int], typer.Option("--seed", metavar="N", help="Root seed (replaces the config's seed).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Replace an existing output.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print a machine-readable JSON summary on stdout (instead of tables).")]
+NoSpaceCheckOpt = Annotated[
+    bool,
+    typer.Option("--no-space-check", help="Start even if the output's volume has less free space than the job "
+                 "needs (a shared volume's free space is a soft limit)."),
+]
 ThreadsOpt = Annotated[
     Optional[int],
-    typer.Option("--threads", min=1, help="Threads for numpy/torch/OpenCV (default: the number of cores)."),
+    typer.Option("--threads", metavar="N", min=1, help="Threads for numpy/torch/OpenCV (default: the number of cores)."),
 ]
+
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f\u2028\u2029]")
+
+
+def one_line(text: str) -> str:
+    """``text`` with control characters (newlines, escape sequences) written as escapes:
+    a problem quoted from a user's file stays one line and cannot drive the terminal."""
+    return _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
 
 
 def fail(*problems: str, code: int = 2) -> None:
@@ -47,17 +64,46 @@ def fail(*problems: str, code: int = 2) -> None:
     """
     prefix = "verdict" if code == 1 else "error"
     for p in problems:
-        err_console.print(f"{prefix}: {p}", markup=False, highlight=False)
+        err_console.print(f"{prefix}: {one_line(p)}", markup=False, highlight=False)
     raise typer.Exit(code)
 
 
+_CLAIMS: list[contextlib.ExitStack] = []  # the running command's held output locks
+
+
+def claim(target: Path, force: bool, what: str = "output directory", check: bool = True) -> None:
+    """Lock ``target`` and check it, for the rest of the command (:func:`~percopt_cli.core.atomic.claim_output`):
+    a second writer of the same --out is refused, and the check cannot race another writer.
+    ``check=False``: only the lock (a command with its own rules for an existing target)."""
+    from percopt_cli.core.atomic import claim_output, output_lock
+
+    if not _CLAIMS:
+        raise RuntimeError("claim() holds a lock for a command: call it inside one wrapped by handle_errors")
+    _CLAIMS[-1].enter_context(claim_output(target, force, what) if check else output_lock(target))
+
+
+def check_resources(footprint: Any, no_space_check: bool = False) -> None:
+    """Refuse a job whose memory or disk (unless ``no_space_check``) does not fit; before any progress bar."""
+    from percopt_cli.core.resources import check
+
+    check(footprint, space_check=not no_space_check)
+
+
 def handle_errors(fn: Callable) -> Callable:
-    """Turn PercoptError into one line per problem + its exit code, Ctrl-C into 130."""
+    """Turn PercoptError into one line per problem + its exit code, Ctrl-C into 130.
+
+    Output locks taken with :func:`claim` are released when the command ends, however it ends.
+    """
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
-            return fn(*args, **kwargs)
+            with contextlib.ExitStack() as stack:
+                _CLAIMS.append(stack)
+                try:
+                    return fn(*args, **kwargs)
+                finally:
+                    _CLAIMS.remove(stack)
         except PercoptError as exc:
             fail(*exc.problems, code=exc.exit_code)
         except KeyboardInterrupt:
@@ -138,3 +184,27 @@ def prepare_kernels(renderer: Any) -> None:
     if done.compiled:
         err_console.print(f"compiled kernels in {done.seconds:.1f} s (first use on this machine; "
                           "later runs load them from numba's cache)", markup=False)
+
+
+def json_text(data: Any) -> str:
+    """``data`` as indented JSON; numpy scalars and arrays become numbers and lists, and a
+    non-finite float (an infinite constant where an assumption fails) becomes ``null``:
+    JSON has no infinity, and ``--json`` output must parse everywhere."""
+    import math
+
+    import numpy as np
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        if isinstance(v, np.ndarray):
+            return clean(v.tolist())
+        if isinstance(v, (np.floating, np.integer, np.bool_)):
+            v = v.item()
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    return json.dumps(clean(data), indent=2, allow_nan=False)

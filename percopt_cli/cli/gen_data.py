@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import time
 from pathlib import Path
 from typing import Annotated, Optional
@@ -11,9 +12,12 @@ import typer
 
 from percopt_cli.cli.common import (
     ForceOpt,
+    JsonOpt,
+    NoSpaceCheckOpt,
     SeedOpt,
     SetOpt,
     ThreadsOpt,
+    claim,
     console,
     handle_errors,
     prepare_kernels,
@@ -28,21 +32,23 @@ from percopt_cli.core.errors import ArgumentError
 @handle_errors
 def main(
     config: Annotated[
-        Optional[Path], typer.Argument(help="Experiment YAML file (optional with --verify).", show_default=False)
+        Optional[Path], typer.Argument(help="Experiment YAML file (optional with --verify).", show_default=False, metavar="CONFIG")
     ] = None,
-    out: Annotated[Optional[Path], typer.Option("--out", help="Dataset directory to create.")] = None,
-    n: Annotated[Optional[int], typer.Option("--n", help="Number of images (default: dataset.n).")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", metavar="DIR", help="Dataset directory to create.")] = None,
+    n: Annotated[Optional[int], typer.Option("--n", metavar="N", help="Number of images (default: dataset.n).")] = None,
     seed: SeedOpt = None,
     workers: Annotated[
-        Optional[int], typer.Option("--workers", help="Worker processes (default: dataset.workers); bytes do not depend on it.")
+        Optional[int], typer.Option("--workers", metavar="N", help="Worker processes (default: dataset.workers); bytes do not depend on it.")
     ] = None,
     preview: Annotated[bool, typer.Option("--preview", help="Also write preview.png, a grid of labelled samples.")] = False,
     force: ForceOpt = False,
     set_: SetOpt = None,
     threads: ThreadsOpt = None,
     verify: Annotated[
-        Optional[Path], typer.Option("--verify", help="Re-check every SHA-256 and shape of DATA_DIR instead.")
+        Optional[Path], typer.Option("--verify", metavar="DIR", help="Re-check every SHA-256 and shape of DATA_DIR instead.")
     ] = None,
+    as_json: JsonOpt = False,
+    no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Render the training set X_tr: images of the vehicle near the road, labelled with state and road cell."""
     from percopt_cli.io.dataset import check_compatible, verify_dataset, write_dataset
@@ -55,6 +61,10 @@ def main(
             check_compatible(manifest, load_config(config, set_, seed), source=f"{verify}/manifest.json")
         files = 3 * len(manifest.shards)
         h, w, _ = manifest.image_shape
+        if as_json:
+            typer.echo(json.dumps({"verified": str(verify), "ok": True, "n": manifest.n,
+                                   "image_shape": list(manifest.image_shape), "files": files}, indent=2))
+            return
         typer.echo(f"ok: {verify}: {manifest.n} images {h}x{w}, {files} shard files match their SHA-256 and shapes")
         return
     if config is None:
@@ -66,6 +76,7 @@ def main(
     if workers is not None and workers < 1:
         raise ArgumentError(f"--workers: must be at least 1 (got {workers})")
     cfg = load_config(config, set_, seed)
+    claim(out, force)
     set_threads(threads)
     check_output_path(out, force, "output directory")
     from percopt_cli.imaging.render import Renderer
@@ -82,9 +93,16 @@ def main(
                 bar.append(stack.enter_context(progress_bar("rendering", total=total, unit="images")))
             bar[0](k)
 
-        manifest = write_dataset(cfg, out, n=n, workers=workers, force=force, preview=preview, progress=advance)
+        manifest = write_dataset(cfg, out, n=n, workers=workers, force=force, preview=preview, progress=advance,
+                                 space_check=not no_space_check)
     dt = time.perf_counter() - t0
     h, w, _ = manifest.image_shape
+    if as_json:
+        typer.echo(json.dumps({"out": str(out), "n": manifest.n, "image_shape": list(manifest.image_shape),
+                               "shards": len(manifest.shards), "n_classes": manifest.n_classes, "seed": manifest.seed,
+                               "seconds": round(dt, 3), "preview": str(out / "preview.png") if preview else None},
+                              indent=2))
+        return
     typer.echo(f"wrote {out}")
     extra = f", preview {out / 'preview.png'}" if preview else ""
     typer.echo(

@@ -5,13 +5,13 @@ from __future__ import annotations
 import typer
 
 from percopt_cli import __version__
-from percopt_cli.cli import bounds, config_cmd, evaluate, gen_data, report, simulate, sweep, train
+from percopt_cli.cli import bounds, config_cmd, evaluate, gen_data, import_data, report, simulate, sweep, train
 
 app = typer.Typer(
     name="percopt",
     help="Perception-based sampled-data optimization: datasets, training, closed loop, Theorem 1.",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_enable=False,
     rich_markup_mode=None,
 )
@@ -31,6 +31,7 @@ def _root(
 
 
 app.command("gen-data")(gen_data.main)
+app.command("import-data")(import_data.main)
 app.command("train")(train.main)
 app.command("evaluate")(evaluate.main)
 app.command("simulate")(simulate.main)
@@ -38,6 +39,17 @@ app.command("report")(report.main)
 app.command("bounds")(bounds.main)
 app.command("sweep")(sweep.main)
 app.add_typer(config_cmd.app, name="config")
+
+
+_COMMAND: list = []
+
+
+def command():
+    """The click command of :data:`app`, built once per process (building it takes ~0.05 s
+    of a command's start, and repeated in-process calls, such as the config fuzzer's, add up)."""
+    if not _COMMAND:
+        _COMMAND.append(typer.main.get_command(app))
+    return _COMMAND[0]
 
 
 def main() -> None:
@@ -50,7 +62,7 @@ def main() -> None:
         import click
 
     try:
-        rv = app(standalone_mode=False)
+        rv = command()(standalone_mode=False)
     except click.exceptions.UsageError as exc:
         if type(exc).__name__ == "NoArgsIsHelpError":
             click.echo(exc.format_message())

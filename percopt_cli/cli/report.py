@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
-from percopt_cli.cli.common import err_console, handle_errors
+from percopt_cli.cli.common import ForceOpt, JsonOpt, ThreadsOpt, err_console, handle_errors, set_threads
 from percopt_cli.cli.simulate import finish
-from percopt_cli.core.atomic import atomic_file
-from percopt_cli.core.errors import ArgumentError
+from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, output_lock, remove_stale_partials
+from percopt_cli.core.errors import ArgumentError, PercoptError
 
-RunDirArg = Annotated[Path, typer.Argument(help="Run directory written by percopt simulate (or its run.mcap).",
+RunDirArg = Annotated[Path, typer.Argument(metavar="RUN_DIR", help="Run directory written by percopt simulate (or its run.mcap).",
                                            show_default=False)]
 SalvageOpt = Annotated[bool, typer.Option("--salvage", help="Redraw from the readable part of a truncated or "
                                           "corrupt run.mcap instead of refusing it.")]
@@ -34,40 +34,137 @@ def _keep_timings(summary: dict, old_path: Path) -> None:
         pass
 
 
-@handle_errors
-def main(run_dir: RunDirArg, salvage: SalvageOpt = False) -> None:
-    """Rebuild trajectory.png, error.png and summary.json from RUN_DIR/run.mcap and print
-    the summary table. Exit 0 when every episode ended ok, 1 otherwise, 2 when the file
-    is missing, not MCAP, truncated or corrupt (unless --salvage)."""
-    from percopt_cli.io.runlog import read_run
-    from percopt_cli.runs.report import summarize, write_figures
+OUTPUTS = ("summary.json", "trajectory.png", "error.png")
+"""What ``percopt report`` writes (into RUN_DIR, or --out)."""
 
-    run_dir = Path(run_dir)
-    if run_dir.is_file() and run_dir.suffix == ".mcap":
-        mcap, out = run_dir, run_dir.parent
+
+def _targets(run_dir: Path, out: Path | None, salvage: bool = False) -> tuple[Path, Path]:
+    """``(run.mcap, output directory)`` of a RUN_DIR (or a .mcap file) and ``--out``.
+
+    With ``salvage``, a directory without run.mcap whose log a killed simulate left half
+    written (``.run.mcap.partial-*``, in the run's ``.RUN.partial-*`` directory) is read.
+    """
+    partials = sorted(run_dir.glob(".run.mcap" + PARTIAL_TAG + "*")) if run_dir.is_dir() else []
+    if run_dir.is_file() and (run_dir.suffix == ".mcap" or (salvage and ".mcap" + PARTIAL_TAG in run_dir.name)):
+        mcap, default = run_dir, run_dir.parent
+    elif run_dir.is_dir() and salvage and not (run_dir / "run.mcap").exists() and partials:
+        err_console.print(f"note: {run_dir} has no run.mcap; reading the log a killed simulate left, "
+                          f"{partials[-1].name}", markup=False)
+        mcap, default = partials[-1], run_dir
     elif run_dir.is_dir():
-        mcap, out = run_dir / "run.mcap", run_dir
+        mcap, default = run_dir / "run.mcap", run_dir
     elif not run_dir.exists():
         raise ArgumentError(f"{run_dir}: no such run directory")
     else:
         raise ArgumentError(f"{run_dir}: expected a run directory or a .mcap file")
+    if out is None:
+        return mcap, default
+    if out.exists() and not out.is_dir():
+        raise ArgumentError(f"--out {out}: is a file, not a directory")
+    if not out.parent.is_dir():
+        raise ArgumentError(f"--out {out}: parent directory {out.parent} does not exist")
+    return mcap, out
+
+
+@handle_errors
+def main(run_dir: RunDirArg, salvage: SalvageOpt = False,
+         out: Annotated[Optional[Path], typer.Option("--out", metavar="DIR", help="Write the report here (default: "
+                                                     "RUN_DIR itself).")] = None,
+         force: ForceOpt = False, threads: ThreadsOpt = None, as_json: JsonOpt = False) -> None:
+    """Rebuild trajectory.png, error.png and summary.json from RUN_DIR/run.mcap and print
+    the summary table. Existing report files are replaced only with --force. Exit 0 when
+    every episode ended ok, 1 otherwise, 2 when the file is missing, not MCAP, truncated
+    or corrupt (unless --salvage), or the report exists without --force."""
+    mcap, target = _targets(Path(run_dir), out, salvage)
+    # One writer of the report's directory (not beside a simulate --force of it or another
+    # report), taken before the outputs are checked.
+    outputs = OUTPUTS + (("bounds.png",) if (mcap.parent / "bounds.mcap").is_file() else ())
+    with output_lock(target):
+        for name in outputs:
+            remove_stale_partials(target / name)  # a killed report's half-written files
+        existing = [name for name in outputs if (target / name).exists()]
+        if existing and not force:
+            raise ArgumentError(f"{target / existing[0]}: exists (report outputs: {', '.join(existing)}); pass --force "
+                                "to rewrite the report, or --out DIR to write it elsewhere")
+        set_threads(threads)
+        _report(mcap, target, salvage, as_json)
+
+
+def _report(mcap: Path, target: Path, salvage: bool, as_json: bool) -> None:
+    from percopt_cli.io.runlog import read_run
+    from percopt_cli.perception.estimators import ExactEstimator
+    from percopt_cli.runs.experiment import Experiment
+    from percopt_cli.runs.report import summarize, write_figures
+
     log = read_run(mcap, salvage=salvage)
     if not log.complete:
         err_console.print(f"warning: {log.problem}: redrawing from {log.samples_read} of {log.samples_total} "
                           "samples", markup=False)
     cfg = log.config()
     summary = summarize(log.run)
-    _keep_timings(summary, out / "summary.json")
+    _keep_timings(summary, mcap.parent / "summary.json")
     if not log.complete:
         summary["salvaged"] = {"samples_read": log.samples_read, "samples_total": log.samples_total,
                                "problem": log.problem}
+    bounds = _read_bounds(mcap.parent, log)
+    if bounds is not None:
+        summary["bounds"] = bounds[0]
+    exp = Experiment.from_config(cfg, estimator=ExactEstimator())
     try:
-        with atomic_file(out / "summary.json") as tmp:
+        target.mkdir(exist_ok=True)
+        with atomic_file(target / "summary.json") as tmp:
             tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        write_figures(log.run, cfg, out)
+        write_figures(log.run, exp, target)
+        if bounds is not None:
+            _redraw_bounds(mcap, target, log, bounds[1], exp.loop)
     except OSError as exc:
-        raise ArgumentError(f"{out}: cannot write the report there ({exc.strerror or exc})") from None
+        raise ArgumentError(f"{target}: cannot write the report there ({exc.strerror or exc})") from None
     run = log.run
     finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
                     f"{run.perception.samples - 1} samples (percopt {log.version})",
-           f"wrote {out}/summary.json, trajectory.png, error.png")
+           f"wrote {target}/summary.json, trajectory.png, error.png" + (", bounds.png (from bounds.mcap)" if bounds
+                                                                        else ""), as_json=as_json, out=target)
+
+
+def _read_bounds(out: Path, log):
+    """``(summary entry, BoundsLog)`` from ``out/bounds.mcap`` when it is there and belongs to this run, else None."""
+    from percopt_cli.io.boundslog import BOUNDS_FILE, read_bounds
+
+    path = out / BOUNDS_FILE
+    if not path.is_file():
+        return None
+    try:
+        b = read_bounds(path)
+    except PercoptError as exc:
+        err_console.print(f"warning: {exc.problems[0]}; bounds.png not redrawn", markup=False)
+        return None
+    if b["t"].shape != log.run.perception.t.shape:
+        err_console.print(f"warning: {path}: its samples do not match this run's; not used", markup=False)
+        return None
+    meta = b["meta"]
+    entry = {"file": str(path), **(meta.get("verdicts") or {}), "guarantee": meta.get("guarantee"),
+             "violations": [v["line"] for v in meta.get("violations") or []],
+             "tightness": meta.get("tightness"), "variants": {
+                 n: {"certified": v.get("certified"), "asymptotic": v.get("asymptotic")}
+                 for n, v in (meta.get("report") or {}).items() if isinstance(v, dict) and "certified" in v}}
+    return entry, b
+
+
+def _redraw_bounds(mcap: Path, out: Path, log, b, loop) -> None:
+    """bounds.png again from bounds.mcap and run.mcap (the dense path from the run)."""
+    import numpy as np
+
+    from percopt_cli.cli.bounds_view import plot_bounds
+    from percopt_cli.control.bounds.certificate import dense_errors
+    from percopt_cli.io.boundslog import run_arrays
+
+    run, x_star = run_arrays(mcap, log)
+    seqs = {n: v for n, v in b["sequences"].items() if "/" not in n and n != "simulated"}
+    beta = float((b["meta"].get("report") or {}).get("tight", {}).get("between_samples", {}).get("beta") or 0.0)
+    betas = {n: (0.0 if n == "printed" else beta) for n in seqs}
+    dz = dense_errors(loop, run, x_star)
+    dense = None if dz is None else (run.dense_t, dz[0][0], dz[1])
+    uncertified = [n for n, v in (b["meta"].get("report") or {}).items()
+                   if isinstance(v, dict) and v.get("certified") is False]
+    plot_bounds(out / "bounds.png", run.t, seqs, np.where(run.live, run.z_norm, np.nan), dense, betas, uncertified)
+

@@ -2,30 +2,82 @@
 
 from __future__ import annotations
 
+import json
+import os
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from percopt_cli.cli.common import ForceOpt, SeedOpt, SetOpt, err_console, handle_errors, progress_bar
+from percopt_cli.cli.common import (
+    ForceOpt,
+    JsonOpt,
+    SeedOpt,
+    SetOpt,
+    ThreadsOpt,
+    check_resources,
+    claim,
+    err_console,
+    handle_errors,
+    progress_bar,
+    set_threads,
+)
 from percopt_cli.core.errors import ArgumentError
 from percopt_cli.runs import sweep as sweep_mod
+from percopt_cli.runs.sweep.spec import label
+
+
+def _simulated(plan) -> tuple[list[dict], int | None, list[str]] | None:
+    sim = plan.compute.get("simulate")
+    if sim is None:
+        return None
+    return [p.config for p in plan.points], sim.get("episodes"), [label(p.values) for p in plan.points]
+
+
+def check_points_fit(plan, spec) -> None:
+    """Refuse a sweep whose points, as many at a time as the pool runs, do not fit in memory
+    (before any output exists; each point's simulate() checks itself again on its worker)."""
+    from percopt_cli.core import resources
+
+    got = _simulated(plan)
+    if got is None or spec.kind == "dask":
+        return  # a remote cluster: per worker, once connected
+    at_once = {"sequential": 1, "local": spec.workers or os.cpu_count() or 1, "dask-local": spec.workers}[spec.kind]
+    check_resources(resources.sweep_footprint(*got[:2], at_once, got[2]))
+
+
+def check_points_fit_workers(plan, executor) -> None:
+    """On a Dask cluster: the largest point must fit the smallest worker's memory limit."""
+    from percopt_cli.core import resources
+
+    got = _simulated(plan)
+    client = getattr(executor, "client", None)
+    if got is None or client is None or executor.spec.kind != "dask":
+        return
+    try:
+        limits = [int(w.get("memory_limit") or 0) for w in client.scheduler_info()["workers"].values()]
+    except Exception:  # noqa: BLE001 - a scheduler that does not say: nothing to check against
+        return
+    limits = [m for m in limits if m > 0]
+    if limits:
+        resources.check(resources.sweep_footprint(*got[:2], 1, got[2]), memory=min(limits),
+                        memory_is="on the smallest Dask worker")
 
 
 @handle_errors
 def main(
-    sweep_file: Annotated[Path, typer.Argument(help="Sweep YAML file (configs/sweeps/*.yaml).", show_default=False)],
-    out: Annotated[Optional[Path], typer.Option("--out", help="Output sweep directory.", show_default=False)] = None,
+    sweep_file: Annotated[Path, typer.Argument(help="Sweep YAML file (configs/sweeps/*.yaml).", show_default=False, metavar="SWEEP_FILE")],
+    out: Annotated[Optional[Path], typer.Option("--out", metavar="DIR", help="Output sweep directory.", show_default=False)] = None,
     scheduler: Annotated[
         str,
         typer.Option(
-            "--scheduler",
+            "--scheduler", metavar="SCHEDULER",
             help="local (process pool over all cores), local:N (Dask LocalCluster, N workers), "
             "tcp://HOST:PORT (an existing Dask scheduler) or sequential.",
         ),
     ] = "local",
     workers: Annotated[
-        Optional[int], typer.Option("--workers", min=1, help="Processes of the local pool (default: all cores).")
+        Optional[int], typer.Option("--workers", metavar="N", min=1, help="Processes of the local pool (default: all cores).")
     ] = None,
     resume: Annotated[
         bool, typer.Option("--resume", help="Continue an unfinished (or finished) sweep in --out: run only the "
@@ -33,12 +85,14 @@ def main(
     ] = False,
     force: ForceOpt = False,
     connect_timeout: Annotated[
-        float, typer.Option("--connect-timeout", min=0.1, help="Seconds to reach a tcp:// scheduler and a worker.")
+        float, typer.Option("--connect-timeout", metavar="SECONDS", min=0.1, help="Seconds to reach a tcp:// scheduler and a worker.")
     ] = 10.0,
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Validate the sweep and every point; run nothing.")] = False,
     no_figures: Annotated[bool, typer.Option("--no-figures", help="Skip stability_map.png / sweep.png.")] = False,
     set_: SetOpt = None,
     seed: SeedOpt = None,
+    threads: ThreadsOpt = None,
+    as_json: JsonOpt = False,
 ) -> None:
     """Run a parameter study: every point of the sweep file's axes, on a pool or a Dask cluster.
 
@@ -50,6 +104,7 @@ def main(
     if workers is not None and spec.kind != "local":
         raise ArgumentError(f"--workers {workers}: only sizes the local pool; with --scheduler {scheduler} "
                             "the cluster decides (local:N sets N)")
+    set_threads(threads or 1)  # this process's points (sequential); pool and Dask workers run one thread each
     plan = sweep_mod.load_sweep(sweep_file, set_, seed)
     if dry_run:
         typer.echo(f"{sweep_file}: {len(plan.points)} points over {', '.join(a.path for a in plan.axes)} "
@@ -57,11 +112,14 @@ def main(
         return
     if out is None:
         raise ArgumentError("--out SWEEP_DIR is required (or pass --dry-run)")
+    claim(out, force, check=False)  # one writer of --out, before its state is looked at
     sweep_mod.check_target(plan, out, resume=resume, force=force)
+    check_points_fit(plan, spec)
     prepared = None
     try:
         # Connect first: an unreachable scheduler fails before any output exists.
         with sweep_mod.open_executor(spec, connect_timeout) as executor:
+            check_points_fit_workers(plan, executor)
             prepared = sweep_mod.prepare_output(plan, out, resume=resume, force=force)
             if prepared.resumed_from is not None:
                 err_console.print(f"resuming from {prepared.resumed_from}: {len(prepared.done)} of "
@@ -78,10 +136,17 @@ def main(
         err_console.print(note, markup=False)
     for line in outcome.failures:
         err_console.print(f"failed: {line}", markup=False)
-    typer.echo(
-        f"{outcome.out}: {outcome.points} points ({outcome.computed} computed, {outcome.skipped} kept, "
-        f"{outcome.failed} failed) in {outcome.seconds:.1f} s; results.csv"
-        + "".join(f", {f}" for f in outcome.figures)
-    )
+    if as_json:
+        typer.echo(json.dumps({"out": str(outcome.out), "points": outcome.points, "computed": outcome.computed,
+                               "kept": outcome.skipped, "failed": outcome.failed, "failures": list(outcome.failures),
+                               "figures": list(outcome.figures), "seconds": round(outcome.seconds, 3),
+                               "scheduler": outcome.scheduler, "results": str(Path(outcome.out) / "results.csv")},
+                              indent=2))
+    else:
+        typer.echo(
+            f"{outcome.out}: {outcome.points} points ({outcome.computed} computed, {outcome.skipped} kept, "
+            f"{outcome.failed} failed) in {outcome.seconds:.1f} s; results.csv"
+            + "".join(f", {f}" for f in outcome.figures)
+        )
     if outcome.failed:
         raise typer.Exit(1)

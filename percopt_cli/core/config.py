@@ -18,9 +18,11 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from percopt_cli.core import numerics
 from percopt_cli.core.errors import ConfigError
 
 Vec2 = tuple[float, float]
+Channel = Annotated[int, Field(ge=0, le=255)]  # a colour channel of an 8-bit image
 
 __all__ = [
     "ExperimentConfig",
@@ -33,15 +35,15 @@ __all__ = [
 
 
 class Section(BaseModel):
-    """Base of every config section: unknown keys are errors, values validated on assignment."""
+    """Base of every config section: unknown keys are errors, values validated on assignment.
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    Every float field, in tuples and lists too, rejects NaN and +-inf (``allow_inf_nan``):
+    one rule for the whole file, so a new field cannot forget it. A field that accepts
+    them would say so with ``Annotated[float, pydantic.AllowInfNan(True)]`` (none does);
+    tests/test_config_numbers.py walks the schema and proves every float field is covered.
+    """
 
-
-def _finite(v: float) -> float:
-    if not math.isfinite(v):
-        raise ValueError(f"must be finite (got {v})")
-    return v
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------- scene
@@ -122,7 +124,7 @@ class PolygonObstacle(MovingMixin):
     @classmethod
     def _convex(cls, v: list[Vec2]) -> list[Vec2]:
         if _polygon_area(v) == 0.0 or not _is_convex(v):
-            raise ValueError("vertices must form a convex polygon with non-zero area")
+            raise ValueError("vertices must form a convex polygon with non-zero area and no repeated vertex")
         return v
 
 
@@ -136,7 +138,7 @@ class EnclosureObstacle(MovingMixin):
     @classmethod
     def _convex(cls, v: list[Vec2]) -> list[Vec2]:
         if _polygon_area(v) == 0.0 or not _is_convex(v):
-            raise ValueError("vertices must form a convex polygon with non-zero area")
+            raise ValueError("vertices must form a convex polygon with non-zero area and no repeated vertex")
         return v
 
 
@@ -153,6 +155,10 @@ def _polygon_area(v: list[Vec2]) -> float:
 
 
 def _is_convex(v: list[Vec2]) -> bool:
+    """Convex, with every edge of non-zero length (a repeated vertex would make an edge of
+    length 0, on which distances divide by zero)."""
+    if any(v[i] == v[(i + 1) % len(v)] for i in range(len(v))):
+        return False
     sign = 0
     n = len(v)
     for i in range(n):
@@ -280,7 +286,7 @@ class RenderConfig(Section):
         "or 'paper' (the paper's easy images; configs/paper.yaml).",
     )
     vehicle_size: float = Field(0.1, gt=0, description="Side of the red square vehicle, metres.")
-    vehicle_color: tuple[int, int, int] = Field((220, 30, 30), description="Vehicle colour, RGB 0-255.")
+    vehicle_color: tuple[Channel, Channel, Channel] = Field((220, 30, 30), description="Vehicle colour, RGB 0-255.")
     texture_seed: int = Field(7, ge=0, description="Seed of the background texture (grass, asphalt).")
     randomize: RandomizeConfig = Field(default_factory=RandomizeConfig, description="Per-image randomization.")
     effects: dict[str, Any] = Field(
@@ -312,18 +318,95 @@ class DatasetConfig(Section):
 # --------------------------------------------------------------------------- perception model
 
 
+#: Named architectures: the fields each preset fills (``model.heading`` always comes from the section).
+MODEL_PRESETS: dict[str, dict[str, Any]] = {
+    # For tests: trains in seconds on a few hundred images.
+    "tiny": {"head": "heatmap", "width": 8, "depth": [1], "stem": "patch", "stem_stride": 4},
+    # The measured best per CPU minute (docs/performance-train.md): a 4x4 patch stem (small
+    # channel counts at full resolution are memory-bound on a CPU) and two blocks whose
+    # soft-argmax with sub-cell offsets sits on the stride-4 map.
+    "default": {"head": "heatmap", "width": 32, "depth": [2], "stem": "patch", "stem_stride": 4},
+    # The paper's choice at CPU scale: a ResNet-18 body (four stages of two basic blocks,
+    # stride-2 stem + max pool) with the road-cell classifier.
+    "paper": {"head": "cells", "width": 16, "depth": [2, 2, 2, 2], "stem": "resnet", "stem_stride": 4},
+}
+#: The values ``preset: custom`` starts from.
+MODEL_CUSTOM_DEFAULTS: dict[str, Any] = {"head": "heatmap", "width": 16, "depth": [1, 1, 1], "stem": "conv",
+                                         "stem_stride": 2}
+
+
 class ModelConfig(Section):
-    """The perception network p_hat: a ResNet body and a head."""
+    """The perception network p_hat: a ResNet body and a head.
+
+    A named ``preset`` fills head, width, depth, stem and stem_stride; a field given beside
+    it must agree with the preset (or the preset must be ``custom``), so the resolved
+    config never shows a value that is not used.
+    """
 
     preset: Literal["default", "paper", "tiny", "custom"] = Field(
-        "default", description="Named architecture; 'custom' uses the fields below."
+        "default", description="Named architecture (fills head, width, depth, stem, stem_stride); 'custom': the fields below."
     )
-    head: Literal["cells", "regress", "heatmap"] = Field("heatmap", description="custom: output head.")
-    width: int = Field(16, ge=4, le=512, description="custom: channels of the first stage.")
-    depth: list[int] = Field(default_factory=lambda: [1, 1, 1], description="custom: residual blocks per stage.")
-    stem: Literal["conv", "resnet", "patch"] = Field("conv", description="custom: stem kind (docs/perception.md).")
-    stem_stride: int = Field(2, ge=1, le=8, description="custom: stride of the stem.")
+    head: Literal["cells", "regress", "heatmap"] = Field("heatmap", description="Output head (set by the preset).")
+    width: int = Field(16, ge=4, le=512, description="Channels of the first stage (set by the preset).")
+    depth: list[int] = Field(default_factory=lambda: [1, 1, 1], description="Residual blocks per stage (set by the preset).")
+    stem: Literal["conv", "resnet", "patch"] = Field("conv", description="Stem kind, docs/perception.md (set by the preset).")
+    stem_stride: int = Field(2, ge=1, le=8, description="Stride of the stem (set by the preset).")
     heading: bool = Field(False, description="Also predict the heading (cos, sin).")
+    window: int = Field(
+        1, ge=0, le=4,
+        description="heatmap: the soft-argmax uses only the locations within this many cells of the heatmap's peak "
+        "(0: the whole map).",
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_preset(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        preset = data.get("preset", "default")
+        spec = MODEL_PRESETS.get(preset) if isinstance(preset, str) else None
+        if spec is None:
+            if preset == "custom":
+                return {**MODEL_CUSTOM_DEFAULTS, **data}
+            return data  # an unknown preset is reported by the field's own check
+        conflicts = [
+            f"{key} {json.dumps(data[key])} conflicts with preset {preset} ({key} {json.dumps(value)}); "
+            f"remove model.{key} or set model.preset: custom"
+            for key, value in spec.items() if key in data and _as_list(data[key]) != _as_list(value)
+        ]
+        if conflicts:
+            raise ValueError("; ".join(conflicts))
+        return {**data, **spec}
+
+
+def _as_list(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
+
+
+HARD_EFFECTS_DEFAULT: dict[str, Any] = {
+    "occlusion": {"trees": 0.5, "bridges": 0.3},
+    "red_objects": {"near": 0.9},
+    "shadows": {"probability": 0.9},
+}
+
+
+class FreshConfig(Section):
+    """Fresh-image training (``percopt train`` without ``--data``): where the data are spent."""
+
+    hard_share: float = Field(
+        0.25, ge=0, le=1,
+        description="Share of every fresh batch rendered with hard_effects merged over the scene's effects.",
+    )
+    hard_effects: dict[str, Any] = Field(
+        default_factory=lambda: dict(HARD_EFFECTS_DEFAULT),
+        description="Effect parameters (as render.effects) for the hard share: more bridges, canopies, shadows, "
+        "red cars beside the vehicle. Only effects the scene has on are changed.",
+    )
+    mine_share: float = Field(
+        0.0, ge=0, lt=1,
+        description="Share of every batch (either mode) replaced by the highest-loss images seen so far (hard "
+        "example mining); 0: off.",
+    )
 
 
 class TrainConfig(Section):
@@ -342,7 +425,18 @@ class TrainConfig(Section):
     delta: float = Field(0.01, gt=0, lt=1, description="Miscoverage of the conformal bound eps_hat (confidence 1 - delta).")
     augment: bool = Field(True, description="Light photometric augmentation (brightness, contrast, noise).")
     threads: int | None = Field(None, ge=1, description="torch threads; null: the number of cores.")
-    device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="Training device.")
+    device: Literal["auto", "cpu", "cuda"] = Field(
+        "cpu", description="Training device: auto (CUDA when present), cpu or cuda (mixed precision)."
+    )
+    heatmap_loss: float = Field(
+        0.5, ge=0,
+        description="heatmap: weight of a cross-entropy that peaks the heatmap at the true position (0: off).",
+    )
+    calibration: int = Field(
+        20_000, ge=1,
+        description="Fresh-image training: calibration images for eps_hat (delta = 1e-4 needs at least 9,999).",
+    )
+    fresh: FreshConfig = Field(default_factory=FreshConfig, description="Fresh-image training (no --data).")
 
 
 # --------------------------------------------------------------------------- plant / cost / controller
@@ -357,10 +451,25 @@ class DisturbanceConfig(Section):
     phase: float = Field(0.0, description="Phase of the sinusoid, radians.")
 
 
-class PlantConfig(Section):
-    """The plant x' = f(x, u, w): the stabilized unicycle of the paper or an LTI system."""
+_FACTORY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*:[A-Za-z_][A-Za-z0-9_]*$")
 
-    kind: Literal["unicycle", "lti"] = Field("unicycle", description="Plant model.")
+
+def _factory_spec(v: str | None) -> str | None:
+    if v is not None and not _FACTORY.match(v):
+        raise ValueError(f"must be 'package.module:function' (got {json.dumps(v)[:80]})")
+    return v
+
+
+class PlantConfig(Section):
+    """The plant x' = f(x, u, w): the stabilized unicycle of the paper, an LTI system, or your own (python)."""
+
+    kind: Literal["unicycle", "lti", "python"] = Field(
+        "unicycle", description="Plant model; 'python': the object plant.factory returns (runs that code; docs/api.md)."
+    )
+    factory: str | None = Field(
+        None, description="python: 'package.module:function' returning an object with the Plant protocol (docs/api.md)."
+    )
+    params: dict[str, Any] = Field(default_factory=dict, description="python: keyword arguments of plant.factory.")
     kappa: float = Field(4.0, gt=0, description="Gain of the unicycle's stabilizer, 1/second (the paper gives none; 4 tracks the default waypoints).")
     A: list[list[float]] | None = Field(None, description="lti: Hurwitz state matrix (n x n).")
     B: list[list[float]] | None = Field(None, description="lti: input matrix (n x m).")
@@ -371,8 +480,12 @@ class PlantConfig(Section):
     x0: list[float] | None = Field(None, description="lti: initial state; default the steady state of u0.")
     disturbance: DisturbanceConfig = Field(default_factory=DisturbanceConfig, description="w(t).")
 
+    _check_factory = field_validator("factory")(_factory_spec)
+
     @model_validator(mode="after")
     def _lti(self) -> "PlantConfig":
+        if self.kind == "python" and self.factory is None:
+            raise ValueError("a python plant needs plant.factory: 'package.module:function'")
         if self.kind != "lti":
             return self
         import numpy as np
@@ -420,11 +533,14 @@ class CostConfig(Section):
     """psi_k(r) = 1/2 |r - r_d,k|^2 - lambda_k sum_i log(b_i - a_i^T r), lambda_k = lambda0 exp(-gamma k)."""
 
     phi: PhiConfig = Field(default_factory=PhiConfig, description="The input cost phi_k.")
-    lambda0: float = Field(0.002, ge=0, description="Barrier weight at k = 0, m^2 (paper: 1, in its unknown map units; see docs/dynamics.md).")
+    lambda0: float = Field(0.002, ge=0, description="Barrier weight at k = 0, in the map units of cost.units (m^2 when units is 1; the paper: 1 in image pixels, see docs/paper.md).")
     gamma: float = Field(0.002, ge=0, description="Decay rate of the barrier weight per sample (paper: 0.1; see docs/dynamics.md).")
     safety: float = Field(0.02, ge=0, description="Safety distance added to the vehicle half-size, metres.")
     barrier: bool = Field(True, description="Include the obstacle log-barrier.")
-
+    units: float = Field(
+        1.0, gt=0, description="Map units per metre in which psi_k is stated (1: metres; the paper's map: image "
+        "pixels, camera.size / camera.extent). Algorithm 1 and u*_k with every length in these units are the "
+        "metre problem with the barrier weight lambda_k / units^2 (docs/paper.md).")
 
 class UcConfig(Section):
     """The input constraint set U_c: a box or a convex polygon."""
@@ -446,7 +562,7 @@ class UcConfig(Section):
             if not self.vertices or len(self.vertices) < 3:
                 raise ValueError("a polygon U_c needs at least 3 vertices")
             if _polygon_area(self.vertices) == 0.0 or not _is_convex(self.vertices):
-                raise ValueError("U_c vertices must form a convex polygon with non-zero area")
+                raise ValueError("U_c vertices must form a convex polygon with non-zero area and no repeated vertex")
         return self
 
 
@@ -481,14 +597,42 @@ class SimulationConfig(Section):
     log_images: bool = Field(True, description="Log the camera images to run.mcap.")
     log_episodes: int = Field(4, ge=0, description="Episodes logged in full to run.mcap (0: all).")
 
+    @model_validator(mode="after")
+    def _arithmetic(self) -> "SimulationConfig":
+        problems = numerics.time_problems(self.tau, self.horizon, self.substeps)
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
 
 class PerceptionConfig(Section):
     """How x_hat_k is obtained: exact, noisy, a trained network or a colour-centroid."""
 
-    kind: Literal["exact", "noisy", "network", "centroid"] = Field("exact", description="Estimator.")
+    kind: Literal["exact", "noisy", "network", "centroid", "python"] = Field(
+        "exact", description="Estimator; 'python': the object perception.factory returns (runs that code; docs/api.md)."
+    )
+    factory: str | None = Field(
+        None, description="python: 'package.module:function' called as function(config, **params), returning an estimator."
+    )
+    params: dict[str, Any] = Field(default_factory=dict, description="python: keyword arguments of perception.factory.")
     noise: float = Field(0.0, ge=0, description="noisy: error size, metres (bound or standard deviation).")
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
+    reject_below: float = Field(
+        0.1, ge=0, le=1,
+        description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
+        "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
+        "holds about 1 % of the default scene's images (docs/perception.md, Confidence).",
+    )
+    device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="network: inference device.")
+
+    _check_factory = field_validator("factory")(_factory_spec)
+
+    @model_validator(mode="after")
+    def _python(self) -> "PerceptionConfig":
+        if self.kind == "python" and self.factory is None:
+            raise ValueError("a python estimator needs perception.factory: 'package.module:function'")
+        return self
 
 
 # --------------------------------------------------------------------------- bounds
@@ -508,6 +652,19 @@ class BoundConstants(Section):
     drift: float | None = Field(None, description="sup_k |u*_{k+1} - u*_k|.")
     eps: float | None = Field(None, description="Perception error bound eps_hat + eps_bar, metres.")
     z0: float | None = Field(None, description="Initial error |z_0|.")
+    l_F: float | None = Field(None, description="Lipschitz constant of r_hat -> grad psi(r; F(r_hat)) (0 without obstacles).")
+    l_self: float | None = Field(None, description="Lipschitz constant of r -> grad psi(r; F(r)) (default l_x).")
+    jump: float | None = Field(None, description="Largest jump of grad psi(r; F(r)) (an enclosure's medial axis; default 0).")
+
+
+class EpsBoundConfig(Section):
+    """In what sense the perception bound eps holds (docs/theory.md)."""
+
+    kind: Literal["sup", "conformal"] = Field(
+        "sup", description="sup: a supremum (by hand, the estimator's, or the largest error over a model's calibration "
+                           "set); conformal: a split-conformal eps_hat at level 1 - delta per sample.")
+    delta: float | None = Field(None, gt=0, lt=1, description="conformal: the per-sample miscoverage (default: the "
+                                                            "model's train.delta); model.json must have eps_hat at it.")
 
 
 class BoundsConfig(Section):
@@ -515,7 +672,9 @@ class BoundsConfig(Section):
 
     variant: Literal["printed", "corrected", "tight", "all"] = Field("corrected", description="Bound to report.")
     constants: BoundConstants = Field(default_factory=BoundConstants, description="Explicit constants.")
-    delta: float = Field(0.05, gt=0, description="unicycle derivation: minimum distance to every constraint, metres.")
+    eps: EpsBoundConfig = Field(default_factory=EpsBoundConfig, description="Kind and level of the perception bound.")
+    delta: float = Field(0.05, gt=0, description="derivation's region: every slack the recursion uses is at least "
+                                                 "delta, metres.")
     k: int = Field(100, ge=0, description="Length of the bound sequence.")
 
 
@@ -580,6 +739,9 @@ class ExperimentConfig(Section):
                             f"{name}: {list(p)} lies inside obstacles[{j}]{label} inflated by the margin "
                             f"{margin:.3g} m (vehicle half-size + cost.safety); distance {d:.3g} m"
                         )
+        sim = self.simulation
+        problems += numerics.schedule_problems(sim.tau * sim.horizon, self.controller.schedule.kind,
+                                               self.controller.schedule.period)
         if problems:
             raise ValueError("; ".join(problems))
         return self
@@ -699,6 +861,8 @@ def _num(value: Any) -> str:
 
 
 def _short(value: Any) -> str:
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)  # inf, -inf, nan (JSON would say Infinity)
     text = json.dumps(value, default=str) if not isinstance(value, str) else value
     return text if len(text) <= 60 else text[:57] + "..."
 
@@ -723,6 +887,8 @@ def format_validation_error(
             msg = "required key is missing"
         elif typ == "value_error":
             msg = msg.removeprefix("Value error, ")
+        elif typ == "finite_number":
+            msg = f"must be a finite number (got {_short(err.get('input'))})"
         elif typ == "union_tag_invalid":
             msg = f"unknown kind {_short(err.get('input', {}).get('kind') if isinstance(err.get('input'), dict) else err.get('input'))}; expected one of disc, polygon, enclosure"
         elif typ in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
@@ -763,9 +929,11 @@ def read_yaml(path: Path) -> tuple[Any, dict[tuple, int]]:
         text = path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read config file ({exc.__class__.__name__}: {exc})") from None
+    # libyaml's parser where PyYAML has it (3-10x faster; the same safe constructors and marks)
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
+        node = yaml.compose(text, Loader=loader)
+        data = yaml.load(text, Loader=loader)  # noqa: S506 - a safe loader (CSafeLoader or SafeLoader)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         where = f":{mark.line + 1}:{mark.column + 1}" if mark else ""
@@ -809,13 +977,18 @@ def load_config(
     else:
         data, lines = read_yaml(Path(path))
     if data is None:
-        data = {}
+        raise ConfigError(f"{source}: empty file; write `{{}}` for the built-in defaults")
     if not isinstance(data, dict):
         raise ConfigError(f"{source}:1: the config must be a mapping of sections (got {type(data).__name__})")
     parsed = parse_overrides(overrides)
     if parsed:
-        # Overrides may address defaults the file does not spell out (a list item, say).
-        data = _deep_merge(config_to_dict(ExperimentConfig()), data)
+        # Overrides may address defaults the file does not spell out (a list item, say). The
+        # fields a model preset fills are left to the preset (an override may change it).
+        defaults = config_to_dict(ExperimentConfig())
+        for key in MODEL_CUSTOM_DEFAULTS:
+            defaults["model"].pop(key, None)
+        data = _deep_merge(defaults, data)
+    _drop_replaced_architecture(data, parsed)
     apply_overrides(data, parsed)
     overridden = {tuple(p) for _, p, _ in parsed}
     if seed is not None:
@@ -825,6 +998,21 @@ def load_config(
         return ExperimentConfig.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(*format_validation_error(exc, source, lines, overridden)) from None
+
+
+def _drop_replaced_architecture(data: dict[str, Any], parsed: list[tuple[str, list[str | int], Any]]) -> None:
+    """An override of ``model.preset`` replaces the architecture the file spelled out.
+
+    A config printed by ``config show`` (or stored in a run) lists the fields its preset
+    filled; ``--set model.preset=tiny`` on it means "this architecture instead", so those
+    fields are dropped unless an override sets them too."""
+    paths = {tuple(p) for _, p, _ in parsed}
+    model = data.get("model")
+    if ("model", "preset") not in paths or not isinstance(model, dict):
+        return
+    for key in MODEL_CUSTOM_DEFAULTS:
+        if ("model", key) not in paths:
+            model.pop(key, None)
 
 
 def config_to_dict(cfg: BaseModel) -> dict[str, Any]:

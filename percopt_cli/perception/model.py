@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from percopt_cli.core.config import MODEL_PRESETS
 from percopt_cli.core.errors import ConfigError
 
 __all__ = [
@@ -64,6 +65,9 @@ class Architecture:
     heading : also predict the heading as ``(cos theta, sin theta)``.
     image_size : input images are ``image_size x image_size``.
     n_classes : number of road cells (``cells`` head only; 0 otherwise).
+    window : ``heatmap`` head: the soft-argmax runs over the ``(2 w + 1)^2`` locations
+        around the heatmap's peak only (0: over the whole map). Absent from model
+        directories written before it existed (read as 0).
     """
 
     head: str
@@ -74,6 +78,7 @@ class Architecture:
     heading: bool = False
     image_size: int = 64
     n_classes: int = 0
+    window: int = 0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -92,18 +97,9 @@ class Architecture:
         return self.stem_stride * 2 ** (len(self.depth) - 1)
 
 
-# Presets: the architecture fields a named preset fixes (``model.heading`` still applies).
-PRESETS: dict[str, dict] = {
-    # For tests: trains in seconds on a few hundred images.
-    "tiny": {"head": "heatmap", "width": 8, "depth": (1,), "stem": "patch", "stem_stride": 4},
-    # The measured best per CPU minute (docs/performance-train.md): a 4x4 patch stem (small
-    # channel counts at full resolution are memory-bound on a CPU) and two blocks whose
-    # soft-argmax with sub-cell offsets sits on the stride-4 map.
-    "default": {"head": "heatmap", "width": 32, "depth": (2,), "stem": "patch", "stem_stride": 4},
-    # The paper's choice at CPU scale: a ResNet-18 body (four stages of two basic blocks,
-    # stride-2 stem + max pool) with the road-cell classifier.
-    "paper": {"head": "cells", "width": 16, "depth": (2, 2, 2, 2), "stem": "resnet", "stem_stride": 4},
-}
+# Presets: the architecture fields a named preset fixes (``model.heading`` still applies);
+# the config fills them in (core/config.py), so a resolved section already carries them.
+PRESETS: dict[str, dict] = {name: {**spec, "depth": tuple(spec["depth"])} for name, spec in MODEL_PRESETS.items()}
 
 
 def resolve_architecture(model_cfg, image_size: int, n_classes: int) -> Architecture:
@@ -118,18 +114,10 @@ def resolve_architecture(model_cfg, image_size: int, n_classes: int) -> Architec
         An unknown preset or head, or a ``cells`` head without road cells.
     """
     preset = model_cfg.preset
-    if preset == "custom":
-        spec = {
-            "head": model_cfg.head,
-            "width": model_cfg.width,
-            "depth": tuple(model_cfg.depth),
-            "stem": getattr(model_cfg, "stem", "conv"),
-            "stem_stride": getattr(model_cfg, "stem_stride", 2),
-        }
-    elif preset in PRESETS:
-        spec = dict(PRESETS[preset])
-    else:
+    if preset != "custom" and preset not in PRESETS:
         raise ConfigError(f"model.preset: unknown preset {preset!r}; expected one of {', '.join([*PRESETS, 'custom'])}")
+    spec = {"head": model_cfg.head, "width": model_cfg.width, "depth": tuple(model_cfg.depth),
+            "stem": model_cfg.stem, "stem_stride": model_cfg.stem_stride}
     if spec["head"] not in HEADS:
         raise ConfigError(f"model.head: unknown head {spec['head']!r}; expected one of {', '.join(HEADS)}")
     if not spec["depth"] or any(d < 1 for d in spec["depth"]):
@@ -155,6 +143,7 @@ def resolve_architecture(model_cfg, image_size: int, n_classes: int) -> Architec
         stem=spec["stem"],
         stem_stride=int(spec["stem_stride"]),
         heading=bool(model_cfg.heading),
+        window=int(getattr(model_cfg, "window", 0)) if spec["head"] == "heatmap" else 0,
         image_size=int(image_size),
         n_classes=int(n_classes) if spec["head"] == "cells" else 0,
     )
@@ -242,7 +231,12 @@ def _feature_centres(arch: Architecture) -> torch.Tensor:
 
 
 class HeatmapHead(nn.Module):
-    """Spatial soft-argmax with sub-cell offsets: ``p = sum softmax(h)_ij (c_ij + s o_ij)``."""
+    """Spatial soft-argmax with sub-cell offsets: ``p = sum softmax(h)_ij (c_ij + s o_ij)``.
+
+    With ``window = w > 0`` the sum runs over the ``(2 w + 1)^2`` locations around the
+    peak ``argmax h`` only (softmax renormalized there): a second mode elsewhere -- a red
+    car, a bridge's edge -- no longer drags the estimate towards it.
+    """
 
     def __init__(self, arch: Architecture, channels: int) -> None:
         super().__init__()
@@ -250,13 +244,29 @@ class HeatmapHead(nn.Module):
         nn.init.zeros_(self.conv.weight)
         nn.init.zeros_(self.conv.bias)
         self.register_buffer("centres", _feature_centres(arch), persistent=False)
+        n = arch.image_size // arch.stride
+        grid = torch.stack(torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij"), -1).reshape(-1, 2)
+        self.register_buffer("grid", grid, persistent=False)  # (h*w, 2) row, column of each location
         self.stride = float(arch.stride)
+        self.window = int(arch.window)
 
     def forward(self, f: torch.Tensor) -> dict[str, torch.Tensor]:
         out = self.conv(f).flatten(2)  # (N, 3, h*w)
-        p = torch.softmax(out[:, 0], dim=-1)  # (N, h*w)
+        h = out[:, 0]
+        p = torch.softmax(h, dim=-1)  # (N, h*w)
         loc = self.centres.unsqueeze(0) + self.stride * out[:, 1:].transpose(1, 2)  # (N, h*w, 2)
-        return {"pixel": torch.einsum("nk,nkj->nj", p, loc)}
+        # "prob", "loc" and "logits" feed the confidence (perception/confidence.py) and the
+        # heatmap loss (train.heatmap_loss); unused outputs cost nothing
+        res = {"prob": p, "loc": loc, "logits": h}
+        if self.window:
+            peak = self.grid[h.argmax(dim=-1)]  # (N, 2)
+            near = (self.grid.unsqueeze(0) - peak.unsqueeze(1)).abs().amax(-1) <= self.window  # (N, h*w)
+            w = torch.softmax(h.masked_fill(~near, float("-inf")), dim=-1)
+            res["near"] = near
+        else:
+            w = p
+        res["pixel"] = torch.einsum("nk,nkj->nj", w, loc)
+        return res
 
 
 class RegressHead(nn.Module):
@@ -283,7 +293,9 @@ class CellsHead(nn.Module):
 
     def forward(self, f: torch.Tensor) -> dict[str, torch.Tensor]:
         logits = self.fc(f.mean(dim=(2, 3)))
-        return {"pixel": torch.softmax(logits, dim=-1) @ self.cell_pixels, "logits": logits}
+        p = torch.softmax(logits, dim=-1)
+        loc = self.cell_pixels.unsqueeze(0).expand(p.shape[0], -1, -1)
+        return {"pixel": p @ self.cell_pixels, "logits": logits, "prob": p, "loc": loc}
 
 
 STEMS: dict[str, tuple[int, ...]] = {"conv": (1, 2), "resnet": (4,), "patch": (2, 4, 8)}
