@@ -10,7 +10,7 @@ PAPER_OUT ?= paper-out
 PAPER_N ?= 94500
 PAPER_BUDGET ?= 5m
 
-.PHONY: install demo paper test lint bench clean schema install-check
+.PHONY: install warm demo paper test lint bench clean schema install-check
 
 $(STAMP): pyproject.toml requirements.lock
 	$(PY) -m venv $(VENV)
@@ -19,9 +19,16 @@ $(STAMP): pyproject.toml requirements.lock
 	$(BIN)/python -m pip install -q torch==2.13.0
 	$(BIN)/python -m pip install -q -r requirements.lock
 	$(BIN)/python -m pip install -q --no-deps -e .
+	# numba compiles the renderer's kernels once per machine (cached beside the modules): now,
+	# as a step of its own, not inside the first command's timings
+	$(BIN)/python -m percopt_cli.imaging.warm
 	touch $(STAMP)
 
 install: $(STAMP)
+
+# after editing a kernel module: compile again now rather than in the next command
+warm: $(STAMP)
+	$(BIN)/python -m percopt_cli.imaging.warm
 
 demo: $(STAMP)
 	bash scripts/demo.sh $(DEMO)

@@ -20,9 +20,11 @@ from percopt_cli.cli.common import (
     claim,
     console,
     handle_errors,
+    prepare_kernels,
     progress_bar,
     set_threads,
 )
+from percopt_cli.core.atomic import check_output_path
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError
 
@@ -76,6 +78,10 @@ def main(
     cfg = load_config(config, set_, seed)
     claim(out, force)
     set_threads(threads)
+    check_output_path(out, force, "output directory")
+    from percopt_cli.imaging.render import Renderer
+
+    prepare_kernels(Renderer.from_config(cfg))  # compiling is a step of its own: not in the rate below
     total = cfg.dataset.n if n is None else n
     t0 = time.perf_counter()
     with contextlib.ExitStack() as stack:

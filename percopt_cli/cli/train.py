@@ -134,6 +134,12 @@ def main(
     source = FreshSource(cfg) if ds is None else DatasetSource(ds, cfg)
     trainer = Trainer(cfg, source, out, epochs=epochs, budget_s=budget_s, device=dev)  # architecture, calibration size
     check_resources(train_footprint(cfg, source, trainer.arch, out), no_space_check)
+    if ds is None:  # fresh images: compiling the renderer's kernels is a step of its own, before training's clock
+        from percopt_cli.cli.common import prepare_kernels
+
+        for sampler in (source.sampler, source.hard):
+            if sampler is not None:
+                prepare_kernels(sampler.renderer)
     if resume and find_partial(out) is None:
         err_console.print(f"note: no checkpoint of {out} found; starting from the beginning", markup=False)
 
