@@ -70,10 +70,13 @@ def test_imported_images_are_the_dataset_they_came_from(folder, tmp_path):
     np.testing.assert_array_equal(cells, want_cells)  # the same road cells from the same positions
     assert got.camera == ds.camera and got.cells.n_classes == ds.cells.n_classes
     assert got.manifest.render["source"] == "import-data"
-    # The same files and config give the same bytes.
+    # The same files and config give the same bytes (and --json says what was written).
     again = tmp_path / "again"
-    assert _run("import-data", imgs, labels, "--out", again, "--config", cfg_path,
-                "--set", "dataset.shard_size=128").exit_code == 0
+    res = _run("import-data", imgs, labels, "--out", again, "--config", cfg_path, "--set", "dataset.shard_size=128",
+               "--json")
+    assert res.exit_code == 0, res.stderr
+    assert json.loads(res.stdout) | {"seconds": 0} == {"out": str(again), "n": ds.n, "image_shape": [64, 64, 3],
+                                                       "shards": 3, "n_classes": ds.cells.n_classes, "seconds": 0}
     for f in sorted(out.iterdir()):
         assert (again / f.name).read_bytes() == f.read_bytes(), f.name
 

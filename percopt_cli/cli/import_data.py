@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import time
 from pathlib import Path
 from typing import Annotated, Optional
@@ -11,6 +12,7 @@ import typer
 
 from percopt_cli.cli.common import (
     ForceOpt,
+    JsonOpt,
     NoSpaceCheckOpt,
     SeedOpt,
     SetOpt,
@@ -39,15 +41,16 @@ def main(
                                            metavar="IMAGES_DIR")],
     labels: Annotated[Path, typer.Argument(help="CSV with a header: image, a, b, theta (metres, radians).",
                                            show_default=False, metavar="LABELS.csv")],
-    out: Annotated[Path, typer.Option("--out", help="Dataset directory to create.", show_default=False)],
+    out: Annotated[Path, typer.Option("--out", metavar="DIR", help="Dataset directory to create.", show_default=False)],
     config: Annotated[
-        Optional[Path], typer.Option("--config", help="Experiment YAML: the camera and scene the images come from "
+        Optional[Path], typer.Option("--config", metavar="CONFIG", help="Experiment YAML: the camera and scene the images come from "
                                                       "(default: the built-in roundabout).")
     ] = None,
     set_: SetOpt = None,
     seed: SeedOpt = None,
     force: ForceOpt = False,
     no_space_check: NoSpaceCheckOpt = False,
+    as_json: JsonOpt = False,
 ) -> None:
     """Turn a folder of images and a CSV of their states into a dataset that train and evaluate read."""
     from percopt_cli.core.config import load_config
@@ -69,6 +72,11 @@ def main(
         manifest = import_images(cfg, images, labels, out, force=force, progress=advance)
     dt = time.perf_counter() - t0
     h, w, _ = manifest.image_shape
+    if as_json:
+        typer.echo(json.dumps({"out": str(out), "n": manifest.n, "image_shape": list(manifest.image_shape),
+                               "shards": len(manifest.shards), "n_classes": manifest.n_classes,
+                               "seconds": round(dt, 3)}, indent=2))
+        return
     typer.echo(f"wrote {out}")
     typer.echo(f"{manifest.n} images {h}x{w} in {len(manifest.shards)} shard(s), {manifest.n_classes} road-cell "
                f"classes: {dt:.2f} s ({manifest.n / max(dt, 1e-9):,.0f} images/s)")
