@@ -151,6 +151,12 @@ def main(
         check_calibration_size(n_cal, dl, "--delta", "the calibration split" if cal is not None
                                else f"the evaluated set ({name})")
     _check_fits(est, meta, plan, batch_size, out, no_space_check)
+    if fresh > 0 or ds is None:  # images rendered here: compiling the kernels is a step of its own
+        from percopt_cli.cli.common import prepare_kernels
+        from percopt_cli.imaging.render import Renderer
+        from percopt_cli.perception.sources import config_from_meta
+
+        prepare_kernels(Renderer.from_config(config_from_meta(meta, str(Path(model_dir) / META_FILE))))
     results = _run(est, plan, dl, thr, quiet=as_json)
     record = _record(model_dir, data, ds, results, meta)
     base = _baseline(record, ds, meta, results[0][0], dl, quiet=as_json) if ds is not None else None

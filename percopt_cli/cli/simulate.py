@@ -24,6 +24,7 @@ from percopt_cli.cli.common import (
     console,
     err_console,
     handle_errors,
+    prepare_kernels,
     progress_bar,
     set_threads,
 )
@@ -159,6 +160,8 @@ def main(
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
     sim.check_integrator(exp)
     check_resources(sim.footprint(exp, keep_images=keep_images, out=out), no_space_check)
+    if getattr(exp.estimator, "needs_images", False) or keep_images:  # the loop renders: compile first, apart
+        prepare_kernels(exp.renderer)
     # run_experiment advances once per sample of each loop: 2 (K + 1) in all.
     with progress_bar("simulate", total=2 * (cfg.simulation.horizon + 1), unit="samples") as advance:
         run = sim.run_experiment(exp, progress=advance, keep_images=keep_images)
