@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -42,6 +41,7 @@ from percopt_cli.control.bounds import EpsSpec, RunArrays, resolve_inputs  # noq
 from percopt_cli.control.bounds.certificate import certify_run  # noqa: E402
 from percopt_cli.control.bounds.derive import loop_scales  # noqa: E402
 from percopt_cli.core.config import load_config  # noqa: E402
+from percopt_cli.core.machine import cpu_model  # noqa: E402
 from percopt_cli.perception.estimators import ExactEstimator  # noqa: E402
 from percopt_cli.runs.experiment import Experiment  # noqa: E402
 from percopt_cli.runs.simulate import DENSE_EPISODES, simulate  # noqa: E402
@@ -49,15 +49,6 @@ from percopt_cli.runs.simulate import DENSE_EPISODES, simulate  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 BOUNDS = ("printed", "corrected", "tight", "scheduled", "run_corrected", "run_tight", "a_posteriori")
 
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def arrays(tr) -> RunArrays:

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -38,20 +37,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from percopt_cli.core.config import load_config  # noqa: E402
+from percopt_cli.core.machine import cpu_model  # noqa: E402
 
 
 def _load() -> str:
     return "load " + " ".join(f"{x:.2f}" for x in os.getloadavg())
 
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _model(args, work: Path) -> Path:
@@ -147,7 +138,7 @@ def main() -> None:
         ort = onnxruntime.__version__
     except ImportError:
         ort = "not installed"
-    print(f"CPU: {_cpu()}, {os.cpu_count()} cores; avx2 {'avx2' in flags}, avx512f {'avx512f' in flags}, "
+    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; avx2 {'avx2' in flags}, avx512f {'avx512f' in flags}, "
           f"bf16 {any(f in flags for f in B.BF16_FLAGS)}; torch {torch.__version__} "
           f"({torch.backends.cpu.get_cpu_capability()}), onnxruntime {ort}; {_load()}")
     with tempfile.TemporaryDirectory() as tmp:

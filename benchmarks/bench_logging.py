@@ -25,7 +25,6 @@ import argparse
 import base64
 import json
 import os
-import platform
 import statistics
 import tempfile
 import time
@@ -38,6 +37,7 @@ from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 
 from percopt_cli.core.config import load_config
+from percopt_cli.core.machine import cpu_model
 from percopt_cli.io import runlog
 from percopt_cli.io.records import BATCH, message_class
 from percopt_cli.io.runformat import V1_BATCH_FIELDS, stamp
@@ -111,15 +111,6 @@ def _log(writer_cls, path: Path, run, cfg) -> Clock:
         runlog.RunWriter = saved
 
 
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -171,7 +162,7 @@ def main() -> None:
               f"log share of the command: {100 * share_w:4.1f} % wall, {100 * share_c:4.1f} % CPU")
     base = statistics.median(c.cpu for c in times["format 1 (JSON, base64)"])
     ours = statistics.median(c.cpu for c in times["percopt write_run"])
-    print(f"write_run vs format 1 (CPU): {base / ours:.2f}x; {_cpu()}, {os.cpu_count()} cores, "
+    print(f"write_run vs format 1 (CPU): {base / ours:.2f}x; {cpu_model()}, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.2f}")
 
 

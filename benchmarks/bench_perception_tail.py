@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -42,20 +41,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from percopt_cli.core.config import load_config  # noqa: E402
+from percopt_cli.core.machine import cpu_model  # noqa: E402
 
 
 def _load() -> str:
     return "load " + " ".join(f"{x:.2f}" for x in os.getloadavg())
 
-
-def _cpu() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def _train(cfg, ds, out: Path, budget_s: float, label: str):
@@ -159,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     budget_s = parse_budget(args.budget)
     cfg = load_config(args.config, args.set)
-    print(f"CPU: {_cpu()}, {os.cpu_count()} cores; torch {torch.__version__}, {args.threads} threads; "
+    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; torch {torch.__version__}, {args.threads} threads; "
           f"budget {budget_s:.0f} s per model; {_load()}", flush=True)
     work = Path(tempfile.mkdtemp(prefix="bench_tail_"))
     try:

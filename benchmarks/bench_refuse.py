@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -24,18 +23,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from percopt_cli.core.machine import cpu_model  # noqa: E402
+
 CONFIG = ROOT / "configs" / "roundabout.yaml"
 PAPER = ROOT / "configs" / "paper.yaml"
 
-
-def cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def percopt(*args) -> tuple[float, subprocess.CompletedProcess]:

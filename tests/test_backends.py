@@ -256,11 +256,8 @@ def test_config_names_exactly_the_backends():
     assert tuple(field.annotation.__args__) == B.CHOICES and field.default == "auto"
 
 
-@pytest.mark.parametrize("value,expect", [("fast", "perception.backend: Input should be 'auto'"),
-                                          ("bf16", None)])
-def test_bad_backend_is_one_config_line_exit_2_and_nothing_written(tmp_path, value, expect):
-    if value == "bf16" and any(f in B.cpu_flags() for f in B.BF16_FLAGS):
-        pytest.skip("this CPU has bf16 instructions")
+def _model_dir(tmp_path):
+    """A model directory of :func:`_net` for the roundabout's scene at 32 px."""
     model = tmp_path / "model"
     model.mkdir()
     cfg = load_config(ROOT / "configs" / "roundabout.yaml", ["camera.size=32"])
@@ -268,6 +265,15 @@ def test_bad_backend_is_one_config_line_exit_2_and_nothing_written(tmp_path, val
         "camera": {"size": 32, "center": list(cfg.camera.center), "extent": cfg.camera.extent},
         "scene": config_to_dict(cfg.scene), "normalization": {"mean": [0, 0, 0], "std": [1, 1, 1]},
     })
+    return model
+
+
+@pytest.mark.parametrize("value,expect", [("fast", "perception.backend: Input should be 'auto'"),
+                                          ("bf16", None)])
+def test_bad_backend_is_one_config_line_exit_2_and_nothing_written(tmp_path, value, expect):
+    if value == "bf16" and any(f in B.cpu_flags() for f in B.BF16_FLAGS):
+        pytest.skip("this CPU has bf16 instructions")
+    model = _model_dir(tmp_path)
     out = tmp_path / "run"
     r = CliRunner().invoke(app, ["simulate", str(ROOT / "configs" / "roundabout.yaml"), "--out", str(out),
                                  "--model", str(model), "--set", "perception.kind=network", "--set", "camera.size=32",
@@ -324,13 +330,7 @@ def test_simulate_threads_reach_torch_loaded_after_the_option(tmp_path):
     import subprocess
     import sys
 
-    model = tmp_path / "model"
-    model.mkdir()
-    cfg = load_config(ROOT / "configs" / "roundabout.yaml", ["camera.size=32"])
-    save_model_dir(model, _net(), {
-        "camera": {"size": 32, "center": list(cfg.camera.center), "extent": cfg.camera.extent},
-        "scene": config_to_dict(cfg.scene), "normalization": {"mean": [0, 0, 0], "std": [1, 1, 1]},
-    })
+    model = _model_dir(tmp_path)
     code = (
         "import sys; from percopt_cli.cli.main import app\n"
         "assert 'torch' not in sys.modules\n"

@@ -21,9 +21,9 @@ from percopt_cli.runs import dask_peer
 
 
 @contextlib.contextmanager
-def fake_peer(answer=None, close=False, port=0):
-    """A TCP server on 127.0.0.1 that, per connection, sends ``answer`` (bytes), closes at
-    once (``close``), or says nothing until the client leaves."""
+def serving(handle, port=0):
+    """A TCP server on 127.0.0.1 that calls ``handle(conn) -> conn to keep or None`` per
+    connection in a thread; yields its port, then closes what it kept and itself."""
     srv = socket.socket()
     srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     srv.bind(("127.0.0.1", port))
@@ -38,12 +38,9 @@ def fake_peer(answer=None, close=False, port=0):
                 c, _ = srv.accept()
             except OSError:
                 continue
-            conns.append(c)
-            if answer is not None:
-                with contextlib.suppress(OSError):
-                    c.sendall(answer)
-            if close:
-                c.close()
+            kept = handle(c)
+            if kept is not None:
+                conns.append(kept)
 
     t = threading.Thread(target=serve, daemon=True)
     t.start()
@@ -55,6 +52,24 @@ def fake_peer(answer=None, close=False, port=0):
         for c in conns:
             c.close()
         srv.close()
+
+
+@contextlib.contextmanager
+def fake_peer(answer=None, close=False, port=0):
+    """A TCP server on 127.0.0.1 that, per connection, sends ``answer`` (bytes), closes at
+    once (``close``), or says nothing until the client leaves."""
+
+    def handle(c):
+        if answer is not None:
+            with contextlib.suppress(OSError):
+                c.sendall(answer)
+        if close:
+            c.close()
+            return None
+        return c
+
+    with serving(handle, port) as p:
+        yield p
 
 
 def closed_port() -> int:
@@ -147,31 +162,15 @@ def tls_peer(tmp_path):
                         str(c), "-days", "1", "-subj", "/CN=127.0.0.1"], check=True, capture_output=True)
     ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
     ctx.load_cert_chain(cert, key)
-    srv = socket.socket()
-    srv.bind(("127.0.0.1", 0))
-    srv.listen(8)
-    srv.settimeout(0.1)
-    stop = threading.Event()
-    conns = []
 
-    def serve():
-        while not stop.is_set():
-            try:
-                c, _ = srv.accept()
-            except OSError:
-                continue
-            c.settimeout(2)
-            with contextlib.suppress(OSError, ssl.SSLError):
-                conns.append(ctx.wrap_socket(c, server_side=True))
+    def handle(c):
+        c.settimeout(2)
+        with contextlib.suppress(OSError, ssl.SSLError):
+            return ctx.wrap_socket(c, server_side=True)
+        return None
 
-    t = threading.Thread(target=serve, daemon=True)
-    t.start()
-    yield srv.getsockname()[1], other
-    stop.set()
-    t.join(2)
-    for c in conns:
-        c.close()
-    srv.close()
+    with serving(handle) as port:
+        yield port, other
 
 
 def test_tcp_to_a_tls_server_is_a_silent_peer(tls_peer):

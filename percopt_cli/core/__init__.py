@@ -6,7 +6,7 @@ problem; every float finite), :mod:`.numerics` (arithmetic that valid values can
 break: overflowing times, RK4's stability limit), :mod:`.resources` (the memory and disk
 a job needs, estimated from its config, and what the machine has), :mod:`.atomic`
 (outputs built under a ``.partial-`` sibling and renamed when complete; one writer per
-output).
+output), :mod:`.machine` (the CPU's model name and flags).
 
 Paper: none directly; the config names every quantity of the paper's problem, Algorithm 1
 and Theorem 1, with the defaults for what the paper leaves out (docs/config.md).

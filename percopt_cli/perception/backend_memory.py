@@ -17,12 +17,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import platform
 from pathlib import Path
 
 import torch
 
 from percopt_cli.core.atomic import atomic_file
+from percopt_cli.core.machine import cpu_flags, cpu_model
 from percopt_cli.perception import backends
 
 __all__ = ["memory_file", "choice_key", "remembered_choice"]
@@ -39,15 +39,6 @@ def memory_file() -> Path:
     return Path(base) / "percopt" / FILE
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
 
 def choice_key(model, batch: int, device: str) -> str:
     """SHA-256 of what auto's timing depends on (not the weights: they do not change the speed)."""
@@ -58,7 +49,7 @@ def choice_key(model, batch: int, device: str) -> str:
     except ImportError:
         ort = None
     arch = model.arch.to_dict() if hasattr(model.arch, "to_dict") else repr(model.arch)
-    what = {"cpu": _cpu_model(), "flags": sorted(backends.cpu_flags()), "torch": torch.__version__, "onnxruntime": ort,
+    what = {"cpu": cpu_model(), "flags": sorted(cpu_flags()), "torch": torch.__version__, "onnxruntime": ort,
             "arch": arch, "batch": int(batch), "threads": torch.get_num_threads(), "device": device}
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()
 

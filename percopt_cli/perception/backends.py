@@ -42,12 +42,12 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from percopt_cli.core.errors import ConfigError
+from percopt_cli.core.machine import cpu_flags
 
 __all__ = [
     "NAMES", "CHOICES", "LOSSLESS", "AGREE_PX", "MARGIN", "Choice", "output_keys", "unavailable", "build",
@@ -77,16 +77,6 @@ batch): enough for a stable ratio within :data:`BUDGET_S`."""
 
 BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 
-
-def cpu_flags() -> frozenset[str]:
-    """The CPU's feature flags (``/proc/cpuinfo``; empty where it cannot be read)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return frozenset(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return frozenset()
 
 
 def output_keys(arch) -> tuple[str, ...]:
