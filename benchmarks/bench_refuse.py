@@ -50,7 +50,8 @@ def jobs(work: Path, data: Path | None) -> dict[str, list]:
     if data is not None:
         out["train"] = ["train", PAPER, "--data", data, "--out", work / "o", "--epochs", "1", "--set",
                         "model.preset=custom", "--set", "model.width=512", "--set", "model.depth=[8, 8, 8]",
-                        "--set", "model.stem_stride=1", "--set", "train.batch_size=300"]
+                        "--set", "model.stem_stride=1", "--set", "train.batch_size=300",
+                        "--set", "train.delta=0.1"]  # a calibration level the small dataset holds
     return out
 
 

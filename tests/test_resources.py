@@ -218,6 +218,24 @@ def test_the_networks_working_memory_is_under_its_estimate(mode, batch):
     assert grew <= estimate <= 2 * grew, (grew, estimate)
 
 
+@pytest.mark.parametrize("stem, stride, width, depth", [("patch", 4, 32, [2]), ("conv", 2, 16, [1, 1, 1]),
+                                                        ("resnet", 4, 16, [2, 2, 2, 2]), ("conv", 1, 8, [1, 2]),
+                                                        ("patch", 2, 24, [3, 1])])
+def test_the_config_only_lower_bound_is_below_the_networks_saved_bytes(stem, stride, width, depth):
+    """train refuses a network that cannot fit before torch loads, from a lower bound on the
+    bytes the backward pass keeps per image; it must never exceed the network's own count."""
+    from percopt_cli.cli.train import saved_lower_bound
+    from percopt_cli.perception.footprint import _saved_bytes
+    from percopt_cli.perception.model import build_model, resolve_architecture
+
+    cfg = load_config(CONFIG, ["model.preset=custom", f"model.stem={stem}", f"model.stem_stride={stride}",
+                               f"model.width={width}", f"model.depth={depth}"])
+    arch = resolve_architecture(cfg.model, 64, 0)
+    per_image = _saved_bytes(build_model(arch, seed=0), 2, 64) - _saved_bytes(build_model(arch, seed=0), 1, 64)
+    lb = saved_lower_bound(cfg.model, 64)
+    assert 0 < lb <= per_image, (lb, per_image)
+
+
 # ------------------------------------------------------------------ refusals
 
 

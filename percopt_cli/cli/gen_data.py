@@ -79,10 +79,14 @@ def main(
     claim(out, force)
     set_threads(threads)
     check_output_path(out, force, "output directory")
+    total = cfg.dataset.n if n is None else n
+    from percopt_cli.io.dataset import check_fits
+
+    # a job that cannot fit is refused from the config alone, before numba and the renderer load
+    check_fits(cfg, out, total, workers or cfg.dataset.workers, preview=preview, space_check=not no_space_check)
     from percopt_cli.imaging.render import Renderer
 
     prepare_kernels(Renderer.from_config(cfg))  # compiling is a step of its own: not in the rate below
-    total = cfg.dataset.n if n is None else n
     t0 = time.perf_counter()
     with contextlib.ExitStack() as stack:
         bar: list = []

@@ -155,11 +155,12 @@ def main(
         est = exp.estimator  # bad input (setup, model) is reported before any progress bar is drawn
     if getattr(est, "choice", None) is not None:
         err_console.print(est.choice.line(), markup=False)
-    exp.renderer  # noqa: B018 - and render.effects (the figures draw its background, whatever the estimator)
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
     sim.check_integrator(exp)
+    # A job that cannot fit is refused from the config alone, before the renderer is built (a second).
     check_resources(sim.footprint(exp, keep_images=keep_images, out=out), no_space_check)
+    exp.renderer  # noqa: B018 - and render.effects (the figures draw its background, whatever the estimator)
     if getattr(exp.estimator, "needs_images", False) or keep_images:  # the loop renders: compile first, apart
         prepare_kernels(exp.renderer)
     # run_experiment advances once per sample of each loop: 2 (K + 1) in all.

@@ -72,6 +72,30 @@ def print_eps(eps: dict) -> None:
     )
 
 
+def saved_lower_bound(model_cfg, image_size: int) -> int:
+    """Bytes per image that training's backward pass keeps at least, from the config alone (no
+    torch): every basic block of stage ``i`` (``width 2^i`` channels at ``image_size /
+    (stem_stride 2^i)``, perception/model.py) keeps four float32 maps of that size -- each
+    3x3 convolution's input and its batch norm's input -- counted at the block's output size."""
+    side = max(1, int(image_size) // int(model_cfg.stem_stride))
+    w = int(model_cfg.width)
+    return sum(16 * n * (w << i) * max(1, side >> i) ** 2 for i, n in enumerate(model_cfg.depth))
+
+
+def lower_bound(cfg, ds=None):
+    """A lower bound of training's memory (:func:`saved_lower_bound` per image of a mini-batch, no
+    larger than the training split can fill; nothing else counted); the exact check
+    (:func:`train_footprint`) follows once the network is known."""
+    from percopt_cli.core import resources
+
+    size, batch = int(cfg.camera.size), int(cfg.train.batch_size)
+    if ds is not None:  # the training split holds at least n (1 - val - calibration - test) images, less rounding
+        batch = max(1, min(batch, int(ds.n * (1.0 - sum(cfg.train.split))) - 3))
+    part = resources.Part("the backward pass of a mini-batch (at least)", batch * saved_lower_bound(cfg.model, size),
+                          "lower train.batch_size or choose a smaller model (model.preset)")
+    return resources.Footprint("train", f"mini-batches of {batch:,} images", (part,))
+
+
 def train_footprint(cfg, source, arch, out: Path):
     """Memory and disk of training ``arch`` on ``source`` (a dataset, or fresh images: their
     labels and held-out sets; :func:`percopt_cli.core.resources.train_footprint`)."""
@@ -109,6 +133,12 @@ def main(
     cfg = load_config(config, set_, seed)
     if budget is not None and epochs is not None:
         raise ArgumentError("--budget and --epochs: give one of them, not both")
+    claim(out, force)  # one writer of --out, before it is checked
+    ds = None
+    if data is not None:
+        ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
+        ds.check_compatible(cfg)
+    check_resources(lower_bound(cfg, ds), no_space_check)  # a job that cannot fit: refused before torch loads
     from percopt_cli.perception.train import parse_budget, resolve_device
 
     if epochs is None and budget is None:
@@ -117,11 +147,6 @@ def main(
     else:
         budget_s = parse_budget(budget) if budget is not None else None
     dev = resolve_device(device, "--device") if device else resolve_device(cfg.train.device, "train.device")
-    claim(out, force)  # one writer of --out, before it is checked
-    ds = None
-    if data is not None:
-        ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
-        ds.check_compatible(cfg)
 
     from percopt_cli.cli.common import set_threads
 

@@ -408,6 +408,16 @@ def write_dataset(
                               progress=progress, space_check=space_check)
 
 
+def check_fits(cfg: ExperimentConfig, out: Path, n: int, workers: int, *, preview: bool = False,
+               space_check: bool = True, shard_size: int | None = None, acceptance: float = 1.0) -> None:
+    """Refuse (ResourceError) a dataset of ``n`` images whose memory or disk does not fit; with the
+    default ``acceptance`` a lower bound from the config alone (no renderer built)."""
+    resources.check(resources.dataset_footprint(
+        n, (cfg.camera.size, cfg.camera.size, 3), shard_size=shard_size or cfg.dataset.shard_size,
+        chunk_size=cfg.dataset.chunk_size, workers=workers, acceptance=acceptance, out=out, preview=preview),
+        space_check=space_check)
+
+
 def _write_dataset(cfg: ExperimentConfig, out: Path, *, n: int | None, workers: int | None, force: bool,
                    preview: bool, progress: Progress | None, space_check: bool) -> DatasetManifest:
     n = cfg.dataset.n if n is None else n
@@ -420,9 +430,8 @@ def _write_dataset(cfg: ExperimentConfig, out: Path, *, n: int | None, workers: 
     check_output_path(out, force, "output directory")
 
     def fits(shard_size: int, acceptance: float) -> None:
-        resources.check(resources.dataset_footprint(
-            n, (cfg.camera.size, cfg.camera.size, 3), shard_size=shard_size, chunk_size=cfg.dataset.chunk_size,
-            workers=workers, acceptance=acceptance, out=out, preview=preview), space_check=space_check)
+        check_fits(cfg, out, n, workers, preview=preview, space_check=space_check, shard_size=shard_size,
+                   acceptance=acceptance)
 
     fits(cfg.dataset.shard_size, 1.0)  # a lower bound, from the config alone: before the renderer is built
     renderer = Renderer.from_config(cfg)
