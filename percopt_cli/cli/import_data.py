@@ -16,10 +16,12 @@ from percopt_cli.cli.common import (
     NoSpaceCheckOpt,
     SeedOpt,
     SetOpt,
+    ThreadsOpt,
     check_resources,
     claim,
     handle_errors,
     progress_bar,
+    set_threads,
 )
 
 
@@ -50,6 +52,7 @@ def main(
     seed: SeedOpt = None,
     force: ForceOpt = False,
     no_space_check: NoSpaceCheckOpt = False,
+    threads: ThreadsOpt = None,
     as_json: JsonOpt = False,
 ) -> None:
     """Turn a folder of images and a CSV of their states into a dataset that train and evaluate read."""
@@ -58,6 +61,7 @@ def main(
 
     cfg = load_config(config, set_, seed)
     claim(out, force)  # one writer of --out, before it is checked
+    set_threads(threads)  # OpenCV's image decoding
     total = len(read_labels(labels).names)  # bad labels are reported before a bar is drawn
     check_resources(_footprint(cfg, total, out), no_space_check)
     t0 = time.perf_counter()
