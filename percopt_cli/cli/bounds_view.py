@@ -131,10 +131,14 @@ def print_certificate(cert: Certificate, log_path: Path) -> None:
         dn = cert.dense.get(name)
         ti = cert.ratios.get(name, {})
         dense = "" if not dn else f", {dn['above']} of {dn['points']} dense points above"
-        end = "" if ti.get("bound_end") is None else (
-            f"; at the end {ti['bound_end']:.4g}" + ("" if ti.get("bound_over_z_last_half") is None else
-                                                     f" ({ti['bound_over_z_last_half']:.3g}x the largest |z| over "
-                                                     "the last half)"))
+        b_end, ratio = ti.get("bound_end"), ti.get("bound_over_z_last_half")
+        if b_end is None:
+            end = ""
+        elif not np.isfinite(b_end):
+            end = "; at the end unbounded (an assumption failed on the way)"
+        else:
+            end = f"; at the end {b_end:.4g}" + ("" if ratio is None or not np.isfinite(ratio) else
+                                                f" ({ratio:.3g}x the largest |z| over the last half)")
         _say(f"  {name}: max |z|/bound {_f(cmp.max_ratio)}, {len(cmp.violations)} of {cmp.samples} samples "
              f"above{dense}{end}")
 
