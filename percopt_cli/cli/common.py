@@ -160,6 +160,21 @@ def progress_bar(description: str, total: int | None, unit: str = "it", enabled:
         yield advance
 
 
+@contextlib.contextmanager
+def lazy_progress(description: str, total: int, unit: str) -> Iterator[Callable[[int], None]]:
+    """:func:`progress_bar` opened by the first ``advance(k)``: input errors raised before any
+    work is done print alone, without an empty bar above them."""
+    with contextlib.ExitStack() as stack:
+        bar: list[Callable] = []
+
+        def advance(k: int) -> None:
+            if not bar:
+                bar.append(stack.enter_context(progress_bar(description, total=total, unit=unit)))
+            bar[0](k)
+
+        yield advance
+
+
 def prepare_kernels(renderer: Any) -> None:
     """Compile (first use on this machine) or load the renderer's numba kernels, before any clock starts.
 

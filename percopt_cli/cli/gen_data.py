@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import time
 from pathlib import Path
@@ -20,13 +19,29 @@ from percopt_cli.cli.common import (
     claim,
     console,
     handle_errors,
+    lazy_progress,
     prepare_kernels,
-    progress_bar,
     set_threads,
 )
 from percopt_cli.core.atomic import check_output_path
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError
+
+
+def _verify(verify: Path, config: Path | None, set_, seed, as_json: bool) -> None:
+    """``gen-data --verify DIR``: every SHA-256 and shape of an existing dataset (and its config, if given)."""
+    from percopt_cli.io.dataset import check_compatible, verify_dataset
+
+    manifest = verify_dataset(verify)
+    if config is not None:
+        check_compatible(manifest, load_config(config, set_, seed), source=f"{verify}/manifest.json")
+    files = 3 * len(manifest.shards)
+    h, w, _ = manifest.image_shape
+    if as_json:
+        typer.echo(json.dumps({"verified": str(verify), "ok": True, "n": manifest.n,
+                               "image_shape": list(manifest.image_shape), "files": files}, indent=2))
+        return
+    typer.echo(f"ok: {verify}: {manifest.n} images {h}x{w}, {files} shard files match their SHA-256 and shapes")
 
 
 @handle_errors
@@ -51,22 +66,12 @@ def main(
     no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Render the training set X_tr: images of the vehicle near the road, labelled with state and road cell."""
-    from percopt_cli.io.dataset import check_compatible, verify_dataset, write_dataset
+    from percopt_cli.io.dataset import check_fits, write_dataset
 
     if verify is not None:
         if out is not None:
             raise ArgumentError("--verify: checks an existing dataset; do not pass --out with it")
-        manifest = verify_dataset(verify)
-        if config is not None:
-            check_compatible(manifest, load_config(config, set_, seed), source=f"{verify}/manifest.json")
-        files = 3 * len(manifest.shards)
-        h, w, _ = manifest.image_shape
-        if as_json:
-            typer.echo(json.dumps({"verified": str(verify), "ok": True, "n": manifest.n,
-                                   "image_shape": list(manifest.image_shape), "files": files}, indent=2))
-            return
-        typer.echo(f"ok: {verify}: {manifest.n} images {h}x{w}, {files} shard files match their SHA-256 and shapes")
-        return
+        return _verify(verify, config, set_, seed, as_json)
     if config is None:
         raise ArgumentError("CONFIG: missing; usage: percopt gen-data CONFIG --out DATA_DIR (or --verify DATA_DIR)")
     if out is None:
@@ -80,23 +85,13 @@ def main(
     set_threads(threads)
     check_output_path(out, force, "output directory")
     total = cfg.dataset.n if n is None else n
-    from percopt_cli.io.dataset import check_fits
-
     # a job that cannot fit is refused from the config alone, before numba and the renderer load
     check_fits(cfg, out, total, workers or cfg.dataset.workers, preview=preview, space_check=not no_space_check)
     from percopt_cli.imaging.render import Renderer
 
     prepare_kernels(Renderer.from_config(cfg))  # compiling is a step of its own: not in the rate below
     t0 = time.perf_counter()
-    with contextlib.ExitStack() as stack:
-        bar: list = []
-
-        def advance(k: int) -> None:
-            # The bar opens with the first finished images, so input errors print alone.
-            if not bar:
-                bar.append(stack.enter_context(progress_bar("rendering", total=total, unit="images")))
-            bar[0](k)
-
+    with lazy_progress("rendering", total, "images") as advance:
         manifest = write_dataset(cfg, out, n=n, workers=workers, force=force, preview=preview, progress=advance,
                                  space_check=not no_space_check)
     dt = time.perf_counter() - t0

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
 import time
 from pathlib import Path
@@ -20,7 +19,7 @@ from percopt_cli.cli.common import (
     check_resources,
     claim,
     handle_errors,
-    progress_bar,
+    lazy_progress,
     set_threads,
 )
 
@@ -65,14 +64,7 @@ def main(
     total = len(read_labels(labels).names)  # bad labels are reported before a bar is drawn
     check_resources(_footprint(cfg, total, out), no_space_check)
     t0 = time.perf_counter()
-    with contextlib.ExitStack() as stack:
-        bar: list = []
-
-        def advance(k: int) -> None:
-            if not bar:
-                bar.append(stack.enter_context(progress_bar("importing", total=total, unit="images")))
-            bar[0](k)
-
+    with lazy_progress("importing", total, "images") as advance:
         manifest = import_images(cfg, images, labels, out, force=force, progress=advance)
     dt = time.perf_counter() - t0
     h, w, _ = manifest.image_shape

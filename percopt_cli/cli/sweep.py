@@ -64,6 +64,26 @@ def check_points_fit_workers(plan, executor) -> None:
                         memory_is="on the smallest Dask worker")
 
 
+def _report(outcome, as_json: bool) -> None:
+    """Notes and failures on stderr; the sweep's summary (or ``--json``) on stdout."""
+    for note in outcome.notes:
+        err_console.print(note, markup=False)
+    for line in outcome.failures:
+        err_console.print(f"failed: {line}", markup=False)
+    if as_json:
+        typer.echo(json.dumps({"out": str(outcome.out), "points": outcome.points, "computed": outcome.computed,
+                               "kept": outcome.skipped, "failed": outcome.failed, "failures": list(outcome.failures),
+                               "figures": list(outcome.figures), "seconds": round(outcome.seconds, 3),
+                               "scheduler": outcome.scheduler, "results": str(Path(outcome.out) / "results.csv")},
+                              indent=2))
+        return
+    typer.echo(
+        f"{outcome.out}: {outcome.points} points ({outcome.computed} computed, {outcome.skipped} kept, "
+        f"{outcome.failed} failed) in {outcome.seconds:.1f} s; results.csv"
+        + "".join(f", {f}" for f in outcome.figures)
+    )
+
+
 @handle_errors
 def main(
     sweep_file: Annotated[Path, typer.Argument(help="Sweep YAML file (configs/sweeps/*.yaml).", show_default=False, metavar="SWEEP_FILE")],
@@ -132,21 +152,6 @@ def main(
         err_console.print(f"interrupted: the finished points are kept in {where}; rerun with --resume "
                           "to complete the sweep", markup=False)
         raise typer.Exit(130) from None
-    for note in outcome.notes:
-        err_console.print(note, markup=False)
-    for line in outcome.failures:
-        err_console.print(f"failed: {line}", markup=False)
-    if as_json:
-        typer.echo(json.dumps({"out": str(outcome.out), "points": outcome.points, "computed": outcome.computed,
-                               "kept": outcome.skipped, "failed": outcome.failed, "failures": list(outcome.failures),
-                               "figures": list(outcome.figures), "seconds": round(outcome.seconds, 3),
-                               "scheduler": outcome.scheduler, "results": str(Path(outcome.out) / "results.csv")},
-                              indent=2))
-    else:
-        typer.echo(
-            f"{outcome.out}: {outcome.points} points ({outcome.computed} computed, {outcome.skipped} kept, "
-            f"{outcome.failed} failed) in {outcome.seconds:.1f} s; results.csv"
-            + "".join(f", {f}" for f in outcome.figures)
-        )
+    _report(outcome, as_json)
     if outcome.failed:
         raise typer.Exit(1)

@@ -110,6 +110,48 @@ def train_footprint(cfg, source, arch, out: Path):
                                      infer_per_image=net.infer_per_image, out=out)
 
 
+def _schedule(cfg, budget: str | None, epochs: int | None, device: str | None):
+    """``(epochs, budget seconds, device)``: the command line's, else the config's ``train`` section."""
+    from percopt_cli.perception.train import parse_budget, resolve_device
+
+    if epochs is None and budget is None:
+        epochs = cfg.train.epochs
+        budget_s = None if epochs is not None else parse_budget(cfg.train.budget, "train.budget")
+    else:
+        budget_s = parse_budget(budget) if budget is not None else None
+    dev = resolve_device(device, "--device") if device else resolve_device(cfg.train.device, "train.device")
+    return epochs, budget_s, dev
+
+
+class _TrainBar:
+    """The trainer's ``progress(**info)``: a bar in steps (``--epochs``) or seconds (a budget),
+    opened at the first step (a resumed run starts part-way)."""
+
+    def __init__(self, stack: contextlib.ExitStack, quiet: bool) -> None:
+        self.stack, self.quiet = stack, quiet
+        self.advance = None
+        self.elapsed = 0.0
+        self.workdir: Path | None = None
+
+    def __call__(self, **info) -> None:
+        if self.advance is None:
+            if info["total_steps"] is not None:
+                self.advance = self.stack.enter_context(
+                    progress_bar("train", info["total_steps"], unit="step", enabled=not self.quiet))
+                self.advance(info["step"] - 1)
+            else:
+                self.advance = self.stack.enter_context(
+                    progress_bar("train (s)", int(round(info["budget"])), unit="s", enabled=not self.quiet))
+        fields = {"loss": info["loss"], "img/s": f"{info['img_s']:,.0f}"}
+        if "val_px" in info:
+            fields.update(val_px=info["val_px"], val_mm=info["val_m"] * 1000)
+        if info["total_steps"] is not None:
+            self.advance(1, **fields)
+        else:
+            self.advance(info["elapsed"] - self.elapsed, **fields)
+            self.elapsed = info["elapsed"]
+
+
 @handle_errors
 def main(
     config: ConfigArg,
@@ -139,14 +181,7 @@ def main(
         ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
         ds.check_compatible(cfg)
     check_resources(lower_bound(cfg, ds), no_space_check)  # a job that cannot fit: refused before torch loads
-    from percopt_cli.perception.train import parse_budget, resolve_device
-
-    if epochs is None and budget is None:
-        epochs = cfg.train.epochs
-        budget_s = None if epochs is not None else parse_budget(cfg.train.budget, "train.budget")
-    else:
-        budget_s = parse_budget(budget) if budget is not None else None
-    dev = resolve_device(device, "--device") if device else resolve_device(cfg.train.device, "train.device")
+    epochs, budget_s, dev = _schedule(cfg, budget, epochs, device)
 
     from percopt_cli.cli.common import set_threads
 
@@ -169,29 +204,10 @@ def main(
         err_console.print(f"note: no checkpoint of {out} found; starting from the beginning", markup=False)
 
     with contextlib.ExitStack() as stack:
-        state: dict = {"advance": None, "elapsed": 0.0}
-
-        def progress(**info) -> None:
-            if state["advance"] is None:
-                if info["total_steps"] is not None:
-                    state["advance"] = stack.enter_context(
-                        progress_bar("train", info["total_steps"], unit="step", enabled=not quiet))
-                    state["advance"](info["step"] - 1)
-                else:
-                    state["advance"] = stack.enter_context(
-                        progress_bar("train (s)", int(round(info["budget"])), unit="s", enabled=not quiet))
-            fields = {"loss": info["loss"], "img/s": f"{info['img_s']:,.0f}"}
-            if "val_px" in info:
-                fields.update(val_px=info["val_px"], val_mm=info["val_m"] * 1000)
-            if info["total_steps"] is not None:
-                state["advance"](1, **fields)
-            else:
-                state["advance"](info["elapsed"] - state["elapsed"], **fields)
-                state["elapsed"] = info["elapsed"]
-
+        progress = _TrainBar(stack, quiet)
         try:
             with resumable_dir(out, force=force, resume=resume) as workdir:
-                state["workdir"] = workdir
+                progress.workdir = workdir
                 result = Trainer(cfg, source, workdir, epochs=epochs, budget_s=budget_s, device=dev,
                                  progress=progress).fit()
                 from percopt_cli.io.trainlog import train_log_metadata, write_train_log
@@ -199,18 +215,19 @@ def main(
                 write_train_log(workdir / "train.mcap", result.history, metadata=train_log_metadata(result, ds))
         except KeyboardInterrupt:
             stack.close()
-            where = state.get("workdir")
-            err_console.print(
-                f"interrupted: checkpoint saved in {where}; rerun the same command with --resume to continue",
-                markup=False,
-            )
+            err_console.print(f"interrupted: checkpoint saved in {progress.workdir}; rerun the same command with "
+                              "--resume to continue", markup=False)
             raise typer.Exit(130) from None
+    _report(result, out, data, as_json)
 
+
+def _report(result, out: Path, data: Path | None, as_json: bool) -> None:
+    """What was trained, its held-out metrics and eps_hat (or ``--json``)."""
     if as_json:
         typer.echo(json.dumps(train_summary(result, out, data), indent=2, allow_nan=False))
         return
     console.print(
-        f"trained {result.architecture.head} model on {'fresh images' if ds is None else data} "
+        f"trained {result.architecture.head} model on {'fresh images' if data is None else data} "
         f"({result.steps} steps, {result.epochs:.3g} epochs, "
         f"{result.elapsed_s:.1f} s{', resumed' if result.resumed else ''}) -> {out}"
     )

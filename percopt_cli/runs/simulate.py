@@ -370,6 +370,29 @@ def as_experiment(obj: Experiment | ExperimentConfig, estimator: Estimator | Non
     return Experiment.from_config(obj, estimator=estimator)
 
 
+def _initial_states(exp: Experiment, x0: np.ndarray | None, episodes: int | None) -> np.ndarray:
+    """``(E, n)`` float64 initial states: the given ones (checked) or the experiment's."""
+    if x0 is None:
+        x0 = exp.initial_conditions(int(episodes if episodes is not None else exp.config.simulation.episodes))
+    x0 = np.asarray(x0, dtype=np.float64)
+    n = exp.loop.plant.n
+    if x0.ndim != 2 or x0.shape[1] != n:
+        raise SimulationError(f"initial states must be (E, {n}) (got shape {list(x0.shape)})")
+    return x0
+
+
+def _check_loop_fits(exp: Experiment, episodes: int, keep_images: int, label: str) -> None:
+    """Before anything is allocated: a stable integrator, and one loop of this size must fit
+    (a sweep point, the API: the CLI checks the whole command before)."""
+    check_integrator(exp)
+    plant = exp.loop.plant
+    parts = resources.loop_parts(exp.config, episodes=episodes, keep_images=keep_images, dims=(plant.n, plant.m),
+                                 **_estimator_traits(exp.estimator))
+    samples = exp.loop.horizon + 1
+    resources.check(resources.Footprint(f"the {label} loop", f"{episodes:,} episodes x {samples:,} samples",
+                                        tuple(parts)))
+
+
 def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = None, *, episodes: int | None = None,
              label: str = "perception", keep_images: int = 0, keep_dense: bool = True, progress=None,
              rng: np.random.Generator | None = None, x0: np.ndarray | None = None) -> Trajectory:
@@ -398,13 +421,8 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
         Inconsistent plant/controller/cost settings, or an estimator of the wrong shape.
     """
     exp = as_experiment(exp, estimator)
-    est = exp.estimator
-    if x0 is None:
-        x0 = exp.initial_conditions(int(episodes if episodes is not None else exp.config.simulation.episodes))
-    x0 = np.asarray(x0, dtype=np.float64)
-    plant = exp.loop.plant
-    if x0.ndim != 2 or x0.shape[1] != plant.n:
-        raise SimulationError(f"initial states must be (E, {plant.n}) (got shape {list(x0.shape)})")
+    est, plant = exp.estimator, exp.loop.plant
+    x0 = _initial_states(exp, x0, episodes)
     E, S = x0.shape[0], exp.loop.horizon + 1
     reject = float(exp.config.perception.reject_below)
     needs_images = bool(getattr(est, "needs_images", False))
@@ -412,12 +430,7 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
     renderer = exp.renderer if (needs_images or keep_images) else None
     if rng is None:
         rng = np.random.default_rng(exp.streams()[STREAM_RENDER])
-    # Before anything is allocated: a stable integrator, and one loop of this size must fit
-    # (a sweep point, the API).
-    check_integrator(exp)
-    parts = resources.loop_parts(exp.config, episodes=E, keep_images=keep_images, dims=(plant.n, plant.m),
-                                 **_estimator_traits(est))
-    resources.check(resources.Footprint(f"the {label} loop", f"{E:,} episodes x {S:,} samples", tuple(parts)))
+    _check_loop_fits(exp, E, keep_images, label)
     rec = _Recorder(E, S, plant.n, plant.m, exp.loop.scene.n_obstacles,
                     min(E, DENSE_EPISODES) if keep_dense else 0, exp.loop.substeps)
     timings = {"render": 0.0, "inference": 0.0, "control": 0.0, "optimum": 0.0, "dynamics": 0.0}
