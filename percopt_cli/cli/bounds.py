@@ -25,7 +25,7 @@ from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, resolv
 from percopt_cli.control.bounds.certificate import Certificate, certify_run, dense_errors
 from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
 from percopt_cli.control.bounds.region import RunArrays
-from percopt_cli.core.config import ExperimentConfig, config_to_dict, load_config
+from percopt_cli.core.config import ExperimentConfig, config_to_dict, flat_fields, load_config
 from percopt_cli.core.errors import ArgumentError, DataError, PercoptError, Verdict
 from percopt_cli.runs.experiment import Experiment
 
@@ -76,18 +76,10 @@ def parse_range(opt: str, text: str) -> tuple[float, float]:
     return lo, hi
 
 
-def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(d, dict):
-        out: dict[str, Any] = {}
-        for k, v in d.items():
-            out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
-        return out
-    return {prefix: d}
-
 
 def config_differences(cli: ExperimentConfig, logged: ExperimentConfig) -> list[str]:
     """The :data:`USED_FIELDS` leaves in which two configs differ (dotted paths)."""
-    a, b = _flat(config_to_dict(cli)), _flat(config_to_dict(logged))
+    a, b = flat_fields(config_to_dict(cli)), flat_fields(config_to_dict(logged))
     used = [p for p in sorted(set(a) | set(b)) if any(p == f or p.startswith(f + ".") for f in USED_FIELDS)]
     return [p for p in used if a.get(p) != b.get(p)]
 

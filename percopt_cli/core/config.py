@@ -1019,6 +1019,17 @@ def _drop_replaced_architecture(data: dict[str, Any], parsed: list[tuple[str, li
             model.pop(key, None)
 
 
+def flat_fields(d: Any, prefix: str = "") -> dict[str, Any]:
+    """A nested mapping as ``{"section.key": value}`` (lists stay values): what two configs'
+    fields are, to name the ones that differ."""
+    if isinstance(d, dict):
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            out.update(flat_fields(v, f"{prefix}.{k}" if prefix else str(k)))
+        return out
+    return {prefix: d}
+
+
 def config_to_dict(cfg: BaseModel) -> dict[str, Any]:
     """The resolved config as plain JSON-compatible data (tuples become lists)."""
     return json.loads(cfg.model_dump_json())

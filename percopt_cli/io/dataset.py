@@ -37,7 +37,7 @@ import numpy as np
 from percopt_cli import __version__
 from percopt_cli.core import resources
 from percopt_cli.core.atomic import PARTIAL_TAG, atomic_dir, check_output_path, output_lock
-from percopt_cli.core.config import ExperimentConfig, config_hash, config_to_dict
+from percopt_cli.core.config import ExperimentConfig, config_hash, config_to_dict, flat_fields
 from percopt_cli.core.errors import ArgumentError, ConfigError, DataError
 from percopt_cli.imaging.render import Renderer
 from percopt_cli.world.camera import Camera
@@ -675,14 +675,6 @@ def verify_dataset(path: Path) -> DatasetManifest:
     return manifest
 
 
-def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(d, dict):
-        out: dict[str, Any] = {}
-        for k, v in d.items():
-            out.update(_flatten(v, f"{prefix}.{k}" if prefix else str(k)))
-        return out
-    return {prefix: d}
-
 
 def _section(d: dict[str, Any], dotted: str) -> Any:
     for part in dotted.split("."):
@@ -705,8 +697,8 @@ def check_compatible(manifest: DatasetManifest, cfg: ExperimentConfig, source: s
     for sec in COMPATIBLE_SECTIONS:
         if imported and sec == "render":
             continue
-        a = _flatten(_section(manifest.config, sec), sec)
-        b = _flatten(_section(ours, sec), sec)
+        a = flat_fields(_section(manifest.config, sec), sec)
+        b = flat_fields(_section(ours, sec), sec)
         for key in sorted(set(a) | set(b)):
             if a.get(key) != b.get(key):
                 old = json.dumps(a.get(key))
