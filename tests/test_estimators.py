@@ -98,38 +98,81 @@ def test_network_estimator_load_refuses_a_newer_model_format(tmp_path):
         NetworkEstimator.load(tmp_path, cfg)
 
 
+def _manual_views(images):
+    """The four views of confidence.views for stride 4, built independently: 2 px right, 2 px down, both, mirrored."""
+    def pad(x, dx, dy):
+        return np.ascontiguousarray(np.pad(x, ((0, 0), (dy, 0), (dx, 0), (0, 0)), mode="edge")[:, :x.shape[1], :x.shape[2]])
+    return [(pad(images, 2, 0), (2, 0), False), (pad(images, 0, 2), (0, 2), False), (pad(images, 2, 2), (2, 2), False),
+            (np.ascontiguousarray(images[:, :, ::-1]), (0, 0), True)]
+
+
+def _manual_agreement(model, images, first_pixel):
+    """mean over the views of exp(-d / 2 px), each view run alone and its estimate mapped back by hand."""
+    w = images.shape[2]
+    terms = []
+    for view, (dx, dy), mirrored in _manual_views(images):
+        with torch.no_grad():
+            p = model(torch.from_numpy(view))["pixel"].double().numpy()
+        if mirrored:
+            p[:, 0] = w - 1 - p[:, 0]
+        back = p - np.array([dx, dy], dtype=np.float64)
+        terms.append(np.exp(-np.linalg.norm(first_pixel - back, axis=1) / 2.0))
+    return np.mean(terms, axis=0)
+
+
 def test_estimate_with_confidence_keeps_the_estimate_and_adds_mass_times_consistency(tmp_path):
     cfg = load_config(None, ["camera.size=32", "perception.reject_below=0.3"])
     model = _model_dir(tmp_path, cfg)
-    est = NetworkEstimator.load(tmp_path, cfg, batch_size=7)
+    est = NetworkEstimator.load(tmp_path, cfg, batch_size=7, backend="eager")
     assert est.reject_below == 0.3 and est.device == "cpu" and est.batch_size == 7
     images = np.random.default_rng(3).integers(0, 256, (20, 32, 32, 3), dtype=np.uint8)
     pos, conf = est.estimate_with_confidence(images)
     np.testing.assert_array_equal(pos, est.estimate(images))
     assert conf.shape == (20,) and ((conf >= 0) & (conf <= 1)).all()
-    # independently: the weight within RADIUS_PX of the estimate, times exp(-d / 1 px), d the
-    # disagreement with the network on the image moved 2 px right and down (edges repeated)
+    # independently: the weight within RADIUS_PX of the estimate, times the mean over the four
+    # views (2 px right, down, both; mirrored) of exp(-d / 2 px), d the view's disagreement
     from percopt_cli.perception.confidence import CONSISTENCY_PX, RADIUS_PX
 
-    moved = np.pad(images, ((0, 0), (2, 0), (2, 0), (0, 0)), mode="edge")[:, :32, :32]
+    assert CONSISTENCY_PX == 2.0
     with torch.no_grad():
         out = model(torch.from_numpy(images))
-        out2 = model(torch.from_numpy(np.ascontiguousarray(moved)))
     d = torch.linalg.norm(out["loc"] - out["pixel"][:, None], dim=-1)
     mass = (out["prob"] * (d <= RADIUS_PX)).sum(-1).double().numpy()
-    dis = np.linalg.norm(out["pixel"].double().numpy() - (out2["pixel"].double().numpy() - 2), axis=1)
-    np.testing.assert_allclose(conf, mass * np.exp(-dis / CONSISTENCY_PX), rtol=2e-5, atol=1e-8)  # batches of 7 vs 20
+    agree = _manual_agreement(model, images, out["pixel"].double().numpy())
+    np.testing.assert_allclose(conf, mass * agree, rtol=2e-5, atol=1e-8)  # batches of 7 (x4 views) vs 20
     assert conf.std() > 0  # it depends on the image
 
 
-def test_the_second_view_moves_the_content_by_the_shift():
-    from percopt_cli.perception.confidence import shifted
+def test_the_views_move_and_mirror_the_content_and_map_estimates_back():
+    from percopt_cli.perception.confidence import translate, unview, view_images
 
     x = np.random.default_rng(0).integers(0, 256, (3, 10, 12, 3), dtype=np.uint8)
-    y = shifted(x, 2)
-    np.testing.assert_array_equal(y[:, 2:, 2:], x[:, :-2, :-2])
-    np.testing.assert_array_equal(y[:, :2, 2:], np.repeat(x[:, :1, :-2], 2, axis=1))
-    np.testing.assert_array_equal(y[:, 2:, :2], np.repeat(x[:, :-2, :1], 2, axis=2))
+    y = translate(x, 2, 1)
+    np.testing.assert_array_equal(y[:, 1:, 2:], x[:, :-1, :-2])
+    np.testing.assert_array_equal(y[:, :1, 2:], x[:, :1, :-2])  # the new row repeats the first one
+    np.testing.assert_array_equal(y[:, 1:, :2], np.repeat(x[:, :-1, :1], 2, axis=2))
+    spec = ((2, 1, False), (0, 0, True))
+    v = view_images(x, spec)
+    assert v.shape == (6, 10, 12, 3)
+    np.testing.assert_array_equal(v[:3], y)
+    np.testing.assert_array_equal(v[3:, :, 11 - 4], x[:, :, 4])  # column u of the image is column W-1-u
+    # a point at (u, v) = (5.25, 3.5) of the image is at (7.25, 4.5) in the translated view and
+    # at (11 - 5.25, 3.5) in the mirrored one; unview maps both back
+    seen = torch.tensor([[7.25, 4.5]] * 3 + [[11 - 5.25, 3.5]] * 3)
+    np.testing.assert_allclose(unview(seen, spec, 12).numpy(), np.full((2, 3, 2), [5.25, 3.5]), atol=1e-12)
+
+
+def test_combine_is_the_mass_times_the_mean_agreement_on_a_hand_built_heatmap():
+    from percopt_cli.perception.confidence import combine
+
+    # two images, a 4-location heatmap; the window (near) holds locations 0 and 1
+    out = {"prob": torch.tensor([[0.5, 0.3, 0.2, 0.0], [0.1, 0.1, 0.4, 0.4]], dtype=torch.float64),
+           "near": torch.tensor([[True, True, False, False], [True, False, False, True]]),
+           "pixel": torch.tensor([[10.0, 10.0], [20.0, 5.0]], dtype=torch.float64)}
+    back = torch.tensor([[[10.0, 10.0], [23.0, 1.0]],   # view 1: agrees on image 0, 5 px off on image 1
+                         [[13.0, 14.0], [20.0, 5.0]]], dtype=torch.float64)  # view 2: 5 px off on image 0, agrees on image 1
+    want = np.array([0.8 * (1 + np.exp(-2.5)) / 2, 0.5 * (np.exp(-2.5) + 1) / 2])
+    np.testing.assert_allclose(combine(out, back).numpy(), want, rtol=1e-12)
 
 
 def test_a_windowed_model_reports_the_mass_in_its_window(tmp_path):
@@ -139,20 +182,17 @@ def test_a_windowed_model_reports_the_mass_in_its_window(tmp_path):
         model.head.conv.weight.normal_(generator=torch.Generator().manual_seed(1))
     save_model_dir(tmp_path, model, {"camera": {"size": 32, "center": [0.0, 0.0], "extent": 2.0},
                                      "normalization": {"mean": [0, 0, 0], "std": [1, 1, 1]}})
-    est = NetworkEstimator.load(tmp_path)
+    est = NetworkEstimator.load(tmp_path, backend="eager")
     images = np.random.default_rng(4).integers(0, 256, (9, 32, 32, 3), dtype=np.uint8)
     _, conf = est.estimate_with_confidence(images)
-    from percopt_cli.perception.confidence import shifted
-
     with torch.no_grad():
         out = model.eval()(torch.from_numpy(images))
-        out2 = model(torch.from_numpy(shifted(images, 2)))
     p = out["prob"].numpy()
     peak = p.argmax(1)
     r, c = peak // 8, peak % 8
     mass = np.array([p[i].reshape(8, 8)[max(0, r[i] - 1):r[i] + 2, max(0, c[i] - 1):c[i] + 2].sum() for i in range(9)])
-    dis = np.linalg.norm(out["pixel"].double().numpy() - out2["pixel"].double().numpy() + 2, axis=1)
-    np.testing.assert_allclose(conf, mass * np.exp(-dis), rtol=1e-5)
+    agree = _manual_agreement(model, images, out["pixel"].double().numpy())
+    np.testing.assert_allclose(conf, mass * agree, rtol=1e-5)
 
 
 def test_the_estimator_device_comes_from_the_config_and_cuda_without_cuda_is_refused(tmp_path):

@@ -619,10 +619,10 @@ class PerceptionConfig(Section):
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
     reject_below: float = Field(
-        0.1, ge=0, le=1,
+        0.47, ge=0, le=1,
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
         "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
-        "holds about 1 % of the default scene's images (docs/perception.md, Confidence).",
+        "holds 0.75 % of the default scene's images (docs/perception.md, Confidence).",
     )
     device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="network: inference device.")
     backend: Literal["auto", "eager", "channels_last", "jit", "onnx", "int8", "bf16"] = Field(

@@ -1,4 +1,4 @@
-"""How far to trust one estimate: a confidence in [0, 1] from the network's own outputs on two views.
+"""How far to trust one estimate: a confidence in [0, 1] from the network's own outputs on several views.
 
 The heatmap head's estimate is a soft-argmax, ``p_hat = sum_k w_k l_k`` over the feature
 map's locations ``k`` (weights ``w = softmax(h)``, located points ``l_k = c_k + s o_k``).
@@ -9,16 +9,22 @@ Two signals, measured on fresh images (docs/perception.md, "Confidence"):
   estimate used; otherwise :func:`peak_mass`, the weight whose located points lie within
   :data:`RADIUS_PX` of the estimate. A heatmap split between the vehicle and a red car or
   a bridge's edge has little weight near its estimate.
-- **consistency**: the same network on the image shifted by half its stem stride
-  (:func:`shifted`, edges replicated), the estimate shifted back: ``d = |p_hat(x) -
-  (p_hat(shift(x)) - shift)|``. The shifted image falls on other patches of the stride-4
-  grid, so a mistake that hangs on one alignment of the pixels -- a lane-mark dash
-  taken for the white roof square, with all the heatmap's weight on it -- moves, while
-  the vehicle stays where it is. This is what catches the *confident* gross errors the
-  mass alone misses.
+- **consistency**: the same network on other *views* of the image (:func:`views`: the
+  image translated by half the stem stride right, down, and both, edges replicated, and
+  mirrored left to right), each view's estimate mapped back to the image
+  (:func:`unview`): ``d_v = |p_hat(x) - T_v^-1 p_hat(T_v x)|``. A translated image falls
+  on other patches of the stride-4 grid, a mirrored one on mirrored patches, so a mistake
+  that hangs on one alignment of the pixels -- a lane-mark dash taken for the white roof
+  square, with all the heatmap's weight on it -- moves, while the vehicle stays where it
+  is. This is what catches the *confident* gross errors the mass alone misses.
 
-:func:`combine` gives ``confidence = mass * exp(-d / CONSISTENCY_PX)``. Heads without a
-spatial distribution (``regress``) have mass 1.
+:func:`combine` gives ``confidence = mass * mean_v exp(-d_v / CONSISTENCY_PX)``: a view
+that loses the vehicle on its own (each view alone is a weaker estimator than the image
+as the camera took it) lowers the confidence by a quarter at most, while a mistake of the
+first view that every view sees through lowers it to the mass times ~0. Heads without a
+spatial distribution (``regress``) have mass 1. The views, :data:`CONSISTENCY_PX` and the
+default ``perception.reject_below`` were chosen on 20,000 calibration images and
+reported on 20,000 others (benchmarks/bench_confidence.py).
 """
 
 from __future__ import annotations
@@ -26,13 +32,14 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["mass", "peak_mass", "window_mass", "shifted", "combine", "view_shift", "RADIUS_PX", "CONSISTENCY_PX"]
+__all__ = ["mass", "peak_mass", "window_mass", "views", "translate", "view_images", "unview", "combine",
+           "RADIUS_PX", "CONSISTENCY_PX"]
 
 RADIUS_PX = 2.0
 """Radius (input pixels) around the estimate within which the soft-argmax weight counts as agreeing."""
 
-CONSISTENCY_PX = 1.0
-"""Disagreement between the two views (px) that divides the confidence by e."""
+CONSISTENCY_PX = 2.0
+"""Disagreement between a view and the image (px) that divides that view's agreement by e."""
 
 
 def peak_mass(out: dict, radius: float = RADIUS_PX) -> torch.Tensor:
@@ -53,27 +60,50 @@ def mass(out: dict) -> torch.Tensor:
     return window_mass(out) if "near" in out else peak_mass(out)
 
 
-def view_shift(arch) -> int:
-    """The second view's shift in pixels (both axes): half the stem's stride, at least 1."""
-    return max(1, int(arch.stem_stride) // 2)
+def views(arch) -> tuple[tuple[int, int, bool], ...]:
+    """The second views ``(dx, dy, mirrored)``: translations by ``h`` = half the stem stride
+    (at least 1) right, down and both, and the left-right mirror image."""
+    h = max(1, int(arch.stem_stride) // 2)
+    return ((h, 0, False), (0, h, False), (h, h, False), (0, 0, True))
 
 
-def shifted(images: np.ndarray, s: int) -> np.ndarray:
-    """uint8 ``(N, H, W, 3)`` moved ``s`` px right and down (content at ``(u, v)`` now at ``(u + s, v + s)``).
+def translate(images: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    """uint8 ``(N, H, W, 3)`` with the content at ``(u, v)`` moved to ``(u + dx, v + dy)``, ``dx, dy >= 0``.
 
-    The ``s`` new rows and columns repeat the first ones (edge replication, as a camera
-    panned by ``s`` pixels would show nearly the same ground there).
+    The new rows and columns repeat the first ones (edge replication, as a camera panned
+    by a few pixels would show nearly the same ground there).
     """
     x = np.asarray(images)
-    out = np.empty_like(x)
-    out[:, s:, s:] = x[:, :-s, :-s]
-    out[:, :s, s:] = x[:, :1, :-s]
-    out[:, s:, :s] = x[:, :-s, :1]
-    out[:, :s, :s] = x[:, :1, :1]
-    return out
+    h, w = x.shape[1:3]
+    rows = np.maximum(np.arange(h) - dy, 0)
+    cols = np.maximum(np.arange(w) - dx, 0)
+    return np.ascontiguousarray(x[:, rows][:, :, cols])
 
 
-def combine(out: dict, out_shifted: dict, s: int) -> torch.Tensor:
-    """``(N,)`` confidence ``mass * exp(-d / CONSISTENCY_PX)`` of the first view (module docstring)."""
-    d = torch.linalg.norm(out["pixel"].double() - (out_shifted["pixel"].double() - s), dim=-1)
-    return (mass(out).double() * torch.exp(-d / CONSISTENCY_PX)).clamp(0.0, 1.0)
+def view_images(images: np.ndarray, spec) -> np.ndarray:
+    """The views of ``spec`` stacked view-major: ``(len(spec) * N, H, W, 3)``, one forward pass for all."""
+    out = []
+    for dx, dy, mirrored in spec:
+        v = translate(images, dx, dy) if dx or dy else np.asarray(images)
+        out.append(v[:, :, ::-1] if mirrored else v)
+    return np.ascontiguousarray(np.concatenate(out))
+
+
+def unview(pixel: torch.Tensor, spec, width: int) -> torch.Tensor:
+    """``(V, N, 2)``: each view's estimates ``(V * N, 2)`` mapped back to the original image's pixels."""
+    p = pixel.double().reshape(len(spec), -1, 2).clone()
+    for i, (dx, dy, mirrored) in enumerate(spec):
+        if mirrored:  # u -> W - 1 - u (pixel centres are integers), undone before the translation
+            p[i, :, 0] = (width - 1) - p[i, :, 0]
+        p[i, :, 0] -= dx
+        p[i, :, 1] -= dy
+    return p
+
+
+def combine(out: dict, back: torch.Tensor) -> torch.Tensor:
+    """``(N,)`` confidence ``mass * mean_v exp(-d_v / CONSISTENCY_PX)`` of the image (module docstring).
+
+    ``back`` ``(V, N, 2)``: the views' estimates in the image's pixels (:func:`unview`).
+    """
+    d = torch.linalg.norm(out["pixel"].double().unsqueeze(0) - back.to(out["pixel"].device), dim=-1)  # (V, N)
+    return (mass(out).double() * torch.exp(-d / CONSISTENCY_PX).mean(0)).clamp(0.0, 1.0)

@@ -155,8 +155,9 @@ class NetworkEstimator:
     (``batch_size`` images per forward pass) under ``torch.inference_mode``;
     ``estimate_with_confidence(images) -> (positions (N, 2), confidence (N,))`` adds how far
     to trust each estimate, in [0, 1] (:mod:`percopt_cli.perception.confidence`: the
-    heatmap's mass at the estimate and the agreement with a second, shifted view, so it
-    costs a second forward pass; the closed loop holds its step when it is below
+    heatmap's mass at the estimate and the agreement with four other views of the image
+    -- three translations and a mirror image --, so it costs a second forward pass on four
+    times the images; the closed loop holds its step when it is below
     ``perception.reject_below``). Load with
     :meth:`load`; ``metrics`` and ``eps_hat`` are those stored in ``model.json``. Every
     forward pass goes through :meth:`forward`, which runs the inference backend
@@ -251,7 +252,7 @@ class NetworkEstimator:
     def _run(self, images: np.ndarray, with_confidence: bool) -> tuple[np.ndarray, np.ndarray | None]:
         import torch
 
-        from percopt_cli.perception.confidence import combine, shifted, view_shift
+        from percopt_cli.perception.confidence import combine, unview, view_images, views
 
         n = images.shape[0]
         pixels = np.empty((n, 2), dtype=np.float64)
@@ -270,9 +271,10 @@ class NetworkEstimator:
                     out = self.forward(chunk)
                     k = out["pixel"].shape[0]
                     pixels[i:i + k] = out["pixel"].double().cpu().numpy()
-                    if conf is not None:  # the second view (confidence.py): the image shifted by s px
-                        s = view_shift(self.model.arch)
-                        conf[i:i + k] = combine(out, self.forward(shifted(chunk, s)), s).cpu().numpy()
+                    if conf is not None:  # the other views (confidence.py), all in one forward pass
+                        spec = views(self.model.arch)
+                        back = unview(self.forward(view_images(chunk, spec))["pixel"], spec, chunk.shape[2])
+                        conf[i:i + k] = combine(out, back).cpu().numpy()
         finally:
             if single:
                 torch.set_num_threads(threads)
