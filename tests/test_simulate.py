@@ -226,7 +226,8 @@ def test_low_confidence_holds_the_step_and_counts_it_apart_from_faults():
     assert not np.array_equal(tr.u[1, 2::3], tr.u[1, 1:-1:3])  # and the loop moves otherwise
     np.testing.assert_allclose(tr.confidence[1, ::3], 0.1)
     # Without the threshold the same estimator is acted on: the wild estimate is outside F_k (faults).
-    free = simulate(load_config(None, ["simulation.horizon=30"]), _Doubtful(), episodes=3, keep_dense=False)
+    free = simulate(load_config(None, ["simulation.horizon=30", "perception.reject_below=0"]), _Doubtful(), episodes=3,
+                    keep_dense=False)
     assert not free.held.any() and free.fault[1, ::3].all()
     s = summarize(RunResult(tr, tr, {}, 0))
     ep = s["loops"]["perception"]["episodes"][1]
