@@ -284,9 +284,10 @@ def _print(record: dict, sets, model_dir, out, written: list[str]) -> None:
             console.print("  the model's eps_hat covers: " + "; ".join(
                 f"delta {k}: {v:.4%}" for k, v in cov.items() if v is not None), highlight=False)
         at = s.summary["confidence"]["at_reject_below"]
+        kept = (f"accepted max {at['max_px']:.3f} px, p99.9 {at['p99.9_px']:.3f} px, "
+                f"{at['accepted_over_2px']} accepted > 2 px" if at["accepted"] else "none accepted")
         console.print(f"  confidence >= {s.summary['confidence']['reject_below']:g}: {at['rejected_share']:.2%} held; "
-                      f"accepted max {at['max_px']:.3f} px, p99.9 {at['p99.9_px']:.3f} px, "
-                      f"{at['accepted_over_2px']} accepted > 2 px", highlight=False)
+                      + kept, highlight=False)
     if "comparison" in record:
         _print_metrics("errors", record["metrics"])
         for line in format_table(record["comparison"]):

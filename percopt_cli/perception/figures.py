@@ -94,6 +94,8 @@ def tradeoff_figure(path, sets: list, reject_below: float) -> None:
         ax.plot(x, [r["max_px"] for r in rows], "-o", color=col, markersize=3, label=f"{s.name}: max accepted")
         ax.plot(x, [r["p99.9_px"] for r in rows], "--", color=col, label=f"{s.name}: p99.9 accepted")
         at = s.summary["confidence"]["at_reject_below"]
+        if not at["accepted"]:  # every image held: no accepted error to mark
+            continue
         ax.plot([max(at["rejected_share"], 1e-5) * 100], [at["max_px"]], "*", color=col, markersize=12,
                 label=f"reject_below {reject_below:g}: {at['rejected_share']:.2%} held, max {at['max_px']:.2f} px")
     ax.set_xscale("log")
