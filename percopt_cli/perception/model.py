@@ -245,10 +245,12 @@ class HeatmapHead(nn.Module):
         nn.init.zeros_(self.conv.bias)
         self.register_buffer("centres", _feature_centres(arch), persistent=False)
         n = arch.image_size // arch.stride
-        grid = torch.stack(torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij"), -1).reshape(-1, 2)
-        self.register_buffer("grid", grid, persistent=False)  # (h*w, 2) row, column of each location
+        grid = torch.stack(torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij"), -1).reshape(-1, 2)  # row, column
         self.stride = float(arch.stride)
         self.window = int(arch.window)
+        if self.window:  # neighbours[k, l]: location l lies in the window around location k (one gather per image)
+            near = (grid.unsqueeze(0) - grid.unsqueeze(1)).abs().amax(-1) <= self.window
+            self.register_buffer("neighbours", near, persistent=False)  # (h*w, h*w) bool
 
     def forward(self, f: torch.Tensor) -> dict[str, torch.Tensor]:
         out = self.conv(f).flatten(2)  # (N, 3, h*w)
@@ -259,8 +261,7 @@ class HeatmapHead(nn.Module):
         # heatmap loss (train.heatmap_loss); unused outputs cost nothing
         res = {"prob": p, "loc": loc, "logits": h}
         if self.window:
-            peak = self.grid[h.argmax(dim=-1)]  # (N, 2)
-            near = (self.grid.unsqueeze(0) - peak.unsqueeze(1)).abs().amax(-1) <= self.window  # (N, h*w)
+            near = self.neighbours[h.argmax(dim=-1)]  # (N, h*w): the window around the peak
             w = torch.softmax(h.masked_fill(~near, float("-inf")), dim=-1)
             res["near"] = near
         else:
