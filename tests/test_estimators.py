@@ -139,8 +139,39 @@ def test_estimate_with_confidence_keeps_the_estimate_and_adds_mass_times_consist
     d = torch.linalg.norm(out["loc"] - out["pixel"][:, None], dim=-1)
     mass = (out["prob"] * (d <= RADIUS_PX)).sum(-1).double().numpy()
     agree = _manual_agreement(model, images, out["pixel"].double().numpy())
+    assert (mass < 0.996).all()  # an untrained network: every image's mass is doubtful, every image gets its views
     np.testing.assert_allclose(conf, mass * agree, rtol=2e-5, atol=1e-8)  # batches of 7 (x4 views) vs 20
     assert conf.std() > 0  # it depends on the image
+
+
+def test_the_views_run_only_where_the_mass_is_below_view_below_mass(tmp_path, monkeypatch):
+    from percopt_cli.perception import confidence as confidence_module
+
+    cfg = load_config(None, ["camera.size=32"])
+    model = _model_dir(tmp_path, cfg)
+    est = NetworkEstimator.load(tmp_path, cfg, backend="eager")
+    images = np.random.default_rng(5).integers(0, 256, (24, 32, 32, 3), dtype=np.uint8)
+    with torch.no_grad():
+        out = model(torch.from_numpy(images))
+    d = torch.linalg.norm(out["loc"] - out["pixel"][:, None], dim=-1)
+    mass = (out["prob"] * (d <= confidence_module.RADIUS_PX)).sum(-1).double().numpy()
+    # a threshold between the images' masses: the upper half is trusted on its mass alone
+    thr = float(np.median(mass))
+    monkeypatch.setattr(confidence_module, "VIEW_BELOW_MASS", thr)
+    seen = []
+    forward = est.forward
+    monkeypatch.setattr(est, "forward", lambda x: seen.append(x.shape[0]) or forward(x))
+    _, conf = est.estimate_with_confidence(images)
+    doubt = mass < thr
+    assert 0 < doubt.sum() < 24
+    assert seen == [24, 4 * int(doubt.sum())]  # the image pass, then the views of the doubtful ones only
+    agree = _manual_agreement(model, images, out["pixel"].double().numpy())
+    np.testing.assert_allclose(conf, np.where(doubt, mass * agree, mass), rtol=2e-5, atol=1e-8)
+    monkeypatch.setattr(confidence_module, "VIEW_BELOW_MASS", 0.0)  # no image doubtful: no second pass
+    seen.clear()
+    _, conf = est.estimate_with_confidence(images)
+    assert seen == [24]
+    np.testing.assert_allclose(conf, mass, rtol=2e-5, atol=1e-8)
 
 
 def test_the_views_move_and_mirror_the_content_and_map_estimates_back():

@@ -18,6 +18,13 @@ Two signals, measured on fresh images (docs/perception.md, "Confidence"):
   square, with all the heatmap's weight on it -- moves, while the vehicle stays where it
   is. This is what catches the *confident* gross errors the mass alone misses.
 
+The views cost forward passes, so they are consulted only where the mass leaves doubt:
+below :data:`VIEW_BELOW_MASS` (about a fifth of fresh default-scene images). Every
+confident mistake measured had a mass below it, although the mass alone cannot tell them
+from the correct estimates around it (docs/perception.md, "Confidence").
+:func:`confidence` is that rule: ``mass`` where ``mass >= VIEW_BELOW_MASS``, else
+:func:`combine`. The decision is per image, so the result does not depend on the batch.
+
 :func:`combine` gives ``confidence = mass * mean_v exp(-d_v / CONSISTENCY_PX)``: a view
 that loses the vehicle on its own (each view alone is a weaker estimator than the image
 as the camera took it) lowers the confidence by a quarter at most, while a mistake of the
@@ -33,13 +40,17 @@ import numpy as np
 import torch
 
 __all__ = ["mass", "peak_mass", "window_mass", "views", "translate", "view_images", "unview", "combine",
-           "RADIUS_PX", "CONSISTENCY_PX"]
+           "confidence", "RADIUS_PX", "CONSISTENCY_PX", "VIEW_BELOW_MASS"]
 
 RADIUS_PX = 2.0
 """Radius (input pixels) around the estimate within which the soft-argmax weight counts as agreeing."""
 
 CONSISTENCY_PX = 2.0
 """Disagreement between a view and the image (px) that divides that view's agreement by e."""
+
+VIEW_BELOW_MASS = 0.996
+"""The views run only for images whose mass is below this (the calibration set's 20 % quantile
+of the mass: there the cascade rejects exactly what the views on every image reject)."""
 
 
 def peak_mass(out: dict, radius: float = RADIUS_PX) -> torch.Tensor:
@@ -107,3 +118,21 @@ def combine(out: dict, back: torch.Tensor) -> torch.Tensor:
     """
     d = torch.linalg.norm(out["pixel"].double().unsqueeze(0) - back.to(out["pixel"].device), dim=-1)  # (V, N)
     return (mass(out).double() * torch.exp(-d / CONSISTENCY_PX).mean(0)).clamp(0.0, 1.0)
+
+
+def confidence(out: dict, images: np.ndarray, forward, arch) -> torch.Tensor:
+    """``(N,)`` confidence of the estimates ``out`` of ``images``: the mass, and :func:`combine` where it is doubtful.
+
+    ``forward(images) -> dict`` is the network's forward pass; it runs once, on the views
+    (:func:`view_images`) of the images whose mass is below :data:`VIEW_BELOW_MASS`, and not
+    at all when there are none.
+    """
+    m = mass(out).double()
+    conf = m.clone()
+    doubt = torch.nonzero(m < VIEW_BELOW_MASS).squeeze(1)
+    if doubt.numel():
+        spec = views(arch)
+        idx = doubt.cpu().numpy()
+        back = unview(forward(view_images(images[idx], spec))["pixel"], spec, images.shape[2])
+        conf[doubt] = combine({k: v[doubt] for k, v in out.items()}, back)
+    return conf

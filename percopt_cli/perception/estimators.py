@@ -155,9 +155,11 @@ class NetworkEstimator:
     (``batch_size`` images per forward pass) under ``torch.inference_mode``;
     ``estimate_with_confidence(images) -> (positions (N, 2), confidence (N,))`` adds how far
     to trust each estimate, in [0, 1] (:mod:`percopt_cli.perception.confidence`: the
-    heatmap's mass at the estimate and the agreement with four other views of the image
-    -- three translations and a mirror image --, so it costs a second forward pass on four
-    times the images; the closed loop holds its step when it is below
+    heatmap's mass at the estimate and, where that mass is below
+    :data:`~percopt_cli.perception.confidence.VIEW_BELOW_MASS` (about a fifth of the images),
+    the agreement with four other views of the image -- three translations and a mirror
+    image --, so it costs a second forward pass on four times those images; the closed loop
+    holds its step when it is below
     ``perception.reject_below``). Load with
     :meth:`load`; ``metrics`` and ``eps_hat`` are those stored in ``model.json``. Every
     forward pass goes through :meth:`forward`, which runs the inference backend
@@ -252,7 +254,7 @@ class NetworkEstimator:
     def _run(self, images: np.ndarray, with_confidence: bool) -> tuple[np.ndarray, np.ndarray | None]:
         import torch
 
-        from percopt_cli.perception.confidence import combine, unview, view_images, views
+        from percopt_cli.perception.confidence import confidence
 
         n = images.shape[0]
         pixels = np.empty((n, 2), dtype=np.float64)
@@ -271,10 +273,8 @@ class NetworkEstimator:
                     out = self.forward(chunk)
                     k = out["pixel"].shape[0]
                     pixels[i:i + k] = out["pixel"].double().cpu().numpy()
-                    if conf is not None:  # the other views (confidence.py), all in one forward pass
-                        spec = views(self.model.arch)
-                        back = unview(self.forward(view_images(chunk, spec))["pixel"], spec, chunk.shape[2])
-                        conf[i:i + k] = combine(out, back).cpu().numpy()
+                    if conf is not None:  # the mass, and the other views where it is doubtful (confidence.py)
+                        conf[i:i + k] = confidence(out, chunk, self.forward, self.model.arch).cpu().numpy()
         finally:
             if single:
                 torch.set_num_threads(threads)
