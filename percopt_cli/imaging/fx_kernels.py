@@ -84,7 +84,10 @@ def _stamp3(im, row0, col0, a3, e3, has_extra, colour, diff, lo, hi, ta, te, col
     border is first re-read from the moved origin into the work arrays ``ta, te`` (zeros
     outside). ``col3, d3`` are work arrays for the colour patterns (all at least ``3 P`` wide).
 
-    Each kernel calls it once (one inlined copy per kernel: every copy is compile time).
+    Every call is an inlined copy, and every copy is compile time: ``marked_vehicle`` calls
+    it once, ``red_objects`` twice (a red car, one colour, with ``has_extra`` a constant
+    False; roofs and dark cars with True): one call with ``has_extra`` decided at run time
+    measured 12 % slower for the hard preset's red objects (benchmarks/bench_kernels.py).
     The two :func:`_rows3` calls stay: one call on either window (a view chosen at run
     time) measured 7% slower for ``red_objects``.
     """
@@ -176,9 +179,13 @@ def red_objects(images, img, kind, row0, col0, ai, colour, diff, cars, roofs, ri
                              roofs.shape[1] if kind[j + 1] == 1 else cars.shape[1])
         b = ai[j]
         kd = kind[j]
-        a3 = roofs[b] if kd == 1 else cars[b]  # the body: a roof or a car
-        e3 = ridges[b] if kd == 1 else brakes[b]  # the second colour's coverage (none for a red car)
-        _stamp3(images[img[j]], row0[j], col0[j], a3, e3, kd != 0, colour[j], diff[j], lo, hi, ta, te, col3, d3)
+        if kd == 0:  # a red car: one colour (its own copy of the blend, without the second colour's term)
+            _stamp3(images[img[j]], row0[j], col0[j], cars[b], cars[b], False, colour[j], diff[j], lo, hi,
+                    ta, te, col3, d3)
+        else:  # a roof with its ridge, or a dark car with its brake lights
+            a3 = roofs[b] if kd == 1 else cars[b]
+            e3 = ridges[b] if kd == 1 else brakes[b]
+            _stamp3(images[img[j]], row0[j], col0[j], a3, e3, True, colour[j], diff[j], lo, hi, ta, te, col3, d3)
 
 
 @njit(cache=True, nogil=True, inline="always")
