@@ -164,7 +164,8 @@ def test_an_interrupted_write_leaves_nothing_that_looks_complete(tmp_path):
         deadline = time.time() + 60
         while time.time() < deadline and not any(PARTIAL_TAG in p.name and any(p.iterdir()) for p in tmp_path.iterdir()):
             time.sleep(0.02)
-        time.sleep(0.2)
+        # killed as soon as the first file is there: the whole job takes about a second, and
+        # any wait here lets a fast machine finish it first (a CI run did, once, with 0.2 s)
         os.kill(proc.pid, sig)
         proc.wait(timeout=60)
         assert proc.returncode != 0
