@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -155,20 +156,38 @@ def test_corruption_and_missing_files_are_data_errors(tiny_dataset, tmp_path):
         open_dataset(tmp_path / "nope")
 
 
+def _interrupted(cmd, folder, out, sig, attempts=5):
+    """Run ``cmd`` and send ``sig`` as soon as its partial output has a file; the process, once it ended.
+
+    The whole job takes about a second, so on a busy machine (the suite runs two files at
+    once) the poll can miss the partial folder and the job finish first: such an attempt
+    is not an interruption, its output is removed and the job is run again.
+    """
+    for _ in range(attempts):
+        # (Ctrl-C's default disposition in the child, as in a terminal: a SIGINT ignored by
+        # whatever runs the tests would be inherited through exec, and Python keeps it ignored)
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        deadline = time.time() + 60
+        while (time.time() < deadline and proc.poll() is None
+               and not any(PARTIAL_TAG in p.name and any(p.iterdir()) for p in folder.iterdir())):
+            time.sleep(0.02)
+        if proc.poll() is None:
+            os.kill(proc.pid, sig)
+            proc.wait(timeout=60)
+            return proc
+        proc.stderr.close()
+        shutil.rmtree(out, ignore_errors=True)  # finished before the signal: not an interruption
+    raise AssertionError(f"gen-data finished before it could be interrupted, {attempts} times")
+
+
 def test_an_interrupted_write_leaves_nothing_that_looks_complete(tmp_path):
     out = tmp_path / "data"
     cmd = [sys.executable, "-m", "percopt_cli", "gen-data", str(ROOT / "configs" / "roundabout.yaml"),
            "--out", str(out), "--n", "60000", "--workers", "2"]
     for sig in (signal.SIGINT, signal.SIGKILL):
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        deadline = time.time() + 60
-        while time.time() < deadline and not any(PARTIAL_TAG in p.name and any(p.iterdir()) for p in tmp_path.iterdir()):
-            time.sleep(0.02)
-        # killed as soon as the first file is there: the whole job takes about a second, and
-        # any wait here lets a fast machine finish it first (a CI run did, once, with 0.2 s)
-        os.kill(proc.pid, sig)
-        proc.wait(timeout=60)
-        assert proc.returncode != 0
+        proc = _interrupted(cmd, tmp_path, out, sig)
+        assert proc.returncode != 0, f"signal {sig!r}: exit 0 after it; stderr: {proc.stderr.read()[-2000:]!r}"
         assert not out.exists()
         # SIGKILL cannot clean up: what is left is named partial and has no manifest, and the
         # killed writer's lock file (unlocked: the next writer takes it over; tests/test_locks.py)
