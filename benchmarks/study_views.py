@@ -31,14 +31,6 @@ SHIFTS = [(dx, dy) for dy in range(4) for dx in range(4)]  # (0, 0) first: the i
 FLIPS = ["hflip", "vflip", "transpose"]
 
 
-def translate(images: np.ndarray, dx: int, dy: int) -> np.ndarray:
-    """Content at (u, v) moved to (u + dx, v + dy), edges replicated."""
-    h, w = images.shape[1:3]
-    iy = np.clip(np.arange(h) - dy, 0, h - 1)
-    ix = np.clip(np.arange(w) - dx, 0, w - 1)
-    return np.ascontiguousarray(images[:, iy][:, :, ix])
-
-
 def flip(images: np.ndarray, kind: str) -> np.ndarray:
     if kind == "hflip":
         return np.ascontiguousarray(images[:, :, ::-1])
@@ -62,16 +54,17 @@ def stats(out: dict) -> dict:
     """Heatmap statistics of one view (before mapping back)."""
     import torch
 
+    from percopt_cli.perception.confidence import peak_mass, window_mass
+
     p = out["prob"].double()
     logits = out["logits"].double()
     top2 = torch.topk(logits, 2, dim=-1).values
     ent = -(p * torch.log(p.clamp_min(1e-30))).sum(-1)
-    near = out.get("near")
-    wmass = (p * near).sum(-1) if near is not None else torch.ones_like(ent)
+    wmass = window_mass(out).double() if "near" in out else torch.ones_like(ent)
+    pmass2 = peak_mass(out).double()  # within RADIUS_PX = 2 px of the estimate
     loc = out["loc"].double()
     pix = out["pixel"].double()
     d2 = ((loc - pix.unsqueeze(1)) ** 2).sum(-1)
-    pmass2 = (p * (d2 <= 4.0)).sum(-1)
     far = (p * (d2 > 64.0)).sum(-1)  # mass more than 8 px from the estimate (a second mode)
     var = (p * d2).sum(-1)  # weighted spread about the estimate, px^2
     return {"wmass": wmass, "pmass2": pmass2, "pmax": p.max(-1).values, "gap": top2[:, 0] - top2[:, 1],
@@ -92,6 +85,7 @@ def main(argv=None) -> int:
     import torch
 
     from percopt_cli.core.config import load_config
+    from percopt_cli.perception.confidence import translate
     from percopt_cli.perception.estimators import NetworkEstimator
     from percopt_cli.perception.sources import KEY_EVAL, Sampler, stream
 

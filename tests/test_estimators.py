@@ -164,7 +164,9 @@ def test_the_views_run_only_where_the_mass_is_below_view_below_mass(tmp_path, mo
     _, conf = est.estimate_with_confidence(images)
     doubt = mass < thr
     assert 0 < doubt.sum() < 24
-    assert seen == [24, 4 * int(doubt.sum())]  # the image pass, then the views of the doubtful ones only
+    # the image pass, then the views of the doubtful ones only, in passes of at most the batch
+    assert seen[0] == 24 and sum(seen[1:]) == 4 * int(doubt.sum()) and max(seen[1:]) <= 24
+    assert len(seen) == 1 + -(-4 * int(doubt.sum()) // 24)
     agree = _manual_agreement(model, images, out["pixel"].double().numpy())
     np.testing.assert_allclose(conf, np.where(doubt, mass * agree, mass), rtol=2e-5, atol=1e-8)
     monkeypatch.setattr(confidence_module, "VIEW_BELOW_MASS", 0.0)  # no image doubtful: no second pass

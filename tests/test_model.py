@@ -68,51 +68,32 @@ def test_feature_centres_are_the_receptive_field_centres(stem, stride, depth):
     np.testing.assert_allclose(centres[i * n + j], centroid, atol=1e-4)
 
 
-def test_heatmap_head_is_the_soft_argmax_with_offsets():
-    arch = Architecture(head="heatmap", width=8, depth=(1,), stem="patch", stem_stride=4, image_size=32)
-    model = build_model(arch, seed=3)
-    head = model.head
-    torch.manual_seed(0)
-    with torch.no_grad():
-        head.conv.weight.normal_()
-        head.conv.bias.normal_()
-    f = torch.randn(5, 8, 8, 8)
-    got = head(f)["pixel"].detach().numpy()
-    # Independent computation in numpy.
-    w = head.conv.weight.detach().numpy()[:, :, 0, 0]
-    b = head.conv.bias.detach().numpy()
-    out = np.einsum("oc,nchw->nohw", w, f.numpy()) + b[None, :, None, None]
-    logits = out[:, 0].reshape(5, -1)
-    p = np.exp(logits - logits.max(1, keepdims=True))
-    p /= p.sum(1, keepdims=True)
-    j = np.arange(8) * 4 + 1.5
-    uu, vv = np.meshgrid(j, j)
-    loc_u = uu.ravel()[None] + 4 * out[:, 1].reshape(5, -1)
-    loc_v = vv.ravel()[None] + 4 * out[:, 2].reshape(5, -1)
-    want = np.stack([(p * loc_u).sum(1), (p * loc_v).sum(1)], -1)
-    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
-
-
-@pytest.mark.parametrize("window", [1, 2])
-def test_windowed_heatmap_head_sums_over_the_window_around_the_peak(window):
+@pytest.mark.parametrize("window", [0, 1, 2])
+def test_heatmap_head_is_the_soft_argmax_with_offsets_over_its_window(window):
     arch = Architecture(head="heatmap", width=8, depth=(1,), stem="patch", stem_stride=4, image_size=32, window=window)
     head = build_model(arch, seed=3).head
-    torch.manual_seed(1)
+    torch.manual_seed(window)
     with torch.no_grad():
         head.conv.weight.normal_()
         head.conv.bias.normal_()
     f = torch.randn(6, 8, 8, 8)
     res = head(f)
-    # Independent computation in numpy: the window is the Chebyshev ball of radius ``window``
-    # around the arg-max cell (clipped at the map's edge), the softmax renormalized there.
+    # Independent computation in numpy: the softmax over the 8 x 8 map (window 0) or over the
+    # Chebyshev ball of radius ``window`` around the arg-max cell (clipped at the map's edge),
+    # renormalized there, weighting the located points c + 4 o.
     w = head.conv.weight.detach().numpy()[:, :, 0, 0]
     b = head.conv.bias.detach().numpy()
     out = np.einsum("oc,nchw->nohw", w, f.numpy().astype(np.float64)) + b[None, :, None, None]
     logits = out[:, 0].reshape(6, -1)
-    rows, cols = np.divmod(np.arange(64), 8)
-    pr, pc = np.divmod(logits.argmax(1), 8)
-    near = (np.abs(rows[None] - pr[:, None]) <= window) & (np.abs(cols[None] - pc[:, None]) <= window)
-    np.testing.assert_array_equal(res["near"].numpy(), near)
+    near = np.ones_like(logits, dtype=bool)
+    if window:
+        rows, cols = np.divmod(np.arange(64), 8)
+        pr, pc = np.divmod(logits.argmax(1), 8)
+        near = (np.abs(rows[None] - pr[:, None]) <= window) & (np.abs(cols[None] - pc[:, None]) <= window)
+        assert not near.all()
+        np.testing.assert_array_equal(res["near"].numpy(), near)
+    else:
+        assert "near" not in res
     p = np.where(near, np.exp(logits - logits.max(1, keepdims=True)), 0.0)
     p /= p.sum(1, keepdims=True)
     j = np.arange(8) * 4 + 1.5

@@ -622,7 +622,7 @@ class PerceptionConfig(Section):
         0.47, ge=0, le=1,
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
         "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
-        "holds 0.75 % of the default scene's images (docs/perception.md, Confidence).",
+        "holds 0.5-0.75 % of the default scene's images (docs/perception.md, Confidence).",
     )
     device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="network: inference device.")
     backend: Literal["auto", "eager", "channels_last", "jit", "onnx", "int8", "bf16"] = Field(

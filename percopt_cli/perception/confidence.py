@@ -123,16 +123,18 @@ def combine(out: dict, back: torch.Tensor) -> torch.Tensor:
 def confidence(out: dict, images: np.ndarray, forward, arch) -> torch.Tensor:
     """``(N,)`` confidence of the estimates ``out`` of ``images``: the mass, and :func:`combine` where it is doubtful.
 
-    ``forward(images) -> dict`` is the network's forward pass; it runs once, on the views
-    (:func:`view_images`) of the images whose mass is below :data:`VIEW_BELOW_MASS`, and not
-    at all when there are none.
+    ``forward(images) -> dict`` is the network's forward pass; it runs on the views
+    (:func:`view_images`) of the images whose mass is below :data:`VIEW_BELOW_MASS`, in
+    passes of at most ``len(images)`` images (the caller's batch: so the memory of a pass is
+    what the caller planned for), and not at all when there are none.
     """
     m = mass(out).double()
     conf = m.clone()
     doubt = torch.nonzero(m < VIEW_BELOW_MASS).squeeze(1)
     if doubt.numel():
         spec = views(arch)
-        idx = doubt.cpu().numpy()
-        back = unview(forward(view_images(images[idx], spec))["pixel"], spec, images.shape[2])
-        conf[doubt] = combine({k: v[doubt] for k, v in out.items()}, back)
+        v = view_images(images[doubt.cpu().numpy()], spec)
+        step = images.shape[0]
+        pixel = torch.cat([forward(v[i:i + step])["pixel"] for i in range(0, v.shape[0], step)])
+        conf[doubt] = combine({k: t[doubt] for k, t in out.items()}, unview(pixel, spec, images.shape[2]))
     return conf
