@@ -16,6 +16,12 @@ layout of before the subpackages is understood too), ROOT's tree and this one ar
 measured alternately, ``--runs`` times each, and the medians are printed side by side.
 One process per measurement, not one process for both: a cold compile can only be
 measured in a process that has not compiled yet.
+
+Then the first use as a user meets it: ``python -m percopt_cli.imaging.warm`` (what ``make
+install`` runs) with an empty cache, the whole command's wall time and CPU time (its worker
+processes included), once in one process (``PERCOPT_THREADS=1``) and once in as many
+processes as the machine has cores, alternately, ``--runs`` times each (trees that have the
+command only).
 """
 
 from __future__ import annotations
@@ -23,10 +29,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -88,6 +96,23 @@ def cold_and_warm(root: Path, presets: str) -> tuple[dict, dict]:
     return cold, warm
 
 
+def command(root: Path, threads: int) -> dict:
+    """``python -m percopt_cli.imaging.warm`` at ``root`` with an empty cache: wall and CPU seconds (children included)."""
+    with tempfile.TemporaryDirectory(prefix="numba-cache-") as tmp:
+        env = dict(os.environ, NUMBA_CACHE_DIR=tmp, PYTHONPATH=str(root), OPENBLAS_NUM_THREADS="1",
+                   PERCOPT_THREADS=str(threads))
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t0 = time.perf_counter()
+        res = subprocess.run([sys.executable, "-m", "percopt_cli.imaging.warm"], cwd=root, env=env,
+                             capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if res.returncode != 0:
+        raise SystemExit(f"{root}: the warm-up failed:\n{res.stderr[-3000:]}")
+    cpu = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
+    return {"wall": wall, "cpu": cpu, "said": res.stdout.strip().splitlines()[-1]}
+
+
 def summary(runs: list[tuple[dict, dict]], presets: list[str]) -> dict[str, float]:
     """Medians over the runs: per preset cold cpu / wall, totals, warm total, specializations."""
     out: dict[str, float] = {}
@@ -109,7 +134,11 @@ def main() -> None:
     args = ap.parse_args()
     presets = args.presets.split(",")
     trees = {"this tree": ROOT} | ({"base": args.base.resolve()} if args.base else {})
-    print(f"load average at the start: {os.getloadavg()[0]:.2f}")
+    sys.path.insert(0, str(ROOT))
+    from percopt_cli.core.machine import cpu_model
+
+    ncores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    print(f"CPU: {cpu_model()}, {ncores} cores; load average at the start: {os.getloadavg()[0]:.2f}")
     runs: dict[str, list] = {k: [] for k in trees}
     for i in range(args.runs):
         for name, root in (reversed(trees.items()) if i % 2 else trees.items()):
@@ -127,6 +156,19 @@ def main() -> None:
     print(f"  {'':28s}" + "".join(f"{n:>14s}" for n in names))
     for key in table[names[0]]:
         print(f"  {key:28s}" + "".join(f"{table[n][key]:14.2f}" for n in names))
+    if (ROOT / "percopt_cli" / "imaging" / "warm.py").is_file():
+        print("\n`python -m percopt_cli.imaging.warm`, empty cache, whole command (CPU includes its workers):")
+        cmd: dict[int, list[dict]] = {1: [], ncores: []}
+        for i in range(args.runs):
+            for threads in (list(cmd) if i % 2 == 0 else list(cmd)[::-1]):
+                cmd[threads].append(command(ROOT, threads))
+                r = cmd[threads][-1]
+                print(f"  run {i + 1}, {threads} process(es): {r['wall']:.1f} s wall, {r['cpu']:.1f} s cpu; "
+                      f"load {os.getloadavg()[0]:.2f}", flush=True)
+        for threads, rs in cmd.items():
+            print(f"  {threads} process(es): median {statistics.median(r['wall'] for r in rs):.1f} s wall, "
+                  f"{statistics.median(r['cpu'] for r in rs):.1f} s cpu")
+        print(f"  ({rs[-1]['said']})")
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")
 
 

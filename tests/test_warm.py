@@ -58,18 +58,111 @@ def test_prepare_leaves_what_the_renderer_draws_unchanged():
     assert np.array_equal(a.render(states, np.random.default_rng(9)), b.render(states, np.random.default_rng(9)))
 
 
+def test_jobs_of_finds_the_kernels_a_pipeline_calls_without_running_them():
+    from conftest import CONFIG
+    from numba.extending import is_jitted
+
+    from percopt_cli.imaging import codec, fx_kernels, kernels
+
+    r = Renderer.from_config(load_config(CONFIG, ["render.difficulty=realistic"]))
+    before = {m.__name__: {k: v for k, v in vars(m).items() if is_jitted(v)} for m in (kernels, fx_kernels, codec)}
+    with warm.CompileWatch() as w:
+        jobs = warm.jobs_of(r)
+    assert w.result.compiled == 0  # recorded, not run: nothing compiles (or loads) whatever the cache holds
+    assert {j.name for j in jobs} == {"draw_fused", "red_objects", "marked_vehicle", "trees", "bridges", "photometric",
+                                      "_roundtrip"}
+    assert len(jobs) == len(set(jobs)) == 7  # one specialization each
+    jpeg = next(j for j in jobs if j.name == "_roundtrip")
+    assert jpeg.module == "percopt_cli.imaging.codec" and len(jpeg.sig) == 7
+    assert str(jpeg.sig[0]) == "array(uint8, 2d, C)" and str(jpeg.sig[2]) == "int64"
+    after = {m.__name__: {k: v for k, v in vars(m).items() if is_jitted(v)} for m in (kernels, fx_kernels, codec)}
+    assert after == before  # the kernels are back in their modules
+
+
+def test_workers_follow_percopt_threads(monkeypatch):
+    monkeypatch.setenv("PERCOPT_THREADS", "3")
+    assert warm.workers() == 3
+    cores = len(os.sched_getaffinity(0))
+    for bad in ("0", "two", ""):
+        monkeypatch.setenv("PERCOPT_THREADS", bad)
+        assert warm.workers() == cores
+
+
+TOY = """
+import numpy as np
+from numba import njit
+
+@njit(cache=True)
+def twice(x):
+    return 2 * x
+
+@njit(cache=True)
+def total(a):
+    s = 0.0
+    for v in a:
+        s += v
+    return s
+"""
+
+SHARE = """
+import json, sys
+import numba, numpy as np
+from numba import types
+from percopt_cli.imaging import warm
+if sys.argv[1] == "dead":  # workers that die at once: this process compiles everything itself
+    warm._SERVE = "import sys; sys.exit(3)"
+run = warm.Job.run
+def slow(job):  # this process lingers after each job it compiles, so the workers (a second to start) get some
+    with warm.CompileWatch() as w:
+        run(job)
+    if w.compiled:
+        __import__("time").sleep(1.5)
+warm.Job.run = slow
+jobs = [warm.Job("toy", "total", (types.float64[::1],)), warm.Job("toy", "twice", (types.int64,)),
+        warm.Job("toy", "twice", (types.float64,)), warm.Job("toy", "total", (types.int64[::1],))]
+out = []
+for _ in range(2):  # the second time, every job comes from the cache
+    done = warm.compile_jobs(jobs, processes=3)
+    out.append({"compiled": done.compiled, "by_workers": done.by_workers, "processes": done.processes})
+import toy
+assert toy.twice(3) == 6 and toy.total(np.arange(4.0)) == 6.0
+with warm.CompileWatch() as w:
+    toy.twice(2.5), toy.total(np.arange(3))
+out.append({"compiled_after": w.result.compiled, "signatures": sum(len(f.signatures) for f in (toy.twice, toy.total))})
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.parametrize("workers", ["alive", "dead"])
+def test_compile_jobs_shares_the_jobs_with_worker_processes(tmp_path, workers):
+    (tmp_path / "toy.py").write_text(TOY)
+    res = subprocess.run([sys.executable, "-c", SHARE, workers], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                         env=dict(os.environ, OPENBLAS_NUM_THREADS="1", NUMBA_CACHE_DIR=str(tmp_path / "cache"),
+                                  PYTHONPATH=str(tmp_path)))  # (the workers find toy.py on PYTHONPATH too)
+    assert res.returncode == 0, res.stderr[-2000:]
+    first, second, after = json.loads(res.stdout.strip().splitlines()[-1])
+    assert first["compiled"] >= 4  # every job compiled once, somewhere
+    if workers == "alive":
+        assert first["by_workers"] >= 1 and first["processes"] >= 2  # the workers took some
+    else:
+        assert first["by_workers"] == 0 and first["processes"] == 1  # this process took them all
+    assert second == {"compiled": 0, "by_workers": 0, "processes": 1}  # loaded from the cache, no worker started
+    assert after == {"compiled_after": 0, "signatures": 4}  # all four are loaded in the parent
+
+
 ENTRY_POINTS = """
 import json
 import numpy as np
 from percopt_cli.core.config import ExperimentConfig
 from percopt_cli.imaging import codec, fx_kernels, kernels, warm
 from percopt_cli.imaging.render import Renderer
-warm.warm()
+done = warm.warm(processes=2)
 entry = {"kernels": ["draw_fused"], "codec": ["_roundtrip"],
          "fx_kernels": ["red_objects", "marked_vehicle", "trees", "bridges", "photometric"]}
 mods = {"kernels": kernels, "codec": codec, "fx_kernels": fx_kernels}
 missing = {m: [f for f in fs if not getattr(mods[m], f).signatures] for m, fs in entry.items()}
-# afterwards nothing a preset draws compiles: clean images, blocks of any size, other seeds
+# afterwards nothing a preset draws compiles: clean images, blocks of any size (one object
+# of a kind, one image), other seeds
 with warm.CompileWatch() as w:
     for preset in warm.PRESETS:
         cfg = ExperimentConfig()
@@ -78,18 +171,23 @@ with warm.CompileWatch() as w:
         rng = np.random.default_rng(8)
         states = np.column_stack([rng.uniform(-0.9, 0.9, (1500, 2)), rng.uniform(-np.pi, np.pi, 1500)])
         r.render(states[:3])
+        for n in (1, 2, 3, 5, 13):
+            for seed in range(4):
+                r.render(states[:n], np.random.default_rng(seed))
         r.render(states, np.random.default_rng(5), out=np.empty((1500,) + r.image_shape, np.uint8))
-print(json.dumps({"missing": missing, "compiled_after": w.result.compiled}))
+print(json.dumps({"missing": missing, "compiled_after": w.result.compiled, "by_workers": done.by_workers,
+                  "processes": done.processes}))
 """
 
 
 @pytest.mark.slow
-def test_warm_compiles_every_kernel_the_presets_call():
-    res = _run(ENTRY_POINTS)  # the tree's cache: loads what make install compiled (compiles what it did not)
+def test_warm_compiles_every_kernel_the_presets_call_in_two_processes(tmp_path):
+    res = _run(ENTRY_POINTS, env={"NUMBA_CACHE_DIR": str(tmp_path / "cache")})  # an empty cache: all compiled here
     assert res.returncode == 0, res.stderr[-2000:]
     out = json.loads(res.stdout.strip().splitlines()[-1])
-    assert out["missing"] == {"kernels": [], "codec": [], "fx_kernels": []}
+    assert out["missing"] == {"kernels": [], "codec": [], "fx_kernels": []}  # loaded in the parent at the end
     assert out["compiled_after"] == 0
+    assert out["processes"] == 2 and out["by_workers"] > 0
 
 
 @pytest.mark.slow

@@ -802,6 +802,7 @@ class RedObjects(_Fx):
         img, col_i = np.nonzero(on)  # image-major: each image's objects in drawing order
         if img.size == 0:
             return
+        img = np.ascontiguousarray(img)  # (a strided view, but contiguous when one object: one specialization, not two)
         obj = u[:, 4:4 + 4 * kk].reshape(n, kk, 4)[img, col_i]  # (m, 4)
         veh = frame.pixels[img]
         cu, cv = obj[:, 0] * w, obj[:, 1] * h
