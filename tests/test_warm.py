@@ -238,3 +238,40 @@ def test_the_kernels_compiled_for_baseline_x86_64_draw_the_same_bytes(tmp_path):
                 timeout=900)
     assert base.returncode == 0, base.stderr[-2000:]
     assert host.stdout.split() == base.stdout.split()
+
+
+@pytest.mark.slow
+def test_an_interrupted_warm_up_says_so_in_one_line_and_ends_its_workers(tmp_path):
+    import signal
+    import time
+    from pathlib import Path
+
+    if not Path("/proc/self/environ").exists():  # pragma: no cover - the CI machines are Linux
+        pytest.skip("needs /proc")
+    cache = str(tmp_path / "cache")
+    proc = subprocess.Popen([sys.executable, "-m", "percopt_cli.imaging.warm"], cwd=ROOT, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env=dict(os.environ, NUMBA_CACHE_DIR=cache, PERCOPT_THREADS="2", OPENBLAS_NUM_THREADS="1"),
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # (Ctrl-C's disposition)
+
+    def workers() -> list[int]:  # processes that run with this test's cache folder: the warm-up's workers
+        found = []
+        for d in Path("/proc").iterdir():
+            try:
+                if d.name.isdigit() and int(d.name) != proc.pid and cache.encode() in (d / "environ").read_bytes():
+                    found.append(int(d.name))
+            except OSError:
+                pass
+        return found
+
+    deadline = time.monotonic() + 60
+    while not workers() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+    assert workers(), "no worker process started"
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (out, err)
+    assert err.strip().splitlines() == ["interrupted: the kernels not compiled yet compile on first use"]
+    time.sleep(0.5)
+    assert workers() == []

@@ -381,7 +381,11 @@ def main(argv: list[str] | None = None) -> int:
     def started() -> None:
         print("compiling the renderer's kernels (first use on this machine) ...", flush=True)
 
-    done = warm(on_compile=started)
+    try:
+        done = warm(on_compile=started)
+    except KeyboardInterrupt:  # the workers are ended; what they finished is cached, the rest compiles on first use
+        print("interrupted: the kernels not compiled yet compile on first use", file=sys.stderr)
+        return 130
     if done.compiled:
         print(f"compiled the kernels of the {', '.join(PRESETS)} presets in {done.seconds:.1f} s "
               f"({done.compiled} numba compilations in {done.processes} process(es)); later runs load them "
