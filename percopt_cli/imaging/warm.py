@@ -17,10 +17,11 @@ spreads it over the machine's cores:
 * :func:`compile_jobs` compiles (or loads) the jobs with numba's public
   ``Dispatcher.compile(signature)``, slowest first (:data:`SLOWEST_FIRST`). It loads them
   in this process until one needs compiling; then it starts :func:`workers` - 1 more
-  processes, and each process (this one too) takes the next job from a shared counter
-  until none is left. The workers write numba's cache, and this process loads what they
-  compiled from it at the end. numba compiles on one core per process, so on 2 cores this
-  halves the first use (13 against 23 s here; benchmarks/bench_compile.py), and with as
+  processes (:class:`_Workers`), and each process (this one too) takes the next job from a
+  shared counter until none is left. The workers write numba's cache, and this process
+  loads what they compiled from it at the end. numba compiles on one core per process, so
+  on 2 cores this halves the first use (``make install``'s step: 13.8 against 26.4 s on the
+  2-core AMD EPYC, medians; benchmarks/bench_compile.py), and with as
   many cores as kernels it is the slowest kernel's compile (the JPEG codec's, 8 s). The
   work itself is not less: the CPU time is that of one process, plus each worker's start.
 * :func:`warm` does this for every preset (:data:`PRESETS`); ``make install`` runs it.
