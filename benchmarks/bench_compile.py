@@ -1,6 +1,6 @@
 """First-use compile time of the renderer's kernels: each preset drawn once with an empty numba cache.
 
-Usage: python benchmarks/bench_compile.py [--base ROOT] [--runs 3] [--presets paper,realistic,hard]
+Usage: python benchmarks/bench_compile.py [--base ROOT] [--runs 3] [--presets paper,realistic,hard] [--command-only]
 
 A cold cache is measured in a fresh process (numba's compiled code lives in the process;
 its disk cache goes to an empty ``NUMBA_CACHE_DIR``): the process builds the renderer of
@@ -126,19 +126,8 @@ def summary(runs: list[tuple[dict, dict]], presets: list[str]) -> dict[str, floa
     return out
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--base", type=Path, default=None, help="another tree to measure alternately (e.g. /work/base)")
-    ap.add_argument("--runs", type=int, default=3, help="cold-cache processes per tree (medians are printed)")
-    ap.add_argument("--presets", default="paper,realistic,hard", help="presets, in the order they are drawn")
-    args = ap.parse_args()
-    presets = args.presets.split(",")
-    trees = {"this tree": ROOT} | ({"base": args.base.resolve()} if args.base else {})
-    sys.path.insert(0, str(ROOT))
-    from percopt_cli.core.machine import cpu_model
-
-    ncores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    print(f"CPU: {cpu_model()}, {ncores} cores; load average at the start: {os.getloadavg()[0]:.2f}")
+def presets_part(args, trees: dict, presets: list[str]) -> None:
+    """The first part: each preset's first use in one process, the trees alternately."""
     runs: dict[str, list] = {k: [] for k in trees}
     for i in range(args.runs):
         for name, root in (reversed(trees.items()) if i % 2 else trees.items()):
@@ -156,6 +145,24 @@ def main() -> None:
     print(f"  {'':28s}" + "".join(f"{n:>14s}" for n in names))
     for key in table[names[0]]:
         print(f"  {key:28s}" + "".join(f"{table[n][key]:14.2f}" for n in names))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--base", type=Path, default=None, help="another tree to measure alternately (e.g. /work/base)")
+    ap.add_argument("--runs", type=int, default=3, help="cold-cache processes per tree (medians are printed)")
+    ap.add_argument("--presets", default="paper,realistic,hard", help="presets, in the order they are drawn")
+    ap.add_argument("--command-only", action="store_true", help="measure only the warm command (the second part)")
+    args = ap.parse_args()
+    presets = args.presets.split(",")
+    trees = {"this tree": ROOT} | ({"base": args.base.resolve()} if args.base else {})
+    sys.path.insert(0, str(ROOT))
+    from percopt_cli.core.machine import cpu_model
+
+    ncores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    print(f"CPU: {cpu_model()}, {ncores} cores; load average at the start: {os.getloadavg()[0]:.2f}")
+    if not args.command_only:
+        presets_part(args, trees, presets)
     if (ROOT / "percopt_cli" / "imaging" / "warm.py").is_file():
         print("\n`python -m percopt_cli.imaging.warm`, empty cache, whole command (CPU includes its workers):")
         cmd: dict[int, list[dict]] = {1: [], ncores: []}

@@ -20,7 +20,7 @@ spreads it over the machine's cores:
   processes (:class:`_Workers`), and each process (this one too) takes the next job from a
   shared counter until none is left. The workers write numba's cache, and this process
   loads what they compiled from it at the end. numba compiles on one core per process, so
-  on 2 cores this halves the first use (``make install``'s step: 13.8 against 26.4 s on the
+  on 2 cores this about halves the first use (``make install``'s step: 13.8 against 26.4 s on the
   2-core AMD EPYC, medians; benchmarks/bench_compile.py), and with as
   many cores as kernels it is the slowest kernel's compile (the JPEG codec's, 8 s). The
   work itself is not less: the CPU time is that of one process, plus each worker's start.
