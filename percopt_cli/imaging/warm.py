@@ -356,7 +356,7 @@ def warm(presets: tuple[str, ...] = PRESETS, on_compile: Callable[[], None] | No
     from percopt_cli.imaging.render import Renderer
 
     t0 = time.perf_counter()
-    extra = (processes or workers()) - 1
+    extra = min(processes or workers(), len(SLOWEST_FIRST)) - 1  # (no more processes than the presets' kernels)
     pool = _Workers(extra) if extra > 0 else None  # they start while the jobs are found (usually a cold cache here)
     try:
         jobs: list[Job] = []
