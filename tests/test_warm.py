@@ -88,6 +88,20 @@ def test_workers_follow_percopt_threads(monkeypatch):
         assert warm.workers() == cores
 
 
+def test_the_workers_read_only_a_list_of_jobs():
+    import io
+    import pickle
+
+    from numba import types
+
+    jobs = [warm.Job("percopt_cli.imaging.codec", "_roundtrip", (types.uint8[:, ::1], types.int64, types.boolean,
+                                                                 types.float32, types.UniTuple(types.int64, 2)))]
+    assert warm._JobUnpickler(io.BytesIO(pickle.dumps(jobs))).load() == jobs
+    for bad in (os.system, [warm.Job("m", "f", (os.system,))], [np.zeros(2)]):  # anything but numba types: refused
+        with pytest.raises(pickle.UnpicklingError, match="numba types only"):
+            warm._JobUnpickler(io.BytesIO(pickle.dumps(bad))).load()
+
+
 TOY = """
 import numpy as np
 from numba import njit

@@ -139,8 +139,9 @@ def _slowest_first(job: Job) -> int:
 
 
 @contextmanager
-def _recording(jobs: list[Job]) -> Iterator[list[Job]]:
-    """Within the block, every kernel of :data:`KERNEL_MODULES` appends its call's :class:`Job` to ``jobs`` instead of running."""
+def _recording() -> Iterator[list[Job]]:
+    """Within the block, every kernel of :data:`KERNEL_MODULES` appends its call's :class:`Job` to the list yielded, instead of running."""
+    jobs: list[Job] = []
     swapped: list[tuple[Any, str, Any]] = []
     for name in KERNEL_MODULES:
         mod = importlib.import_module(name)
@@ -176,8 +177,7 @@ def jobs_of(renderer, n: int = WARM_IMAGES) -> list[Job]:
     The images drawn are thrown away (the kernels do not run, so they are not images), and
     the renderer's state is unchanged: nothing the caller draws afterwards changes.
     """
-    jobs: list[Job] = []
-    with _recording(jobs):
+    with _recording() as jobs:
         renderer.render(_states(renderer, n), np.random.default_rng(1))
     return jobs
 
@@ -191,6 +191,26 @@ def workers() -> int:
 
 
 _SERVE = "from percopt_cli.imaging.warm import _serve; _serve()"
+
+_PICKLE_HELPERS = {("copyreg", "_reconstructor"), ("builtins", "object"),
+                   ("numba.core.types.abstract", "_type_reconstructor"), (__name__, "Job")}
+
+
+class _JobUnpickler(pickle.Unpickler):
+    """Reads only a list of :class:`Job`: numba type classes and the few helpers that rebuild them, nothing else.
+
+    The list comes from the parent over a pipe, but a worker still refuses any other
+    global (a function to call, a class to build), so the stream cannot make it run code.
+    """
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _PICKLE_HELPERS:
+            return super().find_class(module, name)
+        if module.startswith("numba.core.types."):
+            found = super().find_class(module, name)
+            if isinstance(found, type) and issubclass(found, numba.types.Type):
+                return found
+        raise pickle.UnpicklingError(f"a job list holds numba types only, not {module}.{name}")
 
 
 def _serve() -> None:
@@ -207,7 +227,7 @@ def _serve() -> None:
         importlib.import_module(name)
     numba.njit(lambda x: x + 1)(1)
     inp = sys.stdin.buffer
-    jobs = pickle.load(inp)
+    jobs = _JobUnpickler(inp).load()
     if not jobs:
         return
     with CompileWatch() as watch:
