@@ -43,7 +43,7 @@ NoSpaceCheckOpt = Annotated[
 ]
 ThreadsOpt = Annotated[
     Optional[int],
-    typer.Option("--threads", metavar="N", min=1, help="Threads for numpy/torch/OpenCV (default: the number of cores)."),
+    typer.Option("--threads", metavar="N", min=1, help="Threads for numpy/torch/OpenCV, and processes for compiling the kernels on first use (default: the number of cores)."),
 ]
 
 
