@@ -112,12 +112,14 @@ def _loop(model_dir: Path, args, work: Path) -> None:
     from percopt_cli.world.camera import Camera
 
     mpp = Camera.from_config(load_config(args.config, args.set).camera).metres_per_pixel
-    held = agg.get("held")  # steps held for a low confidence (perception.reject_below)
+    held = agg.get("held")  # steps held: a low confidence (perception.reject_below) or the motion gate
+    gated = agg.get("gated")  # of those, the motion gate's (perception.gate)
     acted = (agg.get("perception_error_acted_max") or {}).get("max")
     print(f"  diverged {agg['diverged']} of {agg['episodes']} (target 0); faults {agg['faults']} "
           f"({agg['faults'] / max(steps, 1):.2%} of {steps:,} steps)"
           + (f", held {held} ({(agg['faults'] + held) / max(steps, 1):.2%} with the faults; target <= 1%)"
-             if held is not None else ", held steps: not reported by this simulate"))
+             if held is not None else ", held steps: not reported by this simulate")
+          + (f"; {gated} of the held steps by the motion gate" if gated is not None else ""))
     pe = acted if acted is not None else agg["perception_error_max"]["max"]
     which = "acting steps" if acted is not None else "every step (held ones included)"
     print(f"  largest perception error on {which}: {pe / mpp:.2f} px = {pe * 1000:.1f} mm (target <= 2 px)")

@@ -24,7 +24,7 @@
 #   sample; the corrected M1 needs c_w < g / (1 + g), g = mu / (2 l_x), i.e. tau > 0.46 s),
 #   horizon 52 samples (the 12 waypoints x 4 s + 4 s), substeps 20 (RK4 step 0.05 s as before).
 # * controller.eta 0.05 -> 0.95 (close to mu / l^2: one step nearly reaches the optimum).
-# * perception: the network (pass --model MODEL_DIR), never held (reject_below 0): the theorem
+# * perception: the network (pass --model MODEL_DIR), never held (reject_below 0, gate null): the theorem
 #   assumes a gradient step at every sample.
 # * bounds: eps is the model's split-conformal eps_hat at delta = 1e-4 per sample, so the bound
 #   holds for all 53 samples of an episode with probability >= 1 - 53e-4; bounds.delta = 0.03 m.
@@ -162,7 +162,7 @@ simulation:
   start_spread: [0.02, 0.2]
   log_images: true
   log_episodes: 4
-perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.0}
+perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.0, gate: null}
 bounds:
   variant: all
   constants: {d1: null, d2: null, d3: null, mu: null, l_u: null, l_x: null, l_hu: null, sigma_w: null, drift: null,

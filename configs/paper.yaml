@@ -147,7 +147,7 @@ simulation:
   log_images: true
   log_episodes: 4
 
-perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.0}  # the paper acts on every estimate
+perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.0, gate: null}  # the paper acts on every estimate
 
 bounds:
   variant: corrected

@@ -68,7 +68,7 @@ def synthetic_trajectory(cfg: ExperimentConfig, label: str, seed: int, diverge: 
         fault=rng.random((E, K1)) < 0.1, clearance=clear, alive=alive, status=tuple(status), label=label,
         dense_t=dense_t, dense_x=dense_x, halfplanes=halfplanes, images=images,
         timings={"control": 0.125, "dynamics": 0.5}, optimum_ok=np.ones((E, K1), dtype=bool), x0=x[:, 0].copy(),
-        held=rng.random((E, K1)) < 0.2,
+        held=(held := rng.random((E, K1)) < 0.2), gated=held & (rng.random((E, K1)) < 0.5),
         confidence=np.where(rng.random((E, K1)) < 0.1, np.nan, rng.random((E, K1))) if label == "perception" else None,
     )
 
@@ -86,7 +86,7 @@ def assert_same_trajectory(a: Trajectory, b: Trajectory, images: bool = True) ->
                  "clearance", "dense_t", "dense_x", "x0"):
         # JSON floats are written with repr and protobuf doubles are exact: equal bits (NaN where NaN).
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
-    for name in ("waypoint", "fault", "alive", "optimum_ok", "held", "confidence"):
+    for name in ("waypoint", "fault", "alive", "optimum_ok", "held", "confidence", "gated"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
     assert a.status == b.status
     assert a.label == b.label
@@ -267,7 +267,7 @@ def test_all_episode_records_are_protobuf_arrays(written):
             np.testing.assert_array_equal(np.array(b.clearance).reshape(E, 3), tr.clearance[:, k])
             assert list(b.waypoint) == tr.waypoint[:, k].tolist()
             assert list(b.fault) == tr.fault[:, k].tolist() and list(b.alive) == tr.alive[:, k].tolist()
-            assert list(b.held) == tr.held[:, k].tolist()
+            assert list(b.held) == tr.held[:, k].tolist() and list(b.gated) == tr.gated[:, k].tolist()
             if tr.confidence is None:
                 assert len(b.confidence) == 0
             else:
@@ -303,7 +303,7 @@ def test_json_records_follow_their_schema(written):
     assert m["z_norm"] == run.perception.z_norm[1, 7]
     assert m["perception_error"] == pytest.approx(np.linalg.norm(run.perception.x_hat[1, 7] - run.perception.r[1, 7]))
     assert m["faults"] == int(run.perception.fault[1, :8].sum())
-    assert m["held"] == bool(run.perception.held[1, 7])
+    assert m["held"] == bool(run.perception.held[1, 7]) and m["gated"] == bool(run.perception.gated[1, 7])
     conf = run.perception.confidence[1, 7]
     assert (m["confidence"] is None) if np.isnan(conf) else (m["confidence"] == conf)
 
@@ -465,7 +465,7 @@ def test_a_format_1_log_still_reads(tmp_path):
                      "clearance", "dense_t", "dense_x", "x0", "waypoint", "fault", "alive", "optimum_ok"):
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
         assert got.status == want.status
-        assert got.held is None and got.confidence is None  # format 1 had neither
+        assert got.held is None and got.confidence is None and got.gated is None  # format 1 had none of them
         np.testing.assert_array_equal(got.halfplanes[0], want.halfplanes[0])
 
 

@@ -60,10 +60,12 @@ def summary_table(summary: dict, title: str) -> Table:
     """A rich table of the aggregated summary: one row per loop.
 
     Columns: episodes ``E``, how many ended ok, the largest final ``|z_k|`` and ``max |z_k|``
-    over episodes, the mean RMS ``|r - r*|``, the smallest clearance, the faults and the held steps."""
-    table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False)
+    over episodes, the mean RMS ``|r - r*|``, the smallest clearance, the faults, the held steps and
+    how many of those the motion gate held."""
+    table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, pad_edge=False,
+                  collapse_padding=True, show_edge=False)
     table.add_column("loop", no_wrap=True, min_width=10)
-    for col in ("E", "ok", "|z| end", "|z| max", "rms err", "min clear", "faults", "held"):
+    for col in ("E", "ok", "|z| end", "|z| max", "rms err", "min clear", "faults", "held", "gated"):
         table.add_column(col, justify="right", no_wrap=True)
 
     def f(v):
@@ -74,7 +76,7 @@ def summary_table(summary: dict, title: str) -> Table:
         clear = [v for v in agg["min_clearance"].values() if v is not None]
         table.add_row(label, str(agg["episodes"]), str(agg["ok"]), f(agg["final_z"]["max"]), f(agg["max_z"]["max"]),
                       f(agg["r_err_rms"]["mean"]), f(min(clear) if clear else None), str(agg["faults"]),
-                      str(agg.get("held", 0)))
+                      str(agg.get("held", 0)), str(agg.get("gated", 0)))
     return table
 
 

@@ -176,6 +176,20 @@ class Unicycle:
         """``u_{-1}``: the start position."""
         return np.asarray(start[:2], dtype=np.float64)
 
+    def displacement_bound(self, r: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
+        """How far the position can move in ``tau`` with ``u`` held, from ``r``: ``(N,)`` metres.
+
+        The speed is ``|v| = kappa xi |cos phi| <= kappa xi`` and ``xi = |u - r|`` obeys
+        ``xi' = -kappa xi cos^2 phi - d.w / xi <= W`` with ``W = sup |w|``, so
+        ``xi(t) <= xi_0 + W t``. Hence ``|r(tau) - r(0)| <= kappa (xi_0 tau + W tau^2 / 2) + W tau``
+        (the path's length), and ``<= 2 xi_0 + W tau`` (both ends lie within ``xi_0 + W tau`` of
+        ``u``), whatever the heading. Without a disturbance: ``min(kappa tau, 2) |u - r|``. The
+        perception gate (``perception.gate``) evaluates it at the previous estimate.
+        """
+        xi = np.linalg.norm(np.asarray(u, dtype=np.float64) - np.asarray(r, dtype=np.float64)[..., :2], axis=-1)
+        w = 0.0 if self.disturbance.kind == "none" else float(np.linalg.norm(self.disturbance.amplitude[:2]))
+        return np.minimum(self.kappa * (xi * tau + w * tau * tau / 2), 2 * xi) + w * tau
+
     def default_x0(self, start: np.ndarray, u0: np.ndarray) -> np.ndarray:
         return np.asarray(start, dtype=np.float64)
 
@@ -236,6 +250,10 @@ class LTI:
         H, c = self.output_map(0.0)
         return np.linalg.lstsq(H, np.asarray(start[:2]) - c, rcond=None)[0]
 
+    def displacement_bound(self, r: np.ndarray, u: np.ndarray, tau: float) -> None:
+        """None: the position's motion depends on the whole state, which no image shows (no gate)."""
+        return None
+
     def default_x0(self, start: np.ndarray, u0: np.ndarray) -> np.ndarray:
         """``plant.x0`` or the steady state of ``u0``."""
         if self.x0 is not None:
@@ -263,6 +281,9 @@ class Plant(Protocol):
     x0() -> (n,) : the initial state (default ``h(u_{-1})``).
     constants() -> dict : any of ``d1, d2, d3, l_hu, sigma_w`` (Theorem 1's plant constants) and
         ``l_r`` (Lipschitz constant of ``position``, default 1) for ``percopt bounds --derive``.
+    displacement_bound(r, u, tau) -> (N,) : how far the position can move in ``tau`` with ``u``
+        held, starting at position ``r`` (metres); the perception gate (``perception.gate``) holds
+        the steps whose estimate moved farther. Without it, no step is gated.
     """
 
     n: int
@@ -355,6 +376,12 @@ class PythonPlant:
         if hasattr(self.user, "x0"):
             return np.asarray(self.user.x0(), dtype=np.float64).reshape(self.n)
         return self.steady_state(np.asarray(u0, dtype=np.float64)[None], 0.0)[0]
+
+    def displacement_bound(self, r: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray | None:
+        """The user's ``displacement_bound(r, u, tau)`` (``(N,)`` metres), else None (no gate)."""
+        if not hasattr(self.user, "displacement_bound"):
+            return None
+        return np.asarray(self.user.displacement_bound(r, u, tau), dtype=np.float64).reshape(-1)
 
     def constants(self) -> dict[str, float]:
         """Theorem 1's plant constants the user gives (``constants()``), else none."""

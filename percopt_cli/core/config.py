@@ -624,6 +624,14 @@ class PerceptionConfig(Section):
         "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
         "holds 0.5-0.75 % of the default scene's images (docs/perception.md, Confidence).",
     )
+    gate: float | None = Field(
+        0.04, ge=0,
+        description="Hold the step (counted as held and as gated) where an image estimate moved farther from the "
+        "previous one than the plant can move in one sample (its displacement_bound at the previous estimate and "
+        "input) plus this slack, metres; null: never. Only estimators that read images, on plants with a "
+        "displacement bound (unicycle; python plants that give one). The default holds about 0.3 % of the default "
+        "loop's steps and removes every one-frame misreading over 2 px there (docs/perception.md, Motion gate).",
+    )
     device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="network: inference device.")
     backend: Literal["auto", "eager", "channels_last", "jit", "onnx", "int8", "bf16"] = Field(
         "auto", description="network: how the forward pass runs on a CPU (docs/perception.md, Inference backends); "

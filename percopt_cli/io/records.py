@@ -58,8 +58,9 @@ BATCH_FIELDS: dict[str, tuple[int, str | None, str]] = {
     "clearance": (_F.TYPE_DOUBLE, "<f8", "signed clearance per obstacle, (E, n_obs), metres"),
     "alive": (_F.TYPE_BOOL, "|u1", "the episode is still running, (E,)"),
     "optimum_ok": (_F.TYPE_BOOL, "|u1", "the optimum u*_k was found, (E,)"),
-    "held": (_F.TYPE_BOOL, "|u1", "the step was held: confidence below perception.reject_below, (E,)"),
+    "held": (_F.TYPE_BOOL, "|u1", "the step was held: confidence below perception.reject_below or gated, (E,)"),
     "confidence": (_F.TYPE_DOUBLE, "<f8", "the estimator's confidence, (E,); absent when it gives none"),
+    "gated": (_F.TYPE_BOOL, "|u1", "the step was held by the motion gate (perception.gate), (E,)"),
 }
 BATCH = "percopt.Batch"
 

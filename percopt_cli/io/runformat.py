@@ -91,8 +91,10 @@ JSON_SCHEMAS: dict[str, bytes] = {
             "min_clearance": (_N, "smallest clearance, metres"),
             "fault": (_B, "the controller skipped the step at this sample"),
             "faults": (_I, "faults so far in this episode"),
-            "held": (_B, "the step was held: the estimator's confidence was below perception.reject_below"),
+            "held": (_B, "the step was held: the estimator's confidence was below perception.reject_below, "
+                         "or the motion gate rejected the estimate"),
             "confidence": (_N, "the estimator's confidence in x_hat_k (null: it gives none)"),
+            "gated": (_B, "the step was held by the motion gate: the estimate moved farther than the plant can"),
             "alive": (_B, "the episode is still running"),
         },
     ),

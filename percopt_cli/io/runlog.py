@@ -89,7 +89,8 @@ COMPRESSION = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
 
 #: The arrays of one sample that :meth:`RunWriter.write_sample` takes (episodes on the leading axis).
 SAMPLE_ARRAYS = ("x", "r", "x_hat", "u", "u_star", "x_star", "r_star", "z_norm", "r_err", "waypoint", "fault",
-                 "clearance", "alive", "halfplanes", "images", "optimum_ok", "held", "confidence")
+                 "clearance", "alive", "halfplanes", "images", "optimum_ok", "held", "confidence",
+                 "gated")
 
 
 def _jsonable(a: np.ndarray) -> list:
@@ -265,7 +266,7 @@ class RunWriter:
         ``z_norm (E,)``, ``clearance (E, n_obs)``, ``halfplanes (E, n_obs, 3)``; ``images
         (L, H, W, 3)`` uint8 for the first ``L`` episodes (those the run kept). Required:
         ``x`` to ``alive``; ``halfplanes``, ``images``, ``optimum_ok`` (default all True),
-        ``held`` and ``confidence`` may be None.
+        ``held``, ``confidence`` and ``gated`` may be None.
         """
         if label not in PREFIX:
             raise ValueError(f"label must be one of {LOOPS} (got {label!r})")
@@ -308,6 +309,7 @@ class RunWriter:
         x_hat = np.asarray(a["x_hat"], dtype=np.float64)
         clearance = np.asarray(a["clearance"], dtype=np.float64).reshape(E, -1)
         held = np.zeros(E, dtype=bool) if a["held"] is None else np.asarray(a["held"], dtype=bool)
+        gated = np.zeros(E, dtype=bool) if a["gated"] is None else np.asarray(a["gated"], dtype=bool)
         conf = a["confidence"]
         perr = np.linalg.norm(x_hat - r, axis=-1)
         L = self.full_episodes
@@ -340,6 +342,7 @@ class RunWriter:
                 "perception_error": _num(perr[e]), "clearance": lists["clearance"][e],
                 "min_clearance": _num(np.min(cl)) if cl.size else None, "fault": bool(a["fault"][e]),
                 "faults": int(faults[e]), "held": bool(held[e]), "confidence": None if conf is None else _num(conf[e]),
+                "gated": bool(gated[e]),
                 "alive": bool(a["alive"][e]),
             }, ns)
             if hp is not None:

@@ -273,6 +273,7 @@ def _trajectory(label: str, col: _Collect, K1: int, meta: dict[str, str], status
         optimum_ok=_stack(recs, "optimum_ok", (E,), bool),
         x0=None if x0 is None else np.array(x0, dtype=np.float64).reshape(E, n),
         held=_optional(recs, "held", E, bool), confidence=_optional(recs, "confidence", E, np.float64),
+        gated=_optional(recs, "gated", E, bool),
     )
 
 

@@ -73,6 +73,7 @@ def _episode(tr: Trajectory, e: int, names: Sequence[str]) -> dict:
     z = tr.z_norm[e, alive]
     err = tr.r_err[e, alive]
     held = tr.held[e] if tr.held is not None else np.zeros(alive.shape, dtype=bool)
+    gated = tr.gated[e] if tr.gated is not None else np.zeros(alive.shape, dtype=bool)
     perr_all = np.linalg.norm(tr.x_hat[e] - tr.r[e], axis=-1)
     perr = perr_all[alive]
     acted = perr_all[alive & ~tr.fault[e] & ~held]
@@ -98,6 +99,7 @@ def _episode(tr: Trajectory, e: int, names: Sequence[str]) -> dict:
         "min_clearance_any": _nanstat(clear, np.min) if clear.size else float("nan"),
         "faults": int(tr.fault[e, alive].sum()),
         "held": int(held[alive].sum()),
+        "gated": int(gated[alive].sum()),
         "waypoint_switches": [float(tr.t[idx[s]]) for s in switches],
         "final_waypoint": int(tr.waypoint[e, last]),
     }
@@ -134,6 +136,7 @@ def _aggregate(eps: list[dict], names: Sequence[str]) -> dict:
         "min_clearance": {n: _nanstat(col("min_clearance", n), np.min) for n in names},
         "faults": int(sum(ep["faults"] for ep in eps)),
         "held": int(sum(ep["held"] for ep in eps)),
+        "gated": int(sum(ep.get("gated", 0) for ep in eps)),
     }
 
 
@@ -145,7 +148,8 @@ def summarize(run: RunResult) -> dict:
     ``|r_k - r*_k|`` (final, mean, RMS, max); the perception error ``|x_hat_k - r_k|``;
     the minimum signed clearance to each obstacle (negative: the vehicle entered it);
     the number of skipped steps (faults: the estimate lay where the barrier is undefined)
-    and of held steps (the estimate's confidence was below ``perception.reject_below``),
+    and of held steps (the estimate's confidence was below ``perception.reject_below``, or
+    the motion gate rejected it; ``gated`` counts the latter alone),
     the largest perception error of a step that was taken (``acted_max``); the waypoint
     switch times; the status. The
     aggregate takes the mean, min and max over episodes; ``timings`` is seconds per phase

@@ -3,7 +3,9 @@
 At every sample ``t_k = k tau`` (``k = 0..K``, ``K = simulation.horizon``):
 
 1. *perceive*: the camera sees the true state, ``zeta_k = q(x(t_k))`` (rendered only when
-   the estimator reads images), and the estimator returns ``x_hat_k``;
+   the estimator reads images), and the estimator returns ``x_hat_k``; an image estimate is
+   treated as missing (the step is *held*) when its confidence is below
+   ``perception.reject_below`` or when it moved farther than the plant can (:func:`gate`);
 2. *act*: the waypoint schedule picks ``r_d,k``; the free space ``F_k`` is built from the
    obstacles at ``x_hat_k`` (inflated by ``render.vehicle_size / 2 + cost.safety``);
    Algorithm 1's step gives ``u_k`` (a fault, and no step, where ``x_hat_k`` is outside ``F_k``);
@@ -38,6 +40,7 @@ __all__ = [
     "Trajectory",
     "RunResult",
     "LoopState",
+    "gate",
     "simulate",
     "run_experiment",
     "as_experiment",
@@ -73,7 +76,9 @@ class Trajectory:
     waypoint : (E, K+1) int index of the active waypoint.
     fault : (E, K+1) bool: the step was skipped (estimate where the barrier is undefined).
     held : optional (E, K+1) bool: the step was held because the estimator's confidence was below
-        ``perception.reject_below`` (the estimate was treated as missing; not a fault).
+        ``perception.reject_below`` or the motion gate rejected it (the estimate was treated
+        as missing; not a fault).
+    gated : optional (E, K+1) bool: the held steps that the motion gate rejected (:func:`gate`).
     confidence : optional (E, K+1) the estimator's confidence in ``x_hat_k`` (estimators that give one).
     backend : the inference backend the estimator ran on (a network's ``perception.backend``, as
         ``auto`` chose it), else None; like ``timings``, a fact of this run not kept in run.mcap.
@@ -117,6 +122,7 @@ class Trajectory:
     held: np.ndarray | None = None
     confidence: np.ndarray | None = None
     backend: str | None = None
+    gated: np.ndarray | None = None
 
     @property
     def episodes(self) -> int:
@@ -150,6 +156,7 @@ class LoopState:
     waypoint: np.ndarray  # (E,) active waypoint
     alive: np.ndarray  # (E,) still running
     status: list[str]
+    x_hat_prev: np.ndarray | None = None  # (E, 2) the previous sample's estimate, as the estimator gave it
 
 
 @dataclass
@@ -160,6 +167,7 @@ class _Sample:
     u: np.ndarray
     fault: np.ndarray
     held: np.ndarray
+    gated: np.ndarray
     confidence: np.ndarray | None
     halfplanes: tuple[np.ndarray, np.ndarray]
     u_star: np.ndarray
@@ -180,6 +188,7 @@ class _Recorder:
         self.waypoint = np.empty((E, S), dtype=np.int64)
         self.fault = np.zeros((E, S), dtype=bool)
         self.held = np.zeros((E, S), dtype=bool)
+        self.gated = np.zeros((E, S), dtype=bool)
         self.confidence: np.ndarray | None = None
         self.clearance = np.empty((E, S, n_obs))
         self.alive = np.ones((E, S), dtype=bool)
@@ -205,6 +214,7 @@ class _Recorder:
         self.halfplanes[:, k, :, :2], self.halfplanes[:, k, :, 2] = s.halfplanes
         self.ok[:, k] = s.ok
         self.held[:, k] = s.held
+        self.gated[:, k] = s.gated
         if s.confidence is not None:
             if self.confidence is None:
                 self.confidence = np.full(self.z.shape, np.nan)
@@ -221,7 +231,7 @@ class _Recorder:
             lambda_k=loop.cost.lam(np.arange(S)), waypoint=self.waypoint, fault=self.fault,
             clearance=self.clearance, alive=self.alive, status=tuple(state.status), label=label, dense_t=dense_t,
             dense_x=self.dense, halfplanes=self.halfplanes, images=self.images, timings=timings,
-            optimum_ok=self.ok, x0=x0.copy(), held=self.held, confidence=self.confidence,
+            optimum_ok=self.ok, x0=x0.copy(), held=self.held, confidence=self.confidence, gated=self.gated,
         )
 
 
@@ -255,6 +265,28 @@ def perceive(estimator: Estimator, frames: np.ndarray | None, pose: np.ndarray) 
     if conf is not None and conf.shape != (E,):
         raise SimulationError(f"the estimator returned a confidence of shape {list(conf.shape)}; expected [{E}]")
     return x_hat, conf
+
+
+def gate(exp: Experiment, state: LoopState, x_hat: np.ndarray) -> np.ndarray:
+    """``(E,)`` True where ``x_hat_k`` moved farther than the plant can: the motion gate.
+
+    ``|x_hat_k - x_hat_{k-1}| > plant.displacement_bound(x_hat_{k-1}, u_{k-1}, tau) +
+    perception.gate``: the plant cannot have moved that far in one sample, so one of the two
+    estimates is a misreading. Such steps are held (``u_k = u_{k-1}``). The previous estimate is
+    the one the estimator gave, held or not, so a one-frame misreading holds its own step and
+    the next one, and nothing is carried further. All False at ``k = 0``, with
+    ``perception.gate`` null, or for a plant without a displacement bound.
+    """
+    slack = exp.config.perception.gate
+    E = x_hat.shape[0]
+    if slack is None or state.x_hat_prev is None:
+        return np.zeros(E, dtype=bool)
+    reach = exp.loop.plant.displacement_bound(state.x_hat_prev, state.u_prev, exp.loop.tau)
+    if reach is None:
+        return np.zeros(E, dtype=bool)
+    jump = np.linalg.norm(x_hat - state.x_hat_prev, axis=1)
+    with np.errstate(invalid="ignore"):
+        return state.alive & (jump > reach + float(slack))  # a non-finite estimate is never gated (it is a fault)
 
 
 def act(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, k: int):
@@ -448,12 +480,15 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
         t1 = time.perf_counter()
         x_hat, conf = perceive(est, frames, pose)
         held = (conf < reject) & state.alive if (conf is not None and reject > 0) else np.zeros(E, dtype=bool)
+        gated = gate(exp, state, x_hat) if needs_images else np.zeros(E, dtype=bool)
+        held |= gated
+        state.x_hat_prev = x_hat.copy()
         t2 = time.perf_counter()
         u, fault, geo_hat, halfplanes = act(exp, state, x_hat, held, k)
         t3 = time.perf_counter()
         u_star, x_star, r_star, ok, geo = optimum(exp, state, r, x_hat, geo_hat, u, k)
         t4 = time.perf_counter()
-        rec.store(k, plant, state, r, _Sample(x_hat=x_hat, u=u, fault=fault, held=held, confidence=conf,
+        rec.store(k, plant, state, r, _Sample(x_hat=x_hat, u=u, fault=fault, held=held, gated=gated, confidence=conf,
                                               halfplanes=halfplanes, u_star=u_star,
                                               x_star=x_star, r_star=r_star, ok=ok, clearance=geo.clearance))
         state.u_prev = u

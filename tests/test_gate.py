@@ -1,0 +1,124 @@
+"""The motion gate: the unicycle's displacement bound, and the steps the loop holds with it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from percopt_cli.control.plant import Disturbance, Unicycle
+from percopt_cli.core.config import load_config
+from percopt_cli.runs.experiment import Experiment
+from percopt_cli.runs.report import summarize
+from percopt_cli.runs.simulate import RunResult, simulate
+
+
+def _flow(plant: Unicycle, x0: np.ndarray, u: np.ndarray, tau: float) -> np.ndarray:
+    """The position after ``tau`` with ``u`` held: scipy at tight tolerance (the reference)."""
+    sol = solve_ivp(lambda t, y: plant.f(y[None], u[None], t)[0], (0.0, tau), x0, rtol=1e-10, atol=1e-12)
+    return sol.y[:2, -1]
+
+
+@pytest.mark.parametrize("amplitude, tau", [(0.0, 0.05), (0.3, 0.05), (0.0, 1.0), (0.3, 1.0)])
+def test_the_unicycle_never_moves_farther_than_its_displacement_bound(amplitude, tau):
+    dist = Disturbance() if amplitude == 0 else Disturbance("sine", np.array([amplitude, -amplitude]), 2.0, 0.3)
+    plant = Unicycle(kappa=4.0, disturbance=dist)
+    rng = np.random.default_rng(3)
+    x0 = np.column_stack([rng.uniform(-1, 1, (200, 2)), rng.uniform(-np.pi, np.pi, 200)])
+    u = rng.uniform(-1, 1, (200, 2))
+    bound = plant.displacement_bound(x0[:, :2], u, tau)
+    moved = np.array([np.linalg.norm(_flow(plant, x0[i], u[i], tau) - x0[i, :2]) for i in range(200)])
+    assert np.all(moved <= bound * (1 + 1e-9))
+    # Not vacuous: heading straight at the target the vehicle covers xi (1 - exp(-kappa tau)),
+    # within (1 - e^-0.2) / 0.2 = 91 % of the bound at tau = 0.05 s.
+    if amplitude == 0 and tau == 0.05:
+        aligned = np.column_stack([x0[:, :2], np.arctan2(u[:, 1] - x0[:, 1], u[:, 0] - x0[:, 0])])
+        xi = np.linalg.norm(u - x0[:, :2], axis=1)
+        got = np.array([np.linalg.norm(_flow(plant, aligned[i], u[i], tau) - x0[i, :2]) for i in range(200)])
+        np.testing.assert_allclose(got, xi * (1 - np.exp(-4.0 * tau)), rtol=1e-7)
+        assert np.all(got >= 0.9 * bound)
+
+
+class _PoseImages:
+    """A stand-in renderer whose 'images' are the poses, so an image estimator can read them back."""
+
+    def render(self, pose, rng):
+        return np.array(pose, dtype=np.float64, copy=True)
+
+
+class _Misreads:
+    """An image estimator that reads the position exactly, except a wild estimate every 7th sample of episode 1."""
+
+    needs_images = True
+
+    def __init__(self, offset: float = 0.5) -> None:
+        self.k = 0
+        self.offset = offset
+
+    def estimate(self, frames):
+        x = np.asarray(frames, dtype=np.float64)[:, :2].copy()
+        if self.k % 7 == 3:
+            x[1] += self.offset
+        self.k += 1
+        return x
+
+
+def _experiment(overrides):
+    exp = Experiment.from_config(load_config(None, ["simulation.horizon=40", *overrides]), estimator=_Misreads())
+    exp.__dict__["renderer"] = _PoseImages()
+    return exp
+
+
+def test_a_one_frame_misreading_holds_its_step_and_the_next_and_is_never_acted_on():
+    tr = simulate(_experiment([]), episodes=3, keep_dense=False)
+    want = np.zeros((3, 41), dtype=bool)
+    want[1, 3::7] = True  # the misreading jumps away from the previous estimate
+    want[1, 4::7] = True  # and the next, correct estimate jumps back
+    np.testing.assert_array_equal(tr.gated, want)
+    np.testing.assert_array_equal(tr.held, want)  # no confidence here: every held step is gated
+    assert not tr.fault.any()
+    np.testing.assert_array_equal(tr.u[1, 3::7], tr.u[1, 2:-1:7])  # u_k = u_{k-1} on a gated step
+    s = summarize(RunResult(tr, tr, {}, 0))
+    ep = s["loops"]["perception"]["episodes"][1]
+    assert ep["gated"] == ep["held"] == int(want[1].sum()) and ep["faults"] == 0
+    assert ep["perception_error"]["acted_max"] == pytest.approx(0.0, abs=1e-12)
+    assert s["loops"]["perception"]["aggregate"]["gated"] == int(want.sum())
+
+
+def test_without_the_gate_the_same_misreadings_are_acted_on():
+    tr = simulate(_experiment(["perception.gate=null"]), episodes=3, keep_dense=False)
+    assert not tr.gated.any() and not tr.held.any()
+    err = np.linalg.norm(tr.x_hat - tr.r, axis=-1)
+    acted = ~tr.fault
+    assert err[acted].max() == pytest.approx(0.5 * np.sqrt(2))  # some misreading was acted on
+
+
+def test_a_misreading_within_the_slack_passes():
+    exp = Experiment.from_config(load_config(None, ["simulation.horizon=40", "perception.gate=0.04"]),
+                                 estimator=_Misreads(offset=0.02))  # 28 mm < 40 mm
+    exp.__dict__["renderer"] = _PoseImages()
+    tr = simulate(exp, episodes=2, keep_dense=False)
+    assert not tr.gated.any()
+
+
+def test_no_gate_for_a_state_estimator_or_a_plant_without_a_bound():
+    class _StateMisreads(_Misreads):
+        needs_images = False
+
+        def estimate(self, pose):
+            return super().estimate(pose)
+
+    tr = simulate(load_config(None, ["simulation.horizon=20"]), _StateMisreads(), episodes=2, keep_dense=False)
+    assert not tr.gated.any()  # the gate checks image readings only
+    lti = _experiment(["plant.kind=lti", "plant.A=[[-1, 0], [0, -1]]", "plant.B=[[1, 0], [0, 1]]",
+                       "simulation.horizon=20"])
+    tr = simulate(lti, episodes=2, keep_dense=False)
+    assert lti.loop.plant.displacement_bound(np.zeros((2, 2)), np.zeros((2, 2)), 0.05) is None
+    assert not tr.gated.any()
+
+
+def test_a_negative_gate_is_bad_input():
+    from percopt_cli.core.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="perception.gate"):
+        load_config(None, ["perception.gate=-0.01"])
