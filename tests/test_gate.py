@@ -122,3 +122,48 @@ def test_a_negative_gate_is_bad_input():
 
     with pytest.raises(ConfigError, match="perception.gate"):
         load_config(None, ["perception.gate=-0.01"])
+
+
+_LAG = '''
+import numpy as np
+
+
+class Lag:
+    """x' = u - x, r = x: the position moves (1 - exp(-tau)) |u - r| in tau, exactly."""
+
+    n, m = 2, 2
+
+    def f(self, x, u, t):
+        return u - x
+
+    def h(self, u, t):
+        return np.array(u, dtype=float)
+
+    def H(self, t):
+        return np.eye(2)
+
+
+class BoundedLag(Lag):
+    def displacement_bound(self, r, u, tau):
+        return (1 - np.exp(-tau)) * np.linalg.norm(u - r, axis=-1)
+
+
+def lag():
+    return Lag()
+
+
+def bounded_lag():
+    return BoundedLag()
+'''
+
+
+@pytest.mark.parametrize("factory, gated", [("lag", False), ("bounded_lag", True)])
+def test_a_python_plant_is_gated_only_when_it_gives_a_displacement_bound(tmp_path, monkeypatch, factory, gated):
+    (tmp_path / "lag_plants.py").write_text(_LAG)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    exp = _experiment(["plant.kind=python", f"plant.factory=lag_plants:{factory}", "cost.barrier=false"])
+    tr = simulate(exp, episodes=2, keep_dense=False)
+    want = np.zeros((2, 41), dtype=bool)
+    if gated:
+        want[1, 3::7] = want[1, 4::7] = True
+    np.testing.assert_array_equal(tr.gated, want)
