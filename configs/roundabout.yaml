@@ -97,7 +97,7 @@ model:
 train:
   epochs: null
   budget: 5m
-  batch_size: 256
+  batch_size: 64     # 4.8x the steps of 256 in the same budget, a quarter less error (docs/perception.md)
   lr: 0.003
   weight_decay: 0.0001
   split: [0.05, 0.05, 0.06]

@@ -414,7 +414,9 @@ class TrainConfig(Section):
 
     epochs: int | None = Field(None, ge=1, description="Epochs; null: use the budget.")
     budget: str = Field("5m", description="Wall-clock budget, e.g. '90s', '5m', '1h'.")
-    batch_size: int = Field(256, ge=1, description="Mini-batch size.")
+    batch_size: int = Field(64, ge=1, description="Mini-batch size. 64: in the default 5-minute budget on a 2-core "
+                            "CPU, 4.8 times the steps of 256 for about the same images, and a quarter less error "
+                            "(docs/perception.md, Choices measured).")
     lr: float = Field(3e-3, gt=0, description="Peak learning rate.")
     weight_decay: float = Field(1e-4, ge=0, description="AdamW weight decay.")
     split: tuple[float, float, float] = Field(
@@ -622,14 +624,15 @@ class PerceptionConfig(Section):
         0.47, ge=0, le=1,
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
         "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
-        "holds 0.5-0.75 % of the default scene's images (docs/perception.md, Confidence).",
+        "holds 0.2-0.25 % of the default scene's images with the default training (0.5-0.75 % at batch 256; "
+        "docs/perception.md, Confidence).",
     )
     gate: float | None = Field(
         0.04, ge=0,
         description="Hold the step (counted as held and as gated) where an image estimate moved farther from the "
         "previous one than the plant can move in one sample (its displacement_bound at the previous estimate and "
         "input) plus this slack, metres; null: never. Only estimators that read images, on plants with a "
-        "displacement bound (unicycle; python plants that give one). The default holds about 0.3 % of the default "
+        "displacement bound (unicycle; python plants that give one). The default holds 0.1-0.4 % of the default "
         "loop's steps and removes every one-frame misreading over 2 px there (docs/perception.md, Motion gate).",
     )
     device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="network: inference device.")
