@@ -88,18 +88,27 @@ def test_workers_follow_percopt_threads(monkeypatch):
         assert warm.workers() == cores
 
 
-def test_the_workers_read_only_a_list_of_jobs():
-    import io
-    import pickle
+def test_the_workers_read_a_job_list_of_plain_data_and_nothing_else():
+    import json
 
     from numba import types
 
-    jobs = [warm.Job("percopt_cli.imaging.codec", "_roundtrip", (types.uint8[:, ::1], types.int64, types.boolean,
-                                                                 types.float32, types.UniTuple(types.int64, 2)))]
-    assert warm._JobUnpickler(io.BytesIO(pickle.dumps(jobs))).load() == jobs
-    for bad in (os.system, [warm.Job("m", "f", (os.system,))], [np.zeros(2)]):  # anything but numba types: refused
-        with pytest.raises(pickle.UnpicklingError, match="numba types only"):
-            warm._JobUnpickler(io.BytesIO(pickle.dumps(bad))).load()
+    ro = types.Array(types.float64, 2, "C", readonly=True)
+    sig = (types.uint8[:, ::1], types.float32[::1, :], types.int64[:, :, :], ro, types.int64, types.boolean,
+           types.float32, types.float64)
+    good = warm.Job("percopt_cli.imaging.codec", "_roundtrip", sig)
+    odd = warm.Job("percopt_cli.imaging.codec", "_roundtrip", (types.UniTuple(types.int64, 2),))
+    line = warm._wire([good, odd])
+    assert warm._unwire(line) == [good, None]  # the same numba types back; a type without a spec stays the parent's
+    assert [sp[3] for sp in json.loads(line)[0][2][:4]] == ["C", "F", "A", "C"]
+    for bad in ([["os", "system", []]],  # not a kernel module
+                [["percopt_cli.imaging.codec", "np", []]],  # not a kernel
+                [["percopt_cli.imaging.codec", "_roundtrip", [["scalar", "O"]]]],  # objects: refused
+                [["percopt_cli.imaging.codec", "_roundtrip", [["scalar", "<U4"]]]],
+                [["percopt_cli.imaging.codec", "_roundtrip", [["array", "<f8", 2, "K", False]]]],
+                [["percopt_cli.imaging.codec", "_roundtrip", [["call", "<f8"]]]]):
+        with pytest.raises(ValueError):
+            warm._unwire(json.dumps(bad).encode())
 
 
 TOY = """

@@ -41,8 +41,8 @@ except :func:`main`.
 from __future__ import annotations
 
 import importlib
+import json
 import os
-import pickle
 import signal
 import subprocess
 import sys
@@ -123,7 +123,7 @@ class CompileWatch(event.Listener):
 
 @dataclass(frozen=True)
 class Job:
-    """One specialization of a kernel: ``module.name`` for the argument types ``sig`` (numba types; picklable)."""
+    """One specialization of a kernel: ``module.name`` for the argument types ``sig`` (numba types)."""
 
     module: str
     name: str
@@ -192,42 +192,88 @@ def workers() -> int:
 
 _SERVE = "from percopt_cli.imaging.warm import _serve; _serve()"
 
-_PICKLE_HELPERS = {("copyreg", "_reconstructor"), ("builtins", "object"),
-                   ("numba.core.types.abstract", "_type_reconstructor"), (__name__, "Job")}
+_LAYOUTS = ("C", "F", "A")
 
 
-class _JobUnpickler(pickle.Unpickler):
-    """Reads only a list of :class:`Job`: numba type classes and the few helpers that rebuild them, nothing else.
+def _prototype(spec: list) -> Any:
+    """A numpy value whose :func:`numba.typeof` is the argument type ``spec`` describes (ValueError: not a spec).
 
-    The list comes from the parent over a pipe, but a worker still refuses any other
-    global (a function to call, a class to build), so the stream cannot make it run code.
+    ``["scalar", dtype]`` or ``["array", dtype, ndim, layout, readonly]``, ``dtype`` a numpy
+    dtype string of a boolean, integer or float kind: plain data, so a job list can cross a
+    pipe as JSON and a worker builds nothing but numpy arrays from it.
     """
+    kind, dt = spec[0], np.dtype(str(spec[1]))
+    if dt.kind not in "biuf":
+        raise ValueError(f"not a numeric dtype: {spec[1]!r}")
+    if kind == "scalar" and len(spec) == 2:
+        return np.zeros((), dt)[()]
+    if kind != "array" or len(spec) != 5 or spec[3] not in _LAYOUTS or not 0 <= int(spec[2]) <= 8:
+        raise ValueError(f"not an argument spec: {spec!r}")
+    ndim, layout = int(spec[2]), spec[3]
+    if layout == "C" or ndim == 0:
+        a = np.zeros((1,) * ndim, dt)
+    elif layout == "F":
+        a = np.zeros((2,) * ndim, dt, order="F")
+    else:
+        a = np.zeros((1,) * (ndim - 1) + (3,), dt)[..., ::2]
+    a.setflags(write=not spec[4])
+    return a
 
-    def find_class(self, module: str, name: str) -> Any:
-        if (module, name) in _PICKLE_HELPERS:
-            return super().find_class(module, name)
-        if module.startswith("numba.core.types."):
-            found = super().find_class(module, name)
-            if isinstance(found, type) and issubclass(found, numba.types.Type):
-                return found
-        raise pickle.UnpicklingError(f"a job list holds numba types only, not {module}.{name}")
+
+def _spec(t: Any) -> list | None:
+    """The plain-data description of the numba type ``t`` (:func:`_prototype` gives it back), or None if it has none."""
+    if isinstance(t, numba.types.Array):
+        spec = ["array", str(t.dtype), t.ndim, t.layout, not t.mutable]
+    elif isinstance(t, (numba.types.Number, numba.types.Boolean)):
+        spec = ["scalar", str(t)]
+    else:
+        return None
+    try:
+        return spec if numba.typeof(_prototype(spec)) == t else None
+    except (TypeError, ValueError):
+        return None
+
+
+def _wire(jobs: list[Job]) -> bytes:
+    """The job list as one JSON line; a job with an argument type that has no spec is sent as null (the parent's)."""
+    out = []
+    for job in jobs:
+        specs = [_spec(t) for t in job.sig]
+        out.append(None if any(sp is None for sp in specs) else [job.module, job.name, specs])
+    return json.dumps(out).encode() + b"\n"
+
+
+def _unwire(line: bytes, modules: tuple[str, ...] = KERNEL_MODULES) -> list[Job | None]:
+    """The job list a worker reads (ValueError: anything but compiled functions of ``modules`` and argument specs)."""
+    jobs: list[Job | None] = []
+    for item in json.loads(line):
+        if item is None:
+            jobs.append(None)
+            continue
+        module, name, specs = item
+        if module not in modules or not is_jitted(getattr(importlib.import_module(module), str(name), None)):
+            raise ValueError(f"not a kernel: {module}.{name}")
+        jobs.append(Job(module, name, tuple(numba.typeof(_prototype(sp)) for sp in specs)))
+    return jobs
 
 
 def _serve() -> None:
     """A worker process of :class:`_Workers`: compile the jobs the parent hands out, one at a time, over stdin and stdout.
 
-    It reads the pickled job list, then asks for a job ("next"), compiles the index it gets
-    back and asks again, until it gets -1; then it reports its compilations ("done N").
+    It reads the job list (one JSON line, :func:`_unwire`), then asks for a job ("next"),
+    compiles the index it gets back and asks again, until it gets -1; then it reports its
+    compilations ("done N"). A job sent as null is skipped (the parent compiles it).
     Before the list comes it imports the kernel modules and compiles a trivial function,
     so that numba's one-off set-up is done while the parent is still finding the jobs. An
     empty list: nothing to do.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it ends the workers
-    for name in KERNEL_MODULES:
+    modules = tuple(sys.argv[1:]) or KERNEL_MODULES  # the modules the parent named when it started this process
+    for name in modules:
         importlib.import_module(name)
     numba.njit(lambda x: x + 1)(1)
     inp = sys.stdin.buffer
-    jobs = _JobUnpickler(inp).load()
+    jobs = _unwire(inp.readline(), modules)
     if not jobs:
         return
     with CompileWatch() as watch:
@@ -236,7 +282,8 @@ def _serve() -> None:
             i = int(inp.readline())
             if i < 0:
                 break
-            jobs[i].run()
+            if jobs[i] is not None:
+                jobs[i].run()
     print(f"done {watch.compiled}", flush=True)
 
 
@@ -250,10 +297,11 @@ class _Workers:
     as soon as it is free.
     """
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, modules: tuple[str, ...] = KERNEL_MODULES) -> None:
+        """``modules``: the only modules whose functions a worker will compile (they import them at start)."""
         root = str(Path(__file__).resolve().parents[2])  # this source tree: numba's cache is per source file
         path = os.pathsep.join([root] + [q for q in os.environ.get("PYTHONPATH", "").split(os.pathsep) if q])
-        self.procs = [subprocess.Popen([sys.executable, "-c", _SERVE], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+        self.procs = [subprocess.Popen([sys.executable, "-c", _SERVE, *modules], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                        stderr=subprocess.DEVNULL, env=dict(os.environ, PYTHONPATH=path),
                                        start_new_session=True) for _ in range(n)]
         self.lock = threading.Lock()
@@ -272,7 +320,7 @@ class _Workers:
         """Let the workers compile ``jobs[start:]`` (None: nothing; they exit)."""
         with self.lock:
             self.next, self.total = start, len(jobs or ())
-        data = pickle.dumps(list(jobs or ()))
+        data = _wire(list(jobs or ()))
         for proc in self.procs:
             self.threads.append(threading.Thread(target=self._feed, args=(proc, data), daemon=True))
             self.threads[-1].start()
@@ -331,7 +379,7 @@ def compile_jobs(jobs: list[Job], on_compile: Callable[[], None] | None = None, 
         if on_compile is not None:
             on_compile()
         if pool is None and extra > 0:
-            pool = _Workers(extra)
+            pool = _Workers(extra, tuple(dict.fromkeys((*KERNEL_MODULES, *(job.module for job in order)))))
         if pool is not None:
             pool.go(order, at[0] + 1)  # the job this process compiles now is taken
 
@@ -417,7 +465,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":  # as the package's module, not __main__: the workers unpickle percopt_cli.imaging.warm.Job
-    from percopt_cli.imaging import warm as _module
-
-    raise SystemExit(_module.main())
+if __name__ == "__main__":
+    raise SystemExit(main())
