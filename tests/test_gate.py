@@ -167,3 +167,22 @@ def test_a_python_plant_is_gated_only_when_it_gives_a_displacement_bound(tmp_pat
     if gated:
         want[1, 3::7] = want[1, 4::7] = True
     np.testing.assert_array_equal(tr.gated, want)
+
+
+def test_a_python_plants_displacement_bound_of_the_wrong_shape_is_bad_input(tmp_path, monkeypatch):
+    from percopt_cli.core.errors import ConfigError
+
+    (tmp_path / "lag_plants_wrong.py").write_text(_LAG + '''
+
+class WrongBound(Lag):
+    def displacement_bound(self, r, u, tau):
+        return 0.1
+
+
+def wrong_bound():
+    return WrongBound()
+''')
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ConfigError, match=r"displacement_bound\(r, u, tau\) returned shape \[\]; expected \[3\]"):
+        Experiment.from_config(load_config(None, ["plant.kind=python", "plant.factory=lag_plants_wrong:wrong_bound",
+                                                  "cost.barrier=false"]))

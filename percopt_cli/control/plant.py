@@ -319,14 +319,18 @@ class PythonPlant:
         return plant
 
     def _check(self, where: str) -> None:
-        """Shapes of f, h, H and the affine steady position, on a small batch."""
+        """Shapes of f, h, H (and displacement_bound, if given) and the affine steady position, on a small batch."""
         rng = np.random.default_rng(0)
         u = rng.standard_normal((3, self.m))
         x = rng.standard_normal((3, self.n))
-        for name, got, want in (("f(x, u, t)", lambda: self.user.f(x, u, 0.0), (3, self.n)),
-                                ("h(u, t)", lambda: self.user.h(u, 0.0), (3, self.n)),
-                                ("H(t)", lambda: self.user.H(0.0), (2, self.m)),
-                                ("position(x)", lambda: self.position(x), (3, 2))):
+        checks = [("f(x, u, t)", lambda: self.user.f(x, u, 0.0), (3, self.n)),
+                  ("h(u, t)", lambda: self.user.h(u, 0.0), (3, self.n)),
+                  ("H(t)", lambda: self.user.H(0.0), (2, self.m)),
+                  ("position(x)", lambda: self.position(x), (3, 2))]
+        if hasattr(self.user, "displacement_bound"):
+            checks.append(("displacement_bound(r, u, tau)",
+                           lambda: self.user.displacement_bound(self.position(x), u, 0.05), (3,)))
+        for name, got, want in checks:
             try:
                 shape = np.shape(np.asarray(got(), dtype=np.float64))
             except Exception as exc:  # noqa: BLE001 - the user's code failed: one line
