@@ -98,7 +98,7 @@ train:
   epochs: null
   budget: 5m
   batch_size: 64     # 4.8x the steps of 256 in the same budget, a quarter less error (docs/perception.md)
-  lr: 0.003
+  lr: 0.006          # at batch 64: p99 and the accepted p99.9 lower than with 0.003 (docs/perception.md)
   weight_decay: 0.0001
   split: [0.05, 0.05, 0.06]
   max_test: 5000

@@ -417,7 +417,7 @@ class TrainConfig(Section):
     batch_size: int = Field(64, ge=1, description="Mini-batch size. 64: in the default 5-minute budget on a 2-core "
                             "CPU, 4.8 times the steps of 256 for about the same images, and a quarter less error "
                             "(docs/perception.md, Choices measured).")
-    lr: float = Field(3e-3, gt=0, description="Peak learning rate.")
+    lr: float = Field(6e-3, gt=0, description="Peak learning rate.")
     weight_decay: float = Field(1e-4, ge=0, description="AdamW weight decay.")
     split: tuple[float, float, float] = Field(
         (0.05, 0.05, 0.06),
