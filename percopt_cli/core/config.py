@@ -624,7 +624,7 @@ class PerceptionConfig(Section):
         0.47, ge=0, le=1,
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
         "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
-        "holds 0.2-0.25 % of the default scene's images with the default training (0.5-0.75 % at batch 256; "
+        "holds 0.15-0.25 % of the default scene's images with the default training (0.5-0.75 % at batch 256; "
         "docs/perception.md, Confidence).",
     )
     gate: float | None = Field(
