@@ -394,7 +394,7 @@ class FreshConfig(Section):
     """Fresh-image training (``percopt train`` without ``--data``): where the data are spent."""
 
     hard_share: float = Field(
-        0.25, ge=0, le=1,
+        0.5, ge=0, le=1,
         description="Share of every fresh batch rendered with hard_effects merged over the scene's effects.",
     )
     hard_effects: dict[str, Any] = Field(
@@ -621,11 +621,11 @@ class PerceptionConfig(Section):
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
     reject_below: float = Field(
-        0.47, ge=0, le=1,
+        0.75, ge=0, le=1,
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
         "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
-        "holds 0.15-0.25 % of the default scene's images with the default training (0.5-0.75 % at batch 256; "
-        "docs/perception.md, Confidence).",
+        "holds about 0.5 % of the default scene's fresh images with the default training (0.3-0.4 % of the loop's "
+        "steps; docs/perception.md, Confidence).",
     )
     gate: float | None = Field(
         0.04, ge=0,

@@ -29,9 +29,10 @@ from the correct estimates around it (docs/perception.md, "Confidence").
 that loses the vehicle on its own (each view alone is a weaker estimator than the image
 as the camera took it) lowers the confidence by a quarter at most, while a mistake of the
 first view that every view sees through lowers it to the mass times ~0. Heads without a
-spatial distribution (``regress``) have mass 1. The views, :data:`CONSISTENCY_PX` and the
-default ``perception.reject_below`` were chosen on 20,000 calibration images and
-reported on 20,000 others (benchmarks/bench_confidence.py).
+spatial distribution (``regress``) have mass 1. The views and :data:`CONSISTENCY_PX` were
+chosen on 20,000 calibration images and reported on 20,000 others
+(benchmarks/bench_confidence.py); the default ``perception.reject_below`` (0.75) is a
+calibration set's confidence at 0.5 % rejected, rounded up (benchmarks/study_threshold.py).
 """
 
 from __future__ import annotations
