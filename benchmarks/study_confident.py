@@ -21,6 +21,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from study_threshold import common_args, fresh_results  # noqa: E402
 
 HALF = 12
 """Half the crop's side, px."""
@@ -61,25 +64,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("model", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--n", type=int, default=20_000)
     ap.add_argument("--threshold", type=float, default=0.75)
     ap.add_argument("--over", type=float, default=2.0)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--config", type=Path, default=ROOT / "configs/roundabout.yaml")
+    common_args(ap)
     args = ap.parse_args(argv)
 
     import cv2
     import torch
 
     from percopt_cli.core.config import load_config
-    from percopt_cli.perception.estimators import NetworkEstimator
-    from percopt_cli.perception.evaluate import evaluate_set
-    from percopt_cli.perception.sources import KEY_EVAL, Sampler, stream
 
     torch.set_num_threads(args.threads)
-    cfg = load_config(args.config, [])
-    est = NetworkEstimator.load(args.model, cfg, backend="eager")
-    res = evaluate_set(est, stream(Sampler(cfg), args.n, args.seed, KEY_EVAL), f"seed {args.seed}")
+    res = fresh_results(args.model, load_config(args.config, []), args.n, args.seed)
     bad = np.nonzero((res.confidence >= args.threshold) & (res.errors_px > args.over))[0]
     bad = bad[np.argsort(-res.errors_px[bad])]
     if not bad.size:

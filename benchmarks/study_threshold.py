@@ -34,24 +34,36 @@ def _cells(errors: np.ndarray, conf: np.ndarray, thresholds: list[float]) -> lis
     return out
 
 
+def common_args(ap: argparse.ArgumentParser) -> None:
+    """The arguments both studies take (this one and ``study_confident.py``)."""
+    ap.add_argument("--n", type=int, default=20_000, help="fresh images per set")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--config", type=Path, default=ROOT / "configs/roundabout.yaml")
+
+
+def fresh_results(model: Path, cfg, n: int, seed: int):
+    """``EvalResult`` of ``model`` (eager fp32, its confidence) on ``n`` fresh images of stream seed ``seed``."""
+    from percopt_cli.perception.estimators import NetworkEstimator
+    from percopt_cli.perception.evaluate import evaluate_set
+    from percopt_cli.perception.sources import KEY_EVAL, Sampler, stream
+
+    est = NetworkEstimator.load(model, cfg, backend="eager")
+    return evaluate_set(est, stream(Sampler(cfg), n, seed, KEY_EVAL), f"seed {seed}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("models", nargs="+", type=Path)
-    ap.add_argument("--n", type=int, default=20_000)
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--thresholds", default="0.47,0.6,0.75")
     ap.add_argument("--rule-share", type=float, default=0.005)
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--config", type=Path, default=ROOT / "configs/roundabout.yaml")
+    common_args(ap)
     args = ap.parse_args(argv)
 
     import torch
 
     from percopt_cli.core.config import load_config
     from percopt_cli.core.machine import cpu_model
-    from percopt_cli.perception.estimators import NetworkEstimator
-    from percopt_cli.perception.evaluate import evaluate_set
-    from percopt_cli.perception.sources import KEY_EVAL, Sampler, stream
 
     torch.set_num_threads(args.threads)
     cfg = load_config(args.config, [])
@@ -61,9 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     print("| model | images | " + " | ".join(f"at {t:g}" for t in thresholds) + f" | confidence at {args.rule_share:.2%} |")
     print("|---" * (len(thresholds) + 3) + "|")
     for model in args.models:
-        est = NetworkEstimator.load(model, cfg, backend="eager")
         for seed in (int(s) for s in args.seeds.split(",")):
-            res = evaluate_set(est, stream(Sampler(cfg), args.n, seed, KEY_EVAL), f"seed {seed}")
+            res = fresh_results(model, cfg, args.n, seed)
             rule = float(np.quantile(res.confidence, args.rule_share))
             print(f"| {model.name} | seed {seed} | " + " | ".join(_cells(res.errors_px, res.confidence, thresholds))
                   + f" | {rule:.3f} |", flush=True)
