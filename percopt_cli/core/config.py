@@ -624,8 +624,8 @@ class PerceptionConfig(Section):
         0.75, ge=0, le=1,
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
         "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
-        "holds about 0.5 % of the default scene's fresh images with the default training (0.3-0.4 % of the loop's "
-        "steps; docs/perception.md, Confidence).",
+        "holds about 0.5 % of the default scene's fresh images with the default training (0.27-0.33 % of the loop's "
+        "steps; docs/perception.md, Confidence); on hard images about 20 % (docs/perception-difficulty.md).",
     )
     gate: float | None = Field(
         0.04, ge=0,
