@@ -8,7 +8,7 @@ seed 1: ``percopt evaluate --fresh N --seed 1``'s), it renders ``--n`` fresh ima
 config's scene, runs the model's confidence (``NetworkEstimator.estimate_with_confidence``,
 eager fp32) and prints, at every threshold, the rejected share, the accepted p99.9 and max
 and how many accepted images are over 2 px. It also prints the confidence at
-``--rule-share`` rejected on each set: the rule that chooses the shipped default
+``--rule-share`` rejected on each set (``percopt evaluate``'s trade-off threshold): the rule that chooses the shipped default
 (docs/perception.md, "The hard share 0.5 and reject_below 0.75"). The numbers do not depend
 on the load; the time does. Not a test.
 """
@@ -26,11 +26,14 @@ sys.path.insert(0, str(ROOT))
 
 
 def _cells(errors: np.ndarray, conf: np.ndarray, thresholds: list[float]) -> list[str]:
+    """One table cell per threshold, from ``percopt evaluate``'s own :func:`reject_summary`."""
+    from percopt_cli.perception.evaluate import reject_summary
+
     out = []
     for t in thresholds:
-        a = conf >= t
-        e = errors[a]
-        out.append(f"{1 - a.mean():.2%}, {np.quantile(e, 0.999):.2f}, {e.max():.2f} px, {int((e > 2).sum())}")
+        r = reject_summary(errors, conf, t)
+        out.append(f"{r['rejected_share']:.2%}, all rejected" if not r["accepted"] else
+                   f"{r['rejected_share']:.2%}, {r['p99.9_px']:.2f}, {r['max_px']:.2f} px, {r['accepted_over_2px']}")
     return out
 
 
@@ -64,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from percopt_cli.core.config import load_config
     from percopt_cli.core.machine import cpu_model
+    from percopt_cli.perception.evaluate import tradeoff
 
     torch.set_num_threads(args.threads)
     cfg = load_config(args.config, [])
@@ -75,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     for model in args.models:
         for seed in (int(s) for s in args.seeds.split(",")):
             res = fresh_results(model, cfg, args.n, seed)
-            rule = float(np.quantile(res.confidence, args.rule_share))
+            rule = tradeoff(res.errors_px, res.confidence, (args.rule_share,))[0]["threshold"]
             print(f"| {model.name} | seed {seed} | " + " | ".join(_cells(res.errors_px, res.confidence, thresholds))
                   + f" | {rule:.3f} |", flush=True)
     return 0
