@@ -109,15 +109,18 @@ def test_estimator_on_each_lossless_backend_gives_eagers_positions_and_confidenc
 def test_onnx_gives_the_same_bits_for_any_thread_count_and_batch_split():
     model = _net("heatmap", 1)
     backend = B.build("onnx", model)
-    images = _images(50)
+    images = _images(130)
     old = torch.get_num_threads()
     try:
-        torch.set_num_threads(2)
+        torch.set_num_threads(2)  # 130 images: sliced, 8 slices of 17 (and 11) over 2 threads
         two = backend(images)["pixel"].numpy()
+        small = backend(images[:40])["pixel"].numpy()  # under 2 slices of 16 per thread: whole, 2 intra-op threads
     finally:
         torch.set_num_threads(old)
-    one = np.concatenate([backend(images[i:i + 7])["pixel"].numpy() for i in range(0, 50, 7)])
+    one = np.concatenate([backend(images[i:i + 7])["pixel"].numpy() for i in range(0, 130, 7)])
     np.testing.assert_array_equal(one, two)
+    np.testing.assert_array_equal(one[:40], small)
+    assert set(backend._sessions) == {1, 2}
 
 
 def test_int8_is_quantized_and_close_to_eager_on_images_like_its_calibration():

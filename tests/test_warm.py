@@ -45,6 +45,30 @@ def test_compile_watch_counts_compilations_and_calls_back_once():
     assert w.result.compiled == 0 and calls == [1]
 
 
+def test_a_job_compiles_with_the_garbage_collector_paused_and_restores_it(monkeypatch):
+    import gc
+
+    seen = []
+
+    class Kernel:  # stands in for a kernel module's dispatcher: records the collector's state at compile time
+        def compile(self, sig):
+            seen.append((gc.isenabled(), sig))
+
+    monkeypatch.setattr(warm.importlib, "import_module", lambda name: type("M", (), {"k": Kernel()}))
+    job = warm.Job("some.module", "k", ("int64",))
+    was = gc.isenabled()
+    try:
+        gc.enable()
+        job.run()
+        assert gc.isenabled()
+        gc.disable()
+        job.run()
+        assert not gc.isenabled()  # a caller that had it off keeps it off
+    finally:
+        (gc.enable if was else gc.disable)()
+    assert seen == [(False, ("int64",)), (False, ("int64",))]
+
+
 def test_prepare_leaves_what_the_renderer_draws_unchanged():
     from conftest import CONFIG
 

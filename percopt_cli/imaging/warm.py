@@ -40,6 +40,7 @@ except :func:`main`.
 
 from __future__ import annotations
 
+import gc
 import importlib
 import json
 import os
@@ -130,8 +131,27 @@ class Job:
     sig: tuple
 
     def run(self) -> None:
-        """Compile the specialization, or load it from numba's cache (``Dispatcher.compile``)."""
-        getattr(importlib.import_module(self.module), self.name).compile(self.sig)
+        """Compile the specialization, or load it from numba's cache (``Dispatcher.compile``), with :func:`_gc_paused`."""
+        with _gc_paused():
+            getattr(importlib.import_module(self.module), self.name).compile(self.sig)
+
+
+@contextmanager
+def _gc_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector off within the block (as it was before, after it).
+
+    numba's compiler makes and drops millions of small objects (its IR inliner deep-copies
+    each inlined helper's IR), and the collector's passes over them are a tenth of a
+    kernel's compile time. What they would free is freed by reference counting anyway,
+    or by the first collection after the block.
+    """
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def _slowest_first(job: Job) -> int:

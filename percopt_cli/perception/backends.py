@@ -15,8 +15,9 @@ from a file but the state dict (no ``torch.jit.load``, no user ``.onnx``).
     folded into the convolutions, oneDNN-fused convolution + ReLU (+ add).
 ``onnx``
     ONNX Runtime (optional extra ``percopt[onnx]``), exported in memory by
-    ``torch.onnx.export``: fused NCHWc convolutions; its outputs are bit-identical for
-    any thread count and any batch split (measured, tests/test_backends.py).
+    ``torch.onnx.export``: fused NCHWc convolutions; the batch is split over the threads,
+    and its outputs are bit-identical for any thread count and any batch split
+    (measured, tests/test_backends.py).
 ``int8``
     x86 post-training quantization (``torch.ao`` FX mode, ``x86`` engine) of the body,
     calibrated on fresh rendered images; the head stays fp32. Lossy.
@@ -41,6 +42,7 @@ import copy
 import time
 import warnings
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -76,6 +78,10 @@ TUNE_BATCH = 64
 batch): enough for a stable ratio within :data:`BUDGET_S`."""
 
 BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+
+SPLIT_MIN, SPLIT_PARTS = 16, 4
+"""onnx slices a batch (:class:`_Onnx`) into slices of at least ``SPLIT_MIN`` images, about ``SPLIT_PARTS`` per
+thread, where that gives every thread two slices or more."""
 
 
 
@@ -189,28 +195,54 @@ class _Torch:
 
 
 class _Onnx:
-    """ONNX Runtime on an in-memory export; one session per torch thread count (spinning off)."""
+    """ONNX Runtime on an in-memory export; a large batch is cut into slices that the threads take in turn.
+
+    A batch of at least :data:`SPLIT_MIN` images per slice and two slices per torch thread
+    runs as slices of about a :data:`SPLIT_PARTS`-th of each thread's share, on one
+    session with one intra-op thread, from a pool of as many threads as torch has (ONNX
+    Runtime's ``run`` is thread-safe and releases the GIL). The images are independent, so
+    the threads never meet inside an operator, and a thread slowed by a busy core takes
+    fewer slices. Smaller batches run whole on a session with the torch thread count as its
+    intra-op threads. On the 2-core AMD EPYC, batch 256 ran 6-17 % faster sliced
+    (docs/performance-perception.md), and the outputs are the same bits for any thread
+    count and any split (tests/test_backends.py). Idle threads sleep (no spinning): the
+    loop's other work, and a neighbour, keeps its cores.
+    """
 
     name = "onnx"
 
     def __init__(self, blob: bytes, keys: tuple[str, ...]) -> None:
-        self.blob, self.keys, self._sessions = blob, keys, {}
+        self.blob, self.keys = blob, keys
+        self._sessions: dict = {}
+        self._pool: ThreadPoolExecutor | None = None
+        self._pool_size = 0
 
-    def _session(self):
+    def _session(self, threads: int):
         import onnxruntime as ort
 
-        n = torch.get_num_threads()
-        if n not in self._sessions:
+        if threads not in self._sessions:
             so = ort.SessionOptions()
-            so.intra_op_num_threads, so.inter_op_num_threads = n, 1
-            # Waiting threads sleep instead of spinning: the loop's other work (and a neighbour) keeps its cores.
+            so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
             so.add_session_config_entry("session.intra_op.allow_spinning", "0")
             so.log_severity_level = 3
-            self._sessions[n] = ort.InferenceSession(self.blob, so, providers=["CPUExecutionProvider"])
-        return self._sessions[n]
+            self._sessions[threads] = ort.InferenceSession(self.blob, so, providers=["CPUExecutionProvider"])
+        return self._sessions[threads]
+
+    def _slice(self, images: np.ndarray) -> list[np.ndarray]:
+        return self._session(1).run(list(self.keys), {"images": images})
 
     def __call__(self, images: np.ndarray) -> dict:
-        out = self._session().run(list(self.keys), {"images": np.ascontiguousarray(images)})
+        images = np.ascontiguousarray(images)
+        n = torch.get_num_threads()
+        size = max(SPLIT_MIN, -(-len(images) // (SPLIT_PARTS * n)))
+        if n <= 1 or len(images) < 2 * n * size:
+            out = self._session(n).run(list(self.keys), {"images": images})
+        else:
+            if self._pool_size != n:
+                self._pool = ThreadPoolExecutor(n, thread_name_prefix="percopt-onnx")
+                self._pool_size = n
+            parts = list(self._pool.map(self._slice, [images[i:i + size] for i in range(0, len(images), size)]))
+            out = [np.concatenate(pieces) for pieces in zip(*parts, strict=True)]
         return {k: torch.from_numpy(v) for k, v in zip(self.keys, out, strict=True)}
 
 
