@@ -222,6 +222,14 @@ def test_train_without_data_renders_fresh_images_and_evaluate_reads_them_back(tm
     assert rec["sets"][0]["tail"]["n"] == 120
     # the re-rendered test set is the one training measured
     assert rec["sets"][0]["metrics"]["mean_m"] == pytest.approx(meta["metrics"]["test"]["mean_m"], rel=1e-6)
+    # --reject-below auto: the model's own threshold, from its calibration images
+    auto = json.loads(invoke("evaluate", out, "--fresh", 200, "--json", "--reject-below", "auto").stdout)
+    assert auto["sets"][1]["confidence"]["reject_below"] == pytest.approx(meta["confidence"]["reject_below"])
+    for bad in ("1.5", "fast"):
+        r = invoke("evaluate", out, "--fresh", 200, "--reject-below", bad, "--out", tmp_path / "ev")
+        assert r.exit_code == 2 and error_lines(r) == [f"error: --reject-below {bad}: must be a number in [0, 1] "
+                                                       "or auto"], r.stderr
+    assert not (tmp_path / "ev").exists()
 
 
 @pytest.mark.parametrize(

@@ -237,7 +237,24 @@ def test_low_confidence_holds_the_step_and_counts_it_apart_from_faults():
     assert ep["perception_error"]["max"] == pytest.approx(5.0 * np.sqrt(2))
 
 
+def test_reject_below_auto_takes_the_estimators_calibrated_threshold_and_refuses_one_without():
+    class Calibrated(_Doubtful):
+        calibrated_reject_below = 0.5
+
+    cfg = load_config(None, ["simulation.horizon=30", "perception.reject_below=auto"])
+    auto = simulate(cfg, Calibrated(), episodes=3, keep_dense=False)
+    given = simulate(load_config(None, ["simulation.horizon=30", "perception.reject_below=0.5"]), _Doubtful(),
+                     episodes=3, keep_dense=False)
+    np.testing.assert_array_equal(auto.held, given.held)
+    assert auto.held[1, ::3].all()
+    np.testing.assert_array_equal(auto.u, given.u)
+    with pytest.raises(ConfigError, match="perception.reject_below: auto needs a network model"):
+        simulate(cfg, _Doubtful(), episodes=3, keep_dense=False)
+    exact = simulate(cfg, episodes=2, keep_dense=False)  # no confidence: auto holds nothing
+    assert not exact.held.any()
+
+
 def test_reject_below_outside_the_unit_interval_is_bad_input():
-    for v in ("-0.1", "1.5"):
+    for v in ("-0.1", "1.5", "fast", ".nan"):
         with pytest.raises(ConfigError, match="perception.reject_below"):
             load_config(None, [f"perception.reject_below={v}"])

@@ -267,6 +267,33 @@ def test_fresh_training_is_deterministic_and_a_resumed_run_reaches_the_same_byte
     assert lv["0.001"]["eps_hat_m"] is None and lv["0.0001"]["needed"] == 9999
 
 
+def test_training_keeps_the_confidence_at_half_a_percent_of_its_calibration_images_for_auto(tmp_path):
+    """model.json's confidence.reject_below: the 3rd lowest (floor(0.005 * 400) = rank 2) of the
+    loaded estimator's confidences on the calibration images, drawn again here from the stream
+    that model.json names; perception.reject_below: auto reads it, and a model without it is refused."""
+    import json
+
+    from percopt_cli.perception.estimators import NetworkEstimator, resolve_reject_below
+    from percopt_cli.perception.sources import Sampler, config_from_meta, stream
+
+    train(load_config(None, [*FRESH, "train.calibration=400"]), None, tmp_path, epochs=1)
+    meta = json.loads((tmp_path / "model.json").read_text())
+    rec = meta["confidence"]
+    est = NetworkEstimator.load(tmp_path, load_config(None, [*FRESH, "perception.reject_below=auto"]), backend="eager")
+    key = meta["calibration"]
+    batches = list(stream(Sampler(config_from_meta(meta)), key["n"], key["seed"], *key["spawn_key"]))
+    conf = np.concatenate([est.estimate_with_confidence(b.images)[1] for b in batches])
+    assert rec["images"] == conf.size == 400 and rec["reject_share"] == 0.005
+    assert rec["reject_below"] == pytest.approx(np.sort(conf)[2], abs=1e-6)
+    assert est.reject_below == rec["reject_below"] == est.calibrated_reject_below
+    assert rec["on_calibration"]["accepted"] == int((conf >= rec["reject_below"]).sum())
+    assert resolve_reject_below(0.3, est) == 0.3
+    est.meta.pop("confidence")
+    with pytest.raises(ConfigError, match="reject_below: auto needs a network model"):
+        resolve_reject_below("auto", est)
+    assert resolve_reject_below("auto", object()) == 0.0  # no confidence: never held
+
+
 def test_fresh_training_learns_the_paper_images(tmp_path):
     r = train(load_config(None, FRESH), None, tmp_path, epochs=5)
     # 100 steps of 32 fresh images: the constant guess is off by ~15 px; measured about 0.6 px

@@ -104,8 +104,9 @@ def main(
         Optional[float], typer.Option("--delta", metavar="DELTA", min=1e-9, max=0.999999, help="Miscoverage of eps_hat (default: the model's).")
     ] = None,
     reject_below: Annotated[
-        Optional[float], typer.Option("--reject-below", metavar="C", help="Confidence threshold to report (default: "
-                                      "perception.reject_below's default).")
+        Optional[str], typer.Option("--reject-below", metavar="C", help="Confidence threshold to report, a number "
+                                    "in [0, 1] or auto (the model's own, from its calibration images; default: "
+                                    "perception.reject_below's default).")
     ] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", metavar="N", min=1, help="Inference batch size.")] = 1024,
     device: Annotated[Optional[str], typer.Option("--device", metavar="DEVICE", help="auto, cpu or cuda (default cpu).")] = None,
@@ -118,11 +119,13 @@ def main(
     no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Error tail (mean, p50, p99, p99.9, max, share > 1 and > 2 px), eps_hat per level and the confidence."""
+    from pydantic import ValidationError
+
     from percopt_cli.cli.common import set_threads
     from percopt_cli.core.config import PerceptionConfig
     from percopt_cli.core.errors import ArgumentError
     from percopt_cli.io.dataset import open_dataset
-    from percopt_cli.perception.estimators import NetworkEstimator
+    from percopt_cli.perception.estimators import NetworkEstimator, resolve_reject_below
     from percopt_cli.perception.model import META_FILE
     from percopt_cli.perception.train import check_calibration_size, resolve_device, set_torch_threads
 
@@ -130,9 +133,11 @@ def main(
         claim(out, force)  # one writer of --out, before it is checked
     if data is None and fresh == 0:
         raise ArgumentError("--fresh 0 without --data: nothing to evaluate; give --data DIR or --fresh N")
-    thr = PerceptionConfig().reject_below if reject_below is None else float(reject_below)
-    if not 0.0 <= thr <= 1.0:
-        raise ArgumentError(f"--reject-below {thr:g}: must be in [0, 1]")
+    try:
+        thr_given = PerceptionConfig(reject_below=PerceptionConfig().reject_below if reject_below is None
+                                     else _number_or_auto(reject_below)).reject_below
+    except ValidationError:
+        raise ArgumentError(f"--reject-below {reject_below}: must be a number in [0, 1] or auto") from None
     set_torch_threads(set_threads(threads))
     from percopt_cli.perception.backends import CHOICES
 
@@ -141,6 +146,7 @@ def main(
     est = NetworkEstimator.load(model_dir, device=resolve_device(device or "cpu", "--device"), batch_size=batch_size,
                                 backend=backend)
     meta = est.meta
+    thr = resolve_reject_below(thr_given, est)
     ds = None
     if data is not None:
         ds = open_dataset(data, verify=True)
@@ -177,6 +183,14 @@ def _check_fits(est, meta: dict, plan, batch_size: int, out: Path | None, no_spa
     check_resources(resources.evaluate_footprint(
         n_images=n_images, image_shape=(size, size, 3), batch=batch_size,
         infer_per_image=model_footprint(est.model).infer_per_image, out=out), no_space_check)
+
+
+def _number_or_auto(text: str):
+    """``--reject-below``'s text: ``auto``, else the number it spells (the text itself when it spells none)."""
+    try:
+        return float(text)
+    except ValueError:
+        return text
 
 
 def _run(est, plan, delta: float, thr: float, quiet: bool):

@@ -133,6 +133,12 @@ class _TrainBar:
         self.elapsed = 0.0
         self.workdir: Path | None = None
 
+    def finishing(self, images: int) -> None:
+        """Training is done: say that the held-out sets are being measured (the bar has ended)."""
+        if not self.quiet:
+            err_console.print(f"measuring the held-out sets and the confidence threshold ({images:,} images) ...",
+                              markup=False)
+
     def __call__(self, **info) -> None:
         if self.advance is None:
             if info["total_steps"] is not None:
@@ -209,7 +215,7 @@ def main(
             with resumable_dir(out, force=force, resume=resume) as workdir:
                 progress.workdir = workdir
                 result = Trainer(cfg, source, workdir, epochs=epochs, budget_s=budget_s, device=dev,
-                                 progress=progress).fit()
+                                 progress=progress, on_finish=progress.finishing).fit()
                 from percopt_cli.io.trainlog import train_log_metadata, write_train_log
 
                 write_train_log(workdir / "train.mcap", result.history, metadata=train_log_metadata(result, ds))

@@ -17,6 +17,7 @@ from typing import Annotated, Any, Literal, Union
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from percopt_cli.core import numerics
 from percopt_cli.core.errors import ConfigError
@@ -620,13 +621,28 @@ class PerceptionConfig(Section):
     noise: float = Field(0.0, ge=0, description="noisy: error size, metres (bound or standard deviation).")
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
-    reject_below: float = Field(
-        0.75, ge=0, le=1,
+    reject_below: Union[float, Literal["auto"]] = Field(
+        0.75,
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
         "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
         "holds about 0.5 % of the default scene's fresh images with the default training (0.27-0.33 % of the loop's "
-        "steps; docs/perception.md, Confidence); on hard images about 20 % (docs/perception-difficulty.md).",
+        "steps; docs/perception.md, Confidence); on hard images about 20 % (docs/perception-difficulty.md). 'auto': "
+        "the network model's own threshold, the confidence that percopt train measured at 0.5 % of its calibration "
+        "images (model.json confidence.reject_below).",
     )
+
+    @field_validator("reject_below", mode="before")
+    @classmethod
+    def _reject_below(cls, v):
+        if isinstance(v, str) and v.strip().lower() == "auto":
+            return "auto"
+        if isinstance(v, float) and not math.isfinite(v):
+            raise PydanticCustomError("finite_number", "Input should be a finite number")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v <= 1:
+            got = repr(v) if isinstance(v, str) else v
+            raise ValueError(f"must be a number in [0, 1] or auto (got {got})")
+        return float(v)
+
     gate: float | None = Field(
         0.04, ge=0,
         description="Hold the step (counted as held and as gated) where an image estimate moved farther from the "

@@ -41,13 +41,18 @@ import numpy as np
 import torch
 
 __all__ = ["mass", "peak_mass", "window_mass", "views", "translate", "view_images", "unview", "combine",
-           "confidence", "RADIUS_PX", "CONSISTENCY_PX", "VIEW_BELOW_MASS"]
+           "confidence", "RADIUS_PX", "CONSISTENCY_PX", "VIEW_BELOW_MASS", "AUTO_REJECT_SHARE"]
 
 RADIUS_PX = 2.0
 """Radius (input pixels) around the estimate within which the soft-argmax weight counts as agreeing."""
 
 CONSISTENCY_PX = 2.0
 """Disagreement between a view and the image (px) that divides that view's agreement by e."""
+
+AUTO_REJECT_SHARE = 0.005
+"""``perception.reject_below: auto``: the threshold is the confidence below which this share of the
+model's calibration images falls (measured by ``percopt train``, kept in ``model.json``; the rule
+that chose the default 0.75 for the default scene, benchmarks/study_threshold.py)."""
 
 VIEW_BELOW_MASS = 0.996
 """The views run only for images whose mass is below this (the calibration set's 20 % quantile

@@ -10,6 +10,8 @@ from typing import Protocol
 
 import numpy as np
 
+from percopt_cli.core.errors import ConfigError
+
 
 class Estimator(Protocol):
     """What the closed loop needs of a perception map."""
@@ -230,8 +232,15 @@ class NetworkEstimator:
         bs = batch_size if batch_size is not None else (pc.batch_size if pc is not None else 1024)
         name = backend or (pc.backend if pc is not None else "auto")
         run, choice = _backend(model, meta, name, dev, tune_batch or bs, Path(model_dir) / META_FILE)
-        return cls(model, meta, device=dev, batch_size=bs, reject_below=pc.reject_below if pc is not None else 0.0,
-                   backend=run, choice=choice)
+        est = cls(model, meta, device=dev, batch_size=bs, backend=run, choice=choice)
+        est.reject_below = resolve_reject_below(pc.reject_below, est) if pc is not None else 0.0
+        return est
+
+    @property
+    def calibrated_reject_below(self) -> float | None:
+        """The threshold ``percopt train`` measured for this model (``perception.reject_below: auto``), or None."""
+        thr = self.meta.get("confidence", {}).get("reject_below")
+        return None if thr is None else float(thr)
 
     @property
     def backend(self) -> str:
@@ -289,6 +298,29 @@ class NetworkEstimator:
         """Positions ``(N, 2)`` metres (as :meth:`estimate`) and a confidence ``(N,)`` in [0, 1]."""
         pixels, conf = self._run(self._check(observation), True)
         return self._camera.pixel_to_world(pixels), conf
+
+
+def resolve_reject_below(value, estimator) -> float:
+    """``perception.reject_below`` for ``estimator``: the number given, or for ``auto`` the model's own threshold.
+
+    ``auto`` for an estimator without a confidence is 0: it is never held anyway.
+
+    Raises
+    ------
+    ConfigError
+        ``auto`` for an estimator without a calibrated threshold (not a network model, or
+        one trained before percopt kept it in ``model.json``).
+    """
+    if value != "auto":
+        return float(value)
+    if not hasattr(estimator, "estimate_with_confidence"):
+        return 0.0  # no confidence, nothing to hold
+    thr = getattr(estimator, "calibrated_reject_below", None)
+    if thr is None:
+        raise ConfigError("perception.reject_below: auto needs a network model whose model.json holds its "
+                          "calibrated threshold (confidence.reject_below, written by percopt train); this estimator "
+                          "has none: train the model again or give a number in [0, 1]")
+    return float(thr)
 
 
 INT8_CALIBRATION = 512

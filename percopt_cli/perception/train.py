@@ -440,11 +440,15 @@ class Trainer:
     """
 
     def __init__(self, cfg, source, workdir: Path, *, epochs: int | None, budget_s: float | None,
-                 device: str = "cpu", progress: Callable[..., None] | None = None) -> None:
+                 device: str = "cpu", progress: Callable[..., None] | None = None,
+                 on_finish: Callable[[int], None] | None = None) -> None:
+        """``on_finish(images)``: called when training is done and the held-out sets (``images`` in all,
+        the calibration set twice: errors, then confidences) are being measured."""
         if (epochs is None) == (budget_s is None):
             raise ArgumentError("give exactly one of --epochs and --budget")
         self.cfg, self.source, self.workdir = cfg, source, Path(workdir)
         self.epochs, self.budget_s, self.device, self.progress = epochs, budget_s, device, progress
+        self.on_finish = on_finish
         self.root = int(cfg.seed)
         n_classes = int(source.cells.n_classes) if source.cells is not None else 0
         self.arch = resolve_architecture(cfg.model, source.camera.size, n_classes)
@@ -562,6 +566,24 @@ class Trainer:
         self.model.train()
         return position_errors(self.source.camera.pixel_to_world(pred), st), st
 
+    def calibrated_threshold(self, err_px: np.ndarray, meta: dict) -> dict:
+        """``perception.reject_below: auto``'s record: the confidence at :data:`AUTO_REJECT_SHARE` of the calibration set.
+
+        The estimator's confidence (the one the closed loop reads) on the calibration images,
+        in the order of ``err_px`` (their errors, px); with it the accepted tail there.
+        """
+        from percopt_cli.perception.confidence import AUTO_REJECT_SHARE
+        from percopt_cli.perception.estimators import NetworkEstimator
+        from percopt_cli.perception.evaluate import tradeoff
+
+        est = NetworkEstimator(self.model.eval(), meta, device=self.device)
+        conf = [est.estimate_with_confidence(b.images)[1] for b in self.source.held_out("calibration")]
+        self.model.train()
+        conf = np.concatenate(conf) if conf else np.zeros(0)
+        row = tradeoff(err_px, conf, (AUTO_REJECT_SHARE,))[0] if conf.size else {"threshold": None}
+        return {"reject_share": AUTO_REJECT_SHARE, "reject_below": row["threshold"], "images": int(conf.size),
+                "on_calibration": {k: v for k, v in row.items() if k not in ("threshold", "target_share")}}
+
     def validate(self) -> dict:
         err, _ = self.held_out_errors("val")
         return {"epoch": self.epoch, "step": self.step,
@@ -636,6 +658,9 @@ class Trainer:
     def finish(self) -> TrainResult:
         """Held-out metrics, ``eps_hat`` at ``train.delta`` and at every level, the model directory."""
         cam, tc = self.source.camera, self.cfg.train
+        if self.on_finish is not None:
+            sizes = self.source.sizes()
+            self.on_finish(int(sizes["test"] + 2 * sizes["calibration"]))
         err_t, _ = self.held_out_errors("test")
         err_c, _ = self.held_out_errors("calibration")
         mpp = cam.metres_per_pixel
@@ -646,6 +671,7 @@ class Trainer:
         epochs_done = self.epoch + self.batch / self.steps_per_epoch
         stopped_by = "epochs" if self.epochs is not None else "budget"
         meta = self._meta(metrics, eps, levels, epochs_done, stopped_by)
+        meta["confidence"] = self.calibrated_threshold(err_c / mpp, meta)
         save_model_dir(self.workdir, self.model.cpu(), meta)
         return TrainResult(
             directory=self.workdir, architecture=self.arch, epochs=epochs_done, steps=self.step,

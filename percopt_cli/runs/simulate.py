@@ -33,7 +33,7 @@ from percopt_cli.control.plant import integrate_interval
 from percopt_cli.core import numerics, resources
 from percopt_cli.core.config import ExperimentConfig, config_to_dict
 from percopt_cli.core.errors import SimulationError
-from percopt_cli.perception.estimators import Estimator, ExactEstimator
+from percopt_cli.perception.estimators import Estimator, ExactEstimator, resolve_reject_below
 from percopt_cli.runs.experiment import STREAM_RENDER, Experiment
 
 __all__ = [
@@ -456,7 +456,7 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
     est, plant = exp.estimator, exp.loop.plant
     x0 = _initial_states(exp, x0, episodes)
     E, S = x0.shape[0], exp.loop.horizon + 1
-    reject = float(exp.config.perception.reject_below)
+    reject = resolve_reject_below(exp.config.perception.reject_below, est)
     needs_images = bool(getattr(est, "needs_images", False))
     keep_images = int(min(max(keep_images, 0), E))
     renderer = exp.renderer if (needs_images or keep_images) else None
