@@ -69,7 +69,7 @@ def _evaluate(model_dir: Path, cfg, n: int, label: str):
     est = NetworkEstimator.load(model_dir, cfg)
     res = evaluate_set(est, stream(Sampler(cfg), n, 0, KEY_EVAL), label)
     summarize(res, est._camera.metres_per_pixel, 1e-4 if n >= 9999 else 0.01, est.meta.get("eps_hat_levels"),
-              cfg.perception.reject_below)
+              est.reject_below)  # (the config's, resolved: auto is the model's own)
     return res
 
 

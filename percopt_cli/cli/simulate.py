@@ -157,6 +157,11 @@ def main(
         est = exp.estimator  # bad input (setup, model) is reported before any progress bar is drawn
     if getattr(est, "choice", None) is not None:
         err_console.print(est.choice.line(), markup=False)
+    if cfg.perception.reject_below == "auto" and hasattr(est, "estimate_with_confidence"):
+        from percopt_cli.perception.estimators import resolve_reject_below
+
+        err_console.print(f"perception.reject_below: auto = {resolve_reject_below('auto', est):.4g} (the model's "
+                          "own: its calibration images' confidence at 0.5 % rejected)", markup=False)
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
     sim.check_integrator(exp)

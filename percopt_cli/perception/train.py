@@ -566,18 +566,23 @@ class Trainer:
         self.model.train()
         return position_errors(self.source.camera.pixel_to_world(pred), st), st
 
-    def calibrated_threshold(self, err_px: np.ndarray, meta: dict) -> dict:
+    def calibrated_threshold(self, err_px: np.ndarray) -> dict:
         """``perception.reject_below: auto``'s record: the confidence at :data:`AUTO_REJECT_SHARE` of the calibration set.
 
-        The estimator's confidence (the one the closed loop reads) on the calibration images,
-        in the order of ``err_px`` (their errors, px); with it the accepted tail there.
+        The confidence the closed loop reads (:func:`~percopt_cli.perception.confidence.confidence`,
+        on the eager network, the estimator's reference) on the calibration images, in the
+        order of ``err_px`` (their errors, px); with it the accepted tail there.
         """
-        from percopt_cli.perception.confidence import AUTO_REJECT_SHARE
-        from percopt_cli.perception.estimators import NetworkEstimator
+        from percopt_cli.perception.confidence import AUTO_REJECT_SHARE, confidence
         from percopt_cli.perception.evaluate import tradeoff
 
-        est = NetworkEstimator(self.model.eval(), meta, device=self.device)
-        conf = [est.estimate_with_confidence(b.images)[1] for b in self.source.held_out("calibration")]
+        def forward(images: np.ndarray) -> dict:
+            return self.model(torch.from_numpy(np.ascontiguousarray(images)).to(self.device))
+
+        self.model.eval()
+        with torch.inference_mode():
+            conf = [confidence(forward(b.images), b.images, forward, self.arch).cpu().numpy()
+                    for b in self.source.held_out("calibration")]
         self.model.train()
         conf = np.concatenate(conf) if conf else np.zeros(0)
         row = tradeoff(err_px, conf, (AUTO_REJECT_SHARE,))[0] if conf.size else {"threshold": None}
@@ -671,7 +676,7 @@ class Trainer:
         epochs_done = self.epoch + self.batch / self.steps_per_epoch
         stopped_by = "epochs" if self.epochs is not None else "budget"
         meta = self._meta(metrics, eps, levels, epochs_done, stopped_by)
-        meta["confidence"] = self.calibrated_threshold(err_c / mpp, meta)
+        meta["confidence"] = self.calibrated_threshold(err_c / mpp)
         save_model_dir(self.workdir, self.model.cpu(), meta)
         return TrainResult(
             directory=self.workdir, architecture=self.arch, epochs=epochs_done, steps=self.step,
