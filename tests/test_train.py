@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from percopt_cli.core.config import load_config
-from percopt_cli.core.errors import ArgumentError, ConfigError
+from percopt_cli.core.errors import ArgumentError, ConfigError, ModelError
 from percopt_cli.perception.metrics import conformal_bound, error_summary, position_errors
 from percopt_cli.perception.train import (
     CHECKPOINT_FILE,
@@ -288,6 +288,10 @@ def test_training_keeps_the_confidence_at_half_a_percent_of_its_calibration_imag
     assert est.reject_below == rec["reject_below"] == est.calibrated_reject_below
     assert rec["on_calibration"]["accepted"] == int((conf >= rec["reject_below"]).sum())
     assert resolve_reject_below(0.3, est) == 0.3
+    for bad in ("high", 1.5, float("nan")):
+        est.meta["confidence"] = {"reject_below": bad}
+        with pytest.raises(ModelError, match="confidence.reject_below is .*, not a number in"):
+            resolve_reject_below("auto", est)
     est.meta.pop("confidence")
     with pytest.raises(ConfigError, match="reject_below: auto needs a network model"):
         resolve_reject_below("auto", est)

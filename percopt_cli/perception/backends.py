@@ -239,8 +239,11 @@ class _Onnx:
             out = self._session(n).run(list(self.keys), {"images": images})
         else:
             if self._pool_size != n:
+                if self._pool is not None:
+                    self._pool.shutdown(wait=False)
                 self._pool = ThreadPoolExecutor(n, thread_name_prefix="percopt-onnx")
                 self._pool_size = n
+            self._session(1)  # made here, not by two threads at once
             parts = list(self._pool.map(self._slice, [images[i:i + size] for i in range(0, len(images), size)]))
             out = [np.concatenate(pieces) for pieces in zip(*parts, strict=True)]
         return {k: torch.from_numpy(v) for k, v in zip(self.keys, out, strict=True)}

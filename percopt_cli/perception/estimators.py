@@ -238,9 +238,22 @@ class NetworkEstimator:
 
     @property
     def calibrated_reject_below(self) -> float | None:
-        """The threshold ``percopt train`` measured for this model (``perception.reject_below: auto``), or None."""
-        thr = self.meta.get("confidence", {}).get("reject_below")
-        return None if thr is None else float(thr)
+        """The threshold ``percopt train`` measured for this model (``perception.reject_below: auto``), or None.
+
+        Raises ModelError when ``model.json`` holds one that is not a number in [0, 1].
+        """
+        import math
+
+        from percopt_cli.core.errors import ModelError
+
+        rec = self.meta.get("confidence")
+        thr = rec.get("reject_below") if isinstance(rec, dict) else None
+        if rec is None or thr is None:
+            return None
+        if isinstance(thr, bool) or not isinstance(thr, (int, float)) or not (math.isfinite(thr) and 0 <= thr <= 1):
+            raise ModelError(f"model.json: confidence.reject_below is {thr!r}, not a number in [0, 1]; train the "
+                             "model again")
+        return float(thr)
 
     @property
     def backend(self) -> str:
