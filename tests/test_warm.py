@@ -197,6 +197,16 @@ def test_compile_jobs_shares_the_jobs_with_worker_processes(tmp_path, workers):
     assert after == {"compiled_after": 0, "signatures": 4}  # all four are loaded in the parent
 
 
+def test_ending_a_dead_worker_with_input_still_buffered_for_it_raises_nothing(monkeypatch):
+    monkeypatch.setattr(warm, "_SERVE", "import sys; sys.exit(3)")  # a worker that dies at once
+    pool = warm._Workers(1)
+    proc = pool.procs[0]
+    assert proc.wait(timeout=60) == 3
+    proc.stdin.write(b"x" * 100)  # buffered: closing the pipe flushes it to a reader that is gone (EPIPE)
+    pool.terminate()
+    assert proc.stdin.closed and proc.stdout.closed
+
+
 ENTRY_POINTS = """
 import json
 import numpy as np

@@ -376,7 +376,10 @@ class _Workers:
                 proc.kill()
             proc.wait()
             for stream in (proc.stdin, proc.stdout):
-                stream.close()
+                try:
+                    stream.close()
+                except OSError:  # a dead worker's stdin: what was still buffered for it cannot be flushed
+                    pass
 
 
 def compile_jobs(jobs: list[Job], on_compile: Callable[[], None] | None = None, processes: int | None = None,
