@@ -119,25 +119,17 @@ def main(
     no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Error tail (mean, p50, p99, p99.9, max, share > 1 and > 2 px), eps_hat per level and the confidence."""
-    from pydantic import ValidationError
-
     from percopt_cli.cli.common import set_threads
-    from percopt_cli.core.config import PerceptionConfig
     from percopt_cli.core.errors import ArgumentError
-    from percopt_cli.io.dataset import open_dataset
     from percopt_cli.perception.estimators import NetworkEstimator, resolve_reject_below
     from percopt_cli.perception.model import META_FILE
-    from percopt_cli.perception.train import check_calibration_size, resolve_device, set_torch_threads
+    from percopt_cli.perception.train import resolve_device, set_torch_threads
 
     if out is not None:
         claim(out, force)  # one writer of --out, before it is checked
     if data is None and fresh == 0:
         raise ArgumentError("--fresh 0 without --data: nothing to evaluate; give --data DIR or --fresh N")
-    try:
-        thr_given = PerceptionConfig(reject_below=PerceptionConfig().reject_below if reject_below is None
-                                     else _number_or_auto(reject_below)).reject_below
-    except ValidationError:
-        raise ArgumentError(f"--reject-below {reject_below}: must be a number in [0, 1] or auto") from None
+    thr_given = _reject_below_option(reject_below)
     set_torch_threads(set_threads(threads))
     from percopt_cli.perception.backends import CHOICES
 
@@ -147,15 +139,7 @@ def main(
                                 backend=backend)
     meta = est.meta
     thr = resolve_reject_below(thr_given, est)
-    ds = None
-    if data is not None:
-        ds = open_dataset(data, verify=True)
-        _check_dataset(meta, ds, Path(model_dir) / META_FILE, data)
-    dl = float(delta if delta is not None else meta.get("eps_hat", {}).get("delta", 0.01))
-    plan = _sets(meta, ds, model_dir, fresh, seed)
-    for name, _b, _n, cal, n_cal in plan:
-        check_calibration_size(n_cal, dl, "--delta", "the calibration split" if cal is not None
-                               else f"the evaluated set ({name})")
+    ds, dl, plan = _checked_plan(meta, model_dir, data, fresh, seed, delta)
     _check_fits(est, meta, plan, batch_size, out, no_space_check)
     if fresh > 0 or ds is None:  # images rendered here: compiling the kernels is a step of its own
         from percopt_cli.cli.common import prepare_kernels
@@ -185,12 +169,43 @@ def _check_fits(est, meta: dict, plan, batch_size: int, out: Path | None, no_spa
         infer_per_image=model_footprint(est.model).infer_per_image, out=out), no_space_check)
 
 
-def _number_or_auto(text: str):
-    """``--reject-below``'s text: ``auto``, else the number it spells (the text itself when it spells none)."""
+def _reject_below_option(text: str | None):
+    """``--reject-below``: ``perception.reject_below``'s default, a number in [0, 1] or ``auto`` (ArgumentError else)."""
+    import contextlib
+
+    from pydantic import ValidationError
+
+    from percopt_cli.core.config import PerceptionConfig
+    from percopt_cli.core.errors import ArgumentError
+
+    if text is None:
+        return PerceptionConfig().reject_below
+    value: str | float = text
+    with contextlib.suppress(ValueError):
+        value = float(text)
     try:
-        return float(text)
-    except ValueError:
-        return text
+        return PerceptionConfig(reject_below=value).reject_below
+    except ValidationError:
+        raise ArgumentError(f"--reject-below {text}: must be a number in [0, 1] or auto") from None
+
+
+def _checked_plan(meta: dict, model_dir, data: Path | None, fresh: int, seed: int, delta: float | None):
+    """``(dataset or None, delta, the sets to evaluate)``: the dataset checked against the model, each
+    set's calibration images enough for ``delta`` (default: the model's)."""
+    from percopt_cli.io.dataset import open_dataset
+    from percopt_cli.perception.model import META_FILE
+    from percopt_cli.perception.train import check_calibration_size
+
+    ds = None
+    if data is not None:
+        ds = open_dataset(data, verify=True)
+        _check_dataset(meta, ds, Path(model_dir) / META_FILE, data)
+    dl = float(delta if delta is not None else meta.get("eps_hat", {}).get("delta", 0.01))
+    plan = _sets(meta, ds, model_dir, fresh, seed)
+    for name, _b, _n, cal, n_cal in plan:
+        check_calibration_size(n_cal, dl, "--delta", "the calibration split" if cal is not None
+                               else f"the evaluated set ({name})")
+    return ds, dl, plan
 
 
 def _run(est, plan, delta: float, thr: float, quiet: bool):
