@@ -51,6 +51,7 @@ kernels perform.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -422,6 +423,46 @@ def _disc(p: int, radius: float, ss: int = 6, du: float = 0.0, dv: float = 0.0) 
     return inside.reshape(p, ss, p, ss).mean(axis=(1, 3)).astype(np.float32)
 
 
+@functools.lru_cache(maxsize=8)
+def coverage_table(side: float, offsets: int = 16, angles: int = 32) -> tuple[np.ndarray, int, int]:
+    """The coverage table of :class:`SquareCoverage`: ``(table, k_min, patch)``, built once per process and size.
+
+    ``table (offsets + 1)^2 * angles, P, P)`` float32, read-only (shared by every renderer
+    of this process that asks for the same square: the vehicle's own table and the marked
+    vehicle's body are one). Row ``(qu (offsets + 1) + qv) angles + a`` is the square at the
+    sub-pixel offset ``(qu, qv) / offsets`` and heading ``a`` of ``angles`` per quarter turn,
+    its patch's top-left pixel ``k_min`` from the centre's pixel on each axis.
+    """
+    e = side / math.sqrt(2.0) + 1.0
+    k_min = -int(math.floor(e))
+    p = 2 * int(math.floor(e)) + 2
+    q, a = offsets, angles
+    m = int(np.clip(round(side * 4), 8, 64))
+    s = ((np.arange(m) + 0.5) / m - 0.5) * side
+    sx, sy = (g.ravel() for g in np.meshgrid(s, s))
+    phi = np.arange(a) * (0.5 * math.pi / a)
+    c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
+    du = c * sx - sn * sy  # (A, M*M): u east, v south
+    dv = -(sn * sx + c * sy)
+    f = np.arange(q + 1) / q
+    # (Q+1 [u], Q+1 [v], A, M*M) point positions in patch coordinates
+    pu = np.broadcast_to((f[:, None, None, None] - k_min) + du[None, None], (q + 1, q + 1, a, m * m))
+    pv = np.broadcast_to((f[None, :, None, None] - k_min) + dv[None, None], pu.shape)
+    u0, v0 = np.floor(pu), np.floor(pv)
+    wu, wv = pu - u0, pv - v0
+    u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
+    cfg = np.arange((q + 1) * (q + 1) * a).reshape(q + 1, q + 1, a, 1)
+    acc = np.zeros((q + 1) * (q + 1) * a * p * p)
+    w_pt = side * side / (m * m)
+    for dy, wy in ((0, 1 - wv), (1, wv)):
+        for dx, wx in ((0, 1 - wu), (1, wu)):
+            bins = (cfg * p + (v0 + dy)) * p + (u0 + dx)
+            acc += np.bincount(bins.ravel(), (wx * wy).ravel() * w_pt, minlength=acc.size)
+    table = np.clip(acc.reshape(-1, p, p), 0.0, 1.0).astype(np.float32)
+    table.flags.writeable = False
+    return table, k_min, p
+
+
 class SquareCoverage:
     """Tent-filtered coverage of a square of side ``side`` px, tabulated over sub-pixel offsets and headings.
 
@@ -433,33 +474,7 @@ class SquareCoverage:
 
     def __init__(self, side: float, offsets: int = 16, angles: int = 32) -> None:
         self.side, self.q, self.a = float(side), int(offsets), int(angles)
-        e = side / math.sqrt(2.0) + 1.0
-        self.k_min = -int(math.floor(e))
-        p = 2 * int(math.floor(e)) + 2
-        self.patch = p
-        q = self.q
-        m = int(np.clip(round(side * 4), 8, 64))
-        s = ((np.arange(m) + 0.5) / m - 0.5) * side
-        sx, sy = (g.ravel() for g in np.meshgrid(s, s))
-        phi = np.arange(self.a) * (0.5 * math.pi / self.a)
-        c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
-        du = c * sx - sn * sy  # (A, M*M): u east, v south
-        dv = -(sn * sx + c * sy)
-        f = np.arange(q + 1) / q
-        # (Q+1 [u], Q+1 [v], A, M*M) point positions in patch coordinates
-        pu = np.broadcast_to((f[:, None, None, None] - self.k_min) + du[None, None], (q + 1, q + 1, self.a, m * m))
-        pv = np.broadcast_to((f[None, :, None, None] - self.k_min) + dv[None, None], pu.shape)
-        u0, v0 = np.floor(pu), np.floor(pv)
-        wu, wv = pu - u0, pv - v0
-        u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
-        cfg = np.arange((q + 1) * (q + 1) * self.a).reshape(q + 1, q + 1, self.a, 1)
-        acc = np.zeros((q + 1) * (q + 1) * self.a * p * p)
-        w_pt = side * side / (m * m)
-        for dy, wy in ((0, 1 - wv), (1, wv)):
-            for dx, wx in ((0, 1 - wu), (1, wu)):
-                bins = (cfg * p + (v0 + dy)) * p + (u0 + dx)
-                acc += np.bincount(bins.ravel(), (wx * wy).ravel() * w_pt, minlength=acc.size)
-        self.table = np.clip(acc.reshape(-1, p, p), 0.0, 1.0).astype(np.float32)
+        self.table, self.k_min, self.patch = coverage_table(self.side, self.q, self.a)
 
     def heading_bin(self, theta: np.ndarray) -> np.ndarray:
         """Nearest of the ``angles`` tabulated headings per quarter turn, ``(n,)`` int64."""

@@ -572,44 +572,11 @@ class Renderer:
 
         Each map is the splat (bilinear weights = tent filter) of an M x M grid of point
         masses filling the square: its sum is the square's area and its centroid the
-        square's centre, exactly.
+        square's centre, exactly (:func:`percopt_cli.imaging.effects.coverage_table`, built
+        once per process and size; rows of ``P * P``).
         """
-        side = self.side_px
-        e = side / math.sqrt(2.0) + 1.0
-        self.k_min = -int(math.floor(e))
-        p = 2 * int(math.floor(e)) + 2
-        self.patch = p
-        q = OFFSET_BINS
-        m = int(np.clip(round(side * 4), 8, 64))
-        s = ((np.arange(m) + 0.5) / m - 0.5) * side
-        sx, sy = (g.ravel() for g in np.meshgrid(s, s))  # square frame, world-oriented (y north)
-        phi = np.arange(ANGLE_BINS) * (0.5 * math.pi / ANGLE_BINS)
-        c, sn = np.cos(phi)[:, None], np.sin(phi)[:, None]
-        du = c * sx - sn * sy  # (A, M*M) pixel offsets: u east, v south
-        dv = -(sn * sx + c * sy)
-        f = np.arange(q + 1) / q
-        tables = np.zeros(((q + 1) * (q + 1) * ANGLE_BINS, p * p))
-        w_pt = side * side / (m * m)
-        for iu, fu in enumerate(f):
-            # local patch coordinates: column j is pixel iu + k_min + j
-            pu = (fu - self.k_min) + du[None, :, :]  # (1, A, MM)
-            pv = (f[:, None, None] - self.k_min) + dv[None, :, :]  # (Q+1, A, MM)
-            pu = np.broadcast_to(pu, pv.shape)
-            u0, v0 = np.floor(pu), np.floor(pv)
-            wu, wv = pu - u0, pv - v0
-            u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
-            cfg_idx = np.arange((q + 1) * ANGLE_BINS).reshape(q + 1, ANGLE_BINS, 1)
-            acc = np.zeros((q + 1) * ANGLE_BINS * p * p)
-            for dy, wy in ((0, 1 - wv), (1, wv)):
-                for dx, wx in ((0, 1 - wu), (1, wu)):
-                    cols, rows = u0 + dx, v0 + dy
-                    ok = (cols >= 0) & (cols < p) & (rows >= 0) & (rows < p)
-                    if not ok.all():
-                        raise AssertionError("vehicle coverage table: patch too small")  # pragma: no cover
-                    bins = (cfg_idx * p + rows) * p + cols
-                    acc += np.bincount(bins.ravel(), (wx * wy).ravel() * w_pt, minlength=acc.size)
-            tables[iu * (q + 1) * ANGLE_BINS:(iu + 1) * (q + 1) * ANGLE_BINS] = acc.reshape(-1, p * p)
-        self._table = np.clip(tables, 0.0, 1.0).astype(np.float32)
+        table, self.k_min, self.patch = _fx.coverage_table(float(self.side_px), OFFSET_BINS, ANGLE_BINS)
+        self._table = table.reshape(table.shape[0], -1)
 
     def _coverage_lookup(self, pixels: np.ndarray, theta: np.ndarray):
         """Table rows and bilinear weights of the coverage of each vehicle, and its patch's top-left pixel.
