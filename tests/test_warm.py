@@ -332,3 +332,50 @@ def test_an_interrupted_warm_up_says_so_in_one_line_and_ends_its_workers(tmp_pat
     assert err.strip().splitlines() == ["interrupted: the kernels not compiled yet compile on first use"]
     time.sleep(0.5)
     assert workers() == []
+
+
+def _qsort_calling(callback) -> None:
+    """libc's qsort of two ints with ``callback`` as its comparison: Python called back from C (as LLVM calls llvmlite's cache)."""
+    import ctypes
+    import ctypes.util
+
+    libc = ctypes.CDLL(ctypes.util.find_library("c"))
+    cmp = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_int))
+
+    def compare(a, b) -> int:
+        callback()
+        return a[0] - b[0]
+
+    keep = cmp(compare)
+    arr = (ctypes.c_int * 2)(2, 1)
+    libc.qsort(arr, 2, ctypes.sizeof(ctypes.c_int), keep)
+
+
+def test_ctrl_c_that_a_c_callback_swallows_is_raised_after_the_job(monkeypatch):
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        pytest.skip("needs Python's own SIGINT handler in the main thread")
+    dropped: list[BaseException] = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda info: dropped.append(info.exc_value))
+
+    def ctrl_c() -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(1000):  # the handler runs at the next bytecode, inside the callback
+            pass
+
+    _qsort_calling(ctrl_c)  # the reference: without the guard, the KeyboardInterrupt is dropped (and only reported)
+    assert len(dropped) == 1 and isinstance(dropped[0], KeyboardInterrupt)
+    hook = sys.unraisablehook
+    with pytest.raises(KeyboardInterrupt):
+        with warm._CtrlC() as guard:
+            _qsort_calling(ctrl_c)  # dropped again inside the callback ...
+            assert guard.hit
+            guard.check()  # ... and raised here, after the job
+    assert len(dropped) == 1  # the dropped one was not reported
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler and sys.unraisablehook is hook
+    with warm._CtrlC() as guard:  # no Ctrl-C: nothing raised
+        _qsort_calling(lambda: None)
+        guard.check()
+    assert not guard.hit

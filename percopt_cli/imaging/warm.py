@@ -154,6 +154,50 @@ def _gc_paused() -> Iterator[None]:
             gc.enable()
 
 
+class _CtrlC:
+    """Ctrl-C while numba compiles: raised where it lands, and raised again after the job where numba swallowed it.
+
+    LLVM calls back into Python while it compiles (llvmlite's object cache, a ctypes
+    callback), and a KeyboardInterrupt raised inside a ctypes callback is only printed
+    ("Exception ignored ...") and dropped: the compile would go on and the warm-up end
+    as if nothing had happened. Within the block, SIGINT raises KeyboardInterrupt as usual
+    and also sets :attr:`hit`; :meth:`check` (after each job) raises it again, and the
+    dropped one is not printed. Only in the main thread and only over Python's own
+    handler: a caller's handler (a trainer's, which defers Ctrl-C) is left alone.
+    """
+
+    def __init__(self) -> None:
+        self.hit = False
+        self._on = False
+
+    def __enter__(self) -> _CtrlC:
+        self._on = (threading.current_thread() is threading.main_thread()
+                    and signal.getsignal(signal.SIGINT) is signal.default_int_handler)
+        if self._on:
+            self._hook = sys.unraisablehook
+            signal.signal(signal.SIGINT, self._handler)
+            sys.unraisablehook = self._unraisable
+        return self
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        self.hit = True
+        raise KeyboardInterrupt
+
+    def _unraisable(self, info: Any) -> None:
+        if not (self.hit and isinstance(info.exc_value, KeyboardInterrupt)):
+            self._hook(info)
+
+    def check(self) -> None:
+        """Raise KeyboardInterrupt if Ctrl-C came within the block (it may have been swallowed)."""
+        if self.hit:
+            raise KeyboardInterrupt
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._on:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+            sys.unraisablehook = self._hook
+
+
 def _slowest_first(job: Job) -> int:
     return SLOWEST_FIRST.index(job.name) if job.name in SLOWEST_FIRST else len(SLOWEST_FIRST)
 
@@ -408,10 +452,11 @@ def compile_jobs(jobs: list[Job], on_compile: Callable[[], None] | None = None, 
 
     t0 = time.perf_counter()
     try:
-        with CompileWatch(first) as watch:
+        with CompileWatch(first) as watch, _CtrlC() as ctrl_c:
             for k, job in enumerate(order):
                 at[0] = k
                 job.run()
+                ctrl_c.check()
                 if pool is not None and watch.compiled:
                     break  # the workers have started on the jobs after this one
             more = 0
@@ -420,9 +465,11 @@ def compile_jobs(jobs: list[Job], on_compile: Callable[[], None] | None = None, 
             elif pool is not None:
                 while (k := pool.take()) is not None:
                     order[k].run()
+                    ctrl_c.check()
                 more = pool.close()
                 for job in order:  # load what the workers compiled (from the cache: nothing compiles)
                     job.run()
+                    ctrl_c.check()
     finally:
         if pool is not None:
             pool.terminate()
@@ -476,6 +523,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         done = warm(on_compile=started)
     except KeyboardInterrupt:  # the workers are ended; what they finished is cached, the rest compiles on first use
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C: no traceback
         print("interrupted: the kernels not compiled yet compile on first use", file=sys.stderr)
         return 130
     if done.compiled:
@@ -489,4 +537,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    code = main()
+    if code == 130:  # (CPython kills itself with SIGINT at exit when a KeyboardInterrupt left a
+        sys.stdout.flush()  # C-level PyRun call earlier, even one caught later: exit with the code itself)
+        sys.stderr.flush()
+        os._exit(code)
+    raise SystemExit(code)
