@@ -538,8 +538,8 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     code = main()
-    if code == 130:  # (CPython kills itself with SIGINT at exit when a KeyboardInterrupt left a
-        sys.stdout.flush()  # C-level PyRun call earlier, even one caught later: exit with the code itself)
-        sys.stderr.flush()
+    if code == 130:  # interrupted: exit with the code now. At its normal exit CPython sometimes kills
+        sys.stdout.flush()  # itself with SIGINT after a KeyboardInterrupt that was caught (4 of 18 Ctrl-Cs
+        sys.stderr.flush()  # near the start of the compile, strace: kill(self, SIGINT) after finalizing)
         os._exit(code)
     raise SystemExit(code)
