@@ -101,6 +101,9 @@ def test_jobs_of_finds_the_kernels_a_pipeline_calls_without_running_them():
     assert str(jpeg.sig[0]) == "array(uint8, 2d, C)" and str(jpeg.sig[2]) == "int64"
     after = {m.__name__: {k: v for k, v in vars(m).items() if is_jitted(v)} for m in (kernels, fx_kernels, codec)}
     assert after == before  # the kernels are back in their modules
+    for preset in ("paper", "hard"):  # the other presets call a subset of the same specializations: no kernel compiles twice
+        other = warm.jobs_of(Renderer.from_config(load_config(CONFIG, [f"render.difficulty={preset}"])))
+        assert set(other) <= set(jobs), (preset, [j for j in other if j not in jobs])
 
 
 def test_workers_follow_percopt_threads(monkeypatch):

@@ -427,11 +427,14 @@ def _disc(p: int, radius: float, ss: int = 6, du: float = 0.0, dv: float = 0.0) 
 def coverage_table(side: float, offsets: int = 16, angles: int = 32) -> tuple[np.ndarray, int, int]:
     """The coverage table of :class:`SquareCoverage`: ``(table, k_min, patch)``, built once per process and size.
 
-    ``table (offsets + 1)^2 * angles, P, P)`` float32, read-only (shared by every renderer
-    of this process that asks for the same square: the vehicle's own table and the marked
-    vehicle's body are one). Row ``(qu (offsets + 1) + qv) angles + a`` is the square at the
-    sub-pixel offset ``(qu, qv) / offsets`` and heading ``a`` of ``angles`` per quarter turn,
-    its patch's top-left pixel ``k_min`` from the centre's pixel on each axis.
+    ``table ((offsets + 1)^2 * angles, P, P)`` float32: row ``(qu (offsets + 1) + qv)
+    angles + a`` is the square at the sub-pixel offset ``(qu, qv) / offsets`` and heading
+    ``a`` of ``angles`` per quarter turn, its patch's top-left pixel ``k_min`` from the
+    centre's pixel on each axis. The table is shared by every renderer of this process
+    that asks for the same square (the vehicle's own table and the marked vehicle's body
+    are one): read it, never write it. It is not flagged read-only, because numba types
+    a read-only array apart and every kernel taking it would compile a second
+    specialization.
     """
     e = side / math.sqrt(2.0) + 1.0
     k_min = -int(math.floor(e))
@@ -458,9 +461,7 @@ def coverage_table(side: float, offsets: int = 16, angles: int = 32) -> tuple[np
         for dx, wx in ((0, 1 - wu), (1, wu)):
             bins = (cfg * p + (v0 + dy)) * p + (u0 + dx)
             acc += np.bincount(bins.ravel(), (wx * wy).ravel() * w_pt, minlength=acc.size)
-    table = np.clip(acc.reshape(-1, p, p), 0.0, 1.0).astype(np.float32)
-    table.flags.writeable = False
-    return table, k_min, p
+    return np.clip(acc.reshape(-1, p, p), 0.0, 1.0).astype(np.float32), k_min, p
 
 
 class SquareCoverage:
