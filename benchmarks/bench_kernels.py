@@ -15,8 +15,8 @@ is printed (the machine is shared). The images of both trees are checked to be t
 bytes.
 
 Both trees' kernels are compiled into a numba cache of this benchmark's own (a folder in
-the system's temporary directory, kept between runs: the first run compiles both), so the
-trees' caches are neither read nor written.
+the system's temporary directory per pair of trees, kept between runs: the first run
+compiles both), so the trees' caches are neither read nor written.
 """
 
 from __future__ import annotations
@@ -33,7 +33,23 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-os.environ.setdefault("NUMBA_CACHE_DIR", str(Path(tempfile.gettempdir()) / "percopt-bench-kernels-cache"))
+
+
+def _cache_dir(argv: list[str]) -> Path:
+    """This benchmark's numba cache for this tree against ``--base``: one folder per pair.
+
+    numba keys a cached kernel by its file, not by the module name it was loaded under, so
+    a tree measured once as ROOT and once as the base would find the other role's entries
+    (whose environment names the other module) and fail to load them.
+    """
+    base = next((a.split("=", 1)[1] for a in argv if a.startswith("--base=")), None)
+    if base is None and "--base" in argv[:-1]:
+        base = argv[argv.index("--base") + 1]
+    tag = hashlib.sha1(f"{ROOT}|{Path(base).resolve() if base else ''}".encode()).hexdigest()[:8]
+    return Path(tempfile.gettempdir()) / f"percopt-bench-kernels-cache-{tag}"
+
+
+os.environ.setdefault("NUMBA_CACHE_DIR", str(_cache_dir(sys.argv[1:])))
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402

@@ -74,7 +74,7 @@ KERNEL_MODULES = ("percopt_cli.imaging.kernels", "percopt_cli.imaging.fx_kernels
 """The modules whose compiled kernels the renderer calls."""
 
 SLOWEST_FIRST = ("_roundtrip", "red_objects", "marked_vehicle", "draw_fused", "photometric", "bridges", "trees")
-"""Kernels by first-use compile time, longest first (about 8.5, 4.7, 2.9, 2.2, 1.4, 1.1 and 0.7 s
+"""Kernels by first-use compile time, longest first (about 6.5, 3.3, 2.9, 2.0, 1.1, 1.0 and 0.6 s
 here, numba 0.68, AMD EPYC); others come after them. Starting the longest first keeps the
 processes of :func:`compile_jobs` finishing together."""
 
