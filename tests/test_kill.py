@@ -154,7 +154,7 @@ def test_simulate_killed_anywhere_and_report_salvages_the_log(tmp_path):
     args = [*SIM, "--out", out]
     def half_written_log() -> bool:
         logs = list(tmp_path.glob(f".run{PARTIAL_TAG}*/.run.mcap{PARTIAL_TAG}*"))
-        return bool(logs) and logs[0].stat().st_size > 200_000
+        return bool(logs) and logs[0].stat().st_size > 1_000_000  # past the first chunk (0.9 MB of 16 MB): one whole chunk on disk
 
     # one kill while the log is half written: its valid part is read back below
     landed, _ = kill_after(spawn(args, tmp_path), half_written_log, 0.0)

@@ -28,6 +28,7 @@ from percopt_cli.core import resources
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ResourceError
 from percopt_cli.core.resources import Footprint, Part, format_bytes
+from percopt_cli.imaging.effects import coverage_table
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "roundabout.yaml"
@@ -120,6 +121,7 @@ def test_the_renderers_set_up_is_under_its_estimate():
     from percopt_cli.imaging.render import Renderer
 
     cfg = load_config(CONFIG, ["camera.size=64"])
+    coverage_table.cache_clear()  # a renderer's own set-up, as in a fresh process (the table is kept per process)
     tracemalloc.start()
     try:
         base = tracemalloc.get_traced_memory()[0]
@@ -157,6 +159,7 @@ def test_a_datasets_files_and_memory_match_their_estimate(tmp_path, monkeypatch)
     real = resources.check
     monkeypatch.setattr(resources, "check", lambda fp, **kw: (seen.append(fp), real(fp, **kw))[1])
     cfg = load_config(ROOT / "configs" / "paper.yaml", ["dataset.shard_size=300", "dataset.chunk_size=256"])
+    coverage_table.cache_clear()  # the renderer's set-up included, as in a fresh process
     tracemalloc.start()
     try:
         base = tracemalloc.get_traced_memory()[0]

@@ -202,14 +202,15 @@ WORK_PER_EPISODE = 2_500
 SUMMARY_PER_EPISODE = 1_500
 IMAGES_FIX = "lower simulation.log_episodes or set simulation.log_images: false"
 IMAGE_WORK = 2  # an estimator that reads images: the rendered frames and the estimator's copy
-RENDER_SETUP_PER_PIXEL = 32_000  # the renderer draws its background 4x4-supersampled: ~29 KB per pixel at peak
+RENDER_SETUP_PER_PIXEL = 8_000  # the renderer draws its background 4x4-supersampled: ~7 KB per pixel at peak
+RENDER_SETUP_FIXED = 40_000_000  # ... plus its noise banks and coverage tables (39 MiB in all at 64 px)
 FIGURES = 192 << 20  # matplotlib drawing trajectory.png and error.png
 FIXED = 16 << 20  # the scene, the log writer's chunk and buffers
 
 
 def render_setup_bytes(camera_size: int) -> int:
-    """Peak bytes of building the renderer (its background, drawn once, supersampled)."""
-    return RENDER_SETUP_PER_PIXEL * camera_size * camera_size
+    """Peak bytes of building the renderer (its background, drawn once, supersampled; its banks and tables)."""
+    return RENDER_SETUP_FIXED + RENDER_SETUP_PER_PIXEL * camera_size * camera_size
 
 
 def loop_parts(cfg, *, episodes: int | None = None, keep_images: int = 0, confidence: bool = False,

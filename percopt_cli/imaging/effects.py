@@ -448,19 +448,21 @@ def coverage_table(side: float, offsets: int = 16, angles: int = 32) -> tuple[np
     du = c * sx - sn * sy  # (A, M*M): u east, v south
     dv = -(sn * sx + c * sy)
     f = np.arange(q + 1) / q
-    # (Q+1 [u], Q+1 [v], A, M*M) point positions in patch coordinates
-    pu = np.broadcast_to((f[:, None, None, None] - k_min) + du[None, None], (q + 1, q + 1, a, m * m))
-    pv = np.broadcast_to((f[None, :, None, None] - k_min) + dv[None, None], pu.shape)
-    u0, v0 = np.floor(pu), np.floor(pv)
-    wu, wv = pu - u0, pv - v0
-    u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
-    cfg = np.arange((q + 1) * (q + 1) * a).reshape(q + 1, q + 1, a, 1)
-    acc = np.zeros((q + 1) * (q + 1) * a * p * p)
+    cfg = np.arange((q + 1) * a).reshape(q + 1, a, 1)
     w_pt = side * side / (m * m)
-    for dy, wy in ((0, 1 - wv), (1, wv)):
-        for dx, wx in ((0, 1 - wu), (1, wu)):
-            bins = (cfg * p + (v0 + dy)) * p + (u0 + dx)
-            acc += np.bincount(bins.ravel(), (wx * wy).ravel() * w_pt, minlength=acc.size)
+    acc = np.zeros(((q + 1) * (q + 1) * a, p * p))
+    for iu in range(q + 1):  # one u offset at a time: a 17th of the memory of all at once, the same sums
+        pu = np.broadcast_to((f[iu] - k_min) + du[None], (q + 1, a, m * m))  # (Q+1 [v], A, M*M) in patch coordinates
+        pv = (f[:, None, None] - k_min) + dv[None]
+        u0, v0 = np.floor(pu), np.floor(pv)
+        wu, wv = pu - u0, pv - v0
+        u0, v0 = u0.astype(np.int64), v0.astype(np.int64)
+        part = np.zeros((q + 1) * a * p * p)
+        for dy, wy in ((0, 1 - wv), (1, wv)):
+            for dx, wx in ((0, 1 - wu), (1, wu)):
+                bins = (cfg * p + (v0 + dy)) * p + (u0 + dx)
+                part += np.bincount(bins.ravel(), (wx * wy).ravel() * w_pt, minlength=part.size)
+        acc[iu * (q + 1) * a:(iu + 1) * (q + 1) * a] = part.reshape(-1, p * p)
     return np.clip(acc.reshape(-1, p, p), 0.0, 1.0).astype(np.float32), k_min, p
 
 
