@@ -358,8 +358,18 @@ def test_ctrl_c_that_a_c_callback_swallows_is_raised_after_the_job(monkeypatch):
     import signal
     import threading
 
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        pytest.skip("needs Python's own SIGINT handler in the main thread")
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signal handlers are set in the main thread")
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # (a test runner's worker may ignore SIGINT)
+    try:
+        _swallowed_ctrl_c_is_raised_after_the_job(monkeypatch)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _swallowed_ctrl_c_is_raised_after_the_job(monkeypatch) -> None:
+    import signal
+
     dropped: list[BaseException] = []
     monkeypatch.setattr(sys, "unraisablehook", lambda info: dropped.append(info.exc_value))
 

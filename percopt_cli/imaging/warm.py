@@ -523,7 +523,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         done = warm(on_compile=started)
     except KeyboardInterrupt:  # the workers are ended; what they finished is cached, the rest compiles on first use
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C: no traceback
         print("interrupted: the kernels not compiled yet compile on first use", file=sys.stderr)
         return 130
     if done.compiled:
@@ -538,8 +537,13 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     code = main()
-    if code == 130:  # interrupted: exit with the code now. At its normal exit CPython sometimes kills
-        sys.stdout.flush()  # itself with SIGINT after a KeyboardInterrupt that was caught (4 of 18 Ctrl-Cs
-        sys.stderr.flush()  # near the start of the compile, strace: kill(self, SIGINT) after finalizing)
+    if code == 130:
+        # Interrupted: a second Ctrl-C is ignored, and the process exits with the code now. At
+        # its normal exit CPython sometimes kills itself with SIGINT after a KeyboardInterrupt
+        # that was caught (4 of 18 Ctrl-Cs near the start of the compile; strace: kill(self,
+        # SIGINT) after finalizing), which a caller reads as "killed", not 130.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        sys.stdout.flush()
+        sys.stderr.flush()
         os._exit(code)
     raise SystemExit(code)
