@@ -22,7 +22,7 @@ spreads it over the machine's cores:
   loads what they compiled from it at the end. numba compiles on one core per process, so
   on 2 cores this about halves the first use (``make install``'s step: 13.8 against 26.4 s on the
   2-core AMD EPYC, medians; benchmarks/bench_compile.py), and with as
-  many cores as kernels it is the slowest kernel's compile (the JPEG codec's, 8 s). The
+  many cores as kernels it is the slowest kernel's compile (the JPEG codec's, 6-7 s). The
   work itself is not less: the CPU time is that of one process, plus each worker's start.
 * :func:`warm` does this for every preset (:data:`PRESETS`); ``make install`` runs it.
   :func:`prepare` does it for one renderer's pipeline (a configuration with effects
