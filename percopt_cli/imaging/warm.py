@@ -540,7 +540,7 @@ if __name__ == "__main__":
     if code == 130:
         # Interrupted: a second Ctrl-C is ignored, and the process exits with the code now. At
         # its normal exit CPython sometimes kills itself with SIGINT after a KeyboardInterrupt
-        # that was caught (4 of 18 Ctrl-Cs near the start of the compile; strace: kill(self,
+        # that was caught (6 of 34 Ctrl-Cs in the first 2.5 s of a warm-up; strace: kill(self,
         # SIGINT) after finalizing), which a caller reads as "killed", not 130.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         sys.stdout.flush()
