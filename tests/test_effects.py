@@ -329,3 +329,31 @@ def test_white_balance_kernel_equals_the_per_image_tables():
     fx.white_balance(a, gains[:5], 0, 255)
     ref.white_balance(b, gains[:5], 0, 255)
     assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("difficulty,size", [("realistic", 64), ("hard", 48)])
+def test_shadow_masks_equal_the_whole_image_formula(difficulty, size):
+    """Each caster is computed over its bounding box only; the reference computes it over every sample."""
+    import cv2
+    from conftest import CONFIG
+
+    r = Renderer.from_config(load_config(CONFIG, [f"render.difficulty={difficulty}", f"camera.size={size}"]))
+    shadows = next(f for f in r.effects if f.name == "shadows")
+    p = shadows.p
+    rng = np.random.default_rng(np.random.SeedSequence([r.config.texture_seed, 31]))
+    g = (np.arange(size)[:, None] + np.array([-0.25, 0.25])[None, :]).ravel()
+    uu, vv = np.meshgrid(g, g)
+    for b in range(fx.Shadows.BANK):
+        az = rng.uniform(0, 2 * math.pi)
+        d = np.array([math.cos(az), math.sin(az)])
+        shade = np.zeros(uu.shape, bool)
+        for _ in range(int(rng.integers(8, 15))):
+            c0 = rng.uniform(-0.2 * size, 1.2 * size, 2)
+            rad = rng.uniform(0.03, 0.09) * size
+            ln = float(p["length_px"]) * rng.uniform(0.6, 1.4)
+            t = np.clip((uu - c0[0]) * d[0] + (vv - c0[1]) * d[1], 0.0, ln)
+            shade |= np.hypot(uu - c0[0] - t * d[0], vv - c0[1] - t * d[1]) <= rad
+        cov = cv2.GaussianBlur(shade.reshape(size, 2, size, 2).mean(axis=(1, 3)).astype(np.float32), (0, 0), 0.6)
+        want = np.rint(255.0 * (1.0 - float(p["strength"]) * cov)).astype(np.uint8)
+        np.testing.assert_array_equal(shadows.masks[b, :, :, 0], want, err_msg=f"mask {b}")
+    assert (shadows.masks[fx.Shadows.BANK] == 255).all()

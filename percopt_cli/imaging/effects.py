@@ -1025,10 +1025,14 @@ class Shadows(_Fx):
                 c0 = rng.uniform(-0.2 * size, 1.2 * size, 2)
                 rad = rng.uniform(0.03, 0.09) * size
                 ln = length * rng.uniform(0.6, 1.4)
-                rel_u, rel_v = uu - c0[0], vv - c0[1]
+                # only the samples of the caster's bounding box (one pixel of margin): outside it
+                # every distance exceeds rad, and inside it the formula is the same, so the bits are
+                u0, u1 = np.searchsorted(g, [min(c0[0], c0[0] + ln * d[0]) - rad - 1, max(c0[0], c0[0] + ln * d[0]) + rad + 1])
+                v0, v1 = np.searchsorted(g, [min(c0[1], c0[1] + ln * d[1]) - rad - 1, max(c0[1], c0[1] + ln * d[1]) + rad + 1])
+                rel_u, rel_v = uu[v0:v1, u0:u1] - c0[0], vv[v0:v1, u0:u1] - c0[1]
                 t = np.clip(rel_u * d[0] + rel_v * d[1], 0.0, ln)
                 dist = np.hypot(rel_u - t * d[0], rel_v - t * d[1])
-                shade |= dist <= rad
+                shade[v0:v1, u0:u1] |= dist <= rad
             cov = shade.reshape(size, ss, size, ss).mean(axis=(1, 3)).astype(np.float32)
             cov = cv2.GaussianBlur(cov, (0, 0), 0.6)
             masks[b] = np.rint(255.0 * (1.0 - float(self.p["strength"]) * cov)).astype(np.uint8)[..., None]
