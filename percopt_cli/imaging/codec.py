@@ -416,95 +416,103 @@ def _encode_planes(img, h, w, lum, lw, ph, chrm, cw, crx, ch, rgb, yf, cbf, crf)
 
 
 @njit(cache=True, nogil=True)
+def _code_row(ws, qt, bias, rcp):  # pragma: no cover - compiled
+    """The lossy path of 8 blocks in ``ws`` (:func:`_blocks`' layout), in place: forward DCT, quantization, inverse DCT.
+
+    A kernel of its own, called once per row of 8 blocks, rather than an inlined helper
+    (numba's inliner copies a helper's IR block by block with its whole scope: a second
+    of compile for this code).
+    """
+    # forward DCT, pass 1: rows, PASS1_BITS = 2 up, CONST_BITS - PASS1_BITS = 11 down
+    for r in range(8):
+        b = r * 64
+        for j in range(8):
+            o0, o1, o2, o3, o4, o5, o6, o7 = _fdct8(
+                ws[b + j], ws[b + 8 + j], ws[b + 16 + j], ws[b + 24 + j],
+                ws[b + 32 + j], ws[b + 40 + j], ws[b + 48 + j], ws[b + 56 + j])
+            ws[b + j] = np.int32(o0 << 2)
+            ws[b + 8 + j] = np.int32(o1 + 1024) >> 11
+            ws[b + 16 + j] = np.int32(o2 + 1024) >> 11
+            ws[b + 24 + j] = np.int32(o3 + 1024) >> 11
+            ws[b + 32 + j] = np.int32(o4 << 2)
+            ws[b + 40 + j] = np.int32(o5 + 1024) >> 11
+            ws[b + 48 + j] = np.int32(o6 + 1024) >> 11
+            ws[b + 56 + j] = np.int32(o7 + 1024) >> 11
+    # pass 2: columns, PASS1_BITS = 2 down for outputs 0 and 4, CONST_BITS + PASS1_BITS = 15 for the rest
+    for c in range(8):
+        b = c * 8
+        for j in range(8):
+            o0, o1, o2, o3, o4, o5, o6, o7 = _fdct8(
+                ws[b + j], ws[b + 64 + j], ws[b + 128 + j], ws[b + 192 + j],
+                ws[b + 256 + j], ws[b + 320 + j], ws[b + 384 + j], ws[b + 448 + j])
+            ws[b + j] = np.int32(o0 + 2) >> 2
+            ws[b + 64 + j] = np.int32(o1 + 16384) >> 15
+            ws[b + 128 + j] = np.int32(o2 + 16384) >> 15
+            ws[b + 192 + j] = np.int32(o3 + 16384) >> 15
+            ws[b + 256 + j] = np.int32(o4 + 2) >> 2
+            ws[b + 320 + j] = np.int32(o5 + 16384) >> 15
+            ws[b + 384 + j] = np.int32(o6 + 16384) >> 15
+            ws[b + 448 + j] = np.int32(o7 + 16384) >> 15
+    # quantization (jcdctmgr.c: |x| / 8 q rounded, sign restored; float32, _lane_tables), dequantization (exact)
+    for k in range(512):
+        x = ws[k]
+        t = np.int32(np.floor((np.float32(abs(x)) + bias[k]) * rcp[k]) * qt[k])
+        ws[k] = t if x >= 0 else np.int32(-t)
+    # inverse DCT, pass 1: columns, CONST_BITS - PASS1_BITS = 11 down
+    for c in range(8):
+        b = c * 8
+        for j in range(8):
+            o0, o1, o2, o3, o4, o5, o6, o7 = _idct8(
+                ws[b + j], ws[b + 64 + j], ws[b + 128 + j], ws[b + 192 + j],
+                ws[b + 256 + j], ws[b + 320 + j], ws[b + 384 + j], ws[b + 448 + j])
+            ws[b + j] = np.int32(o0 + 1024) >> 11
+            ws[b + 64 + j] = np.int32(o1 + 1024) >> 11
+            ws[b + 128 + j] = np.int32(o2 + 1024) >> 11
+            ws[b + 192 + j] = np.int32(o3 + 1024) >> 11
+            ws[b + 256 + j] = np.int32(o4 + 1024) >> 11
+            ws[b + 320 + j] = np.int32(o5 + 1024) >> 11
+            ws[b + 384 + j] = np.int32(o6 + 1024) >> 11
+            ws[b + 448 + j] = np.int32(o7 + 1024) >> 11
+    # pass 2: rows, CONST_BITS + PASS1_BITS + 3 = 18 down, + 128, clamped
+    for r in range(8):
+        b = r * 64
+        for j in range(8):
+            o0, o1, o2, o3, o4, o5, o6, o7 = _idct8(
+                ws[b + j], ws[b + 8 + j], ws[b + 16 + j], ws[b + 24 + j],
+                ws[b + 32 + j], ws[b + 40 + j], ws[b + 48 + j], ws[b + 56 + j])
+            ws[b + j] = _out(o0)
+            ws[b + 8 + j] = _out(o1)
+            ws[b + 16 + j] = _out(o2)
+            ws[b + 24 + j] = _out(o3)
+            ws[b + 32 + j] = _out(o4)
+            ws[b + 40 + j] = _out(o5)
+            ws[b + 48 + j] = _out(o6)
+            ws[b + 56 + j] = _out(o7)
+
+
+# _blocks: measured and not kept, each slower here: fusing the transposes into the first and
+# last passes, fusing the column passes with the quantization, int16 or int8 work arrays, 16
+# lanes, 64-bit byte transposes, one loop over each DCT's two passes (8-11 %). The row's lossy
+# path is the kernel _code_row, not an inlined helper (see there); as a kernel of its own it
+# also runs 5 % faster than as _blocks' body (benchmarks/bench_kernels.py).
+@njit(cache=True, nogil=True)
 def _blocks(plane, pw, nby, nbx, qt, bias, rcp, ws, tb):  # pragma: no cover - compiled
     """Code and decode the ``nby x nbx`` blocks of ``plane`` in place (flat uint8, rows of ``pw``), 8 blocks at a time.
 
-    For each row of 8 blocks, ``ws[(8 u + v) * 8 + j]`` holds coefficient ``(u, v)`` of
-    block ``j``: the 8-point passes are vertical int32 operations over the 8 lanes. The
-    quantizer tables come repeated 8 times (one entry per lane). (Measured and not kept,
-    each slower here: fusing the transposes into the first and last passes, fusing the
-    column passes with the quantization, int16 or int8 work arrays, 16 lanes, 64-bit byte
-    transposes, one loop over each DCT's two passes: 8-11 %.) The row code is this kernel's
-    body, not an inlined helper: numba's inliner copies a helper's IR block by block, each
-    block with the helper's whole scope, and that was a second of this kernel's compile.
+    For each row of 8 blocks, ``ws[(8 u + v) * 8 + j]`` holds coefficient ``(u, v)`` of block
+    ``j``: the 8-point passes are vertical int32 operations over the 8 lanes; the quantizer
+    tables come repeated 8 times (one entry per lane).
     """
     for by in range(nby):
         for bx in range(0, nbx, 8):
-            # gather: block j's sample (r, c) to tb[(8 r + c) * 8 + j] (one 8 x 8 byte transpose per
-            # plane row), then the level shift into ws
+            # gather block j's sample (r, c) to tb[(8 r + c) * 8 + j] (a byte transpose per row), level-shift into ws
             src = plane.ctypes.data + 8 * by * pw + 8 * bx
             dst = tb.ctypes.data
             for r in range(8):
                 _transpose8(dst + 64 * r, src + pw * r)
             for k in range(512):
                 ws[k] = np.int32(tb[k]) - 128
-            # forward DCT, pass 1: rows, PASS1_BITS = 2 up, CONST_BITS - PASS1_BITS = 11 down
-            for r in range(8):
-                b = r * 64
-                for j in range(8):
-                    o0, o1, o2, o3, o4, o5, o6, o7 = _fdct8(
-                        ws[b + j], ws[b + 8 + j], ws[b + 16 + j], ws[b + 24 + j],
-                        ws[b + 32 + j], ws[b + 40 + j], ws[b + 48 + j], ws[b + 56 + j])
-                    ws[b + j] = np.int32(o0 << 2)
-                    ws[b + 8 + j] = np.int32(o1 + 1024) >> 11
-                    ws[b + 16 + j] = np.int32(o2 + 1024) >> 11
-                    ws[b + 24 + j] = np.int32(o3 + 1024) >> 11
-                    ws[b + 32 + j] = np.int32(o4 << 2)
-                    ws[b + 40 + j] = np.int32(o5 + 1024) >> 11
-                    ws[b + 48 + j] = np.int32(o6 + 1024) >> 11
-                    ws[b + 56 + j] = np.int32(o7 + 1024) >> 11
-            # pass 2: columns, PASS1_BITS = 2 down for outputs 0 and 4, CONST_BITS + PASS1_BITS = 15 for the rest
-            for c in range(8):
-                b = c * 8
-                for j in range(8):
-                    o0, o1, o2, o3, o4, o5, o6, o7 = _fdct8(
-                        ws[b + j], ws[b + 64 + j], ws[b + 128 + j], ws[b + 192 + j],
-                        ws[b + 256 + j], ws[b + 320 + j], ws[b + 384 + j], ws[b + 448 + j])
-                    ws[b + j] = np.int32(o0 + 2) >> 2
-                    ws[b + 64 + j] = np.int32(o1 + 16384) >> 15
-                    ws[b + 128 + j] = np.int32(o2 + 16384) >> 15
-                    ws[b + 192 + j] = np.int32(o3 + 16384) >> 15
-                    ws[b + 256 + j] = np.int32(o4 + 2) >> 2
-                    ws[b + 320 + j] = np.int32(o5 + 16384) >> 15
-                    ws[b + 384 + j] = np.int32(o6 + 16384) >> 15
-                    ws[b + 448 + j] = np.int32(o7 + 16384) >> 15
-            # quantization (jcdctmgr.c quantize: the rounded division of |x| by 8 q, sign restored; in
-            # float32, see _lane_tables), then dequantization (times q: an integer below 2^24, exact);
-            # the tables come repeated 8 times, one entry per lane: vector operands, no broadcasts
-            for k in range(512):
-                x = ws[k]
-                t = np.int32(np.floor((np.float32(abs(x)) + bias[k]) * rcp[k]) * qt[k])
-                ws[k] = t if x >= 0 else np.int32(-t)
-            # inverse DCT, pass 1: columns, CONST_BITS - PASS1_BITS = 11 down
-            for c in range(8):
-                b = c * 8
-                for j in range(8):
-                    o0, o1, o2, o3, o4, o5, o6, o7 = _idct8(
-                        ws[b + j], ws[b + 64 + j], ws[b + 128 + j], ws[b + 192 + j],
-                        ws[b + 256 + j], ws[b + 320 + j], ws[b + 384 + j], ws[b + 448 + j])
-                    ws[b + j] = np.int32(o0 + 1024) >> 11
-                    ws[b + 64 + j] = np.int32(o1 + 1024) >> 11
-                    ws[b + 128 + j] = np.int32(o2 + 1024) >> 11
-                    ws[b + 192 + j] = np.int32(o3 + 1024) >> 11
-                    ws[b + 256 + j] = np.int32(o4 + 1024) >> 11
-                    ws[b + 320 + j] = np.int32(o5 + 1024) >> 11
-                    ws[b + 384 + j] = np.int32(o6 + 1024) >> 11
-                    ws[b + 448 + j] = np.int32(o7 + 1024) >> 11
-            # pass 2: rows, CONST_BITS + PASS1_BITS + 3 = 18 down, + 128, clamped
-            for r in range(8):
-                b = r * 64
-                for j in range(8):
-                    o0, o1, o2, o3, o4, o5, o6, o7 = _idct8(
-                        ws[b + j], ws[b + 8 + j], ws[b + 16 + j], ws[b + 24 + j],
-                        ws[b + 32 + j], ws[b + 40 + j], ws[b + 48 + j], ws[b + 56 + j])
-                    ws[b + j] = _out(o0)
-                    ws[b + 8 + j] = _out(o1)
-                    ws[b + 16 + j] = _out(o2)
-                    ws[b + 24 + j] = _out(o3)
-                    ws[b + 32 + j] = _out(o4)
-                    ws[b + 40 + j] = _out(o5)
-                    ws[b + 48 + j] = _out(o6)
-                    ws[b + 56 + j] = _out(o7)
+            _code_row(ws, qt, bias, rcp)
             # scatter back into the plane (the transpose is its own inverse)
             for k in range(512):
                 tb[k] = np.uint8(ws[k])
