@@ -1,14 +1,15 @@
 """Study: can the vehicle be seen on a model's worst images, with and without JPEG?
 
 Usage: python benchmarks/study_hard_worst.py MODEL_DIR [--n 5000] [--worst 9] [--difficulty hard]
-           [--out docs/img/hard-worst-jpeg.png]
+           [--out hard-worst-jpeg.png]
 
 Evaluates MODEL_DIR on ``--n`` fresh images of ``--difficulty`` (the stream ``percopt
 evaluate --fresh N`` uses), takes its ``--worst`` images and draws each again with the same
 states and the same random draws, only the JPEG effect changed: the preset's quality, 55, 70
 and none (JPEG draws nothing from the random stream, so everything else is identical; the
 script checks the states). One row per variant, a 24 x 24 px crop around the true position
-(circled), enlarged 5x. docs/perception-difficulty.md shows the result. Not a test.
+(circled), enlarged 5x. (docs/perception-difficulty.md showed it before the visibility fix; its successor there is
+benchmarks/study_visibility.py.) Not a test.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--n", type=int, default=5000)
     ap.add_argument("--worst", type=int, default=9)
     ap.add_argument("--difficulty", default="hard")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "img" / "hard-worst-jpeg.png")
+    ap.add_argument("--out", type=Path, default=Path("hard-worst-jpeg.png"))
     args = ap.parse_args(argv)
 
     import cv2

@@ -30,7 +30,8 @@ def test_presets_name_their_pipelines():
             assert stage in names, (name, stage)
         assert "tilt" not in names  # only when the config asks
     real, hard = fx.resolve("realistic").params, fx.resolve("hard").params
-    assert hard["jpeg"]["quality"] < real["jpeg"]["quality"]
+    assert hard["jpeg"]["quality"] == real["jpeg"]["quality"]  # the same camera (issue 13: 40 hid the vehicle)
+    assert hard["marking"]["size"] > real["marking"]["size"]
     assert hard["red_objects"]["near"] > real["red_objects"]["near"]
 
 
@@ -134,3 +135,59 @@ def test_the_centroid_p99_grows_with_difficulty(difficulty):
         return np.quantile(np.linalg.norm(est.estimate(images) - st[:, :2], axis=1), 0.99) / r.camera.metres_per_pixel
 
     assert p99(r.render(st, np.random.default_rng(1))) > 20 * p99(rp.render(st, np.random.default_rng(1)))
+
+
+def _road_states(cfg, n, seed):
+    from percopt_cli.perception.sources import Sampler
+
+    return Sampler(cfg).states(n, np.random.default_rng(seed)).astype(np.float64)
+
+
+def test_the_vehicle_signal_is_what_the_vehicle_changes():
+    """:func:`vehicle_signal` against an independent computation on paper images.
+
+    The paper's vehicle is drawn before the additive noise and nothing after it spreads
+    it, so the twin without the vehicle differs from the image only on the vehicle's own
+    pixels (within ``vehicle_reach``), and the signal is the norm of that difference.
+    """
+    from percopt_cli.imaging.visibility import signal_radius_px, vehicle_signal
+
+    cfg = _cfg("paper")
+    r = Renderer.from_config(cfg)
+    st = _road_states(cfg, 300, 0)
+    sig, images = vehicle_signal(r, st, 7)
+    assert np.array_equal(images, r.render(st, np.random.default_rng(7)))
+    twin = r.render(st, np.random.default_rng(7), omit=frozenset({"vehicle"}))
+    px = r.camera.world_to_pixel(st[:, :2])
+    g = np.arange(r.camera.size)
+    dist = np.hypot(g[None, None, :] - px[:, 0, None, None], g[None, :, None] - px[:, 1, None, None])
+    changed = (images != twin).any(axis=-1)
+    assert changed.any(axis=(1, 2)).all() and dist[changed].max() <= r.vehicle_reach
+    d = (images.astype(float) - twin) * (dist <= signal_radius_px(r))[..., None]
+    np.testing.assert_allclose(sig, np.sqrt((d ** 2).sum(axis=(1, 2, 3))), rtol=1e-12)
+    # omitting a stage still consumes its draws: what follows is drawn the same
+    rng_a, rng_b = np.random.default_rng(3), np.random.default_rng(3)
+    r.render(st[:5], rng_a)
+    r.render(st[:5], rng_b, omit=frozenset({"vehicle"}))
+    assert rng_a.random() == rng_b.random()
+
+
+def test_the_hard_vehicle_can_be_seen():
+    """Issue 13's "solvable images" on ``hard``: the vehicle survives the camera in almost every image.
+
+    The share of 1,500 ``hard`` images whose vehicle signal is under 150 grey levels (where
+    the vehicle could not be found by eye, docs/perception-difficulty.md) is at most 2 %
+    with the preset's marking and JPEG quality. The reference is the preset before
+    issue 13's fix (marking 0.5, quality 40), which fails the same check by far; realistic
+    images pass it too.
+    """
+    from percopt_cli.imaging.visibility import vehicle_signal
+
+    def low(difficulty, effects=None):
+        cfg = _cfg(difficulty, effects)
+        sig, _ = vehicle_signal(Renderer.from_config(cfg), _road_states(cfg, 1500, 11), 12)
+        return float(np.mean(sig < 150))
+
+    assert low("hard") <= 0.02
+    assert low("realistic") <= 0.02
+    assert low("hard", {"marking": {"size": 0.5}, "jpeg": {"quality": 40}}) >= 0.04

@@ -149,13 +149,13 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     },
     "hard": {
         "red_objects": {"cars": 4, "roofs": 2, "brake_lights": 2, "near": 0.7},
-        "marking": {},
+        "marking": {"size": 0.7},  # issue 13: at 0.5 the vehicle vanished in deep shade (docs/perception-difficulty.md)
         "motion_blur": {"max_px": 2.5},
         "occlusion": {"trees": 0.3, "bridges": 0.1, "cover": 0.4},
         "shadows": {"probability": 0.7, "strength": 0.5, "length_px": 14.0},
         "white_balance": {"exposure": 0.5, "balance": 0.12},
         "sensor_noise": {"read": 3.0, "shot": 0.4},
-        "jpeg": {"quality": 40},
+        "jpeg": {"quality": 70},  # issue 13: at 40 the vehicle's red was gone in a fifth of the images
     },
 }
 """Difficulty -> {effect: parameter overrides of :data:`DEFAULTS`} (absent: off). ``tilt``

@@ -614,7 +614,8 @@ class Renderer:
 
     # ----------------------------------------------------------------- rendering
 
-    def render(self, states: np.ndarray, rng: np.random.Generator | None = None, out: np.ndarray | None = None) -> np.ndarray:
+    def render(self, states: np.ndarray, rng: np.random.Generator | None = None, out: np.ndarray | None = None,
+               *, omit: frozenset[str] = frozenset()) -> np.ndarray:
         """Images ``zeta = q(x)`` of a batch of states.
 
         Parameters
@@ -623,6 +624,9 @@ class Renderer:
         rng : the generator of the randomization; None draws clean images. Consumes exactly
             ``rng.random((N, n_draws))``.
         out : optional (N, H, W, 3) uint8 C-contiguous array to draw into.
+        omit : names of effects not to draw (their draws are still consumed, so everything else
+            is the same): ``{"marked_vehicle"}`` gives an image's twin without the vehicle
+            (:mod:`percopt_cli.imaging.visibility`).
 
         Returns
         -------
@@ -647,7 +651,7 @@ class Renderer:
             if rng is not None:
                 draws = self.split_draws(rng.random((e - s, self.n_draws)))
             frame = Frame(images=out[s:e], pixels=pixels[s:e], theta=theta[s:e], draws=draws)
-            effects = [eff for eff in self.effects if not (eff.randomizes and frame.clean)]
+            effects = [eff for eff in self.effects if not (eff.randomizes and frame.clean) and eff.name not in omit]
             for kind, run in _runs(effects):
                 _draw_run(frame, kind, run)
         return out

@@ -1,0 +1,56 @@
+"""Can the vehicle be seen? Its signal: what it changes in the final image.
+
+An image and its twin drawn without the vehicle (the same states and the same random
+draws, ``Renderer.render(..., omit={vehicle stage})``) differ only by what the vehicle
+leaves after every later effect -- occluders, shadows, white balance, noise, JPEG. The
+*vehicle signal* of an image is the size of that difference near the vehicle: the
+Euclidean norm, in grey levels, over the three channels of every pixel within
+``vehicle_reach + max_px / 2 + 1`` px of the true position (the support of the smeared
+vehicle and a pixel for the filters). Noise and clutter are the same in both, so they
+cancel; what is left is the vehicle as the camera delivers it.
+
+It is the renderer's solvability check (issue 13, docs/perception-difficulty.md): on
+the ``hard`` preset of before (marking 0.5, JPEG quality 40, deep shadows), 6.2 % of the
+images had a signal under 150, and by eye most of those show no vehicle; the preset now
+leaves 0.9 %.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["vehicle_signal", "signal_radius_px"]
+
+
+def signal_radius_px(renderer) -> float:
+    """Radius, px, of the disc around the true position over which the signal is summed."""
+    mb = (renderer.effect_params.get("motion_blur") or {}).get("max_px", 0.0)
+    return float(renderer.vehicle_reach + 0.5 * float(mb) + 1.0)
+
+
+def vehicle_signal(renderer, states: np.ndarray, seed) -> tuple[np.ndarray, np.ndarray]:
+    """The vehicle signal of each image of ``states`` drawn with ``default_rng(seed)``.
+
+    Parameters
+    ----------
+    renderer : a :class:`percopt_cli.imaging.render.Renderer`.
+    states : (N, 3) ``(a, b, theta)``.
+    seed : seed of the randomization, an int or a ``SeedSequence`` (both renders use the same draws).
+
+    Returns
+    -------
+    signal : (N,) float64, grey levels.
+    images : (N, H, W, 3) uint8, the images as rendered.
+    """
+    st = np.asarray(states, dtype=np.float64)
+    stage = "marked_vehicle" if "marked_vehicle" in renderer.effect_names else "vehicle"
+    images = renderer.render(st, np.random.default_rng(seed))
+    twin = renderer.render(st, np.random.default_rng(seed), omit=frozenset({stage}))
+    size = images.shape[1]
+    px = renderer.camera.world_to_pixel(st[:, :2])
+    grid = np.arange(size, dtype=np.float64)
+    du = grid[None, None, :] - px[:, 0, None, None]
+    dv = grid[None, :, None] - px[:, 1, None, None]
+    near = du * du + dv * dv <= signal_radius_px(renderer) ** 2  # (N, H, W)
+    diff = images.astype(np.int32) - twin
+    return np.sqrt(np.einsum("nhwc,nhw->n", diff * diff, near.astype(np.int32)).astype(np.float64)), images
