@@ -155,7 +155,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "shadows": {"probability": 0.7, "strength": 0.5, "length_px": 14.0},
         "white_balance": {"exposure": 0.5, "balance": 0.12},
         "sensor_noise": {"read": 3.0, "shot": 0.4},
-        "jpeg": {"quality": 70},  # issue 13: at 40 the vehicle's red was gone in a fifth of the images
+        "jpeg": {"quality": 70},  # issue 13: at 40 too little of the vehicle's red survived (the same doc)
     },
 }
 """Difficulty -> {effect: parameter overrides of :data:`DEFAULTS`} (absent: off). ``tilt``
