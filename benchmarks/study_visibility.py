@@ -59,8 +59,7 @@ def measure(overrides: list[str], n: int) -> tuple[np.ndarray, np.ndarray, np.nd
     s = Sampler(load_config(None, overrides))
     r = s.renderer
     states = s.states(n, np.random.default_rng(11)).astype(np.float64)
-    signal, images = vehicle_signal(r, states, 12)
-    twin = r.render(states, np.random.default_rng(12), omit=frozenset({"marked_vehicle"}))
+    signal, images, twin = vehicle_signal(r, states, 12)
     px = r.camera.world_to_pixel(states[:, :2])
     g = np.arange(r.camera.size, dtype=np.float64)
     near = (g[None, None, :] - px[:, 0, None, None]) ** 2 + (g[None, :, None] - px[:, 1, None, None]) ** 2 \

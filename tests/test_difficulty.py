@@ -25,7 +25,9 @@ def _cfg(difficulty, effects=None, extra=()):
 def test_presets_name_their_pipelines():
     assert PRESETS["paper"] == fx.PAPER
     for name in ("realistic", "hard"):
-        names = Renderer.from_config(_cfg(name)).effect_names
+        r = Renderer.from_config(_cfg(name))
+        names = r.effect_names
+        assert r.vehicle_stage == "marked_vehicle"
         for stage in ("red_objects", "marked_vehicle", "occlusion", "shadows", "white_balance", "sensor_noise", "jpeg"):
             assert stage in names, (name, stage)
         assert "tilt" not in names  # only when the config asks
@@ -155,9 +157,10 @@ def test_the_vehicle_signal_is_what_the_vehicle_changes():
     cfg = _cfg("paper")
     r = Renderer.from_config(cfg)
     st = _road_states(cfg, 300, 0)
-    sig, images = vehicle_signal(r, st, 7)
+    sig, images, twin = vehicle_signal(r, st, 7)
+    assert r.vehicle_stage == "vehicle"
     assert np.array_equal(images, r.render(st, np.random.default_rng(7)))
-    twin = r.render(st, np.random.default_rng(7), omit=frozenset({"vehicle"}))
+    assert np.array_equal(twin, r.render(st, np.random.default_rng(7), omit=frozenset({"vehicle"})))
     px = r.camera.world_to_pixel(st[:, :2])
     g = np.arange(r.camera.size)
     dist = np.hypot(g[None, None, :] - px[:, 0, None, None], g[None, :, None] - px[:, 1, None, None])
@@ -185,7 +188,7 @@ def test_the_hard_vehicle_can_be_seen():
 
     def low(difficulty, effects=None):
         cfg = _cfg(difficulty, effects)
-        sig, _ = vehicle_signal(Renderer.from_config(cfg), _road_states(cfg, 1500, 11), 12)
+        sig, _, _ = vehicle_signal(Renderer.from_config(cfg), _road_states(cfg, 1500, 11), 12)
         return float(np.mean(sig < 150))
 
     assert low("hard") <= 0.02

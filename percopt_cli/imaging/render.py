@@ -489,6 +489,7 @@ class Renderer:
         # render.difficulty + render.effects -> the pipeline (effects.py); 'paper' is PRESETS['paper'].
         resolved = resolve_effects(config.difficulty, config.effects)
         self.effect_params = resolved.params
+        self.vehicle_stage = resolved.vehicle  # 'vehicle' or 'marked_vehicle': the stage that draws it
         names = [nm for nm in resolved.names if _enabled(nm, rand)]
         self.effect_names = tuple(names)
         size = camera.size
@@ -625,7 +626,7 @@ class Renderer:
             ``rng.random((N, n_draws))``.
         out : optional (N, H, W, 3) uint8 C-contiguous array to draw into.
         omit : names of effects not to draw (their draws are still consumed, so everything else
-            is the same): ``{"marked_vehicle"}`` gives an image's twin without the vehicle
+            is the same): ``{self.vehicle_stage}`` gives an image's twin without the vehicle
             (:mod:`percopt_cli.imaging.visibility`).
 
         Returns

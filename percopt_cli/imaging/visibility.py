@@ -1,7 +1,7 @@
 """Can the vehicle be seen? Its signal: what it changes in the final image.
 
 An image and its twin drawn without the vehicle (the same states and the same random
-draws, ``Renderer.render(..., omit={vehicle stage})``) differ only by what the vehicle
+draws, ``Renderer.render(..., omit={renderer.vehicle_stage})``) differ only by what the vehicle
 leaves after every later effect -- occluders, shadows, white balance, noise, JPEG. The
 *vehicle signal* of an image is the size of that difference near the vehicle: the
 Euclidean norm, in grey levels, over the three channels of every pixel within
@@ -28,7 +28,7 @@ def signal_radius_px(renderer) -> float:
     return float(renderer.vehicle_reach + 0.5 * float(mb) + 1.0)
 
 
-def vehicle_signal(renderer, states: np.ndarray, seed) -> tuple[np.ndarray, np.ndarray]:
+def vehicle_signal(renderer, states: np.ndarray, seed) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The vehicle signal of each image of ``states`` drawn with ``default_rng(seed)``.
 
     Parameters
@@ -41,11 +41,11 @@ def vehicle_signal(renderer, states: np.ndarray, seed) -> tuple[np.ndarray, np.n
     -------
     signal : (N,) float64, grey levels.
     images : (N, H, W, 3) uint8, the images as rendered.
+    twin : (N, H, W, 3) uint8, the same images drawn without the vehicle.
     """
     st = np.asarray(states, dtype=np.float64)
-    stage = "marked_vehicle" if "marked_vehicle" in renderer.effect_names else "vehicle"
     images = renderer.render(st, np.random.default_rng(seed))
-    twin = renderer.render(st, np.random.default_rng(seed), omit=frozenset({stage}))
+    twin = renderer.render(st, np.random.default_rng(seed), omit=frozenset({renderer.vehicle_stage}))
     size = images.shape[1]
     px = renderer.camera.world_to_pixel(st[:, :2])
     grid = np.arange(size, dtype=np.float64)
@@ -53,4 +53,4 @@ def vehicle_signal(renderer, states: np.ndarray, seed) -> tuple[np.ndarray, np.n
     dv = grid[None, :, None] - px[:, 1, None, None]
     near = du * du + dv * dv <= signal_radius_px(renderer) ** 2  # (N, H, W)
     diff = images.astype(np.int32) - twin
-    return np.sqrt(np.einsum("nhwc,nhw->n", diff * diff, near.astype(np.int32)).astype(np.float64)), images
+    return np.sqrt(np.einsum("nhwc,nhw->n", diff * diff, near.astype(np.int32)).astype(np.float64)), images, twin
