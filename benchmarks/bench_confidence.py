@@ -28,8 +28,9 @@ CANDIDATES = {
     "s20, s02, s22 + mirror, r 2 (shipped)": (["s20", "s02", "s22", "hflip"], 2.0),
     "15 shifts + 3 flips, r 2": (None, 2.0),
 }
-CASCADE = (0.98, 0.99, 0.995, 0.996, 0.998)
-"""Mass thresholds below which the views run (the shipped VIEW_BELOW_MASS is 0.996)."""
+CASCADE = (0.03, 0.1, 0.2, 0.3, 0.5, 1.0)
+"""Shares of the calibration set whose mass is below the cut under which the views run (the
+shipped ``view_below`` is the 0.5 share, perception/confidence.py VIEW_SHARE; 1: every image)."""
 AVERAGES = {"image only": ["s00"], "mean of s00, s22": ["s00", "s22"], "mean of s00 + mirror": ["s00", "hflip"],
             "mean of the shipped 5": ["s00", "s20", "s02", "s22", "hflip"],
             "median of the shipped 5": ["s00", "s20", "s02", "s22", "hflip"]}
@@ -82,9 +83,12 @@ def main(argv=None) -> int:
             print(f"{label:<40} {name:<4} {need(e, c):8.2%} | " + " / ".join(f"{a:.3f} {b:5.2f}" for a, b in rows)
                   + f" | {thr:.4f} {q:.2%} {p999:.3f} {mx:.2f} {nb}")
     shipped = CANDIDATES["s20, s02, s22 + mirror, r 2 (shipped)"]
-    print("\nthe shipped views only where the mass is below m (perception/confidence.py VIEW_BELOW_MASS), else the "
-          "mass; threshold at the cal share as above; cost = images through the network per image")
-    for m in CASCADE:
+    print("\nthe shipped views only where the mass is below the cut m, the calibration set's mass at share q "
+          "(perception/confidence.py view_cut, VIEW_SHARE), else the mass; threshold at the cal share as above; "
+          "cost = images through the network per image")
+    for share in CASCADE:
+        masses = np.sort(sets["cal"]["mass"])
+        m = np.inf if share >= 1 else float(masses[int(np.floor(share * masses.size))])
         thr = None
         for name, s in sets.items():
             doubt = s["mass"] < m
@@ -92,8 +96,8 @@ def main(argv=None) -> int:
             if thr is None:
                 thr = float(np.sort(c)[int(args.reject_share * c.size)])
             q, p999, mx, nb = accepted(e, c, thr)
-            print(f"  m {m:<6} {name:<4} views on {doubt.mean():6.2%}, cost {1 + 4 * doubt.mean():.2f} | need<=2px "
-                  f"{need(e, c):6.2%} | {thr:.4f} {q:.2%} {p999:.3f} {mx:.2f} {nb}")
+            print(f"  q {share:<4} m {m:.6f} {name:<4} views on {doubt.mean():6.2%}, cost {1 + 4 * doubt.mean():.2f} | "
+                  f"need<=2px {need(e, c):6.2%} | {thr:.4f} {q:.2%} {p999:.3f} {mx:.2f} {nb}")
     print("\nthe estimate itself, all images (px):")
     for label, names in AVERAGES.items():
         for name, s in sets.items():

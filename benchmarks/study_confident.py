@@ -1,7 +1,7 @@
 """Study: the confident mistakes, the images a model gets wrong by more than 2 px and still accepts.
 
 Usage: python benchmarks/study_confident.py MODEL_DIR --out FIGURE.png [--seed 1] [--n 20000]
-           [--threshold 0.75] [--over 2] [--threads 2] [--config configs/roundabout.yaml]
+           [--threshold 0.65] [--over 2] [--threads 2] [--config configs/roundabout.yaml]
 
 Renders ``--n`` fresh images of stream seed ``--seed`` (``percopt evaluate --fresh N --seed S``'s),
 finds those with a confidence of at least ``--threshold`` and an error over ``--over`` px, and
@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("model", type=Path)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--threshold", type=float, default=0.75)
+    ap.add_argument("--threshold", type=float, default=0.65)
     ap.add_argument("--over", type=float, default=2.0)
     common_args(ap)
     args = ap.parse_args(argv)

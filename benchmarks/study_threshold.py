@@ -1,7 +1,7 @@
 """Study: what ``perception.reject_below`` holds back, for several models on two sets of fresh images.
 
 Usage: python benchmarks/study_threshold.py MODEL_DIR [MODEL_DIR ...] [--n 20000] [--seeds 0,1]
-           [--thresholds 0.47,0.6,0.75] [--rule-share 0.005] [--threads 2] [--config configs/roundabout.yaml]
+           [--thresholds 0.6,0.65,0.7] [--rule-share 0.0075] [--threads 2] [--config configs/roundabout.yaml]
 
 For each model and each stream seed (seed 0: the images of ``benchmarks/bench_perception_tail.py``;
 seed 1: ``percopt evaluate --fresh N --seed 1``'s), it renders ``--n`` fresh images of the
@@ -9,7 +9,7 @@ config's scene, runs the model's confidence (``NetworkEstimator.estimate_with_co
 eager fp32) and prints, at every threshold, the rejected share, the accepted p99.9 and max
 and how many accepted images are over 2 px. It also prints the confidence at
 ``--rule-share`` rejected on each set (``percopt evaluate``'s trade-off threshold): the rule that chooses the shipped default
-(docs/perception.md, "The hard share 0.5 and reject_below 0.75"). The numbers do not depend
+(docs/perception.md, "Confidence"). The numbers do not depend
 on the load; the time does. Not a test.
 """
 
@@ -58,8 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("models", nargs="+", type=Path)
     ap.add_argument("--seeds", default="0,1")
-    ap.add_argument("--thresholds", default="0.47,0.6,0.75")
-    ap.add_argument("--rule-share", type=float, default=0.005)
+    ap.add_argument("--thresholds", default="0.6,0.65,0.7")
+    ap.add_argument("--rule-share", type=float, default=0.0075)
     common_args(ap)
     args = ap.parse_args(argv)
 

@@ -145,7 +145,7 @@ simulation:
   log_images: true
   log_episodes: 4
 
-perception: {kind: exact, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.75, device: cpu}
+perception: {kind: exact, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.65, device: cpu}
 
 bounds:
   variant: corrected

@@ -144,20 +144,25 @@ def test_estimate_with_confidence_keeps_the_estimate_and_adds_mass_times_consist
     assert conf.std() > 0  # it depends on the image
 
 
-def test_the_views_run_only_where_the_mass_is_below_view_below_mass(tmp_path, monkeypatch):
+def test_the_views_run_only_where_the_mass_is_below_the_models_view_below(tmp_path, monkeypatch):
     from percopt_cli.perception import confidence as confidence_module
 
     cfg = load_config(None, ["camera.size=32"])
     model = _model_dir(tmp_path, cfg)
     est = NetworkEstimator.load(tmp_path, cfg, backend="eager")
+    # a model directory without confidence.view_below keeps the rule it was calibrated under
+    assert est.view_below == confidence_module.VIEW_BELOW_MASS == 0.996
     images = np.random.default_rng(5).integers(0, 256, (24, 32, 32, 3), dtype=np.uint8)
     with torch.no_grad():
         out = model(torch.from_numpy(images))
     d = torch.linalg.norm(out["loc"] - out["pixel"][:, None], dim=-1)
     mass = (out["prob"] * (d <= confidence_module.RADIUS_PX)).sum(-1).double().numpy()
-    # a threshold between the images' masses: the upper half is trusted on its mass alone
+    # the model's cut between the images' masses (as percopt train writes it): the upper half is
+    # trusted on its mass alone
     thr = float(np.median(mass))
-    monkeypatch.setattr(confidence_module, "VIEW_BELOW_MASS", thr)
+    est.meta["confidence"] = {"view_below": thr}
+    est = NetworkEstimator(est.model, est.meta, backend=est._backend)
+    assert est.view_below == thr
     seen = []
     forward = est.forward
     monkeypatch.setattr(est, "forward", lambda x: seen.append(x.shape[0]) or forward(x))
@@ -169,11 +174,23 @@ def test_the_views_run_only_where_the_mass_is_below_view_below_mass(tmp_path, mo
     assert len(seen) == 1 + -(-4 * int(doubt.sum()) // 24)
     agree = _manual_agreement(model, images, out["pixel"].double().numpy())
     np.testing.assert_allclose(conf, np.where(doubt, mass * agree, mass), rtol=2e-5, atol=1e-8)
-    monkeypatch.setattr(confidence_module, "VIEW_BELOW_MASS", 0.0)  # no image doubtful: no second pass
+    est.view_below = 0.0  # no image doubtful: no second pass
     seen.clear()
     _, conf = est.estimate_with_confidence(images)
     assert seen == [24]
     np.testing.assert_allclose(conf, mass, rtol=2e-5, atol=1e-8)
+
+
+def test_a_model_with_a_bad_view_below_is_refused_at_load(tmp_path):
+    cfg = load_config(None, ["camera.size=32"])
+    _model_dir(tmp_path, cfg)
+    path = tmp_path / "model.json"
+    meta = json.loads(path.read_text())
+    for bad in (1.5, -0.1, "half", True):
+        meta["confidence"] = {"view_below": bad}
+        path.write_text(json.dumps(meta))
+        with pytest.raises(ModelError, match=r"confidence\.view_below is .*, not a number in \[0, 1\]"):
+            NetworkEstimator.load(tmp_path, cfg, backend="eager")
 
 
 def test_the_views_move_and_mirror_the_content_and_map_estimates_back():
@@ -240,3 +257,17 @@ def test_the_estimator_device_comes_from_the_config_and_cuda_without_cuda_is_ref
     with pytest.raises(ArgumentError) as exc:
         NetworkEstimator.load(tmp_path, load_config(None, ["camera.size=32", "perception.device=cuda"]))
     assert list(exc.value.problems) == ["perception.device: cuda: no CUDA device: use perception.device: cpu or auto"]
+
+
+def test_view_cut_is_the_calibration_masses_median_order_statistic():
+    from percopt_cli.perception.confidence import VIEW_SHARE, view_cut
+
+    assert VIEW_SHARE == 0.5
+    assert view_cut(np.array([0.4, 0.1, 0.3, 0.2])) == 0.3  # rank floor(0.5 * 4) = 2 of the sorted masses
+    assert view_cut(np.array([0.9, 0.5, 0.7, 0.6, 0.8])) == 0.7  # rank 2 of 5
+    assert view_cut(np.array([0.25])) == 0.25
+    m = np.random.default_rng(0).random(1001)
+    cut = view_cut(m)
+    assert cut == np.sort(m)[500] and (m < cut).sum() == 500  # the views run on at most half of them
+    with pytest.raises(ValueError, match="at least one mass"):
+        view_cut(np.zeros(0))

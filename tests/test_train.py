@@ -268,7 +268,7 @@ def test_fresh_training_is_deterministic_and_a_resumed_run_reaches_the_same_byte
 
 
 def test_training_keeps_the_confidence_at_half_a_percent_of_its_calibration_images_for_auto(tmp_path):
-    """model.json's confidence.reject_below: the 3rd lowest (floor(0.005 * 400) = rank 2) of the
+    """model.json's confidence.reject_below: the 4th lowest (floor(0.0075 * 400) = rank 3) of the
     loaded estimator's confidences on the calibration images, drawn again here from the stream
     that model.json names; perception.reject_below: auto reads it, and a model without it is refused."""
     import json
@@ -283,8 +283,20 @@ def test_training_keeps_the_confidence_at_half_a_percent_of_its_calibration_imag
     key = meta["calibration"]
     batches = list(stream(Sampler(config_from_meta(meta)), key["n"], key["seed"], *key["spawn_key"]))
     conf = np.concatenate([est.estimate_with_confidence(b.images)[1] for b in batches])
-    assert rec["images"] == conf.size == 400 and rec["reject_share"] == 0.005
-    assert rec["reject_below"] == pytest.approx(np.sort(conf)[2], abs=1e-6)
+    assert rec["images"] == conf.size == 400 and rec["reject_share"] == 0.0075
+    # the views' cut: the median (rank floor(0.5 * 400) = 200) of the calibration images' masses,
+    # here the softmax of the logits summed over the 3 x 3 cells around the peak (model.window 1)
+    with torch.no_grad():
+        logits = torch.cat([est.forward(b.images)["logits"] for b in batches]).double().numpy()
+    n = int(round(logits.shape[1] ** 0.5))
+    p = np.exp(logits - logits.max(1, keepdims=True))
+    p = (p / p.sum(1, keepdims=True)).reshape(-1, n, n)
+    r, c = np.divmod(logits.argmax(1), n)
+    masses = np.array([p[i, max(0, a - 1):a + 2, max(0, b - 1):b + 2].sum() for i, (a, b) in enumerate(zip(r, c))])
+    assert rec["view_share"] == 0.5 and est.view_below == rec["view_below"]
+    assert rec["view_below"] == pytest.approx(np.sort(masses)[200], rel=1e-6)
+    assert 0.45 <= np.mean(masses < rec["view_below"] * (1 - 1e-6)) <= 0.5  # the views run on about half of them
+    assert rec["reject_below"] == pytest.approx(np.sort(conf)[3], abs=1e-6)
     assert est.reject_below == rec["reject_below"] == est.calibrated_reject_below
     assert rec["on_calibration"]["accepted"] == int((conf >= rec["reject_below"]).sum())
     assert resolve_reject_below(0.3, est) == 0.3

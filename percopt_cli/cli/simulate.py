@@ -160,8 +160,11 @@ def main(
     if cfg.perception.reject_below == "auto" and hasattr(est, "estimate_with_confidence"):
         from percopt_cli.perception.estimators import resolve_reject_below
 
+        rec = est.meta.get("confidence") if isinstance(getattr(est, "meta", None), dict) else None
+        share = rec.get("reject_share") if isinstance(rec, dict) else None
+        at = f" at {share:.2%} rejected" if isinstance(share, float) else ""
         err_console.print(f"perception.reject_below: auto = {resolve_reject_below('auto', est):.4g} (the model's "
-                          "own: its calibration images' confidence at 0.5 % rejected)", markup=False)
+                          f"own: its calibration images' confidence{at})", markup=False)
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
     sim.check_integrator(exp)

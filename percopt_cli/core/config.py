@@ -622,12 +622,12 @@ class PerceptionConfig(Section):
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
     reject_below: Union[float, Literal["auto"]] = Field(
-        0.75,
+        0.65,
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
         "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
-        "holds about 0.5 % of the default scene's fresh images with the default training (0.27-0.33 % of the loop's "
-        "steps; docs/perception.md, Confidence); on hard images about 20 % (docs/perception-difficulty.md). 'auto': "
-        "the network model's own threshold, the confidence that percopt train measured at 0.5 % of its calibration "
+        "holds about 0.8 % of the default scene's fresh images with the default training (docs/perception.md, "
+        "Confidence); on hard images more (docs/perception-difficulty.md). 'auto': "
+        "the network model's own threshold, the confidence that percopt train measured at 0.75 % of its calibration "
         "images (model.json confidence.reject_below).",
     )
 

@@ -19,11 +19,16 @@ Two signals, measured on fresh images (docs/perception.md, "Confidence"):
   is. This is what catches the *confident* gross errors the mass alone misses.
 
 The views cost forward passes, so they are consulted only where the mass leaves doubt:
-below :data:`VIEW_BELOW_MASS` (about a fifth of fresh default-scene images). Every
-confident mistake measured had a mass below it, although the mass alone cannot tell them
-from the correct estimates around it (docs/perception.md, "Confidence").
-:func:`confidence` is that rule: ``mass`` where ``mass >= VIEW_BELOW_MASS``, else
-:func:`combine`. The decision is per image, so the result does not depend on the batch.
+below the model's own ``view_below``, the median of its calibration images' masses
+(:data:`VIEW_SHARE`; measured by ``percopt train`` and kept in ``model.json``
+``confidence.view_below``, :func:`view_cut`). So the views run on about half of the images
+the model was made for, whatever its training made of the mass's scale. A fixed cut does
+not travel between models: 0.996, this rule's constant until the model kept its own cut
+(:data:`VIEW_BELOW_MASS`, still the cut of a model trained before), was one model's 20 %
+quantile of the mass and another's 3 %, and a confident 2.7 px mistake at its 20 % quantile
+went unseen (docs/perception.md, "Confidence"). :func:`confidence` is that rule: ``mass``
+where ``mass >= view_below``, else :func:`combine`. The decision is per image, so the
+result does not depend on the batch.
 
 :func:`combine` gives ``confidence = mass * mean_v exp(-d_v / CONSISTENCY_PX)``: a view
 that loses the vehicle on its own (each view alone is a weaker estimator than the image
@@ -31,8 +36,8 @@ as the camera took it) lowers the confidence by a quarter at most, while a mista
 first view that every view sees through lowers it to the mass times ~0. Heads without a
 spatial distribution (``regress``) have mass 1. The views and :data:`CONSISTENCY_PX` were
 chosen on 20,000 calibration images and reported on 20,000 others
-(benchmarks/bench_confidence.py); the default ``perception.reject_below`` (0.75) is a
-calibration set's confidence at 0.5 % rejected, rounded up (benchmarks/study_threshold.py).
+(benchmarks/bench_confidence.py); the default ``perception.reject_below`` (0.65) is a
+calibration set's confidence at 0.75 % rejected, rounded up (benchmarks/study_threshold.py).
 """
 
 from __future__ import annotations
@@ -41,7 +46,8 @@ import numpy as np
 import torch
 
 __all__ = ["mass", "peak_mass", "window_mass", "views", "translate", "view_images", "unview", "combine",
-           "confidence", "RADIUS_PX", "CONSISTENCY_PX", "VIEW_BELOW_MASS", "AUTO_REJECT_SHARE"]
+           "confidence", "view_cut", "RADIUS_PX", "CONSISTENCY_PX", "VIEW_BELOW_MASS", "VIEW_SHARE",
+           "AUTO_REJECT_SHARE"]
 
 RADIUS_PX = 2.0
 """Radius (input pixels) around the estimate within which the soft-argmax weight counts as agreeing."""
@@ -49,14 +55,19 @@ RADIUS_PX = 2.0
 CONSISTENCY_PX = 2.0
 """Disagreement between a view and the image (px) that divides that view's agreement by e."""
 
-AUTO_REJECT_SHARE = 0.005
+AUTO_REJECT_SHARE = 0.0075
 """``perception.reject_below: auto``: the threshold is the confidence below which this share of the
 model's calibration images falls (measured by ``percopt train``, kept in ``model.json``; the rule
-that chose the default 0.75 for the default scene, benchmarks/study_threshold.py)."""
+that chose the default 0.65 for the default scene, benchmarks/study_threshold.py)."""
+
+VIEW_SHARE = 0.5
+"""The share of a model's calibration images whose mass is below its ``view_below``
+(:func:`view_cut`): the views run on about this share of the images."""
 
 VIEW_BELOW_MASS = 0.996
-"""The views run only for images whose mass is below this (the calibration set's 20 % quantile
-of the mass: there the cascade rejects exactly what the views on every image reject)."""
+"""The cut of a model whose ``model.json`` has no ``confidence.view_below`` (trained before the
+model kept its own): the rule it was calibrated under, so its confidence and its ``auto``
+threshold stay what they were."""
 
 
 def peak_mass(out: dict, radius: float = RADIUS_PX) -> torch.Tensor:
@@ -126,17 +137,30 @@ def combine(out: dict, back: torch.Tensor) -> torch.Tensor:
     return (mass(out).double() * torch.exp(-d / CONSISTENCY_PX).mean(0)).clamp(0.0, 1.0)
 
 
-def confidence(out: dict, images: np.ndarray, forward, arch) -> torch.Tensor:
+def view_cut(masses: np.ndarray) -> float:
+    """A model's ``view_below``: the :data:`VIEW_SHARE` quantile of its calibration images' masses.
+
+    The order statistic at rank ``floor(VIEW_SHARE * n)`` (0-based) of the sorted masses, so
+    the views run on the images below it: at most that share of the calibration set.
+    """
+    m = np.sort(np.asarray(masses, dtype=np.float64).ravel())
+    if m.size == 0:
+        raise ValueError("view_cut needs at least one mass")
+    return float(m[min(m.size - 1, int(np.floor(VIEW_SHARE * m.size)))])
+
+
+def confidence(out: dict, images: np.ndarray, forward, arch, view_below: float = VIEW_BELOW_MASS) -> torch.Tensor:
     """``(N,)`` confidence of the estimates ``out`` of ``images``: the mass, and :func:`combine` where it is doubtful.
 
     ``forward(images) -> dict`` is the network's forward pass; it runs on the views
-    (:func:`view_images`) of the images whose mass is below :data:`VIEW_BELOW_MASS`, in
-    passes of at most ``len(images)`` images (the caller's batch: so the memory of a pass is
-    what the caller planned for), and not at all when there are none.
+    (:func:`view_images`) of the images whose mass is below ``view_below`` (the model's
+    cut, :func:`view_cut`; above 1, every image), in passes of at most ``len(images)``
+    images (the caller's batch: so the memory of a pass is what the caller planned for),
+    and not at all when there are none.
     """
     m = mass(out).double()
     conf = m.clone()
-    doubt = torch.nonzero(m < VIEW_BELOW_MASS).squeeze(1)
+    doubt = torch.nonzero(m < view_below).squeeze(1)
     if doubt.numel():
         spec = views(arch)
         v = view_images(images[doubt.cpu().numpy()], spec)

@@ -157,8 +157,8 @@ class NetworkEstimator:
     (``batch_size`` images per forward pass) under ``torch.inference_mode``;
     ``estimate_with_confidence(images) -> (positions (N, 2), confidence (N,))`` adds how far
     to trust each estimate, in [0, 1] (:mod:`percopt_cli.perception.confidence`: the
-    heatmap's mass at the estimate and, where that mass is below
-    :data:`~percopt_cli.perception.confidence.VIEW_BELOW_MASS` (about a fifth of the images),
+    heatmap's mass at the estimate and, where that mass is below the model's ``view_below``
+    (the median of its calibration images' masses: about half of the images),
     the agreement with four other views of the image -- three translations and a mirror
     image --, so it costs a second forward pass on four times those images; the closed loop
     holds its step when it is below
@@ -174,6 +174,7 @@ class NetworkEstimator:
     def __init__(self, model, meta: dict, device: str = "cpu", batch_size: int = 1024,
                  reject_below: float = 0.0, backend=None, choice=None) -> None:
         from percopt_cli.perception.backends import build
+        from percopt_cli.perception.confidence import VIEW_BELOW_MASS
         from percopt_cli.world.camera import Camera
 
         self.model = model
@@ -188,6 +189,10 @@ class NetworkEstimator:
         self._camera = Camera(size=int(cam["size"]), center=tuple(cam["center"]), extent=float(cam["extent"]))
         self.metrics = dict(meta.get("metrics", {}))
         self.eps_hat = dict(meta.get("eps_hat", {}))
+        # the mass below which the confidence consults the views: the model's own cut (written by
+        # percopt train), or for a model trained before it was kept the rule it was calibrated under
+        cut = _confidence_number(meta, "view_below")
+        self.view_below = VIEW_BELOW_MASS if cut is None else cut
 
     @classmethod
     def load(cls, model_dir, cfg=None, device: str | None = None, batch_size: int | None = None,
@@ -242,18 +247,7 @@ class NetworkEstimator:
 
         Raises ModelError when ``model.json`` holds one that is not a number in [0, 1].
         """
-        import math
-
-        from percopt_cli.core.errors import ModelError
-
-        rec = self.meta.get("confidence")
-        thr = rec.get("reject_below") if isinstance(rec, dict) else None
-        if rec is None or thr is None:
-            return None
-        if isinstance(thr, bool) or not isinstance(thr, (int, float)) or not (math.isfinite(thr) and 0 <= thr <= 1):
-            raise ModelError(f"model.json: confidence.reject_below is {thr!r}, not a number in [0, 1]; train the "
-                             "model again")
-        return float(thr)
+        return _confidence_number(self.meta, "reject_below")
 
     @property
     def backend(self) -> str:
@@ -296,7 +290,7 @@ class NetworkEstimator:
                     k = out["pixel"].shape[0]
                     pixels[i:i + k] = out["pixel"].double().cpu().numpy()
                     if conf is not None:  # the mass, and the other views where it is doubtful (confidence.py)
-                        conf[i:i + k] = confidence(out, chunk, self.forward, self.model.arch).cpu().numpy()
+                        conf[i:i + k] = confidence(out, chunk, self.forward, self.model.arch, self.view_below).cpu().numpy()
         finally:
             if single:
                 torch.set_num_threads(threads)
@@ -311,6 +305,21 @@ class NetworkEstimator:
         """Positions ``(N, 2)`` metres (as :meth:`estimate`) and a confidence ``(N,)`` in [0, 1]."""
         pixels, conf = self._run(self._check(observation), True)
         return self._camera.pixel_to_world(pixels), conf
+
+
+def _confidence_number(meta: dict, key: str) -> float | None:
+    """``model.json`` ``confidence.<key>``: None when absent; ModelError when not a number in [0, 1]."""
+    import math
+
+    from percopt_cli.core.errors import ModelError
+
+    rec = meta.get("confidence")
+    v = rec.get(key) if isinstance(rec, dict) else None
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0 <= v <= 1):
+        raise ModelError(f"model.json: confidence.{key} is {v!r}, not a number in [0, 1]; train the model again")
+    return float(v)
 
 
 def resolve_reject_below(value, estimator) -> float:

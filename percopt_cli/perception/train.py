@@ -567,13 +567,17 @@ class Trainer:
         return position_errors(self.source.camera.pixel_to_world(pred), st), st
 
     def calibrated_threshold(self, err_px: np.ndarray) -> dict:
-        """``perception.reject_below: auto``'s record: the confidence at :data:`AUTO_REJECT_SHARE` of the calibration set.
+        """The model's ``confidence`` record: its views' cut and ``perception.reject_below: auto``'s threshold.
 
-        The confidence the closed loop reads (:func:`~percopt_cli.perception.confidence.confidence`,
-        on the eager network, the estimator's reference) on the calibration images, in the
-        order of ``err_px`` (their errors, px); with it the accepted tail there.
+        On the calibration images, in the order of ``err_px`` (their errors, px), with the
+        eager network (the estimator's reference): first the masses, whose
+        :data:`~percopt_cli.perception.confidence.VIEW_SHARE` quantile is the cut below
+        which the views run (``view_below``, :func:`~percopt_cli.perception.confidence.view_cut`);
+        then the confidence the closed loop reads with that cut, whose
+        :data:`~percopt_cli.perception.confidence.AUTO_REJECT_SHARE` quantile is the
+        threshold; with it the accepted tail there.
         """
-        from percopt_cli.perception.confidence import AUTO_REJECT_SHARE, confidence
+        from percopt_cli.perception.confidence import AUTO_REJECT_SHARE, VIEW_SHARE, confidence, mass, view_cut
         from percopt_cli.perception.evaluate import tradeoff
 
         def forward(images: np.ndarray) -> dict:
@@ -581,12 +585,15 @@ class Trainer:
 
         self.model.eval()
         with torch.inference_mode():
-            conf = [confidence(forward(b.images), b.images, forward, self.arch).cpu().numpy()
-                    for b in self.source.held_out("calibration")]
+            masses = [mass(forward(b.images)).double().cpu().numpy() for b in self.source.held_out("calibration")]
+            cut = view_cut(np.concatenate(masses)) if masses else None
+            conf = [confidence(forward(b.images), b.images, forward, self.arch, cut).cpu().numpy()
+                    for b in self.source.held_out("calibration")] if masses else []
         self.model.train()
         conf = np.concatenate(conf) if conf else np.zeros(0)
         row = tradeoff(err_px, conf, (AUTO_REJECT_SHARE,))[0] if conf.size else {"threshold": None}
-        return {"reject_share": AUTO_REJECT_SHARE, "reject_below": row["threshold"], "images": int(conf.size),
+        return {"view_share": VIEW_SHARE, "view_below": cut, "reject_share": AUTO_REJECT_SHARE,
+                "reject_below": row["threshold"], "images": int(conf.size),
                 "on_calibration": {k: v for k, v in row.items() if k not in ("threshold", "target_share")}}
 
     def validate(self) -> dict:
