@@ -134,3 +134,16 @@ def test_gen_data_and_config_show_speak_json(tmp_path):
     assert r.exit_code == 0 and json.loads(r.stdout)["ok"] is True
     r = CliRunner().invoke(app, ["config", "show", str(cfg), "--json", "--set", "camera.size=32"])
     assert r.exit_code == 0 and json.loads(r.stdout)["camera"]["size"] == 32
+
+
+def test_python_dash_m_names_the_program_percopt():
+    """``python -m percopt_cli`` speaks as ``percopt``: its usage line and its usage errors' hint."""
+    import subprocess
+    import sys
+
+    run = dict(capture_output=True, text=True, timeout=120)
+    helped = subprocess.run([sys.executable, "-m", "percopt_cli", "--help"], **run)
+    assert helped.returncode == 0 and helped.stdout.startswith("Usage: percopt [OPTIONS] COMMAND")
+    bad = subprocess.run([sys.executable, "-m", "percopt_cli", "train"], **run)
+    assert bad.returncode == 2
+    assert bad.stderr.strip().splitlines() == ["error: Missing argument 'CONFIG'. (see: percopt train --help)"]

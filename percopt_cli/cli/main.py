@@ -62,7 +62,7 @@ def main() -> None:
         import click
 
     try:
-        rv = command()(standalone_mode=False)
+        rv = command()(standalone_mode=False, prog_name="percopt")  # also under python -m percopt_cli
     except click.exceptions.UsageError as exc:
         if type(exc).__name__ == "NoArgsIsHelpError":
             click.echo(exc.format_message())
