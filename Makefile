@@ -9,10 +9,13 @@ DEMO := demo-out
 PAPER_OUT ?= paper-out
 PAPER_N ?= 94500
 PAPER_BUDGET ?= 5m
+# free space make install needs for .venv (about 1.8 GiB installed, pip's temporary files on top)
+INSTALL_NEEDS_MIB ?= 3072
 
 .PHONY: install warm demo paper test lint bench clean schema install-check
 
 $(STAMP): pyproject.toml requirements.lock
+	bash scripts/check_disk.sh $(INSTALL_NEEDS_MIB)
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned: its CPU build lies on this disk; anything looser pulls a CUDA build.
