@@ -16,8 +16,15 @@ features: no network runs here, so the load does not matter. Not a test.
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from percopt_cli.perception.confidence import view_cut  # noqa: E402
 
 CANDIDATES = {
     "s22, r 1 (the previous confidence)": (["s22"], 1.0),
@@ -87,8 +94,7 @@ def main(argv=None) -> int:
           "(perception/confidence.py view_cut, VIEW_SHARE), else the mass; threshold at the cal share as above; "
           "cost = images through the network per image")
     for share in CASCADE:
-        masses = np.sort(sets["cal"]["mass"])
-        m = np.inf if share >= 1 else float(masses[int(np.floor(share * masses.size))])
+        m = view_cut(sets["cal"]["mass"], share)
         thr = None
         for name, s in sets.items():
             doubt = s["mass"] < m

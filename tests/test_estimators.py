@@ -269,5 +269,6 @@ def test_view_cut_is_the_calibration_masses_median_order_statistic():
     m = np.random.default_rng(0).random(1001)
     cut = view_cut(m)
     assert cut == np.sort(m)[500] and (m < cut).sum() == 500  # the views run on at most half of them
+    assert view_cut(m, 0.2) == np.sort(m)[200] and view_cut(m, 1.0) == np.inf  # another share; every image
     with pytest.raises(ValueError, match="at least one mass"):
         view_cut(np.zeros(0))

@@ -137,16 +137,17 @@ def combine(out: dict, back: torch.Tensor) -> torch.Tensor:
     return (mass(out).double() * torch.exp(-d / CONSISTENCY_PX).mean(0)).clamp(0.0, 1.0)
 
 
-def view_cut(masses: np.ndarray) -> float:
-    """A model's ``view_below``: the :data:`VIEW_SHARE` quantile of its calibration images' masses.
+def view_cut(masses: np.ndarray, share: float = VIEW_SHARE) -> float:
+    """A model's ``view_below``: the ``share`` (:data:`VIEW_SHARE`) quantile of its calibration images' masses.
 
-    The order statistic at rank ``floor(VIEW_SHARE * n)`` (0-based) of the sorted masses, so
-    the views run on the images below it: at most that share of the calibration set.
+    The order statistic at rank ``floor(share * n)`` (0-based) of the sorted masses, so the
+    views run on the images below it: at most that share of the calibration set
+    (``share >= 1``: every image, the cut is infinite).
     """
     m = np.sort(np.asarray(masses, dtype=np.float64).ravel())
     if m.size == 0:
         raise ValueError("view_cut needs at least one mass")
-    return float(m[min(m.size - 1, int(np.floor(VIEW_SHARE * m.size)))])
+    return float("inf") if share >= 1 else float(m[min(m.size - 1, int(np.floor(share * m.size)))])
 
 
 def confidence(out: dict, images: np.ndarray, forward, arch, view_below: float = VIEW_BELOW_MASS) -> torch.Tensor:
