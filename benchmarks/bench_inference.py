@@ -148,7 +148,7 @@ def main() -> None:
         wanted = args.backends.split(",") if args.backends else list(B.NAMES)
         backends = {}
         for name in ["eager", *[n for n in wanted if n != "eager"]]:
-            why = B.unavailable(name)
+            why = B.unavailable(name, arch=model.arch)
             if why:
                 print(f"  {name}: not run ({why})")
                 continue

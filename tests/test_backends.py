@@ -26,10 +26,11 @@ HAVE_ORT = B.unavailable("onnx") is None
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _net(head: str = "heatmap", window: int = 0, size: int = 32, seed: int = 3):
+def _net(head: str = "heatmap", window: int = 0, size: int = 32, seed: int = 3, width: int = 8,
+         depth: tuple[int, ...] = (1, 1)):
     """A small network whose outputs depend on the image (random heatmap weights, trained-like BN stats)."""
     n_classes = 5 if head == "cells" else 0
-    arch = Architecture(head=head, width=8, depth=(1, 1), stem="patch", stem_stride=4, image_size=size,
+    arch = Architecture(head=head, width=width, depth=depth, stem="patch", stem_stride=4, image_size=size,
                         n_classes=n_classes, window=window)
     model = build_model(arch, seed=seed)
     g = torch.Generator().manual_seed(seed)
@@ -55,6 +56,10 @@ def _images(n: int, size: int = 32, seed: int = 0) -> np.ndarray:
     return np.clip(x + np.random.default_rng(seed + 1).normal(0, 12, x.shape), 0, 255).astype(np.uint8)
 
 
+ONE_STAGE = {"width": 16, "depth": (2,)}
+"""A network every backend runs, winograd included (a patch stem, one stage, a width divisible by 16)."""
+
+
 def _eager(model, images):
     with torch.inference_mode():
         return model(torch.from_numpy(images))
@@ -65,7 +70,7 @@ def _eager(model, images):
 def test_lossless_backends_agree_with_eager_on_every_output_and_batch_size(name, head, window):
     if B.unavailable(name):
         pytest.skip(B.unavailable(name))
-    model = _net(head, window)
+    model = _net(head, window, **(ONE_STAGE if name == "winograd" else {}))  # the others on two stages
     backend = B.build(name, model)
     for n in (1, 37):  # traced and exported with 2 images: other batch sizes must run the same graph
         images = _images(n, seed=n)
@@ -73,7 +78,7 @@ def test_lossless_backends_agree_with_eager_on_every_output_and_batch_size(name,
         with torch.inference_mode():
             got = backend(images)
         assert set(got) == set(B.output_keys(model.arch))
-        # Summation order only: fp32 rounding, far below AGREE_PX (1e-3 px) on positions in [0, 32).
+        # fp32 rounding only (summation order, winograd's transforms), far below AGREE_PX (1e-3 px) on [0, 32).
         np.testing.assert_allclose(got["pixel"].numpy(), ref["pixel"].numpy(), atol=1e-4, rtol=0)
         for key in set(got) - {"pixel", "near"}:
             np.testing.assert_allclose(got[key].numpy(), ref[key].numpy(), atol=1e-5, rtol=1e-5, err_msg=key)
@@ -83,7 +88,7 @@ def test_lossless_backends_agree_with_eager_on_every_output_and_batch_size(name,
 
 def test_estimator_on_each_lossless_backend_gives_eagers_positions_and_confidence(tmp_path):
     cfg = load_config(None, ["camera.size=32"])
-    model = _net("heatmap", 1)
+    model = _net("heatmap", 1, **ONE_STAGE)
     save_model_dir(tmp_path, model, {
         "camera": {"size": 32, "center": list(cfg.camera.center), "extent": cfg.camera.extent},
         "scene": config_to_dict(cfg.scene), "normalization": {"mean": [100.0, 90.0, 80.0], "std": [50.0, 40.0, 30.0]},

@@ -4,8 +4,8 @@
 machine could otherwise choose differently when two backends are close (their outputs
 agree to 1e-3 px, not bit for bit). :func:`remembered_choice` keeps the first decision in a
 small JSON file, keyed by what the speed depends on: the CPU (model name and flags), the
-torch and ONNX Runtime versions, the network's architecture, the batch, the threads and the
-device. Later runs with the same key build that backend without timing (its agreement
+torch and ONNX Runtime versions, the network's architecture, the batch, the threads, the
+device and the list of lossless backends (a release that adds one measures again). Later runs with the same key build that backend without timing (its agreement
 with eager is still checked). Delete the file to measure again.
 
 The file is ``$PERCOPT_CACHE_DIR/backends.json``, else ``$XDG_CACHE_HOME/percopt/`` or
@@ -50,7 +50,8 @@ def choice_key(model, batch: int, device: str) -> str:
         ort = None
     arch = model.arch.to_dict() if hasattr(model.arch, "to_dict") else repr(model.arch)
     what = {"cpu": cpu_model(), "flags": sorted(cpu_flags()), "torch": torch.__version__, "onnxruntime": ort,
-            "arch": arch, "batch": int(batch), "threads": torch.get_num_threads(), "device": device}
+            "arch": arch, "batch": int(batch), "threads": torch.get_num_threads(), "device": device,
+            "candidates": list(backends.LOSSLESS)}
     return hashlib.sha256(json.dumps(what, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -79,7 +80,7 @@ def remembered_choice(model, batch: int, device: str = "cpu", path: Path | None 
     path = path or memory_file()
     key = choice_key(model, batch, device)
     known = _read(path).get(key, {}).get("backend")
-    if known in backends.candidates(device)[0]:
+    if known in backends.candidates(device, arch=model.arch)[0]:
         try:
             backend = backends.build(known, model, device)
             with torch.inference_mode():
