@@ -276,8 +276,10 @@ def _model_dir(tmp_path):
     return model
 
 
-@pytest.mark.parametrize("value,expect", [("fast", "perception.backend: Input should be 'auto'"),
-                                          ("bf16", None)])
+@pytest.mark.parametrize("value,expect", [
+    ("fast", "perception.backend: Input should be 'auto'"), ("bf16", None),
+    ("winograd", "perception.backend: winograd runs networks with a patch stem and one stage"),  # two stages
+])
 def test_bad_backend_is_one_config_line_exit_2_and_nothing_written(tmp_path, value, expect):
     if value == "bf16" and any(f in B.cpu_flags() for f in B.BF16_FLAGS):
         pytest.skip("this CPU has bf16 instructions")

@@ -91,6 +91,10 @@ def test_the_network_matches_eager_and_its_features_do_not_depend_on_threads_or_
     np.testing.assert_allclose(two["pixel"].numpy(), ref["pixel"].numpy(), atol=1e-4, rtol=0)
     np.testing.assert_allclose(two["prob"].numpy(), ref["prob"].numpy(), atol=1e-5, rtol=1e-5)
     np.testing.assert_array_equal(two["near"].numpy(), ref["near"].numpy())
+    for bad in (images[:, :16], images.astype(np.float32), images[..., :2]):  # the loops read by address
+        with pytest.raises(ValueError, match=r"expected uint8 images of shape \(N, 32, 32, 3\)"):
+            backend(bad)
+    assert backend(images[:0])["pixel"].shape == (0, 2)
 
 
 def test_the_default_preset_is_supported_and_the_others_get_a_reason():

@@ -13,8 +13,8 @@ No library we can install does this on an AVX2 CPU: oneDNN's Winograd needs AVX-
 ONNX Runtime and torch's oneDNN convolutions are direct, and NNPACK (inside torch) ran no
 faster than oneDNN on this network (docs/architecture.md, docs/performance-perception.md).
 
-Owns: :mod:`.vector` (the vector code, generic LLVM IR), :mod:`.kernels` (the compiled
-loops, numba), :mod:`.net` (the folded network, its slices and threads). The backend
+Owns: :mod:`.kernels` (the compiled code: vector intrinsics in generic LLVM IR and the
+numba loops around them), :mod:`.net` (the folded network, its slices and threads). The backend
 covers the networks of the ``default`` preset (:func:`unsupported` names the others): a
 patch stem and one stage of basic blocks; the head runs in torch.
 """
@@ -29,7 +29,7 @@ SLICE = 16
 """Images per slice: a slice's transformed inputs and products (1.2 MB each at 32 channels) stay in cache."""
 
 WIDTH_STEP = 16
-"""The network's width must be a multiple of this (the products' column strip, :data:`.vector.COLS`)."""
+"""The network's width must be a multiple of this (the products' column strip, :data:`.kernels.COLS`)."""
 
 
 def unsupported(arch) -> str | None:

@@ -26,7 +26,7 @@ __all__ = ["G", "fold_bn", "kernel_transform", "WinogradNet"]
 
 G = np.array([[1 / 4, 0, 0], [-1 / 6, -1 / 6, -1 / 6], [-1 / 6, 1 / 6, -1 / 6],
               [1 / 24, 1 / 12, 1 / 6], [1 / 24, -1 / 12, 1 / 6], [0, 0, 1]])
-"""The kernel transform ``G`` of F(4x4, 3x3) (the input and output transforms are in :mod:`.vector`)."""
+"""The kernel transform ``G`` of F(4x4, 3x3) (the input and output transforms are in :mod:`.kernels`)."""
 
 
 def kernel_transform(weight: np.ndarray) -> np.ndarray:
@@ -100,9 +100,16 @@ class WinogradNet:
               feats[start:start + n], ws.P, ws.Q, ws.maps, ws.V, ws.M, n)
 
     def features(self, images: np.ndarray, threads: int) -> np.ndarray:
-        """The body's output ``(N, h, w, K)`` float32 of uint8 images ``(N, H, W, 3)``."""
+        """The body's output ``(N, h, w, K)`` float32 of uint8 images ``(N, H, W, 3)``.
+
+        Raises ValueError for any other shape or type: the compiled loops read by address.
+        """
+        size = self.side * self.stride
+        if images.ndim != 4 or images.shape[1:] != (size, size, 3) or images.dtype != np.uint8:
+            raise ValueError(f"expected uint8 images of shape (N, {size}, {size}, 3), got "
+                             f"{images.dtype} {list(images.shape)}")
         n = images.shape[0]
-        flat = np.ascontiguousarray(images).reshape(n, images.shape[1], -1)
+        flat = np.ascontiguousarray(images).reshape(n, size, size * 3)
         feats = np.empty((n, self.side, self.side, self.width), np.float32)
         starts = range(0, n, SLICE)
         if threads <= 1 or len(starts) < 2:
