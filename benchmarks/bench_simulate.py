@@ -8,7 +8,10 @@ measured on a few episodes and scaled linearly (it runs one episode at a time), 
 ratios at N = 1,000 compare percopt's measured time with ``N x`` the reference's.
 
     python benchmarks/bench_simulate.py [--episodes 1 100 1000] [--naive 3] [--model MODEL_DIR]
-                                        [--network-episodes 100] [--horizon 600]
+                                        [--network-episodes 100] [--horizon 600] [--backends auto]
+
+``--backends`` runs the network loop once per ``perception.backend`` named (comma-separated,
+in that order; default ``auto``), so backends compare side by side in one process.
 
 Prints episodes/s, sample-steps/s (episodes x samples per second), the ratios, the
 agreement of the trajectories, the time share per phase and the load it saw.
@@ -156,6 +159,7 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=600)
     ap.add_argument("--model", type=Path, default=None, help="trained model dir for the network run")
     ap.add_argument("--network-episodes", type=int, default=100)
+    ap.add_argument("--backends", default="auto", help="perception.backend values for the network run, comma-separated")
     args = ap.parse_args()
 
     cfg = load_config(None, [f"simulation.horizon={args.horizon}"])
@@ -196,7 +200,13 @@ def main() -> None:
     if args.model is None:
         print("network run skipped: pass --model MODEL_DIR (a trained model directory)")
         return
-    ncfg = load_config(None, [f"simulation.horizon={args.horizon}", "perception.kind=network"])
+    for backend in args.backends.split(","):
+        _network_run(args, x0_all, S, backend)
+
+
+def _network_run(args, x0_all, S: int, backend: str) -> None:
+    ncfg = load_config(None, [f"simulation.horizon={args.horizon}", "perception.kind=network",
+                              f"perception.backend={backend}"])
     est = make_estimator(ncfg, args.model)
     N = args.network_episodes
     t0 = time.perf_counter()
@@ -212,8 +222,8 @@ def main() -> None:
         runlog.write_run(Path(d) / "run.mcap", RunResult(tr, oracle, {}, ncfg.seed), ncfg)
         t_log = time.perf_counter() - t1
     total = t_loop + t_log
-    print(f"network N={N}: loop {t_loop:.2f} s + logging {t_log:.2f} s -> {N * S / total:.0f} sample-steps/s "
-          f"(target >= 3000)  load {os.getloadavg()[0]:.2f}")
+    print(f"network N={N}, backend {backend} ({est.backend}): loop {t_loop:.2f} s + logging {t_log:.2f} s -> "
+          f"{N * S / total:.0f} sample-steps/s (target >= 3000)  load {os.getloadavg()[0]:.2f}")
     print(f"    shares: {_shares(tr.timings, {'logging': t_log})}")
 
 

@@ -210,6 +210,13 @@ def test_the_views_move_and_mirror_the_content_and_map_estimates_back():
     # at (11 - 5.25, 3.5) in the mirrored one; unview maps both back
     seen = torch.tensor([[7.25, 4.5]] * 3 + [[11 - 5.25, 3.5]] * 3)
     np.testing.assert_allclose(unview(seen, spec, 12).numpy(), np.full((2, 3, 2), [5.25, 3.5]), atol=1e-12)
+    # against a gather of the replicated-edge indices, with a view both translated and mirrored
+    spec = ((3, 0, False), (0, 4, False), (1, 2, True), (0, 0, True), (0, 0, False))
+    want = []
+    for dx, dy, mirrored in spec:
+        g = x[:, np.maximum(np.arange(10) - dy, 0)][:, :, np.maximum(np.arange(12) - dx, 0)]
+        want.append(g[:, :, ::-1] if mirrored else g)
+    np.testing.assert_array_equal(view_images(x, spec), np.concatenate(want))
 
 
 def test_combine_is_the_mass_times_the_mean_agreement_on_a_hand_built_heatmap():
