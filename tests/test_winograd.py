@@ -111,3 +111,16 @@ def test_the_default_preset_is_supported_and_the_others_get_a_reason():
     assert "winograd" in B.candidates(arch=default)[0]
     with pytest.raises(ConfigError, match=r"^perception.backend: winograd runs networks with a patch stem and one"):
         B.build("winograd", _net("heatmap", 1))  # width 8, two stages
+
+
+def test_warm_compiles_every_loop_the_backend_runs(capsys):
+    from percopt_cli.imaging.warm import CompileWatch
+    from percopt_cli.perception.winograd import warm
+
+    assert warm.main([]) == 0  # what make install runs: compiles, or loads from numba's cache
+    assert "winograd backend's loops" in capsys.readouterr().out
+    backend = B.build("winograd", _net("cells", 0, **ONE_STAGE))  # another head, width and image size
+    with CompileWatch() as watch:
+        backend(_images(40, seed=6))
+    assert watch.result.compiled == 0
+    assert warm.main(["--now"]) == 2 and "usage:" in capsys.readouterr().err

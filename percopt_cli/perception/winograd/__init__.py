@@ -14,7 +14,8 @@ ONNX Runtime and torch's oneDNN convolutions are direct, and NNPACK (inside torc
 faster than oneDNN on this network (docs/architecture.md, docs/performance-perception.md).
 
 Owns: :mod:`.kernels` (the compiled code: vector intrinsics in generic LLVM IR and the
-numba loops around them), :mod:`.net` (the folded network, its slices and threads). The backend
+numba loops around them), :mod:`.net` (the folded network, its slices and threads),
+:mod:`.warm` (compiling the loops at install). The backend
 covers the networks of the ``default`` preset (:func:`unsupported` names the others): a
 patch stem and one stage of basic blocks; the head runs in torch.
 """
