@@ -16,8 +16,8 @@ products, in the order written.
 - :func:`output_tile` / :func:`output_tile_skip`: ``A^T m A`` of one tile, plus the bias
   (and the residual), through a ReLU: a 4 x 4 block of the convolution's output.
 
-Addresses are byte addresses (``ndarray.ctypes.data`` plus offsets); strides are in
-elements. Every channel count is a multiple of 8 and every strip of ``U`` 16 wide
+Addresses are byte addresses (``ndarray.ctypes.data`` plus offsets), used through opaque
+pointers with explicit load types as imaging's intrinsics are; strides are in elements. Every channel count is a multiple of 8 and every strip of ``U`` 16 wide
 (:func:`percopt_cli.perception.winograd.unsupported` checks the network). The intrinsics
 live in this file, beside the loops: numba's cache is invalidated by a change of the
 cached function's own file only (docs/architecture.md, "Compiled kernels").
@@ -58,13 +58,13 @@ def _splat(x: float) -> ir.Constant:
 
 
 def _at(builder, base, offset):
-    """The ``<8 x float>*`` at element ``offset`` of the float array at byte address ``base``."""
-    p = builder.gep(builder.inttoptr(base, ir.PointerType(_F32)), [offset])
-    return builder.bitcast(p, ir.PointerType(_VEC))
+    """The address of element ``offset`` of the float array at byte address ``base`` (an opaque pointer)."""
+    return builder.gep(builder.inttoptr(base, ir.PointerType()), [offset], source_etype=_F32)
 
 
 def _load(builder, base, offset):
-    return builder.load(_at(builder, base, offset), align=4)
+    """The ``<8 x float>`` at element ``offset`` of the float array at byte address ``base``."""
+    return builder.load(_at(builder, base, offset), align=4, typ=_VEC)
 
 
 def _store(builder, value, base, offset):
@@ -156,14 +156,13 @@ def gemm_block(typingctx, m, v, u, depth, ldv, ldu, ldm):
             builder.module, ir.FunctionType(_VEC, [_VEC] * 3), name="llvm.fmuladd.v8f32")
         undef = ir.Constant(_VEC, ir.Undefined)
         zeros = ir.Constant(ir.VectorType(ir.IntType(32), LANES), [0] * LANES)
-        fptr = builder.inttoptr(v, ir.PointerType(_F32))
 
         def body(c, acc):
             u0 = _load(builder, u, builder.mul(c, ldu))
             u1 = _load(builder, u, builder.add(builder.mul(c, ldu), _k(LANES)))
             out = []
             for r in range(ROWS):
-                s = builder.load(builder.gep(fptr, [builder.add(builder.mul(_k(r), ldv), c)]))
+                s = builder.load(_at(builder, v, builder.add(builder.mul(_k(r), ldv), c)), align=4, typ=_F32)
                 b = builder.shuffle_vector(builder.insert_element(undef, s, ir.Constant(ir.IntType(32), 0)), undef, zeros)
                 out += [builder.call(fma, [b, u0, acc[2 * r]]), builder.call(fma, [b, u1, acc[2 * r + 1]])]
             return out
