@@ -98,6 +98,9 @@ def test_the_network_matches_eager_and_its_features_do_not_depend_on_threads_or_
 
 
 def test_the_default_preset_is_supported_and_the_others_get_a_reason():
+    from percopt_cli.perception.winograd import WIDTH_STEP
+
+    assert WIDTH_STEP % K.COLS == 0 and K.COLS % K.LANES == 0  # the rule covers the products' strips
     default = Architecture(**PRESETS["default"], image_size=64)
     assert unsupported(default) is None and B.unavailable("winograd", arch=default) is None
     paper = Architecture(**PRESETS["paper"], image_size=64, n_classes=4)

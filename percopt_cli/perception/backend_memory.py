@@ -5,8 +5,9 @@ machine could otherwise choose differently when two backends are close (their ou
 agree to 1e-3 px, not bit for bit). :func:`remembered_choice` keeps the first decision in a
 small JSON file, keyed by what the speed depends on: the CPU (model name and flags), the
 torch and ONNX Runtime versions, the network's architecture, the batch, the threads, the
-device and the list of lossless backends (a release that adds one measures again). Later runs with the same key build that backend without timing (its agreement
-with eager is still checked). Delete the file to measure again.
+device and the list of lossless backends (a release that adds one measures again). Later
+runs with the same key build that backend without timing (its agreement with eager is
+still checked). Delete the file to measure again.
 
 The file is ``$PERCOPT_CACHE_DIR/backends.json``, else ``$XDG_CACHE_HOME/percopt/`` or
 ``~/.cache/percopt/``; where none is writable, auto measures every time (and says so).

@@ -19,7 +19,7 @@ from a file but the state dict (no ``torch.jit.load``, no user ``.onnx``).
     and its outputs are bit-identical for any thread count and any batch split
     (measured, tests/test_backends.py).
 ``winograd``
-    Our own compiled network (perception/winograd.py): the stem and the residual blocks
+    Our own compiled network (perception/winograd/): the stem and the residual blocks
     with the batch norms folded in, each 3x3 convolution by Winograd's F(4x4, 3x3), a
     quarter of the products; the head in torch. fp32, differing from eager by rounding
     only. For the networks of the ``default`` preset (a patch stem, one stage); the
@@ -260,7 +260,7 @@ class _Onnx:
 
 
 class _Winograd:
-    """perception/winograd.py's network on its own copy of the model (the normalization folded into the stem)."""
+    """perception/winograd/'s network on its own copy of the model (the normalization folded into the stem)."""
 
     name = "winograd"
 

@@ -17,7 +17,8 @@ products, in the order written.
   (and the residual), through a ReLU: a 4 x 4 block of the convolution's output.
 
 Addresses are byte addresses (``ndarray.ctypes.data`` plus offsets), used through opaque
-pointers with explicit load types as imaging's intrinsics are; strides are in elements. Every channel count is a multiple of 8 and every strip of ``U`` 16 wide
+pointers with explicit load types as imaging's intrinsics are; strides are in elements.
+Every channel count is a multiple of 8 and every strip of ``U`` 16 wide
 (:func:`percopt_cli.perception.winograd.unsupported` checks the network). The intrinsics
 live in this file, beside the loops: numba's cache is invalidated by a change of the
 cached function's own file only (docs/architecture.md, "Compiled kernels").
@@ -290,8 +291,11 @@ def _transform_out(M, bias, out, res, n, skip):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _stem(images, stride, W, bias, P, Q, out, n):  # pragma: no cover - compiled
-    """The patch stem: ``images[:n]`` uint8 ``(n, H, W 3)`` -> ReLU(patches @ W + bias) in ``out``'s interior."""
+def _stem(images, stride, W, bias, P, Q, out, n, n_rows):  # pragma: no cover - compiled
+    """The patch stem: ``images[:n]`` uint8 ``(n, H, W 3)`` -> ReLU(patches @ W + bias) in ``out``'s interior.
+
+    ``n_rows``: :func:`rows` of the ``n h w`` patches.
+    """
     _, hp, wp, channels = out.shape
     h, w = hp - 2, wp - 2
     span = 3 * stride
@@ -303,7 +307,7 @@ def _stem(images, stride, W, bias, P, Q, out, n):  # pragma: no cover - compiled
                     src = images[img, py * stride + dy, px * span:(px + 1) * span]
                     for e in range(span):
                         P[0, t, dy * span + e] = src[e]
-    _gemm(P, W, Q, -(-n * h * w // ROWS) * ROWS)  # rows(), compiled
+    _gemm(P, W, Q, n_rows)
     for img in range(n):
         for py in range(h):
             for px in range(w):
@@ -325,8 +329,9 @@ def body(images, stride, stem_w, stem_b, U, B, feats, P, Q, maps, V, M, n) -> No
     Python calls the compiled loops (14 calls for two blocks, about 0.1 ms a slice): as one
     compiled function, LLVM optimized the inlined loops again, 5 s of compiling against 2.
     """
-    _stem(images, stride, stem_w, stem_b, P, Q, maps[0], n)
-    n_rows = rows(n * ((maps.shape[2] - 2) // 4) * ((maps.shape[3] - 2) // 4))
+    h, w = maps.shape[2] - 2, maps.shape[3] - 2
+    _stem(images, stride, stem_w, stem_b, P, Q, maps[0], n, rows(n * h * w))
+    n_rows = rows(n * (h // 4) * (w // 4))
     for conv in range(U.shape[0]):
         _transform_in(maps[conv % 2], V, n)
         _gemm(V, U[conv], M, n_rows)

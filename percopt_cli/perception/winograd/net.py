@@ -18,6 +18,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
+from torch.nn.utils.fusion import fuse_conv_bn_weights
 
 from percopt_cli.perception.winograd import SLICE, unsupported
 from percopt_cli.perception.winograd.kernels import body, rows
@@ -36,12 +37,18 @@ def kernel_transform(weight: np.ndarray) -> np.ndarray:
 
 
 def fold_bn(weight: torch.Tensor, bias, bn) -> tuple[np.ndarray, np.ndarray]:
-    """A convolution followed by an eval-mode batch norm as one convolution: (weight, bias) in float64."""
+    """A convolution followed by an eval-mode batch norm as one convolution: (weight, bias) in float64.
+
+    torch's own folding (``torch.nn.utils.fusion.fuse_conv_bn_weights``, as ``torch.ao``
+    fuses), on float64 copies so the folded float32 weights are rounded once.
+    """
+    def d(t):
+        return None if t is None else t.detach().double()
+
     with torch.no_grad():
-        scale = (bn.weight / torch.sqrt(bn.running_var + bn.eps)).double()
-        w = weight.double() * scale.view(-1, 1, 1, 1)
-        b = (0.0 if bias is None else bias.double()) * scale + bn.bias.double() - bn.running_mean.double() * scale
-    return w.numpy(), b.numpy()
+        w, b = fuse_conv_bn_weights(d(weight), d(bias), d(bn.running_mean), d(bn.running_var), bn.eps,
+                                    d(bn.weight), d(bn.bias))
+    return w.detach().numpy(), b.detach().numpy()
 
 
 class _Workspace:
