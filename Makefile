@@ -25,7 +25,6 @@ $(STAMP): pyproject.toml requirements.lock
 	# numba compiles the renderer's kernels once per machine (cached beside the modules): now,
 	# as a step of its own, not inside the first command's timings
 	$(BIN)/python -m percopt_cli.imaging.warm
-	$(BIN)/python -m percopt_cli.perception.winograd.warm
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -33,7 +32,6 @@ install: $(STAMP)
 # after editing a kernel module: compile again now rather than in the next command
 warm: $(STAMP)
 	$(BIN)/python -m percopt_cli.imaging.warm
-	$(BIN)/python -m percopt_cli.perception.winograd.warm
 
 demo: $(STAMP)
 	bash scripts/demo.sh $(DEMO)

@@ -57,7 +57,7 @@ def _images(n: int, size: int = 32, seed: int = 0) -> np.ndarray:
 
 
 ONE_STAGE = {"width": 16, "depth": (2,)}
-"""A network every backend runs, winograd included (a patch stem, one stage, a width divisible by 16)."""
+"""A one-stage network with a patch stem (the default preset's shape)."""
 
 
 def _eager(model, images):
@@ -70,7 +70,7 @@ def _eager(model, images):
 def test_lossless_backends_agree_with_eager_on_every_output_and_batch_size(name, head, window):
     if B.unavailable(name):
         pytest.skip(B.unavailable(name))
-    model = _net(head, window, **(ONE_STAGE if name == "winograd" else {}))  # the others on two stages
+    model = _net(head, window)
     backend = B.build(name, model)
     for n in (1, 37):  # traced and exported with 2 images: other batch sizes must run the same graph
         images = _images(n, seed=n)
@@ -78,7 +78,7 @@ def test_lossless_backends_agree_with_eager_on_every_output_and_batch_size(name,
         with torch.inference_mode():
             got = backend(images)
         assert set(got) == set(B.output_keys(model.arch))
-        # fp32 rounding only (summation order, winograd's transforms), far below AGREE_PX (1e-3 px) on [0, 32).
+        # fp32 rounding only (summation order), far below AGREE_PX (1e-3 px) on [0, 32).
         np.testing.assert_allclose(got["pixel"].numpy(), ref["pixel"].numpy(), atol=1e-4, rtol=0)
         for key in set(got) - {"pixel", "near"}:
             np.testing.assert_allclose(got[key].numpy(), ref[key].numpy(), atol=1e-5, rtol=1e-5, err_msg=key)
@@ -278,7 +278,6 @@ def _model_dir(tmp_path):
 
 @pytest.mark.parametrize("value,expect", [
     ("fast", "perception.backend: Input should be 'auto'"), ("bf16", None),
-    ("winograd", "perception.backend: winograd runs networks with a patch stem and one stage"),  # two stages
 ])
 def test_bad_backend_is_one_config_line_exit_2_and_nothing_written(tmp_path, value, expect):
     if value == "bf16" and any(f in B.cpu_flags() for f in B.BF16_FLAGS):

@@ -4,9 +4,8 @@ Owns: :mod:`.model` (the network and its heads), :mod:`.train` (training, calibr
 :mod:`.estimators` (the ``Estimator`` protocol: exact, noisy, network, centroid),
 :mod:`.metrics` (error statistics, the conformal ``eps_hat``), :mod:`.centroid` (the
 colour-threshold baseline), :mod:`.compare` and :mod:`.footprint` (the network's working
-memory per image, for the resource checks), :mod:`.backends` (ways to run the forward pass)
-and :mod:`.winograd` (our compiled one: numba and llvmlite, as in imaging). Only this
-package imports torch, and only lazily, so the simulator and the bounds run without
+memory per image, for the resource checks), :mod:`.backends` (ways to run the forward pass:
+torch and ONNX Runtime, no compiled code of ours). Only this package imports torch, and only lazily, so the simulator and the bounds run without
 loading it.
 
 Paper: the perception map ``p_hat`` and its error bound ``eps`` (``x_hat_k = p_hat(zeta_k)``),

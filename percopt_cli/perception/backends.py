@@ -18,12 +18,6 @@ from a file but the state dict (no ``torch.jit.load``, no user ``.onnx``).
     ``torch.onnx.export``: fused NCHWc convolutions; the batch is split over the threads,
     and its outputs are bit-identical for any thread count and any batch split
     (measured, tests/test_backends.py).
-``winograd``
-    Our own compiled network (perception/winograd/): the stem and the residual blocks
-    with the batch norms folded in, each 3x3 convolution by Winograd's F(4x4, 3x3), a
-    quarter of the products; the head in torch. fp32, differing from eager by rounding
-    only. For the networks of the ``default`` preset (a patch stem, one stage); the
-    others are refused (:func:`unavailable` with ``arch``).
 ``int8``
     x86 post-training quantization (``torch.ao`` FX mode, ``x86`` engine) of the body,
     calibrated on fresh rendered images; the head stays fp32. Lossy.
@@ -62,10 +56,10 @@ __all__ = [
     "candidates", "choose", "cpu_flags", "check_images", "max_diff",
 ]
 
-NAMES = ("eager", "channels_last", "jit", "onnx", "winograd", "int8", "bf16")
+NAMES = ("eager", "channels_last", "jit", "onnx", "int8", "bf16")
 CHOICES = ("auto", *NAMES)
-LOSSLESS = ("eager", "channels_last", "jit", "onnx", "winograd")
-"""fp32 backends: the same function up to rounding (summation order; winograd's transforms). auto chooses among these only."""
+LOSSLESS = ("eager", "channels_last", "jit", "onnx")
+"""fp32 backends: the same function up to rounding (summation order). auto chooses among these only."""
 
 AGREE_PX = 1e-3
 """Largest |position - eager's| (px, either axis) a lossless backend may show on :func:`check_images`."""
@@ -117,10 +111,6 @@ def unavailable(name: str, device: str = "cpu", flags: frozenset[str] | None = N
         missing = [m for m in ("onnxruntime", "onnx") if importlib.util.find_spec(m) is None]
         if missing:  # onnx: torch.onnx.export writes the graph with it
             return f"onnx needs {' and '.join(missing)}: pip install 'percopt[onnx]'"
-    if name == "winograd" and arch is not None:
-        from percopt_cli.perception.winograd import unsupported
-
-        return unsupported(arch)
     if name == "int8" and "x86" not in torch.backends.quantized.supported_engines:
         return "int8 needs torch's x86 quantization engine, which this torch build lacks"
     return None
@@ -259,22 +249,6 @@ class _Onnx:
         return {k: torch.from_numpy(v) for k, v in zip(self.keys, out, strict=True)}
 
 
-class _Winograd:
-    """perception/winograd/'s network on its own copy of the model (the normalization folded into the stem)."""
-
-    name = "winograd"
-
-    def __init__(self, model, keys: tuple[str, ...]) -> None:
-        from percopt_cli.perception.winograd.net import WinogradNet
-
-        core = _Core(model, keys)
-        self.net, self.keys = WinogradNet(core.model), keys
-
-    def __call__(self, images: np.ndarray) -> dict:
-        out = self.net(np.ascontiguousarray(images))
-        return {k: out[k] for k in self.keys}
-
-
 def _example(model, n: int = 2) -> np.ndarray:
     s = int(model.arch.image_size)
     return np.random.default_rng(0).integers(0, 256, (n, s, s, 3), dtype=np.uint8)
@@ -346,8 +320,6 @@ def build(name: str, model, device: str = "cpu", calibration: np.ndarray | None 
         return _Torch(name, _jit(model, keys), keys)
     if name == "onnx":
         return _Onnx(_onnx_blob(model, keys), keys)
-    if name == "winograd":
-        return _Winograd(model, keys)
     if name == "bf16":
         return _Torch(name, _channels_last(model, keys), keys, autocast=True)
     if calibration is None or len(calibration) == 0:
