@@ -6,15 +6,9 @@ experiment at ``render.difficulty: paper``), which ``CONFIG`` names."""
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import pytest
-
-# perception.backend: auto keeps its decision per machine (perception/backend_memory.py): the
-# suite keeps its own, not the user's (subprocesses inherit it).
-os.environ.setdefault("PERCOPT_CACHE_DIR", tempfile.mkdtemp(prefix="percopt-test-cache-"))
 
 from percopt_cli.core.config import load_config
 

@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import importlib.util
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from percopt_cli.cli.main import app
@@ -156,105 +153,23 @@ def test_bf16_is_refused_without_the_cpu_flag_and_runs_with_it():
     with torch.inference_mode():
         got, ref = backend(images)["pixel"].numpy(), _eager(model, images)["pixel"].numpy()
     assert got.dtype == np.float32 and np.abs(got - ref).max() < 1.0  # bfloat16: ~3 significant digits
-    # bf16 and int8 are lossy: never auto's candidates, whatever the CPU has
-    names, _ = B.candidates(flags=frozenset({"avx512_bf16", "amx_bf16"}))
-    assert "bf16" not in names and "int8" not in names
+    # bf16 and int8 are lossy: never auto's, whatever the CPU has
+    assert B.auto_name(flags=frozenset({"avx512_bf16", "amx_bf16"})) in B.LOSSLESS
 
 
-def _scripted(times: dict[str, float]):
-    """A time_call that reports a fixed time per backend (by name), whatever the wall clock says."""
-    def time_call(backend, images):
-        return times[backend.name]
-    return time_call
-
-
-class _Fake:
-    def __init__(self, name, model):
-        self.name, self.ref = name, B.build("eager", model)
-
-    def __call__(self, images):
-        return self.ref(images)
-
-
-def _fakes(model, names):
-    return {n: (lambda n=n: _Fake(n, model)) for n in names if n != "eager"}
-
-
-@pytest.mark.parametrize("times,want", [
-    ({"eager": 1.0, "channels_last": 1.5, "jit": 1.2, "onnx": 1.1}, "eager"),  # all slower
-    ({"eager": 1.0, "channels_last": 0.97, "jit": 0.99, "onnx": 1.1}, "eager"),  # within the margin: a tie
-    ({"eager": 1.0, "channels_last": 0.9, "jit": 0.5, "onnx": 0.6}, "jit"),
-    ({"eager": 1.0, "channels_last": 0.9, "jit": 0.7, "onnx": 0.45}, "onnx"),
-])
-def test_auto_takes_the_fastest_and_never_one_slower_than_eager(times, want):
-    model = _net()
-    names = tuple(times)
-    choice = B.choose(model, 8, names=names, time_call=_scripted(times), builders=_fakes(model, names))
-    assert choice.name == want and choice.backend.name == want
-    assert choice.median_s == times
-    assert want in choice.line() and "auto" in choice.line()
-
-
-def test_auto_stops_timing_a_candidate_that_cannot_win():
-    model = _net()
-    times = {"eager": 1.0, "channels_last": 3.0, "jit": 0.4, "onnx": 0.5}
-    calls = dict.fromkeys(times, 0)
-
-    def time_call(backend, images):
-        calls[backend.name] += 1
-        return times[backend.name]
-
-    choice = B.choose(model, 4, names=tuple(times), time_call=time_call, builders=_fakes(model, times),
-                      budget_s=0.0)
-    assert choice.name == "jit"
-    # eager (2.5 x jit) and channels_last (7.5 x) run one round; the two within 2 x of the leader run MIN_ROUNDS
-    assert calls == {"eager": 1, "channels_last": 1, "jit": B.MIN_ROUNDS, "onnx": B.MIN_ROUNDS}
-
-
-@settings(max_examples=40, deadline=None)
-@given(st.dictionaries(st.sampled_from(["channels_last", "jit", "onnx", "bf16", "int8"]),
-                       st.floats(0.01, 10.0), min_size=1), st.floats(0.01, 10.0))
-def test_auto_never_picks_slower_than_eager_nor_a_lossy_backend(others, eager):
-    model = _NET
-    times = {"eager": eager, **others}
-    choice = B.choose(model, 4, names=tuple(times), time_call=_scripted(times), builders=_fakes(model, times))
-    assert choice.name in B.LOSSLESS  # bf16, int8 offered and fastest: still never chosen
-    assert times[choice.name] <= eager
-    faster = [n for n in choice.median_s if times[n] <= B.MARGIN * eager]
-    assert choice.name == (min(faster, key=times.get) if faster else "eager")
-
-
-_NET = _net()
-
-
-def test_auto_drops_a_backend_that_disagrees_or_fails():
-    model = _net()
-
-    class Off(_Fake):
-        def __call__(self, images):
-            out = dict(super().__call__(images))
-            out["pixel"] = out["pixel"] + 0.01  # ten times AGREE_PX
-            return out
-
-    def broken():
-        raise RuntimeError("no kernel for this CPU")
-
-    times = {"eager": 1.0, "jit": 0.1, "onnx": 0.2, "channels_last": 0.5}
-    choice = B.choose(model, 4, names=tuple(times), time_call=_scripted(times),
-                      builders={"jit": lambda: Off("jit", model), "onnx": broken,
-                                "channels_last": lambda: _Fake("channels_last", model)})
-    assert choice.name == "channels_last"
-    assert "differs from eager" in choice.dropped["jit"] and "RuntimeError" in choice.dropped["onnx"]
+def test_auto_is_the_fixed_order_onnx_jit_eager_and_eager_off_the_cpu(monkeypatch):
+    assert B.AUTO_ORDER == ("onnx", "jit", "eager") and set(B.AUTO_ORDER) <= set(B.LOSSLESS)
+    assert B.auto_name("cuda") == "eager"
+    assert B.auto_name() == ("onnx" if HAVE_ORT else "jit")
+    monkeypatch.setattr(B, "unavailable", lambda name, device="cpu", flags=None: "no" if name != "eager" else None)
+    assert B.auto_name() == "eager"  # nothing else runs: eager, never an error
 
 
 def test_without_onnxruntime_auto_and_the_estimator_fall_back_and_onnx_is_one_line(monkeypatch, tmp_path):
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "onnxruntime" else real(name, *a))
-    assert "pip install 'percopt[onnx]'" in B.unavailable("onnx")
-    names, left = B.candidates()
-    assert "onnx" not in names and "eager" in names and "onnxruntime" in left["onnx"]
-    choice = B.choose(_net(), 4, budget_s=0.0)  # the real builders and clock
-    assert choice.name in names
+    assert "pip install onnxruntime onnx" in B.unavailable("onnx")
+    assert B.auto_name() == "jit"
     with pytest.raises(ConfigError, match=r"perception.backend: onnx needs onnxruntime"):
         B.build("onnx", _net())
 
@@ -353,36 +268,3 @@ def test_simulate_threads_reach_torch_loaded_after_the_option(tmp_path):
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert "threads 1" in out.stdout, out.stdout + out.stderr
-
-
-def test_auto_decides_once_per_machine_and_reuses_the_decision(tmp_path, monkeypatch):
-    """Two runs of one config on one machine must not choose differently (same bytes): the first
-    decision is kept, keyed by what the speed depends on, and reused without timing."""
-    from percopt_cli.perception import backend_memory as M
-
-    model, store = _net(), tmp_path / "backends.json"
-    first = M.remembered_choice(model, 8, path=store)
-    assert first.median_s and first.remembered == str(store) and store.is_file()
-    key = M.choice_key(model, 8, "cpu")
-    assert json.loads(store.read_text())[key]["backend"] == first.name
-
-    def no_timing(*a, **k):
-        raise AssertionError("a remembered decision is not measured again")
-
-    monkeypatch.setattr(B, "choose", no_timing)
-    again = M.remembered_choice(model, 8, path=store)
-    assert again.name == first.name and not again.median_s and "as measured before" in again.line()
-    images = B.check_images(model)
-    np.testing.assert_array_equal(again.backend(images)["pixel"].numpy(), first.backend(images)["pixel"].numpy())
-    # another batch, thread count or architecture is another key: measured again
-    assert M.choice_key(model, 16, "cpu") != key and M.choice_key(_net(head="regress"), 8, "cpu") != key
-    monkeypatch.undo()
-    data = json.loads(store.read_text())
-    data[key]["backend"] = "int8"  # a lossy (or unknown) name in the file is never used
-    store.write_text(json.dumps(data))
-    assert M.remembered_choice(model, 8, path=store).median_s  # measured again
-    # no writable folder: auto still works, measured each time, and says so
-    blocked = tmp_path / "a-file"
-    blocked.write_text("")  # its "folder" cannot be created (chmod would not stop root)
-    c = M.remembered_choice(model, 8, path=blocked / "backends.json")
-    assert c.remembered is None and "not kept" in c.line()

@@ -153,7 +153,7 @@ def main(
 
         set_torch_threads(n_threads)
     exp = Experiment.from_config(cfg, model_dir=model)
-    with err_console.status("loading the estimator (perception.backend: auto times the inference backends)"):
+    with err_console.status("loading the estimator"):
         est = exp.estimator  # bad input (setup, model) is reported before any progress bar is drawn
     if getattr(est, "choice", None) is not None:
         err_console.print(est.choice.line(), markup=False)

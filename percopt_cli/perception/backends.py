@@ -14,7 +14,7 @@ from a file but the state dict (no ``torch.jit.load``, no user ``.onnx``).
     ``torch.jit.trace`` + ``torch.jit.freeze`` of the channels_last network: batch norms
     folded into the convolutions, oneDNN-fused convolution + ReLU (+ add).
 ``onnx``
-    ONNX Runtime (optional extra ``percopt[onnx]``), exported in memory by
+    ONNX Runtime (a dependency), exported in memory by
     ``torch.onnx.export``: fused NCHWc convolutions; the batch is split over the threads,
     and its outputs are bit-identical for any thread count and any batch split
     (measured, tests/test_backends.py).
@@ -26,24 +26,21 @@ from a file but the state dict (no ``torch.jit.load``, no user ``.onnx``).
     instructions (``avx512_bf16`` or ``amx_bf16``): without them it runs many times
     slower, so it is refused there. Lossy.
 
-:func:`choose` is ``perception.backend: auto``: the lossless candidates available here
-(:data:`LOSSLESS`) are timed on the actual network and batch in interleaved rounds for a
-bounded time; a candidate whose positions differ from eager's by more than
-:data:`AGREE_PX` on a fixed image set is dropped; the fastest median wins, and only when
-it beats eager's by :data:`MARGIN` (eager wins ties, so auto is never slower than eager
-as measured). Lossy backends (int8, bf16) are never chosen by auto: they run only when
-named (docs/perception.md, "Inference backends"). Every backend but eager folds the
-input normalization into a patch stem (:func:`_fold_normalization`).
+``perception.backend: auto`` is a fixed order (:data:`AUTO_ORDER`, :func:`auto_name`): on a
+CPU the first of onnx, jit, eager that can run here; on another device eager. Nothing is
+timed, so the backend, and with it the bytes, depend only on what is installed, never on
+a measurement or a file (the figures behind the order: docs/performance-perception.md).
+Lossy backends (int8, bf16) run only when named (docs/perception.md, "Inference
+backends"). Every backend but eager folds the input normalization into a patch stem
+(:func:`_fold_normalization`).
 """
 
 from __future__ import annotations
 
 import copy
-import time
 import warnings
-from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -52,8 +49,8 @@ from percopt_cli.core.errors import ConfigError
 from percopt_cli.core.machine import cpu_flags
 
 __all__ = [
-    "NAMES", "CHOICES", "LOSSLESS", "AGREE_PX", "MARGIN", "Choice", "output_keys", "unavailable", "build",
-    "candidates", "choose", "cpu_flags", "check_images", "max_diff",
+    "NAMES", "CHOICES", "LOSSLESS", "AUTO_ORDER", "Choice", "output_keys", "unavailable", "build", "auto_name",
+    "cpu_flags",
 ]
 
 NAMES = ("eager", "channels_last", "jit", "onnx", "int8", "bf16")
@@ -61,21 +58,9 @@ CHOICES = ("auto", *NAMES)
 LOSSLESS = ("eager", "channels_last", "jit", "onnx")
 """fp32 backends: the same function up to rounding (summation order). auto chooses among these only."""
 
-AGREE_PX = 1e-3
-"""Largest |position - eager's| (px, either axis) a lossless backend may show on :func:`check_images`."""
-
-MARGIN = 0.95
-"""auto takes a candidate only when its median time is at most this fraction of eager's."""
-
-BUDGET_S = 0.5
-"""auto's timing budget (seconds, all candidates together, after one warm-up call each)."""
-
-MIN_ROUNDS, MAX_ROUNDS = 3, 15
-OUT_OF_RACE = 2.0
-"""After a round, a candidate slower in every call than this many times the fastest median stops being timed."""
-TUNE_BATCH = 64
-"""auto times batches of at most this many images (``min(perception.batch_size, TUNE_BATCH)`` unless told the
-batch): enough for a stable ratio within :data:`BUDGET_S`."""
+AUTO_ORDER = ("onnx", "jit", "eager")
+"""``perception.backend: auto`` on a CPU: the first of these that can run here (:func:`auto_name`). ONNX
+Runtime first: the fastest lossless backend at the loop's batch and at one image on the CPUs measured."""
 
 BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 
@@ -94,8 +79,8 @@ def output_keys(arch) -> tuple[str, ...]:
     return ("pixel", "prob", "loc")
 
 
-def unavailable(name: str, device: str = "cpu", flags: frozenset[str] | None = None, arch=None) -> str | None:
-    """Why backend ``name`` cannot run here (for network ``arch``, where given), or None when it can."""
+def unavailable(name: str, device: str = "cpu", flags: frozenset[str] | None = None) -> str | None:
+    """Why backend ``name`` cannot run here, or None when it can."""
     if name not in NAMES:
         return f"unknown backend {name!r}; expected one of {', '.join(CHOICES)}"
     if device != "cpu" and name != "eager":
@@ -110,7 +95,7 @@ def unavailable(name: str, device: str = "cpu", flags: frozenset[str] | None = N
 
         missing = [m for m in ("onnxruntime", "onnx") if importlib.util.find_spec(m) is None]
         if missing:  # onnx: torch.onnx.export writes the graph with it
-            return f"onnx needs {' and '.join(missing)}: pip install 'percopt[onnx]'"
+            return f"onnx needs {' and '.join(missing)} (percopt's dependencies): pip install onnxruntime onnx"
     if name == "int8" and "x86" not in torch.backends.quantized.supported_engines:
         return "int8 needs torch's x86 quantization engine, which this torch build lacks"
     return None
@@ -308,7 +293,7 @@ def build(name: str, model, device: str = "cpu", calibration: np.ndarray | None 
     ConfigError
         The backend cannot run here (:func:`unavailable` says why), or int8 without calibration images.
     """
-    why = unavailable(name, device, flags, model.arch)
+    why = unavailable(name, device, flags)
     if why is not None:
         raise ConfigError(f"perception.backend: {why}")
     keys = output_keys(model.arch)
@@ -330,108 +315,19 @@ def build(name: str, model, device: str = "cpu", calibration: np.ndarray | None 
 # --------------------------------------------------------------------------- auto
 
 
-def check_images(model, n: int = 32) -> np.ndarray:
-    """The fixed image set auto's agreement check runs on: ``n`` seeded uint8 images (seed 20260 + size)."""
-    s = int(model.arch.image_size)
-    return np.random.default_rng(20260 + s).integers(0, 256, (n, s, s, 3), dtype=np.uint8)
-
-
-def max_diff(a: dict, b: dict) -> float:
-    return float((a["pixel"].double() - b["pixel"].double()).abs().max())
-
-
-def _timer(fn, images) -> float:
-    t0 = time.perf_counter()
-    fn(images)
-    return time.perf_counter() - t0
+def auto_name(device: str = "cpu", flags: frozenset[str] | None = None) -> str:
+    """What ``perception.backend: auto`` runs: on a CPU the first of :data:`AUTO_ORDER` available here, else eager."""
+    if device != "cpu":
+        return "eager"
+    return next(n for n in AUTO_ORDER if n == "eager" or unavailable(n, device, flags) is None)
 
 
 @dataclass
 class Choice:
-    """What auto measured and chose: median seconds per batch, agreement (px) and why others lost."""
+    """What auto chose, and the line that says so."""
 
     name: str
     backend: object
-    batch: int
-    median_s: dict[str, float] = field(default_factory=dict)
-    diff_px: dict[str, float] = field(default_factory=dict)
-    dropped: dict[str, str] = field(default_factory=dict)
-    seconds: float = 0.0
-    remembered: str | None = None  #: the file that keeps this machine's decision (perception/backend_memory.py)
 
     def line(self) -> str:
-        """One line for the user: the choice and every candidate's time (or where it was remembered)."""
-        if not self.median_s:
-            return f"inference backend: {self.name} (auto, as measured before on this machine: {self.remembered})"
-        times = ", ".join(f"{k} {v * 1e3:.3g} ms" for k, v in sorted(self.median_s.items(), key=lambda kv: kv[1]))
-        gone = "".join(f"; {k}: {v}" for k, v in self.dropped.items())
-        kept = f"; kept in {self.remembered}" if self.remembered else "; not kept: no writable cache folder"
-        return (f"inference backend: {self.name} (auto, {self.batch} images per batch: {times}; "
-                f"{self.seconds:.1f} s{kept}){gone}")
-
-
-def candidates(device: str = "cpu", flags: frozenset[str] | None = None,
-               arch=None) -> tuple[tuple[str, ...], dict[str, str]]:
-    """The lossless backends that can run here (for network ``arch``, where given), and why each other one is left out."""
-    keep, left = [], {}
-    for name in LOSSLESS:
-        why = unavailable(name, device, flags, arch)
-        if why is None:
-            keep.append(name)
-        else:
-            left[name] = why
-    return tuple(keep), left
-
-
-def choose(model, batch: int, device: str = "cpu", names: Sequence[str] | None = None,
-           time_call: Callable[[Callable, np.ndarray], float] | None = None, budget_s: float = BUDGET_S,
-           builders: dict[str, Callable] | None = None) -> Choice:
-    """``perception.backend: auto``: build, check and time the candidates; the fastest that agrees wins.
-
-    ``time_call(backend, images) -> seconds`` (default: wall clock) and ``builders``
-    (name -> ``() -> backend``) are injectable for tests. Eager is always a candidate and
-    wins ties: another backend must take at most :data:`MARGIN` of eager's median.
-    """
-    t_start = time.perf_counter()
-    time_call = time_call or _timer
-    if names is None:
-        names, dropped = candidates(device, arch=model.arch)
-    else:
-        dropped = {n: "lossy: never chosen by auto" for n in names if n not in LOSSLESS}
-    names = ("eager", *[n for n in names if n != "eager" and n in LOSSLESS])
-    ref_images, images = check_images(model), _example(model, max(1, min(int(batch), TUNE_BATCH)))
-    built: dict[str, object] = {}
-    diffs: dict[str, float] = {}
-    with torch.inference_mode():
-        ref = build("eager", model, device)(ref_images)
-        for name in names:
-            try:
-                backend = builders[name]() if builders and name in builders else build(name, model, device)
-                d = 0.0 if name == "eager" else max_diff(backend(ref_images), ref)
-            except Exception as exc:  # noqa: BLE001 - any failure of an optional backend drops it, never the run
-                dropped[name] = f"failed ({exc.__class__.__name__}: {str(exc).splitlines()[0][:80] if str(exc) else ''})"
-                continue
-            diffs[name] = d
-            if not d <= AGREE_PX:
-                dropped[name] = f"differs from eager by {d:.2g} px (> {AGREE_PX:g})"
-                continue
-            backend(images)  # warm-up: the first call of jit and onnx optimizes the graph
-            built[name] = backend
-        samples: dict[str, list[float]] = {n: [] for n in built}
-        racing = dict(built)
-        t0 = time.perf_counter()
-        for r in range(MAX_ROUNDS):
-            if r >= MIN_ROUNDS and time.perf_counter() - t0 > budget_s:
-                break
-            for name, backend in racing.items():  # interleaved: a busy spell hits every candidate
-                samples[name].append(time_call(backend, images))
-            lead = min(float(np.median(samples[n])) for n in racing)
-            # A candidate whose fastest call took more than OUT_OF_RACE x the leader's median
-            # cannot win (nor, being eager, tie): it stops running, which bounds the step on a busy machine.
-            racing = {n: b for n, b in racing.items() if min(samples[n]) <= OUT_OF_RACE * lead}
-    med = {n: float(np.median(s)) for n, s in samples.items()}
-    best = "eager"
-    for name in built:
-        if name != "eager" and med[name] <= MARGIN * med["eager"] and med[name] < med[best]:
-            best = name
-    return Choice(best, built[best], int(images.shape[0]), med, diffs, dropped, time.perf_counter() - t_start)
+        return f"inference backend: {self.name} (auto: the first of {', '.join(AUTO_ORDER)} that runs here)"

@@ -196,7 +196,7 @@ class NetworkEstimator:
 
     @classmethod
     def load(cls, model_dir, cfg=None, device: str | None = None, batch_size: int | None = None,
-             backend: str | None = None, tune_batch: int | None = None) -> NetworkEstimator:
+             backend: str | None = None) -> NetworkEstimator:
         """Read a model directory (``percopt train``'s output).
 
         Parameters
@@ -208,9 +208,8 @@ class NetworkEstimator:
             ``reject_below``.
         device : ``cpu``, ``cuda`` or ``auto`` (default ``perception.device``, else cpu).
         backend : the inference backend, one of :data:`~percopt_cli.perception.backends.CHOICES`
-            (default ``perception.backend``, else ``auto``): ``auto`` times the lossless
-            backends here on ``tune_batch`` images (default and at most 64) and
-            keeps the fastest that agrees with eager (:func:`~percopt_cli.perception.backends.choose`).
+            (default ``perception.backend``, else ``auto``): ``auto`` is the first of onnx, jit,
+            eager that runs here (:func:`~percopt_cli.perception.backends.auto_name`).
 
         Raises
         ------
@@ -236,7 +235,7 @@ class NetworkEstimator:
             check_model_matches(meta, cfg, str(Path(model_dir) / META_FILE))
         bs = batch_size if batch_size is not None else (pc.batch_size if pc is not None else 1024)
         name = backend or (pc.backend if pc is not None else "auto")
-        run, choice = _backend(model, meta, name, dev, tune_batch or bs, Path(model_dir) / META_FILE)
+        run, choice = _backend(model, meta, name, dev, Path(model_dir) / META_FILE)
         est = cls(model, meta, device=dev, batch_size=bs, backend=run, choice=choice)
         est.reject_below = resolve_reject_below(pc.reject_below, est) if pc is not None else 0.0
         return est
@@ -349,16 +348,15 @@ INT8_CALIBRATION = 512
 """Fresh images the int8 backend's observers see (``SeedSequence(0, spawn_key=(8, 0|1))``)."""
 
 
-def _backend(model, meta: dict, name: str, device: str, tune_batch: int, where):
+def _backend(model, meta: dict, name: str, device: str, where):
     """``(backend, auto's Choice or None)`` for ``perception.backend: name``."""
     from percopt_cli.perception import backends
 
     if name == "auto":
         if device != "cpu":
             return backends.build("eager", model, device), None
-        from percopt_cli.perception.backend_memory import remembered_choice
-
-        choice = remembered_choice(model, tune_batch, device)  # measured once per machine: same bytes after
+        picked = backends.auto_name(device)
+        choice = backends.Choice(picked, backends.build(picked, model, device))
         return choice.backend, choice
     calibration = None
     if name == "int8" and backends.unavailable(name, device) is None:

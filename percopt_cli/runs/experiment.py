@@ -64,9 +64,7 @@ def make_estimator(cfg: ExperimentConfig, model_dir: Path | None = None) -> Esti
     if kind == "network":
         if model_dir is None:
             raise SimulationError("perception.kind is network: pass --model MODEL_DIR")
-        # auto times the backends on the loop's batch: one image per episode
-        tune = min(cfg.perception.batch_size, cfg.simulation.episodes)
-        return estimators.NetworkEstimator.load(Path(model_dir), cfg, tune_batch=tune)
+        return estimators.NetworkEstimator.load(Path(model_dir), cfg)
     if kind == "centroid":
         return estimators.CentroidEstimator.from_config(cfg)
     if kind == "python":
