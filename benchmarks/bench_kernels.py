@@ -5,7 +5,7 @@ Usage: python benchmarks/bench_kernels.py --base ROOT [--rounds 9] [--calls 150]
 ROOT is another checkout (e.g. ``/work/base``, the commit before a change to the kernels;
 the flat layout of before the subpackages is understood). This tree renders a block of
 each preset and records the arguments of every kernel call (``kernels.draw_fused``, the
-five ``fx_kernels`` effects, ``fx_kernels.photometric``, ``codec._roundtrip``); ROOT's
+five ``fx_kernels`` effects, ``fx_kernels.photometric``); ROOT's
 kernel modules are then loaded from their files beside this tree's, and each kernel of
 both trees is called on the same arguments (images restored before every call),
 alternately, ``--calls`` times per round: the minimum of each round, in microseconds per
@@ -55,15 +55,14 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from percopt_cli.core.config import ExperimentConfig  # noqa: E402
-from percopt_cli.imaging import codec, fx_kernels, kernels  # noqa: E402
+from percopt_cli.imaging import fx_kernels, kernels  # noqa: E402
 from percopt_cli.imaging.render import Renderer  # noqa: E402
 
 KERNELS = {  # module -> kernels called by the renderer (their arguments are recorded)
     "kernels": ("draw_fused",),
     "fx_kernels": ("red_objects", "marked_vehicle", "trees", "bridges", "photometric"),
-    "codec": ("_roundtrip",),
 }
-MODULES = {"kernels": kernels, "fx_kernels": fx_kernels, "codec": codec}
+MODULES = {"kernels": kernels, "fx_kernels": fx_kernels}
 
 
 def record(preset: str, n: int) -> dict[str, tuple]:
@@ -115,9 +114,6 @@ def load_other(root: Path) -> dict[str, object]:
 def caller(fn, args: tuple, key: str):
     """A call of ``fn`` on a copy of the recorded ``args`` (the image block restored first); the block's image count."""
     a = [x.copy() if isinstance(x, np.ndarray) else x for x in args]  # each tree its own arrays
-    if key == "codec._roundtrip":
-        src, out = a[0], a[1]
-        return (lambda: fn(*a)), src.shape[0], out
     start = a[0].copy()
     params = list(inspect.signature(fn.py_func).parameters)
     if key == "fx_kernels.photometric" and "has_sh" in params:  # the earlier signature: flags, no order

@@ -16,7 +16,7 @@ shadows        long cast shadows of a low sun                                   
 tilt           a slightly tilted camera (fixed perspective warp)                optics
 white_balance  exposure and white-balance shifts per image                      light
 sensor_noise   signal-dependent (shot + read) noise, saturating                 sensor
-jpeg           JPEG's lossy path, libjpeg-turbo's arithmetic, in numba          codec
+jpeg           JPEG's lossy path per image (OpenCV, libjpeg-turbo)             codec
 ============== ================================================================ =========
 
 They run inside :class:`percopt_cli.imaging.render.Renderer`'s pipeline with the effects of the
@@ -1133,22 +1133,18 @@ class SensorNoise(_Fx):
 
 
 class Jpeg(_Fx):
-    """JPEG compression artefacts at ``quality``: :func:`percopt_cli.imaging.codec.jpeg_roundtrip`, deterministic.
-
-    libjpeg-turbo's lossy path in numba, byte for byte what OpenCV's encode/decode of each
-    image gives; :func:`jpeg` (libjpeg itself, on a mosaic) is kept as the reference.
-    """
+    """JPEG compression artefacts at ``quality``: :func:`percopt_cli.imaging.jpeg.jpeg_roundtrip` (OpenCV per image)."""
 
     name = "jpeg"
 
     def apply(self, frame) -> None:
-        from percopt_cli.imaging import codec  # imports numba: only when images are compressed
+        from percopt_cli.imaging.jpeg import jpeg_roundtrip
 
         images = frame.images
         if images.flags.c_contiguous:
-            codec.jpeg_roundtrip(images, int(self.p["quality"]), out=images)
+            jpeg_roundtrip(images, int(self.p["quality"]), out=images)
         else:
-            images[...] = codec.jpeg_roundtrip(images, int(self.p["quality"]))
+            images[...] = jpeg_roundtrip(images, int(self.p["quality"]))
 
 
 EFFECTS: dict[str, type] = {

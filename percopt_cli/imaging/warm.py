@@ -1,6 +1,6 @@
 """Compile the renderer's kernels once, as a step of its own: ``python -m percopt_cli.imaging.warm``.
 
-numba compiles each kernel (:mod:`.kernels`, :mod:`.fx_kernels`, :mod:`.codec`) on its
+numba compiles each kernel (:mod:`.kernels`, :mod:`.fx_kernels`) on its
 first call on a machine and caches the machine code on disk (``cache=True``); later
 processes load it in about a second. Where the cache goes is numba's choice: the
 ``__pycache__`` folder beside each module, numba's user cache directory when that folder
@@ -70,10 +70,10 @@ WARM_IMAGES = 256
 """Images drawn per pipeline: enough that every effect's kernel runs (an occlusion bridge
 has probability 0.05 per image; the draws are seeded, so the same kernels run every time)."""
 
-KERNEL_MODULES = ("percopt_cli.imaging.kernels", "percopt_cli.imaging.fx_kernels", "percopt_cli.imaging.codec")
+KERNEL_MODULES = ("percopt_cli.imaging.kernels", "percopt_cli.imaging.fx_kernels")
 """The modules whose compiled kernels the renderer calls."""
 
-SLOWEST_FIRST = ("_roundtrip", "red_objects", "marked_vehicle", "draw_fused", "photometric", "bridges", "trees")
+SLOWEST_FIRST = ("red_objects", "marked_vehicle", "draw_fused", "photometric", "bridges", "trees")
 """Kernels by first-use compile time, longest first (about 6.5, 3.3, 2.9, 2.0, 1.1, 1.0 and 0.6 s
 here, numba 0.68, AMD EPYC); others come after them. Starting the longest first keeps the
 processes of :func:`compile_jobs` finishing together."""
