@@ -18,10 +18,8 @@ One process per measurement, not one process for both: a cold compile can only b
 measured in a process that has not compiled yet.
 
 Then the first use as a user meets it: ``python -m percopt_cli.imaging.warm`` (what ``make
-install`` runs) with an empty cache, the whole command's wall time and CPU time (its worker
-processes included), once in one process (``PERCOPT_THREADS=1``) and once in as many
-processes as the machine has cores, alternately, ``--runs`` times each (trees that have the
-command only).
+install`` runs) with an empty cache, the whole command's wall time and CPU time (any worker
+processes included), each tree alternately, ``--runs`` times each.
 """
 
 from __future__ import annotations
@@ -163,19 +161,18 @@ def main() -> None:
     print(f"CPU: {cpu_model()}, {ncores} cores; load average at the start: {os.getloadavg()[0]:.2f}")
     if not args.command_only:
         presets_part(args, trees, presets)
-    if (ROOT / "percopt_cli" / "imaging" / "warm.py").is_file():
-        print("\n`python -m percopt_cli.imaging.warm`, empty cache, whole command (CPU includes its workers):")
-        cmd: dict[int, list[dict]] = {1: [], ncores: []}
-        for i in range(args.runs):
-            for threads in (list(cmd) if i % 2 == 0 else list(cmd)[::-1]):
-                cmd[threads].append(command(ROOT, threads))
-                r = cmd[threads][-1]
-                print(f"  run {i + 1}, {threads} process(es): {r['wall']:.1f} s wall, {r['cpu']:.1f} s cpu; "
-                      f"load {os.getloadavg()[0]:.2f}", flush=True)
-        for threads, rs in cmd.items():
-            print(f"  {threads} process(es): median {statistics.median(r['wall'] for r in rs):.1f} s wall, "
-                  f"{statistics.median(r['cpu'] for r in rs):.1f} s cpu")
-        print(f"  ({rs[-1]['said']})")
+    print(f"\n`python -m percopt_cli.imaging.warm` ({ncores} cores), empty cache, whole command "
+          "(CPU includes any worker processes):")
+    cmd: dict[str, list[dict]] = {k: [] for k in trees}
+    for i in range(args.runs):
+        for name, root in (reversed(trees.items()) if i % 2 else trees.items()):
+            cmd[name].append(command(root, ncores))
+            r = cmd[name][-1]
+            print(f"  run {i + 1} {name}: {r['wall']:.1f} s wall, {r['cpu']:.1f} s cpu; load {os.getloadavg()[0]:.2f}",
+                  flush=True)
+    for name, rs in cmd.items():
+        print(f"  {name}: median {statistics.median(r['wall'] for r in rs):.1f} s wall, "
+              f"{statistics.median(r['cpu'] for r in rs):.1f} s cpu ({rs[-1]['said']})")
     print(f"load average at the end: {os.getloadavg()[0]:.2f}")
 
 
