@@ -9,8 +9,7 @@ only blend. Their arithmetic is numpy's on the same dtypes, operation for operat
 saturating uint8), so the images are the same bytes as the numpy implementation that
 preceded them (tests/fx_reference.py, checked by tests/test_effects.py). No ``fastmath``
 (it would let LLVM reorder or fuse the float operations) and no ``parallel``. Plain
-numba loops throughout, compiled by LLVM for whatever CPU runs them; the one piece of
-hand-written LLVM IR, :func:`_prefetch`, is the generic ``llvm.prefetch`` intrinsic.
+numba loops throughout (``njit`` only), compiled by LLVM for whatever CPU runs them.
 
 numba is imported here, and this module is imported only when an effect is built, so
 commands that draw no image do not pay for it. Kernels are cached on disk
@@ -21,9 +20,7 @@ load them.
 from __future__ import annotations
 
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
 __all__ = [
     "red_objects",
@@ -119,36 +116,6 @@ def _stamp3(im, row0, col0, a3, e3, has_extra, colour, diff, lo, hi, ta, te, col
     _rows3(im, r0, c0, sa, se, has_extra, col3, d3, lo, hi)
 
 
-@intrinsic
-def _prefetch(typingctx, addr):
-    """Prefetch the cache line at the address ``addr`` (an integer, ``a.ctypes.data + offset``).
-
-    LLVM's generic ``llvm.prefetch`` (for writing, locality 3, data cache): x86 ``prefetchw``
-    where the CPU has it, else ``prefetcht0``; other targets their own or nothing. A hint:
-    it changes no value.
-    """
-    sig = types.void(types.intp)
-
-    def codegen(context, builder, signature, args):
-        ptr, i32 = ir.PointerType(), ir.IntType(32)
-        fn = builder.module.declare_intrinsic("llvm.prefetch", [ptr], ir.FunctionType(ir.VoidType(), [ptr, i32, i32, i32]))
-        builder.call(fn, [builder.inttoptr(args[0], ptr), ir.Constant(i32, 1), ir.Constant(i32, 3), ir.Constant(i32, 1)])
-
-    return sig, codegen
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _prefetch_window(base, img, h, w, row0, col0, p):  # pragma: no cover - compiled
-    """Prefetch the ``p x p`` pixel window at ``(row0, col0)`` of image ``img`` of the block at address ``base``
-    (``(n, h, w, 3)`` uint8; the window moved inside the image, as stamp)."""
-    r0 = min(max(row0, 0), h - p)
-    c0 = min(max(col0, 0), w - p)
-    for y in range(p):
-        o = ((img * h + r0 + y) * w + c0) * 3
-        _prefetch(base + o)
-        _prefetch(base + o + 3 * p - 1)
-
-
 @njit(cache=True, nogil=True)
 def red_objects(images, img, kind, row0, col0, ai, colour, diff, cars, roofs, ridges, brakes,
                 lo, hi):  # pragma: no cover - compiled
@@ -171,12 +138,7 @@ def red_objects(images, img, kind, row0, col0, ai, colour, diff, cars, roofs, ri
     col3 = np.empty(3 * pmax, np.float32)
     d3 = np.empty(3 * pmax, np.float64)
     m = img.shape[0]
-    h, w = images.shape[1], images.shape[2]
-    base = images.ctypes.data  # (once: each .ctypes is a reference count taken and dropped)
     for j in range(m):
-        if j + 1 < m:  # the next object's window, from memory while this one is drawn
-            _prefetch_window(base, img[j + 1], h, w, row0[j + 1], col0[j + 1],
-                             roofs.shape[1] if kind[j + 1] == 1 else cars.shape[1])
         b = ai[j]
         kd = kind[j]
         if kd == 0:  # a red car: one colour (its own copy of the blend, without the second colour's term)
@@ -248,16 +210,11 @@ def marked_vehicle(images, pixels, d, length, ai, ts, scale, body, q, na, kmin, 
     te = np.empty((big, 3 * big), np.float32)
     col3 = np.empty(3 * big, np.float32)
     d3 = np.empty(3 * big, np.float64)
-    h, w = images.shape[1], images.shape[2]
-    base = images.ctypes.data
     for i in range(n):
         pu0 = pixels[i, 0]
         pv0 = pixels[i, 1]
         row0 = np.int64(np.floor(pv0)) + kmin - pad
         col0 = np.int64(np.floor(pu0)) + kmin - pad
-        if i + 1 < n:  # the next image's window, from memory while this one is drawn
-            _prefetch_window(base, i + 1, h, w, np.int64(np.floor(pixels[i + 1, 1])) + kmin - pad,
-                             np.int64(np.floor(pixels[i + 1, 0])) + kmin - pad, big)
         # the body's coverage into buf and spread into al, then the mark's into mbuf and xl (one
         # copy of the loops for both: each copy is compile time)
         for part in range(2 if has_mark else 1):
