@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from percopt_cli.core.config import load_config
-from percopt_cli.imaging.render import STREAM_BYTES, Frame, Renderer
+from percopt_cli.imaging.render import Frame, Renderer
 
 
 def _cfg(*sets: str):
@@ -99,15 +99,15 @@ def test_kernel_equals_the_numpy_drawing(sets):
     assert np.array_equal(r.render(st), _reference(r, st, None))  # clean images
 
 
-def test_streaming_stores_give_the_same_bytes_at_every_alignment():
-    """Blocks >= STREAM_BYTES are written with streaming stores; 37 x 37 x 3 rows are not 64-byte aligned."""
+def test_one_large_block_gives_the_bytes_of_small_blocks_at_every_alignment():
+    """A block of 700 images (past the core's cache) against blocks of 7; 37 x 37 x 3 rows are not 64-byte aligned."""
     r = Renderer.from_config(_cfg("camera.size=37", "render.randomize.distractors=3"))
-    n = STREAM_BYTES // r.image_bytes + 50
+    n = 700
     assert n <= r.block
     st = _states(n, 2)
-    big = r.render(st, np.random.default_rng(9))  # one block, streamed
+    big = r.render(st, np.random.default_rng(9))  # one block
     small = np.concatenate([r.render(st[i:i + 7], g) for g in [np.random.default_rng(9)]
-                            for i in range(0, n, 7)])  # blocks of 7 images, plain stores, same generator
+                            for i in range(0, n, 7)])  # blocks of 7 images, same generator
     assert np.array_equal(big, small)
     buf = np.zeros(n * r.image_bytes + 3, np.uint8)  # an output that starts off any alignment
     out = buf[3:].reshape((n,) + r.image_shape)

@@ -16,9 +16,7 @@ them.
 from __future__ import annotations
 
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
 # Loops index contiguous row views (``images[i]``, ``bank[o:o + B]``) and cast sums back to
 # the element type explicitly: numba then emits vectorized uint8 loops (a plain
@@ -26,80 +24,16 @@ from numba.extending import intrinsic
 
 __all__ = ["draw_fused"]
 
-LINE = 64  # bytes per streaming store (one cache line)
-
-
-_VEC = ir.VectorType(ir.IntType(8), LINE)  # one line as LLVM's <64 x i8>: any target splits it into its registers
-
-
-def _nontemporal(builder, value, addr):
-    """Store the line ``value`` at the 64-byte-aligned address ``addr`` with LLVM's ``!nontemporal`` hint."""
-    store = builder.store(value, builder.inttoptr(addr, ir.PointerType()), align=LINE)
-    store.set_metadata("nontemporal", builder.module.add_metadata([ir.Constant(ir.IntType(32), 1)]))
-
-
-@intrinsic
-def _stream_line(typingctx, dst, src):  # pragma: no cover - compiled
-    """Copy one 64-byte line from address ``src`` to the 64-byte-aligned address ``dst``, non-temporal.
-
-    A streaming store writes the line to memory without first reading it into the cache
-    (x86: ``movntdq``, two 32-byte ones with AVX2, four 16-byte ones with SSE2 only; on other
-    targets whatever LLVM's ``!nontemporal`` gives): an output that is written once and not
-    read back soon costs one memory transfer instead of two. Generic LLVM IR (a ``<64 x i8>``
-    load and store), no CPU-specific intrinsic.
-    """
-    sig = types.void(types.intp, types.intp)
-
-    def codegen(context, builder, signature, args):
-        d, s = args
-        _nontemporal(builder, builder.load(builder.inttoptr(s, ir.PointerType()), align=1, typ=_VEC), d)
-
-    return sig, codegen
-
-
-@intrinsic
-def _stream_add_line(typingctx, dst, src, add):  # pragma: no cover - compiled
-    """As :func:`_stream_line`, storing ``src + add`` (64 uint8 lanes, wrapping) at ``dst``."""
-    sig = types.void(types.intp, types.intp, types.intp)
-
-    def codegen(context, builder, signature, args):
-        d, s, a = args
-        x = builder.load(builder.inttoptr(s, ir.PointerType()), align=1, typ=_VEC)
-        y = builder.load(builder.inttoptr(a, ir.PointerType()), align=1, typ=_VEC)
-        _nontemporal(builder, builder.add(x, y), d)
-
-    return sig, codegen
-
-
-@intrinsic
-def _fence(typingctx):  # pragma: no cover - compiled
-    """A full memory fence: streaming stores are visible to every thread once it returns."""
-
-    def codegen(context, builder, signature, args):
-        builder.fence("seq_cst")
-
-    return types.void(), codegen
-
 
 @njit(cache=True, nogil=True, inline="always")
-def _write_row(dst, src, add, has_add, stream):  # pragma: no cover - compiled
-    """``dst[:] = src (+ add)`` (1-D uint8, contiguous, wrapping); with ``stream``, the aligned lines by streaming stores."""
-    nb = dst.shape[0]
-    head = min(nb, (-dst.ctypes.data) % LINE) if stream else nb
-    for k in range(head):
-        dst[k] = np.uint8(src[k] + add[k]) if has_add else src[k]
-    if head == nb:
-        return
-    d, s, a = dst.ctypes.data, src.ctypes.data, add.ctypes.data
-    k = head
-    while k + LINE <= nb:
-        if has_add:
-            _stream_add_line(d + k, s + k, a + k)
-        else:
-            _stream_line(d + k, s + k)
-        k += LINE
-    for j in range(k, nb):
-        dst[j] = np.uint8(src[j] + add[j]) if has_add else src[j]
+def _write_row(dst, src, add, has_add):  # pragma: no cover - compiled
+    """``dst[:] = src (+ add)`` (1-D uint8, contiguous, wrapping)."""
+    if has_add:
+        for k in range(dst.shape[0]):
+            dst[k] = np.uint8(src[k] + add[k])
+    else:
+        for k in range(dst.shape[0]):
+            dst[k] = src[k]
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -205,7 +139,7 @@ def _coverage(im, table, b0, du, dv, u1, v1, r0, c0, colour):  # pragma: no cove
                 im[y, x, c] = np.uint8(v)
 
 @njit(cache=True, nogil=True)
-def draw_fused(images, scratch, stream,
+def draw_fused(images, scratch,
                has_bg, bank, level,
                has_discs, d_u, d_k, d_palette, d_gain, d_offset, d_pixels, d_keepout, d_rmin, d_rmax, d_margin,
                dist, half,
@@ -218,9 +152,8 @@ def draw_fused(images, scratch, stream,
     its blobs (:func:`_blobs` from its uniforms ``d_u[i]``, drawn by :func:`_discs`), its
     vehicle (:func:`_coverage`),
     its noise (``+ noise_bank[o:o + B]`` in uint8, wrapping: the bank is two's complement
-    int8), and then written once to ``images (n, H, W, 3)`` -- by streaming stores when
-    ``stream`` (an output larger than the cache: whatever reads it next fetches it from
-    memory anyway). One pass over the output instead of one per effect.
+    int8), and then written once to ``images (n, H, W, 3)``. One pass over the output
+    instead of one per effect.
     """
     n, h, w = images.shape[0], images.shape[1], images.shape[2]
     nb = h * w * 3
@@ -247,6 +180,4 @@ def draw_fused(images, scratch, stream,
         if has_vehicle:
             _coverage(scratch, table, base[i], du, dv, wu[i], wv[i], row0[i], col0[i], colour[i])
         o = noise_off[i] if has_noise else 0
-        _write_row(out, flat, noise_bank[o:o + nb], has_noise, stream)
-    if stream:
-        _fence()
+        _write_row(out, flat, noise_bank[o:o + nb], has_noise)

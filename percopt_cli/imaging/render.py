@@ -9,7 +9,7 @@ How each image is drawn. The effects below are *fused*: for a block of images ea
 computes its per-image parameters with vectorized numpy (``prepare``), and one compiled
 call (:func:`percopt_cli.imaging.kernels.draw_fused`) then builds every image in a small scratch
 buffer that stays in the core's cache -- background, distractors, vehicle, noise -- and
-writes it to the output once, with streaming stores when the block is large. The effects
+writes it to the output once. The effects
 that are not fused (blur, and the realistic effects of :mod:`percopt_cli.imaging.effects`) run on
 the whole block between fused runs, in the preset's order; a run of consecutive per-pixel
 photometric effects (shadows, white balance, this noise, sensor noise) is one compiled
@@ -63,7 +63,6 @@ OFFSET_BINS = 16  # sub-pixel offsets of the vehicle coverage table, per axis
 ANGLE_BINS = 32  # headings of the vehicle coverage table per quarter turn
 NOISE_BANK_BYTES = 1 << 20
 BLOCK_BYTES = 8 << 20  # images prepared together (fewer numpy calls per image)
-STREAM_BYTES = 2 << 20  # fused passes over blocks at least this large (past L2) use streaming stores (kernels.py)
 BANK_BYTES_MAX = 48 << 20  # memory for the pre-jittered backgrounds
 
 # Scene palette (RGB). Every colour has redness R - (G + B)/2 = -12 (distractors: <= -12),
@@ -238,14 +237,7 @@ def _slot(eff: Any) -> str | None:
 
 
 def draw_fused(frame: Frame, run: list[Effect]) -> None:
-    """Draw consecutive fused effects (slots in :data:`_SLOTS` order) on a frame with one kernel call.
-
-    A block of at least :data:`STREAM_BYTES` is written with streaming stores, which
-    bypass the cache: it is larger than the core's cache, so whatever reads it next (the
-    effects that follow, or the caller) fetches it from memory either way, and a streaming
-    store saves reading each line before writing it. (Measured on the realistic and hard
-    pipelines, where other effects follow: about 1 us per image faster than cached stores.)
-    """
+    """Draw consecutive fused effects (slots in :data:`_SLOTS` order) on a frame with one kernel call."""
     order = list(_SLOTS)
     args: list[Any] = []
     given = {eff.slot: eff.prepare(frame) for eff in run}
@@ -256,7 +248,7 @@ def draw_fused(frame: Frame, run: list[Effect]) -> None:
         args.append(prep is not None)
         args.extend(prep[k] if prep is not None else _ABSENT[k] for k in names)
     scratch = np.empty(frame.images.shape[1:], np.uint8)
-    _kernels().draw_fused(frame.images, scratch, frame.images.nbytes >= STREAM_BYTES, *args)
+    _kernels().draw_fused(frame.images, scratch, *args)
 
 
 def _runs(effects: list[Effect]) -> list[tuple[str, list[Effect]]]:
