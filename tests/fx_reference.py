@@ -1,9 +1,12 @@
-"""The numpy implementation of effects.py's effects before the numba kernels (frozen reference).
+"""The effects' pixel work in vectorized numpy: the reference the compiled kernels are checked against.
 
-tests/test_effects.py checks that each compiled effect draws exactly these bytes (or, where
-documented, within one grey level). Copied verbatim from percopt_cli/imaging/effects.py as it was
-before the kernels (only ``self.`` methods became functions taking the effect as ``self``,
-and ``cov.lookup`` became :func:`lookup`).
+tests/test_effects.py checks that each compiled effect (imaging/fx_kernels.py, per-pixel
+numba loops) draws exactly these bytes (or, where documented, within one grey level). It is
+the numpy formulation the kernels replaced, frozen: it imports nothing from percopt_cli (the
+colours are restated below), so a change to the effects' code or constants cannot change the
+reference with it. Its inputs are the effects' own per-image decisions (places, masks, banks:
+numpy in imaging/effects/), taken from the effect object passed as ``self``; what it checks
+is the blending.
 """
 
 from __future__ import annotations
@@ -12,7 +15,15 @@ import math
 
 import numpy as np
 
-from percopt_cli.imaging.effects import BRAKE, CANOPY, CONCRETE, DARK_CAR, RAIL, RED_CAR, ROOF, WHITE
+# The effects' colours, as written in their modules (restated here, not imported: a changed colour must fail)
+RED_CAR = np.array([[205, 28, 32], [225, 40, 36], [185, 22, 30]], np.float64)
+ROOF = np.array([[190, 62, 46], [205, 40, 36], [165, 48, 40]], np.float64)
+DARK_CAR = np.array([42.0, 44.0, 50.0])
+BRAKE = np.array([250.0, 24.0, 20.0])
+CANOPY = np.array([38.0, 74.0, 34.0])
+CONCRETE = np.array([168.0, 166.0, 160.0])
+RAIL = np.array([70.0, 70.0, 74.0])
+WHITE = np.array([244.0, 244.0, 240.0])
 
 __all__ = ["red_objects", "marked_vehicle", "occlusion", "shadows", "white_balance_fx", "tilt", "sensor_noise_fx",
            "stamp", "smeared_coverage", "lookup", "white_balance", "apply_shadows", "sensor_noise_split", "warp",

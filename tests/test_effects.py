@@ -10,6 +10,7 @@ import pytest
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ConfigError
 from percopt_cli.imaging import effects as fx
+from percopt_cli.imaging.effects.sensor_noise import _noise_fast
 from percopt_cli.imaging.render import Renderer
 
 NEW = ("red_objects", "marking", "motion_blur", "occlusion", "shadows", "tilt", "white_balance", "sensor_noise", "jpeg")
@@ -114,21 +115,6 @@ def test_resolve_merges_presets_and_overrides():
 def test_bad_effect_overrides_are_one_line_each(effects, message):
     with pytest.raises(ConfigError, match=message):
         Renderer.from_config(_cfg("realistic", effects))  # fails in resolve, before any drawing
-
-
-def test_jpeg_mosaic_equals_per_image_encoding(paper_images):
-    import cv2
-
-    out = fx.jpeg(paper_images[:12], 35)
-    for i in range(12):
-        assert np.array_equal(out[i], fx.jpeg(paper_images[i:i + 1], 35)[0])  # independent of the batch
-        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(paper_images[i, ..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 35])
-        ref = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
-        # libjpeg on the image alone: the same except where chroma upsampling reads the rows beyond it
-        assert np.array_equal(out[i, 1:-1], ref[1:-1])
-    # lower quality, larger error (the artefacts grow as the quality drops)
-    err = [np.abs(fx.jpeg(paper_images, q).astype(int) - paper_images).mean() for q in (95, 60, 20)]
-    assert err[0] < err[1] < err[2]
 
 
 def test_white_balance_and_shadows_against_float_references(paper_images):
@@ -284,8 +270,8 @@ def test_the_sensor_noise_table_path_is_taken_and_exact(paper_images):
     import fx_reference as ref
 
     read, shot = 4.685413206095355, 1.6172707164631817
-    assert fx._noise_fast(read, shot) is None  # so this exercises the slower, exact table path
-    assert fx._noise_fast(3.0, 0.4) is not None  # the presets take the vectorized one
+    assert _noise_fast(read, shot) is None  # so this exercises the slower, exact table path
+    assert _noise_fast(3.0, 0.4) is not None  # the presets take the vectorized one
     rng = np.random.default_rng(4)
     x = np.concatenate([paper_images, rng.integers(0, 256, paper_images.shape, dtype=np.uint8)])
     z = np.rint(16 * np.clip(rng.standard_normal(x.shape), -4, 4)).astype(np.int16)

@@ -1,11 +1,11 @@
-"""The jpeg effect's round trip (imaging/jpeg.py) against OpenCV's encode/decode called the other way (BGR, reversed)."""
+"""The jpeg effect's round trip (imaging/effects/jpeg.py) against OpenCV's encode/decode called the other way (BGR, reversed)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from percopt_cli.imaging import jpeg as J
+from percopt_cli.imaging.effects import jpeg as J
 
 cv2 = pytest.importorskip("cv2")
 

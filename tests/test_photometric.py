@@ -22,6 +22,7 @@ import pytest
 from percopt_cli.core.config import load_config
 from percopt_cli.imaging import effects as fx
 from percopt_cli.imaging import render as R
+from percopt_cli.imaging.effects.sensor_noise import _noise_fast, _sigma_table
 
 PHOTO = ("shadows", "white_balance", "noise", "sensor_noise")
 
@@ -115,9 +116,9 @@ def _stages(rng, n, nb):
 
 
 def _sigma(read, shot):
-    fast = fx._noise_fast(read, shot)
+    fast = _noise_fast(read, shot)
     return {"sn_a2": fast[0] if fast else np.float32(0), "sn_b": fast[1] if fast else np.float32(0),
-            "sn_lut": fx._sigma_table(read, shot), "sn_table": fast is None}
+            "sn_lut": _sigma_table(read, shot), "sn_table": fast is None}
 
 
 @pytest.mark.parametrize(("read", "shot", "h", "w"), [

@@ -1,12 +1,11 @@
 """q(x): camera images of states, rendered in batches with seeded randomization.
 
 Owns: :mod:`.render` (the renderer and the paper's effects), :mod:`.effects` (the
-``realistic`` and ``hard`` presets), :mod:`.kernels` and :mod:`.fx_kernels` (the compiled
-pixel loops, numba), :mod:`.codec` (JPEG's lossy path, byte for byte libjpeg-turbo's),
-:mod:`.warm` (compiling them as a step of its own), :mod:`.cache` (where numba keeps
-them) and :mod:`.visibility` (whether the vehicle survives the camera: the solvability
-check). Only this package and perception's compiled backend (perception/winograd, which
-sets the same cache folder through :mod:`.cache`) import numba and llvmlite.
+``realistic`` and ``hard`` presets: one module per effect and the ``EFFECTS`` registry),
+:mod:`.kernels` and :mod:`.fx_kernels` (the compiled pixel loops, numba), :mod:`.warm`
+(compiling them as a step of its own), :mod:`.cache` (where numba keeps them) and
+:mod:`.visibility` (whether the vehicle survives the camera: the solvability check). Only
+this package imports numba.
 
 Paper: the measurement ``zeta_k = q(x(k tau))`` of Sec. 5 (a top-down RGB image of the
 roundabout with the red vehicle).

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["jpeg_roundtrip"]
+from percopt_cli.imaging.effects._common import _Fx
 
 
 def _quality(quality) -> int:
@@ -57,3 +57,16 @@ def jpeg_roundtrip(images: np.ndarray, quality: int, out: np.ndarray | None = No
         else:
             out[i] = cv2.imdecode(buf, flags | cv2.IMREAD_IGNORE_ORIENTATION)
     return out
+
+
+class Jpeg(_Fx):
+    """JPEG compression artefacts at ``quality``: :func:`jpeg_roundtrip` (OpenCV per image), deterministic."""
+
+    name = "jpeg"
+
+    def apply(self, frame) -> None:
+        images = frame.images
+        if images.flags.c_contiguous:
+            jpeg_roundtrip(images, int(self.p["quality"]), out=images)
+        else:
+            images[...] = jpeg_roundtrip(images, int(self.p["quality"]))
