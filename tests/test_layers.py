@@ -19,8 +19,7 @@ cli        every package above
 Modules inside one package may import each other; no module imports itself back
 through a cycle. The top-level ``percopt_cli/__init__.py`` (the Python API) and
 ``__main__.py`` stand above ``cli``. Only ``perception`` imports torch; only
-``imaging`` and ``perception`` (its compiled inference backend, ``perception/winograd``)
-import numba and llvmlite.
+``imaging`` imports numba, and nothing imports llvmlite.
 """
 
 from __future__ import annotations
@@ -42,7 +41,7 @@ ALLOWED: dict[str, set[str]] = {
     "cli": {"core", "world", "imaging", "control", "perception", "runs", "io"},
 }
 TOP = {"__init__", "__main__"}  # the API facade and the entry point: above everything
-ONLY = {"torch": {"perception"}, "numba": {"imaging", "perception"}, "llvmlite": {"imaging", "perception"}}
+ONLY = {"torch": {"perception"}, "numba": {"imaging"}, "llvmlite": set()}
 
 
 def _unit(path: Path) -> str:

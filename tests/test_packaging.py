@@ -28,8 +28,9 @@ def test_the_wheel_has_every_package_and_states_ranges(tmp_path):
     requires = [ln.split(":", 1)[1].strip() for ln in meta.splitlines() if ln.startswith("Requires-Dist:")]
     torch = [r for r in requires if r.startswith("torch")]
     assert torch == ["torch>=2.4"], torch  # a range: percopt installs beside the user's torch
-    numba = [r for r in requires if r.startswith("numba")][0]
-    assert "<" in numba, numba  # bounded to the versions the kernels are tested with
+    numba = [r for r in requires if r.startswith("numba")]
+    assert numba == ["numba>=0.60"], numba  # a range open to current releases: public API only (issue 31)
+    assert not [r for r in requires if r.startswith("llvmlite")]  # nothing of ours uses llvmlite: numba brings it
     dask = [r for r in requires if r.startswith("dask")]
     assert dask and all('extra == "dask"' in r for r in dask), dask  # an extra, not a hard dependency
 
