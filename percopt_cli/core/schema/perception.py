@@ -178,9 +178,9 @@ class PerceptionConfig(Section):
         "loop's steps and removes every one-frame misreading over 2 px there (docs/perception.md, Motion gate).",
     )
     device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="network: inference device.")
-    backend: Literal["auto", "eager", "channels_last", "jit", "onnx", "winograd", "int8", "bf16"] = Field(
+    backend: Literal["auto", "eager", "channels_last", "jit", "onnx", "int8", "bf16"] = Field(
         "auto", description="network: how the forward pass runs on a CPU (docs/perception.md, Inference backends); "
-        "auto: the fastest lossless backend measured at load that agrees with eager fp32 (never int8 or bf16).",
+        "auto: the first of onnx, jit, eager that runs here, a fixed order (never int8 or bf16; eager off the CPU).",
     )
 
     _check_factory = field_validator("factory")(_factory_spec)
