@@ -83,10 +83,8 @@ def _stamp3(im, row0, col0, a3, e3, has_extra, colour, diff, lo, hi, ta, te, col
 
     Every call is an inlined copy, and every copy is compile time: ``marked_vehicle`` calls
     it once, ``red_objects`` twice (a red car, one colour, with ``has_extra`` a constant
-    False; roofs and dark cars with True): one call with ``has_extra`` decided at run time
-    measured 12 % slower for the hard preset's red objects (benchmarks/bench_kernels.py).
-    The two :func:`_rows3` calls stay: one call on either window (a view chosen at run
-    time) measured 7% slower for ``red_objects``.
+    False; roofs and dark cars with True), and :func:`_rows3` is called on either window:
+    both measured faster than one call decided at run time (docs/performance-gen-data.md).
     """
     h, w = im.shape[0], im.shape[1]
     p = a3.shape[0]

@@ -9,10 +9,8 @@ Euclidean norm, in grey levels, over the three channels of every pixel within
 vehicle and a pixel for the filters). Noise and clutter are the same in both, so they
 cancel; what is left is the vehicle as the camera delivers it.
 
-It is the renderer's solvability check (issue 13, docs/perception-difficulty.md): on
-the ``hard`` preset of before (marking 0.5, JPEG quality 40, deep shadows), 6.2 % of the
-images had a signal under 150, and by eye most of those show no vehicle; the preset now
-leaves 0.9 %.
+It is the renderer's solvability check (issue 13): the share of images whose signal is
+too low to show a vehicle, per preset, is in docs/perception-difficulty.md.
 """
 
 from __future__ import annotations

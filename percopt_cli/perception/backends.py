@@ -17,7 +17,7 @@ from a file but the state dict (no ``torch.jit.load``, no user ``.onnx``).
     ONNX Runtime (a dependency), exported in memory by
     ``torch.onnx.export``: fused NCHWc convolutions; the batch is split over the threads,
     and its outputs are bit-identical for any thread count and any batch split
-    (measured, tests/test_backends.py).
+    (tests/test_backends.py).
 ``int8``
     x86 post-training quantization (``torch.ao`` FX mode, ``x86`` engine) of the body,
     calibrated on fresh rendered images; the head stays fp32. Lossy.
@@ -188,10 +188,10 @@ class _Onnx:
     Runtime's ``run`` is thread-safe and releases the GIL). The images are independent, so
     the threads never meet inside an operator, and a thread slowed by a busy core takes
     fewer slices. Smaller batches run whole on a session with the torch thread count as its
-    intra-op threads. On the 2-core AMD EPYC, batch 256 ran 6-17 % faster sliced
-    (docs/performance-perception.md), and the outputs are the same bits for any thread
-    count and any split (tests/test_backends.py). Idle threads sleep (no spinning): the
-    loop's other work, and a neighbour, keeps its cores.
+    intra-op threads. Slicing is faster at batch 256 (docs/performance-perception.md), and
+    the outputs are the same bits for any thread count and any split
+    (tests/test_backends.py). Idle threads sleep (no spinning): the loop's other work, and
+    a neighbour, keeps its cores.
     """
 
     name = "onnx"
