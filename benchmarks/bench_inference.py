@@ -16,7 +16,7 @@ Usage: python benchmarks/bench_inference.py [--model DIR | --budget 60s] [--thre
    seed 0) through ``NetworkEstimator.estimate_with_confidence`` on each backend: mean,
    p99, p99.9 and max error (px) against the true position, the shift of each against
    eager's, and the largest position difference to eager (``--fresh 0``: skipped).
-4. What ``perception.backend: auto`` chooses here at batch 256, and its line.
+4. What ``perception.backend: auto`` runs here (a fixed order), and its line.
 
 Prints the CPU model, its AVX-512 / bf16 flags, torch's CPU capability and the
 onnxruntime version. Not a test: no assertion.
@@ -165,8 +165,7 @@ def main() -> None:
         _print_speed(_speed(backends, images[:1], args.rounds, 200, 1), 1, 1)
         print(f"  {_load()}")
         torch.set_num_threads(args.threads)
-        choice = B.choose(model, 256)
-        print(f"\n[auto, perception.batch_size 256, {args.threads} threads] {choice.line()}")
+        print(f"\n[auto] {B.Choice(B.auto_name(), None).line()}")
         if args.fresh > 0:
             print(f"\n[accuracy] {_load()}")
             _accuracy(model_dir, list(backends), args.fresh, args.threads)
