@@ -60,7 +60,7 @@ LOSSLESS = ("eager", "channels_last", "jit", "onnx")
 
 AUTO_ORDER = ("onnx", "jit", "eager")
 """``perception.backend: auto`` on a CPU: the first of these that can run here (:func:`auto_name`). ONNX
-Runtime first: the fastest lossless backend at the loop's batch and at one image on the CPUs measured."""
+Runtime first: the fastest lossless library backend on the closed loop measured (docs/performance-perception.md)."""
 
 BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 
