@@ -1,6 +1,7 @@
 """q(x): camera images of states, rendered in batches with seeded randomization.
 
-Owns: :mod:`.render` (the renderer and the paper's effects), :mod:`.effects` (the
+Owns: :mod:`.render` (the renderer), :mod:`.paper` (the paper's effects), :mod:`.frame`
+(the effect interface and how a pipeline is drawn), :mod:`.effects` (the
 ``realistic`` and ``hard`` presets: one module per effect and the ``EFFECTS`` registry),
 :mod:`.kernels` and :mod:`.fx_kernels` (the compiled pixel loops, numba), :mod:`.warm`
 (compiling them as a step of its own), :mod:`.cache` (where numba keeps them) and

@@ -38,14 +38,16 @@ generator, and the same generator state always gives the same bytes.  ``rng=None
 draws clean images: background at unit gain, the vehicle, nothing else.
 
 Effects are entries of :data:`EFFECTS` (a registry) applied in the order a difficulty
-preset lists (:data:`PRESETS`); adding an effect is adding one class and one name.
+preset lists (:data:`PRESETS`); adding an effect is adding one class and one name. The
+paper's effects are in :mod:`percopt_cli.imaging.paper`, the others in
+:mod:`percopt_cli.imaging.effects`; :mod:`percopt_cli.imaging.frame` holds the frame, the
+effect interface and how runs of effects are drawn.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 
@@ -53,58 +55,31 @@ from percopt_cli.core.config import DiscObstacle, EnclosureObstacle, ExperimentC
 from percopt_cli.core.errors import ConfigError
 from percopt_cli.imaging import effects as _fx
 from percopt_cli.imaging.effects import resolve as resolve_effects
+from percopt_cli.imaging.frame import Effect, Frame, _draw_run, _runs
+from percopt_cli.imaging.paper import (
+    ANGLE_BINS,
+    ASPHALT,
+    BASE_REDNESS,
+    BLOCK_BYTES,
+    GRASS,
+    ISLAND,
+    KERB,
+    LEVELS,
+    MARK,
+    OFFSET_BINS,
+    PARKED,
+    Background,
+    Blur,
+    Distractors,
+    Noise,
+    Vehicle,
+    _noise_margin,
+    _smooth_noise,
+)
 from percopt_cli.world.camera import Camera
 from percopt_cli.world.scene import Scene
 
 __all__ = ["Renderer", "Frame", "Effect", "EFFECTS", "PRESETS", "redness", "redness_centroid"]
-
-LEVELS = 15  # brightness and contrast levels each (odd, so unit gain / zero offset is one of them)
-OFFSET_BINS = 16  # sub-pixel offsets of the vehicle coverage table, per axis
-ANGLE_BINS = 32  # headings of the vehicle coverage table per quarter turn
-NOISE_BANK_BYTES = 1 << 20
-BLOCK_BYTES = 8 << 20  # images prepared together (fewer numpy calls per image)
-BANK_BYTES_MAX = 48 << 20  # memory for the pre-jittered backgrounds
-
-# Scene palette (RGB). Every colour has redness R - (G + B)/2 = -12 (distractors: <= -12),
-# a quantity that is linear in the colour, preserved by luminance grain and brightness
-# offsets and scaled by contrast; so every mixture of them is equally "not red" and the
-# redness of a pixel measures the vehicle's coverage (see :func:`redness_centroid`).
-BASE_REDNESS = -12.0
-GRASS = np.array([78.0, 122.0, 58.0])
-ISLAND = np.array([70.0, 124.0, 40.0])
-ASPHALT = np.array([88.0, 94.0, 106.0])
-MARK = np.array([214.0, 226.0, 226.0])
-KERB = np.array([170.0, 180.0, 184.0])
-PARKED = np.array([56.0, 64.0, 72.0])
-DISTRACTOR_COLOURS = np.array(
-    [[220, 232, 232], [40, 80, 200], [50, 190, 210], [30, 40, 44], [136, 146, 150], [110, 200, 60]],
-    dtype=np.float64,
-)
-
-
-# --------------------------------------------------------------------------- helpers
-
-
-def _noise_margin(sigma: float) -> int:
-    """Largest absolute noise value: samples are clipped to +-3.5 sigma."""
-    return int(math.ceil(3.5 * sigma)) if sigma > 0 else 0
-
-
-def _jitter(values: np.ndarray, gain: np.ndarray, offset: np.ndarray) -> np.ndarray:
-    """Contrast ``gain`` around mid-grey and brightness ``offset`` (grey levels)."""
-    return gain * (values - 128.0) + 128.0 + offset
-
-
-def _smooth_noise(rng: np.random.Generator, size: int, scale: float) -> np.ndarray:
-    """Zero-mean unit-std low-frequency noise ``(size, size)`` (Gaussian-filtered white noise)."""
-    import cv2
-
-    white = rng.standard_normal((size, size)).astype(np.float32)
-    if scale > 0:
-        white = cv2.GaussianBlur(white, (0, 0), sigmaX=scale, borderType=cv2.BORDER_REFLECT_101)
-    white -= white.mean()
-    std = float(white.std())
-    return white / std if std > 0 else white
 
 
 def redness(images: np.ndarray, vehicle_color: tuple[int, int, int] = (220, 30, 30)) -> np.ndarray:
@@ -136,308 +111,6 @@ def redness_centroid(
         cu = (w * uu).sum(axis=(1, 2)) / total
         cv = (w * vv).sum(axis=(1, 2)) / total
     return np.stack([cu, cv], axis=-1).astype(np.float64)
-
-
-# --------------------------------------------------------------------------- frame and effects
-
-
-_KERNELS: Any = None
-
-
-def _kernels() -> Any:
-    """:mod:`percopt_cli.imaging.kernels`, imported on first use (it imports numba)."""
-    global _KERNELS
-    if _KERNELS is None:
-        from percopt_cli.imaging import kernels
-
-        _KERNELS = kernels
-    return _KERNELS
-
-
-@dataclass
-class Frame:
-    """One block of images being drawn; effects read and modify it in place.
-
-    Attributes
-    ----------
-    images : (n, H, W, 3) uint8, a view of the output.
-    pixels : (n, 2) continuous pixel position (u, v) of the vehicle centre.
-    theta : (n,) heading, radians.
-    draws : uniforms in [0, 1) per effect name, ``(n, k)``; absent for clean images.
-    gain, offset : (n,) contrast gain and brightness offset (grey levels) the background used.
-    level : (n,) index of the pre-jittered background.
-    """
-
-    images: np.ndarray
-    pixels: np.ndarray
-    theta: np.ndarray
-    draws: dict[str, np.ndarray] | None
-    gain: np.ndarray = field(default=None)  # type: ignore[assignment]
-    offset: np.ndarray = field(default=None)  # type: ignore[assignment]
-    level: np.ndarray = field(default=None)  # type: ignore[assignment]
-
-    @property
-    def clean(self) -> bool:
-        return self.draws is None
-
-    @property
-    def n(self) -> int:
-        return int(self.images.shape[0])
-
-
-class Effect:
-    """An image effect: ``draws`` uniforms per image, ``apply(frame)`` in place.
-
-    A *fused* effect is drawn by :func:`percopt_cli.imaging.kernels.draw_fused`: ``prepare(frame)``
-    computes the block's per-image parameters (vectorized numpy, no pixels touched) as the
-    kernel's arguments for the effect's ``slot``, and the renderer draws a run of
-    consecutive fused effects with one kernel call, image by image, so each image is built
-    in the cache and written once. ``apply`` draws the effect alone the same way.
-    A *photometric* effect (``photo_slot``: shadows, white balance, noise, sensor noise)
-    is drawn likewise by :func:`percopt_cli.imaging.effects.draw_photometric` (:func:`_runs`).
-    """
-
-    name: ClassVar[str] = ""
-    draws: int = 0
-    randomizes: bool = True  # skipped on clean images (rng=None)
-    slot: ClassVar[str | None] = None  # fused effects: 'bg', 'discs', 'vehicle' or 'noise'
-
-    def apply(self, frame: Frame) -> None:
-        if self.slot is None:  # pragma: no cover - interface
-            raise NotImplementedError
-        draw_fused(frame, [self])
-
-    def prepare(self, frame: Frame) -> dict[str, Any]:  # pragma: no cover - interface
-        raise NotImplementedError
-
-
-#: kernel argument order of :func:`percopt_cli.imaging.kernels.draw_fused`, by slot (fixed drawing order)
-_SLOTS: dict[str, tuple[str, ...]] = {
-    "bg": ("bank", "level"),
-    "discs": ("d_u", "d_k", "d_palette", "d_gain", "d_offset", "d_pixels", "d_keepout", "d_rmin", "d_rmax",
-              "d_margin", "dist", "half"),
-    "vehicle": ("table", "base", "du", "dv", "wu", "wv", "row0", "col0", "colour"),
-    "noise": ("noise_bank", "noise_off"),
-}
-_I, _F = np.zeros(1, np.int64), np.zeros(1, np.float32)
-_ABSENT: dict[str, Any] = {
-    "bank": np.zeros((1, 1), np.uint8), "level": _I,
-    "d_u": np.zeros((1, 1)), "d_k": 0, "d_palette": np.zeros((1, 3)), "d_gain": np.zeros(1), "d_offset": np.zeros(1),
-    "d_pixels": np.zeros((1, 2)), "d_keepout": 0.0, "d_rmin": 0.0, "d_rmax": 0.0, "d_margin": 0.0,
-    "dist": np.zeros((1, 1), np.float32), "half": 0,
-    "table": np.zeros((1, 1), np.float32), "base": _I, "du": 0, "dv": 0, "wu": _F, "wv": _F,
-    "row0": _I, "col0": _I, "colour": np.zeros((1, 3), np.float32),
-    "noise_bank": np.zeros(1, np.uint8), "noise_off": _I,
-}
-
-
-def _slot(eff: Any) -> str | None:
-    """The fused-kernel slot of an effect (None: it draws itself; effects.py's effects have none)."""
-    return getattr(eff, "slot", None)
-
-
-def draw_fused(frame: Frame, run: list[Effect]) -> None:
-    """Draw consecutive fused effects (slots in :data:`_SLOTS` order) on a frame with one kernel call."""
-    order = list(_SLOTS)
-    args: list[Any] = []
-    given = {eff.slot: eff.prepare(frame) for eff in run}
-    if [order.index(s) for s in given] != sorted(order.index(s) for s in given):  # pragma: no cover
-        raise AssertionError(f"fused effects out of order: {list(given)}")
-    for slot, names in _SLOTS.items():
-        prep = given.get(slot)
-        args.append(prep is not None)
-        args.extend(prep[k] if prep is not None else _ABSENT[k] for k in names)
-    scratch = np.empty(frame.images.shape[1:], np.uint8)
-    _kernels().draw_fused(frame.images, scratch, *args)
-
-
-def _runs(effects: list[Effect]) -> list[tuple[str, list[Effect]]]:
-    """The pipeline cut into runs drawn by one call each: ``(kind, effects)``.
-
-    ``kind`` is ``"fused"`` (consecutive effects with a :data:`_SLOTS` slot: one
-    :func:`draw_fused` call), ``"photo"`` (consecutive per-pixel photometric effects: one
-    :func:`percopt_cli.imaging.effects.draw_photometric` call) or ``"apply"`` (one effect drawing
-    itself). An effect with both slots (``noise``) joins the run it follows; at the start
-    of a run it is photometric if the next effect is only photometric.
-    """
-    runs: list[tuple[str, list[Effect]]] = []
-    i = 0
-    while i < len(effects):
-        e, nxt = effects[i], effects[i + 1] if i + 1 < len(effects) else None
-        if _slot(e) is not None and not (_fx.photo_slot(e) is not None and nxt is not None
-                                         and _fx.photo_slot(nxt) is not None and _slot(nxt) is None):
-            kind, member = "fused", _slot
-        elif _fx.photo_slot(e) is not None:
-            kind, member = "photo", _fx.photo_slot
-        else:
-            kind, member = "apply", None
-        j = i + 1
-        if member is not None:
-            while j < len(effects) and member(effects[j]) is not None:
-                j += 1
-        runs.append((kind, effects[i:j]))
-        i = j
-    return runs
-
-
-def _draw_run(frame: Frame, kind: str, run: list[Effect]) -> None:
-    """Draw one run of :func:`_runs` on a frame."""
-    if kind == "fused":
-        draw_fused(frame, run)
-    elif kind == "photo":
-        _fx.draw_photometric(frame, run)
-    else:
-        run[0].apply(frame)
-
-
-class Background(Effect):
-    """Copy a pre-jittered background: brightness offset and contrast gain per image."""
-
-    name = "background"
-    randomizes = False
-    slot = "bg"
-
-    def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
-        self.r = r
-        self.draws = 2 if (cfg.brightness > 0 or cfg.contrast > 0) else 0
-        steps = np.linspace(-1.0, 1.0, LEVELS)
-        self.n_levels = LEVELS
-        gains = 1.0 + cfg.contrast * steps
-        offsets = 255.0 * cfg.brightness * steps
-        self.gains, self.offsets = np.meshgrid(gains, offsets, indexing="ij")
-        self.gains, self.offsets = self.gains.ravel(), self.offsets.ravel()
-        m = r.margin
-        bg = r.background.astype(np.float32)
-        self.bank = np.empty((LEVELS * LEVELS,) + bg.shape, np.uint8)
-        for i, (g, o) in enumerate(zip(self.gains, self.offsets, strict=True)):
-            self.bank[i] = np.clip(np.rint(_jitter(bg, g, o)), m, 255 - m)
-        self.identity = (LEVELS // 2) * LEVELS + LEVELS // 2
-        self.rows = self.bank.reshape(LEVELS * LEVELS, -1)
-        self.clean_rows = r.background.reshape(1, -1)
-
-    def prepare(self, frame: Frame) -> dict[str, Any]:
-        if frame.clean:
-            frame.level = np.full(frame.n, -1)
-            frame.gain, frame.offset = np.ones(frame.n), np.zeros(frame.n)
-            return {"bank": self.clean_rows, "level": np.zeros(frame.n, np.int64)}
-        if self.draws:
-            u = frame.draws[self.name]
-            q = np.minimum((u * LEVELS).astype(np.int64), LEVELS - 1)
-            level = q[:, 0] * LEVELS + q[:, 1]
-        else:
-            level = np.full(frame.n, self.identity)
-        frame.gain, frame.offset = self.gains[level], self.offsets[level]
-        frame.level = level
-        return {"bank": self.rows, "level": level}
-
-
-class Distractors(Effect):
-    """Up to ``k`` non-red blobs (discs of 1 to 2.5 px radius) per image, away from the vehicle."""
-
-    name = "distractors"
-    R_MIN, R_MAX = 1.0, 2.5
-    slot = "discs"
-
-    def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
-        self.r = r
-        self.k = cfg.distractors
-        self.draws = 1 + 4 * self.k  # count, then per blob: u, v, radius, colour
-        self.half = int(math.ceil(self.R_MAX + 0.5))
-        k = np.arange(2 * self.half + 1) - self.half
-        self.dist = np.hypot(k[:, None], k[None, :]).astype(np.float32)  # (P, P) from the patch centre
-        self.keepout = r.vehicle_reach + self.R_MAX + 1.0
-
-    def prepare(self, frame: Frame) -> dict[str, Any]:
-        """The kernel's arguments; it turns each image's uniforms into blobs (:func:`kernels._blobs`).
-
-        Per image: ``count = min(floor(u0 (k + 1)), k)`` blobs; blob ``j`` from ``u[1 + 4 j:
-        5 + 4 j] = (du, dv, dr, dc)``: centre pixel ``(floor(dv H), floor(du W))``, drawn only
-        if farther than ``keepout`` px from the vehicle centre, radius ``R_MIN + (R_MAX -
-        R_MIN) dr`` (float32), colour ``DISTRACTOR_COLOURS[floor(6 dc)]`` with the image's
-        contrast and brightness, clipped to ``[m, 255 - m]``, float32.
-        """
-        return {"d_u": np.ascontiguousarray(frame.draws[self.name]), "d_k": self.k,
-                "d_palette": DISTRACTOR_COLOURS, "d_gain": frame.gain, "d_offset": frame.offset,
-                "d_pixels": np.ascontiguousarray(frame.pixels, dtype=np.float64),
-                "d_keepout": float(self.keepout), "d_rmin": self.R_MIN, "d_rmax": self.R_MAX,
-                "d_margin": float(self.r.margin), "dist": self.dist, "half": self.half}
-
-
-class Vehicle(Effect):
-    """The red square of side ``render.vehicle_size`` rotated by the heading, tent-filtered coverage."""
-
-    name = "vehicle"
-    randomizes = False
-    slot = "vehicle"
-
-    def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
-        self.r = r
-        self.colour = np.asarray(r.config.vehicle_color, dtype=np.float64)
-
-    def prepare(self, frame: Frame) -> dict[str, Any]:
-        r = self.r
-        base, wu, wv, row0, col0, du, dv = r._coverage_lookup(frame.pixels, frame.theta)
-        n = base.shape[0]
-        if frame.clean:
-            colour = np.broadcast_to(self.colour, (n, 3))
-        else:
-            colour = np.clip(_jitter(self.colour, frame.gain[:, None], frame.offset[:, None]), r.margin, 255 - r.margin)
-        return {"table": r._table, "base": base, "du": du, "dv": dv, "wu": wu, "wv": wv, "row0": row0,
-                "col0": col0, "colour": np.ascontiguousarray(colour, dtype=np.float32)}
-
-
-class Blur(Effect):
-    """Gaussian blur of sigma ``render.randomize.blur`` pixels, all images at once (separable, OpenCV)."""
-
-    name = "blur"
-
-    def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
-        import cv2
-
-        self.sigma = cfg.blur
-        radius = max(1, int(math.ceil(3 * self.sigma)))
-        self.k = cv2.getGaussianKernel(2 * radius + 1, self.sigma).astype(np.float32).ravel()
-
-    def apply(self, frame: Frame) -> None:
-        import cv2
-
-        x = frame.images
-        n, h, w, _ = x.shape
-        one = np.ones(1, np.float32)
-        # Rows of all images side by side as one 3-channel image (n*H, W), then columns
-        # as (H, n*W): each pass filters within one image, borders reflected per image.
-        rows = cv2.sepFilter2D(x.reshape(n * h, w, 3), -1, self.k, one, borderType=cv2.BORDER_REFLECT_101)
-        cols = np.ascontiguousarray(rows.reshape(n, h, w, 3).transpose(1, 0, 2, 3)).reshape(h, n * w, 3)
-        cols = cv2.sepFilter2D(cols, -1, one, self.k, borderType=cv2.BORDER_REFLECT_101)
-        x[...] = cols.reshape(h, n, w, 3).transpose(1, 0, 2, 3)
-
-
-class Noise(Effect):
-    """Additive Gaussian sensor noise of std ``render.randomize.noise`` grey levels (bank + random offset).
-
-    Both a fused paper effect (slot ``noise`` of :func:`draw_fused`: after the vehicle, as
-    in ``paper``) and a photometric one (slot ``noise`` of :func:`percopt_cli.imaging.effects.photometric`:
-    between white balance and sensor noise, as in ``realistic``), with the same arguments
-    and the same bytes; ``apply`` draws it with :func:`draw_fused`.
-    """
-
-    name = "noise"
-    draws = 1
-    slot = "noise"
-    photo_slot = "noise"
-
-    def __init__(self, r: "Renderer", cfg: RandomizeConfig) -> None:
-        self.r = r
-        self.nbytes = r.image_bytes
-        size = max(NOISE_BANK_BYTES, 4 * self.nbytes)
-        rng = np.random.default_rng(np.random.SeedSequence([r.config.texture_seed, 1]))
-        m = r.margin
-        noise = np.clip(np.rint(rng.standard_normal(size, dtype=np.float32) * cfg.noise), -m, m)
-        self.bank = noise.astype(np.int8).view(np.uint8)  # two's complement: uint8 addition wraps exactly
-        self.span = size - self.nbytes + 1
-
-    def prepare(self, frame: Frame) -> dict[str, Any]:
-        return {"noise_bank": self.bank, "noise_off": (frame.draws[self.name][:, 0] * self.span).astype(np.int64)}
 
 
 EFFECTS: dict[str, type[Effect]] = {
