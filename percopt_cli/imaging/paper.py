@@ -1,9 +1,10 @@
 """The ``paper`` preset's effects: background, distractors, vehicle, blur, noise (render.py's pipeline).
 
-Each effect is built with its renderer ``r`` (a :class:`~percopt_cli.imaging.render.Renderer`, not imported
-here: render.py imports this module). Each fused effect computes its per-image parameters with vectorized numpy (``prepare``)
-for :func:`percopt_cli.imaging.frame.draw_fused`; blur draws itself. The scene palette and
-the table sizes live here too (render.py re-exports them).
+Each effect is built with its renderer ``r`` (a :class:`~percopt_cli.imaging.render.Renderer`,
+not imported here: render.py imports this module). Each fused effect computes its
+per-image parameters with vectorized numpy (``prepare``) for
+:func:`percopt_cli.imaging.frame.draw_fused`; blur draws itself. The scene palette and the
+table sizes live here too (render.py re-exports them).
 """
 
 from __future__ import annotations
