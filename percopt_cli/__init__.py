@@ -148,7 +148,7 @@ def _log_arrays(log: Any) -> dict | None:
     if log is None:
         return None
     if isinstance(log, (str, Path)):
-        from percopt_cli.cli.bounds import read_log
+        from percopt_cli.io.boundslog import read_log
 
         log = read_log(Path(log))
     run = getattr(log, "run", log)

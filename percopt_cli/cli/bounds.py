@@ -22,11 +22,11 @@ from percopt_cli.cli.common import (
     set_threads,
 )
 from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, resolve_inputs
-from percopt_cli.control.bounds.certificate import Certificate, certify_run, dense_errors
+from percopt_cli.control.bounds.certificate import Certificate, certificate_json, certify_run, dense_errors
 from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
 from percopt_cli.control.bounds.region import RunArrays
 from percopt_cli.core.config import ExperimentConfig, config_to_dict, flat_fields, load_config
-from percopt_cli.core.errors import ArgumentError, DataError, PercoptError, Verdict
+from percopt_cli.core.errors import ArgumentError, Verdict
 from percopt_cli.runs.experiment import Experiment
 
 DeriveOpt = Annotated[bool, typer.Option("--derive", help="Derive the constants the config leaves out from the plant, cost, perception and schedule.")]
@@ -84,21 +84,6 @@ def config_differences(cli: ExperimentConfig, logged: ExperimentConfig) -> list[
     return [p for p in used if a.get(p) != b.get(p)]
 
 
-def read_log(path: Path):
-    """The run log (a :class:`~percopt_cli.io.runlog.RunLog`); DataError for a file that is not a percopt run."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: no such file; --log takes RUN_DIR/run.mcap written by percopt simulate")
-    from percopt_cli.io.runlog import read_run
-
-    try:
-        return read_run(path)
-    except PercoptError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - any parser failure means: not a percopt run
-        raise DataError(f"{path}: not a percopt run log ({exc.__class__.__name__}: {exc})") from None
-
-
 def _model_check(model: Path | None, runlog) -> None:
     if model is None or not runlog.model_hash:
         return
@@ -111,7 +96,7 @@ def _model_check(model: Path | None, runlog) -> None:
 
 def _certify(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, model: Path | None,
              eps_from_log: bool) -> tuple[Certificate, ExperimentConfig, RunArrays, np.ndarray, Any]:
-    from percopt_cli.io.boundslog import run_arrays
+    from percopt_cli.io.boundslog import read_log, run_arrays
 
     runlog = read_log(log)
     run, x_star = run_arrays(log, runlog)
@@ -169,23 +154,6 @@ def _yaml(cfg: ExperimentConfig) -> str:
     from percopt_cli.core.config import config_to_yaml
 
     return config_to_yaml(cfg)
-
-
-def certificate_json(cert: Certificate) -> dict[str, Any]:
-    """The certificate's verdicts, region, violations, run constants and checks (JSON-ready)."""
-    cmp = [c.to_dict() for c in cert.comparisons.values()]
-    return {
-        "verdicts": {"variant": cert.deciding, "certified_a_priori": cert.certified_apriori,
-                     "certified_for_this_run": cert.certified_run},
-        "region": cert.region.lines(), "violations": [v.to_dict() for v in cert.violations],
-        "run_constants": {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
-                          for k, v in cert.run_info.items()},
-        "run": cert.run_report.to_dict(), "comparisons": cmp, "dense": cert.dense,
-        "tightness": {n: {k: (None if v is None or not np.isfinite(v) else v) for k, v in d.items()}
-                      for n, d in cert.ratios.items()},
-        "scheduled": {n: [float(x) for x in b] for n, b in cert.scheduled.items()},
-        "eps": cert.eps.to_dict(cert.K), "guarantee": cert.eps.guarantee(cert.K),
-    }
 
 
 def contradictions(cert: Certificate) -> list[str]:

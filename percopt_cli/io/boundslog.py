@@ -37,13 +37,28 @@ from mcap.writer import Writer as McapWriter
 from percopt_cli import __version__
 from percopt_cli.control.bounds.region import RunArrays
 from percopt_cli.core.atomic import atomic_file
-from percopt_cli.core.errors import DataError
+from percopt_cli.core.errors import DataError, PercoptError
 from percopt_cli.io.runlog import EPOCH_NS, RunLog
 
-__all__ = ["BOUNDS_FILE", "run_arrays", "write_bounds", "read_bounds", "BoundsLog"]
+__all__ = ["BOUNDS_FILE", "read_log", "run_arrays", "write_bounds", "read_bounds", "BoundsLog"]
 
 BOUNDS_FILE = "bounds.mcap"
 FORMAT_VERSION = 1
+
+def read_log(path: Path) -> RunLog:
+    """The run log of ``percopt simulate``; DataError for a file that is not a percopt run."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file; --log takes RUN_DIR/run.mcap written by percopt simulate")
+    from percopt_cli.io.runlog import read_run
+
+    try:
+        return read_run(path)
+    except PercoptError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any parser failure means: not a percopt run
+        raise DataError(f"{path}: not a percopt run log ({exc.__class__.__name__}: {exc})") from None
+
 
 _N = {"type": ["number", "null"]}
 _SCHEMAS = {

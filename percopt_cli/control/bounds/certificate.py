@@ -37,10 +37,11 @@ from percopt_cli.control.bounds.region import (
     skipped_steps,
     violations,
 )
-from percopt_cli.control.bounds.theorem import BoundInputs, BoundReport, LogComparison, compare_with_log, compute_report
+from percopt_cli.control.bounds.report import BoundReport, LogComparison, compare_with_log, compute_report
+from percopt_cli.control.bounds.theorem import BoundInputs
 from percopt_cli.control.loop import ControlLoop
 
-__all__ = ["Certificate", "certify_run", "dense_errors", "tightness"]
+__all__ = ["Certificate", "certificate_json", "certify_run", "dense_errors", "tightness"]
 
 
 @dataclass(frozen=True)
@@ -215,3 +216,20 @@ def _per_episode(name: str, bound: np.ndarray, z: np.ndarray, live: np.ndarray) 
     return LogComparison(variant=name, max_ratio=float(ratio[e, k]) if ok.any() else math.nan,
                          argmax=(int(e), int(k)), samples=int(ok.sum()),
                          violations=tuple((int(i), int(j), float(z[i, j]), float(bound[i, j])) for i, j in viol))
+
+
+def certificate_json(cert: Certificate) -> dict[str, Any]:
+    """The certificate's verdicts, region, violations, run constants and checks (JSON-ready)."""
+    cmp = [c.to_dict() for c in cert.comparisons.values()]
+    return {
+        "verdicts": {"variant": cert.deciding, "certified_a_priori": cert.certified_apriori,
+                     "certified_for_this_run": cert.certified_run},
+        "region": cert.region.lines(), "violations": [v.to_dict() for v in cert.violations],
+        "run_constants": {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
+                          for k, v in cert.run_info.items()},
+        "run": cert.run_report.to_dict(), "comparisons": cmp, "dense": cert.dense,
+        "tightness": {n: {k: (None if v is None or not np.isfinite(v) else v) for k, v in d.items()}
+                      for n, d in cert.ratios.items()},
+        "scheduled": {n: [float(x) for x in b] for n, b in cert.scheduled.items()},
+        "eps": cert.eps.to_dict(cert.K), "guarantee": cert.eps.guarantee(cert.K),
+    }

@@ -23,11 +23,11 @@ import numpy as np
 from percopt_cli.control.bounds.contraction import unicycle_J
 from percopt_cli.control.bounds.eps import EpsSpec
 from percopt_cli.control.bounds.freespace import freespace_constants
+from percopt_cli.control.bounds.report import drift_from_u_star
 from percopt_cli.control.bounds.theorem import (
     CONSTANT_NAMES,
     PERCEPTION_NAMES,
     BoundInputs,
-    drift_from_u_star,
     spectral_norm,
 )
 from percopt_cli.control.controller import Box

@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 
 from percopt_cli.control.bounds.contraction import unicycle_J
+from percopt_cli.control.bounds.report import _corrected_bound
 from percopt_cli.control.bounds.theorem import (
     BoundInputs,
-    _corrected_bound,
     choose_c,
     eta_max_schur,
     jump_column,
