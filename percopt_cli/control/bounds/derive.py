@@ -37,7 +37,7 @@ from percopt_cli.control.plant import LTI, PythonPlant, Unicycle
 from percopt_cli.core.errors import ConfigError, DataError
 
 __all__ = ["derive_constants", "resolve_inputs", "lti_constants", "unicycle_constants", "eps_constant",
-           "drift_constant", "z0_constant", "missing_log_fields", "perception_constants", "scheduled_drift",
+           "drift_constant", "z0_constant", "z0_parts", "missing_log_fields", "perception_constants", "scheduled_drift",
            "Scales", "scales", "loop_scales"]
 
 
@@ -277,7 +277,13 @@ def _spread(loop: ControlLoop, sc: Scales) -> tuple[float, float]:
     return pos * math.sqrt(loop.plant.n), pos * math.sqrt(loop.plant.n) * sc.c_norm
 
 
-def z0_constant(loop: ControlLoop, sc: Scales, eps_r: float) -> tuple[float, str]:
+def z0_constant(loop: ControlLoop, sc: Scales, eps_r: float, held0: bool = False) -> tuple[float, str]:
+    """``|z_0|`` over every episode's start (:func:`z0_parts`): ``hypot(|x_0 - x*_0|, |u_0 - u*_0|)``."""
+    dx, du, _, text = z0_parts(loop, sc, eps_r, held0)
+    return math.hypot(dx, du), text
+
+
+def z0_parts(loop: ControlLoop, sc: Scales, eps_r: float, held0: bool = False) -> tuple[float, float, float, str]:
     """``|z_0|`` over every episode's start: the nominal start's error plus what the barrier, spread and estimate move.
 
     Nominal: ``u_0`` one gradient step from ``u_{-1}`` at the start, ``u*_0`` the box-constrained
@@ -285,7 +291,9 @@ def z0_constant(loop: ControlLoop, sc: Scales, eps_r: float) -> tuple[float, str
     most ``rho_b = |H| lambda0 M / (delta mu)`` (sensitivity of a ``mu``-strongly convex problem;
     ``h(u*_0)`` keeps slack ``>= delta``), a start within ``simulation.start_spread`` moves the
     state by ``rho_x`` (position ``rho_r``), and the step sees ``x_hat_0`` within ``eps + rho_r`` of
-    the nominal start and the barrier's gradient ``<= lambda0 M / delta``.
+    the nominal start and the barrier's gradient ``<= lambda0 M / delta``. ``held0``: the step at
+    ``k = 0`` may be held (``u_0 = u_{-1}``, perception.max_held), so ``|u_0 - u*_0|`` also covers that.
+    Returns ``(|x_0 - x*_0|, |u_0 - u*_0|, rho_r, source)`` with ``rho_r`` the start spread in position.
     """
     from scipy.optimize import lsq_linear
 
@@ -319,7 +327,9 @@ def z0_constant(loop: ControlLoop, sc: Scales, eps_r: float) -> tuple[float, str
     dx = float(plant.state_error(x0[None], x_star[None])[0]) + rho_x + rho_b * float(spectral_norm(_state_map(plant)))
     du = (float(np.linalg.norm(u0 - u_star)) + rho_b
           + loop.eta * float(spectral_norm(H)) * (eps_r + rho_r + sc.barrier_grad))
-    return math.hypot(dx, du), (
+    if held0:
+        du = max(du, float(np.linalg.norm(u_prev - u_star)) + rho_b)
+    return dx, du, rho_r, (
         f"derived: nominal start (u_0 one gradient step from u_-1, u*_0 the box-constrained optimum for the first "
         f"waypoint, no barrier), plus the barrier's shift of u*_0 ({rho_b:.3g}), the start spread ({rho_x:.3g}) and "
         f"eta |H| (eps + spread + lambda0 M / delta) for u_0")

@@ -24,7 +24,8 @@ import numpy as np
 
 from percopt_cli.control.bounds.theorem import BoundInputs, _norm2x2, corrected_matrices, output_matrices
 
-__all__ = ["scheduled_bound", "a_posteriori_bound", "forced_response"]
+__all__ = ["scheduled_bound", "a_posteriori_bound", "forced_response", "held_matrices", "predicted_matrices",
+           "switched_omega", "omega0_box"]
 
 
 def forced_response(M1: np.ndarray, drive: np.ndarray) -> np.ndarray:
@@ -75,6 +76,86 @@ def held_matrices(inp: BoundInputs, shape: tuple[int, ...]) -> tuple[np.ndarray,
     M3 = np.zeros(shape + (2,))
     M3[..., 1] = math.sqrt(inp.tau)
     return M1, M2, M3
+
+
+def predicted_matrices(inp: BoundInputs, l_x, l_e, sharp: bool = False
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``M1, M2, M3, M4`` of a *predicted* step: the gradient step with ``x_hat_k = h(u_{k-1})`` (perception.max_held).
+
+    The step's gradient error is ``|G(h(u_{k-1})) - grad psi(h(u_{k-1}); F(x_k))| <= (l_x + l_e)
+    |x_k - h(u_{k-1})| + jump`` (through ``G(x_k)``): the state term's coefficient is ``l_x + l_e``
+    and no perception error enters (M2's second column unused: drive it with ``eps = 0``).
+    ``c_P`` is the exact step's (it keeps ``l_x``).
+    """
+    M1, M2, M3, M4 = corrected_matrices(inp, l_x, l_e, sharp)
+    l_s = np.asarray(l_x, dtype=np.float64) + np.asarray(l_e, dtype=np.float64)
+    X = inp.eta * l_s * inp.l_hu ** 2
+    M1[..., 0, 1] = inp.eta * l_s * inp.l_hu * inp.e / math.sqrt(inp.d1)
+    M1[..., 1, 1] = inp.c_w * (1 + X)
+    M3[..., 0] = inp.eta * l_s * inp.l_hu * math.sqrt(inp.tau) / math.sqrt(inp.d1)
+    M3[..., 1] = math.sqrt(inp.d2 / inp.d1) * (1 + X) * math.sqrt(inp.tau)
+    return M1, M2, M3, M4
+
+
+def omega0_box(inp: BoundInputs) -> np.ndarray:
+    """``(2,)`` elementwise bound on ``omega_0 <= Q (|x_0 - x*_0|, |u_0 - u*_0|)`` over ``|z_0| <= z0``."""
+    return inp.z0 * np.array([1.0, math.sqrt(inp.d2 * (1.0 + inp.l_hu ** 2))])
+
+
+def switched_omega(inp: BoundInputs, variant: str, drift_seq: np.ndarray, max_held: int | None,
+                   omega0: np.ndarray | None = None, sharp: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """A priori ``omega_k`` bound ``(K1, 2)`` and ``|z_k|`` bound ``(K1,)`` over every admissible hold pattern.
+
+    ``max_held = None``: a gradient step from an accepted estimate (``|e| <= eps``) at every
+    sample. ``max_held = H``: at each sample the step is accepted, or held (``u_k = u_{k-1}``,
+    :func:`held_matrices`) at most ``H`` times in a row, and after ``H`` holds it is accepted
+    or *predicted* (:func:`predicted_matrices`). The bound tracks one vector per number ``j`` of
+    holds in a row; each mode's map ``omega -> A omega + d`` is monotone (``A, d >= 0``), so the
+    elementwise maximum over the modes that reach ``j`` bounds every pattern (docs/theory.md).
+    ``omega0``: an elementwise bound on ``omega_0`` (default :func:`omega0_box`); ``sharp``: the
+    gradient step's contraction ``max(|1 - eta mu|, |1 - eta l|)`` (:func:`~.theorem.corrected_matrices`).
+    """
+    l_x, l_e = inp.l_x, inp.l_e(variant)
+    S1, S2, S3, S4 = corrected_matrices(inp, l_x, l_e, sharp)
+    P1, P2, P3, P4 = predicted_matrices(inp, l_x, l_e, sharp)
+    H1, H2, H3 = held_matrices(inp, ())
+    K1 = drift_seq.shape[0]
+    sw = math.sqrt(inp.sigma_w)
+    n = 1 if max_held is None else max_held + 1
+    om = np.zeros((n, 2))
+    reach = np.zeros(n, dtype=bool)
+    om[0] = omega0_box(inp) if omega0 is None else omega0
+    reach[0] = True
+    if n > 1:  # sample 0 itself may be held (u_0 = u_-1): z0 covers it (derive.z0_constant)
+        om[1], reach[1] = om[0], True
+    out = np.empty((K1, 2))
+    P, _ = output_matrices(inp)
+    bound = np.empty(K1)
+
+    def record(k: int) -> None:
+        live = om[reach]
+        out[k] = live.max(axis=0)
+        bound[k] = float(np.max(np.linalg.norm(live @ P.T, axis=-1)))
+
+    record(0)
+    for k in range(1, K1):
+        d = float(drift_seq[k])
+        dS = S2 @ np.array([d, inp.eps]) + S3 * sw + S4 * inp.jump
+        new = np.zeros_like(om)
+        new_reach = np.zeros_like(reach)
+        new[0] = np.max(om[reach] @ S1.T, axis=0) + dS
+        new_reach[0] = True
+        if max_held is not None:
+            if reach[-1]:
+                dP = P2 @ np.array([d, 0.0]) + P3 * sw + P4 * inp.jump
+                new[0] = np.maximum(new[0], P1 @ om[-1] + dP)
+            dH = H2 @ np.array([d, 0.0]) + H3 * sw
+            for j in range(1, n):
+                if reach[j - 1]:
+                    new[j], new_reach[j] = H1 @ om[j - 1] + dH, True
+        om, reach = new, new_reach
+        record(k)
+    return out, bound
 
 
 def a_posteriori_bound(inp: BoundInputs, variant: str, *, l_x: np.ndarray, l_e: np.ndarray, jump: np.ndarray,

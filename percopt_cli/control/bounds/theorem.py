@@ -384,7 +384,8 @@ def theorem_matrices(variant: str, inp: BoundInputs) -> tuple[np.ndarray, np.nda
     return np.array(M1), np.array(M2), np.array(M3)
 
 
-def corrected_matrices(inp: BoundInputs, l_x, l_e) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def corrected_matrices(inp: BoundInputs, l_x, l_e, sharp: bool = False
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``M1 (..., 2, 2)``, ``M2 (..., 2, 2)``, ``M3 (..., 2)``, ``M4 (..., 2)`` of the corrected recursion.
 
     ``l_x`` and ``l_e`` may be arrays (one per sample: the a posteriori recursion) or scalars;
@@ -395,6 +396,10 @@ def corrected_matrices(inp: BoundInputs, l_x, l_e) -> tuple[np.ndarray, np.ndarr
         M2 = [[c_P, eta l_e l_hu], [sqrt d2 l_hu (1 + c_P), sqrt d2 eta l_e l_hu^2]]
         M3 = [eta l_x l_hu sqrt(tau) / sqrt d1, sqrt(d2 / d1) (1 + eta l_x l_hu^2) sqrt(tau)]
         M4 = [eta l_hu, sqrt d2 eta l_hu^2]
+
+    ``sharp``: ``c_P = max(|1 - eta mu|, |1 - eta l|)``, the contraction of a gradient step on a
+    C^2 cost whose Hessian lies in ``[mu, l]`` along the segment (the barrier is C^2 on the region);
+    never larger than ``sqrt(1 - eta (2 mu - eta l^2))`` (docs/theory.md, "The a priori tube").
     """
     l_x = np.asarray(l_x, dtype=np.float64)
     l_e = np.asarray(l_e, dtype=np.float64)
@@ -404,6 +409,8 @@ def corrected_matrices(inp: BoundInputs, l_x, l_e) -> tuple[np.ndarray, np.ndarr
     rad = 1.0 - eta * (2.0 * inp.mu - eta * lip ** 2)
     with np.errstate(invalid="ignore"):
         c_P = np.where(rad >= 0, np.sqrt(np.maximum(rad, 0.0)), np.nan)
+    if sharp:
+        c_P = np.maximum(np.abs(1.0 - eta * inp.mu), np.abs(1.0 - eta * lip))
     X = eta * l_x * l_hu ** 2
     shape = np.broadcast(l_x, l_e).shape
     M1 = np.empty(shape + (2, 2))
