@@ -41,6 +41,7 @@ __all__ = [
     "RunResult",
     "LoopState",
     "gate",
+    "decide",
     "simulate",
     "run_experiment",
     "as_experiment",
@@ -79,6 +80,9 @@ class Trajectory:
         ``perception.reject_below`` or the motion gate rejected it (the estimate was treated
         as missing; not a fault).
     gated : optional (E, K+1) bool: the held steps that the motion gate rejected (:func:`gate`).
+    predicted : optional (E, K+1) bool: steps taken from the prediction ``h(u_{k-1})`` after
+        ``perception.max_held`` holds in a row (:func:`decide`); with ``max_held`` set, ``held``
+        includes the faults (an estimate outside ``F_k``).
     confidence : optional (E, K+1) the estimator's confidence in ``x_hat_k`` (estimators that give one).
     backend : the inference backend the estimator ran on (a network's ``perception.backend``, as
         ``auto`` chose it), else None; like ``timings``, a fact of this run not kept in run.mcap.
@@ -123,6 +127,7 @@ class Trajectory:
     confidence: np.ndarray | None = None
     backend: str | None = None
     gated: np.ndarray | None = None
+    predicted: np.ndarray | None = None
 
     @property
     def episodes(self) -> int:
@@ -157,6 +162,7 @@ class LoopState:
     alive: np.ndarray  # (E,) still running
     status: list[str]
     x_hat_prev: np.ndarray | None = None  # (E, 2) the previous sample's estimate, as the estimator gave it
+    run_held: np.ndarray | None = None  # (E,) int: held steps in a row up to the previous sample (perception.max_held)
 
 
 @dataclass
@@ -189,6 +195,7 @@ class _Recorder:
         self.fault = np.zeros((E, S), dtype=bool)
         self.held = np.zeros((E, S), dtype=bool)
         self.gated = np.zeros((E, S), dtype=bool)
+        self.predicted = np.zeros((E, S), dtype=bool)
         self.confidence: np.ndarray | None = None
         self.clearance = np.empty((E, S, n_obs))
         self.alive = np.ones((E, S), dtype=bool)
@@ -232,6 +239,7 @@ class _Recorder:
             clearance=self.clearance, alive=self.alive, status=tuple(state.status), label=label, dense_t=dense_t,
             dense_x=self.dense, halfplanes=self.halfplanes, images=self.images, timings=timings,
             optimum_ok=self.ok, x0=x0.copy(), held=self.held, confidence=self.confidence, gated=self.gated,
+            predicted=self.predicted,
         )
 
 
@@ -289,17 +297,60 @@ def gate(exp: Experiment, state: LoopState, x_hat: np.ndarray) -> np.ndarray:
         return state.alive & (jump > reach + float(slack))  # a non-finite estimate is never gated (it is a fault)
 
 
-def act(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, k: int):
+def prediction(exp: Experiment, state: LoopState, k: int) -> np.ndarray:
+    """``(E, 2)`` ``h(u_{k-1})``: where the held input leads the plant (the steady position ``H u + c``)."""
+    H, c = exp.loop.plant.output_map(k * exp.loop.tau)
+    return state.u_prev @ H.T + c
+
+
+def decide(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, k: int):
+    """Algorithm 1's step with the hold policy ``perception.max_held = H`` (docs/theory.md).
+
+    ``max_held`` null: :func:`act` as it is (a rejected estimate holds the step; an estimate
+    outside ``F_k`` is a fault, and the step is not taken). With ``H``: a fault is a hold too,
+    and after ``H`` holds in a row a rejected estimate is replaced by the prediction
+    :func:`prediction`, a gradient step from ``x_hat_k = h(u_{k-1})``, so no run of holds is
+    longer than ``H`` and the input keeps moving (no deadlock: the image changes because the
+    vehicle does). Returns ``(u, fault, held, predicted, x_used, geo_hat, halfplanes)``.
+    """
+    H = exp.config.perception.max_held
+    E = x_hat.shape[0]
+    if H is None:
+        u, fault, geo_hat, hp = act(exp, state, x_hat, held, k)
+        return u, fault, held, np.zeros(E, dtype=bool), x_hat, geo_hat, hp
+    if state.run_held is None:
+        state.run_held = np.zeros(E, dtype=np.int64)
+    due = state.alive & (state.run_held >= H)
+    pred = prediction(exp, state, k)
+    predicted = held & due
+    x_used = np.where(predicted[:, None], pred, x_hat)
+    waypoint = state.waypoint.copy()
+    u, fault, geo_hat, hp = act(exp, state, x_used, held & ~predicted, k, blind=predicted)
+    redo = fault & ~predicted & due
+    if redo.any():  # an estimate outside F_k after H holds: the prediction instead
+        predicted = predicted | redo
+        x_used = np.where(predicted[:, None], pred, x_hat)
+        state.waypoint = waypoint
+        u, fault, geo_hat, hp = act(exp, state, x_used, held & ~predicted, k, blind=predicted)
+    held = (held & ~predicted) | fault  # a fault takes no step: a hold (also a failed prediction)
+    state.run_held = np.where(held & state.alive, state.run_held + 1, 0)
+    return u, fault, held, predicted, x_used, geo_hat, hp
+
+
+def act(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, k: int,
+        blind: np.ndarray | None = None):
     """Algorithm 1 at sample ``k``: the waypoint, ``F_k`` at ``x_hat``, the projected-gradient step.
 
     Where ``held`` (the estimate was rejected), the estimate counts as missing: the waypoint
     does not advance on it and ``u_k = u_{k-1}`` (not a fault). Returns ``(u, fault, geo_hat,
     (a_hat, b_hat))``; ``geo_hat`` is None where an estimate is not finite (such an estimate
-    has no free space: nan half-planes make its step a fault).
+    has no free space: nan half-planes make its step a fault). ``blind``: steps taken from a
+    prediction, on which the waypoint does not advance either.
     """
     loop = exp.loop
     t_k = k * loop.tau
-    seen = np.where(held[:, None], np.nan, x_hat) if held.any() else x_hat
+    unseen = held if blind is None else (held | blind)
+    seen = np.where(unseen[:, None], np.nan, x_hat) if unseen.any() else x_hat
     state.waypoint = loop.schedule.update(state.waypoint, t_k, seen)
     r_d = loop.schedule.target(state.waypoint)
     if np.all(np.isfinite(x_hat)):
@@ -484,10 +535,11 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
         held |= gated
         state.x_hat_prev = x_hat.copy()
         t2 = time.perf_counter()
-        u, fault, geo_hat, halfplanes = act(exp, state, x_hat, held, k)
+        u, fault, held, predicted, x_used, geo_hat, halfplanes = decide(exp, state, x_hat, held, k)
         t3 = time.perf_counter()
-        u_star, x_star, r_star, ok, geo = optimum(exp, state, r, x_hat, geo_hat, u, k)
+        u_star, x_star, r_star, ok, geo = optimum(exp, state, r, x_used, geo_hat, u, k)
         t4 = time.perf_counter()
+        rec.predicted[:, k] = predicted
         rec.store(k, plant, state, r, _Sample(x_hat=x_hat, u=u, fault=fault, held=held, gated=gated, confidence=conf,
                                               halfplanes=halfplanes, u_star=u_star,
                                               x_star=x_star, r_star=r_star, ok=ok, clearance=geo.clearance))

@@ -177,6 +177,24 @@ class PerceptionConfig(Section):
         "displacement bound (unicycle; python plants that give one). The default holds 0.1-0.4 % of the default "
         "loop's steps and removes every one-frame misreading over 2 px there (docs/perception.md, Motion gate).",
     )
+    max_held: int | None = Field(
+        None, ge=0,
+        description="At most this many held steps in a row (a low confidence, the motion gate, or an estimate "
+        "outside F_k); after them the step is taken from the prediction x_hat_k = h(u_{k-1}) (where the held "
+        "input leads the plant) unless the estimate is accepted, so the loop cannot deadlock and the a priori "
+        "bound covers every hold pattern (docs/theory.md, 'The confidence gate inside the theorem'); "
+        "null: no limit (a step is held as long as its estimate is rejected).",
+    )
+
+    @field_validator("max_held", mode="before")
+    @classmethod
+    def _max_held(cls, v):
+        if v is None:
+            return v
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ValueError(f"must be a whole number >= 0 or null (got {v!r})")
+        return v
+
     device: Literal["auto", "cpu", "cuda"] = Field("cpu", description="network: inference device.")
     backend: Literal["auto", "eager", "channels_last", "jit", "onnx", "winograd", "int8", "bf16"] = Field(
         "auto", description="network: how the forward pass runs on a CPU (docs/perception.md, Inference backends); "
