@@ -147,7 +147,7 @@ simulation:
   log_images: true
   log_episodes: 4
 
-perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.0, gate: null}  # the paper acts on every estimate
+perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.0, gate: null, max_held: 3}  # acts on every estimate inside F_k; an estimate outside is a hold, at most 3 in a row, then a step from the prediction h(u_k-1) (docs/theory.md)
 
 bounds:
   variant: corrected

@@ -17,7 +17,8 @@ CONSTANTS = {"d1": 1.0, "d2": 1.0, "d3": 2.0, "mu": 1.0, "l_u": 0.0, "l_x": 1.0,
 
 
 def write_cfg(tmp_path, tau=3.0, **constants):
-    cfg = {"simulation": {"tau": tau}, "controller": {"eta": 0.2},
+    # No barrier: the given constants hold everywhere (with one, they keep bounds.delta and the tube check).
+    cfg = {"simulation": {"tau": tau}, "controller": {"eta": 0.2}, "cost": {"barrier": False},
            "bounds": {"variant": "corrected", "constants": {**CONSTANTS, **constants}}}
     path = tmp_path / "exp.yaml"
     path.write_text(yaml.safe_dump(cfg))

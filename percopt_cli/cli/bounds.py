@@ -22,6 +22,7 @@ from percopt_cli.cli.common import (
     set_threads,
 )
 from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, resolve_inputs
+from percopt_cli.control.bounds.apriori import apriori_for
 from percopt_cli.control.bounds.certificate import Certificate, certificate_json, certify_run, dense_errors
 from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
 from percopt_cli.control.bounds.region import RunArrays
@@ -114,8 +115,9 @@ def _certify(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, mode
     inp = resolve_inputs(loop, cfg.bounds, cfg.perception, derive=derive, eps=eps, log=None if derive else log_dict)
     eps = eps or EpsSpec(inp.eps, "sup", inp.sources.get("eps", "config"))
     region = region_of(cfg, loop, inp, derive, eps)
+    verdict = apriori_for(cfg, loop, inp, compute_report(inp, variant=name, k=0), variant=name, eps=eps)
     cert = certify_run(loop, inp, run, variant=name, region=region, eps=eps,
-                       sc=loop_scales(loop, cfg.bounds.delta), x_star=x_star)
+                       sc=loop_scales(loop, cfg.bounds.delta), x_star=x_star, verdict=verdict)
     return cert, cfg, run, x_star, loop
 
 
@@ -261,18 +263,24 @@ def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | No
                  "verdicts": {"variant": "corrected" if name == "all" else name, "certified": report.certified}}
         files = _write_outputs(Path(out), report, np.arange(k_seq + 1) * loop.tau, None, None, loop, cfg, None, extra)
     region = region_of(cfg, loop, inp, derive, eps).lines()
+    verdict = apriori_for(cfg, loop, inp, report, variant=name, eps=eps)
+    if verdict.tube is not None:
+        scheduled["held-aware"] = verdict.tube.bound
     if as_json:
         d = report.to_dict()
         d.update(eps=eps.to_dict(K), guarantee=eps.guarantee(K), region=region,
-                 scheduled={n: [float(x) for x in b] for n, b in scheduled.items()})
+                 scheduled={n: [float(x) for x in b] for n, b in scheduled.items()},
+                 a_priori=verdict.to_dict(loop.tau),
+                 verdict="certified a priori" if verdict.certified else "not certified a priori")
         if files:
             d["files"] = [str(f) for f in files]
         typer.echo(json_text(d))
     else:
         view.print_report(report, eps.guarantee(K), scheduled)
         view.print_region(region, "region the constants are valid on (percopt bounds --log checks a run):")
-    if not report.certified:
-        raise Verdict(*report.verdict_lines())
+        view.print_apriori(verdict, loop.tau)
+    if not verdict.certified:
+        raise Verdict(*(verdict.reasons or report.verdict_lines()))
 
 
 def _main_log(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, model: Path | None, eps_from_log: bool,

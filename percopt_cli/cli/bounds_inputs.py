@@ -34,14 +34,22 @@ def eps_spec(cfg: ExperimentConfig, model: Path | None, from_log: bool, run: Run
 
 
 def region_of(cfg: ExperimentConfig, loop, inp, derive: bool, eps: EpsSpec | None) -> Region:
+    """The region the constants hold on: ``bounds.delta`` wherever a barrier meets an obstacle, derived or given.
+
+    Constants given by hand keep the region and every check (a hand-given ``l_x`` is valid where
+    the slacks are what it was computed for: ``bounds.delta``). The drift and ``z0`` are checked
+    where they were derived; the holds against ``perception.max_held``; the body by its corners.
+    """
     def derived(name: str) -> bool:
         return inp.sources.get(name, "").startswith("derived")
 
+    import math
+
     box = (loop.uc.lower, loop.uc.upper) if isinstance(loop.uc, Box) else None
     barrier = bool(loop.cost.psi.barrier) and loop.cost.lambda0 > 0 and loop.scene.n_obstacles > 0
-    why = ("" if derive and derived("l_x") and barrier else
-           "the constants were given by hand: their region is the user's" if not (derive and derived("l_x")) else
-           "no barrier: the derived constants hold everywhere")
+    why = "" if barrier else "no barrier: the constants hold everywhere"
+    body = cfg.render.vehicle_size / math.sqrt(2) if barrier else None  # a clearance claim needs the region
     return Region(delta=cfg.bounds.delta if not why else None, no_delta=why,
                   eps=eps.value if eps is not None else inp.eps, drift=inp.drift if derived("drift") else None,
-                  z0=inp.z0 if derived("z0") else None, drift_points=derived("drift"), box=box)
+                  z0=inp.z0 if derived("z0") else None, drift_points=derived("drift"), box=box,
+                  max_held=cfg.perception.max_held, body=body)

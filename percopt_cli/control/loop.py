@@ -152,3 +152,27 @@ def _shape_problems(cfg: ExperimentConfig, plant) -> list[str]:
     if dist.kind != "none" and getattr(plant, "E", None) is None and dist.dim != 2:
         problems.append(f"plant.disturbance.amplitude: the unicycle's drift is a 2-D velocity (got {dist.dim} entries)")
     return problems
+
+
+def into_free_space(loop: ControlLoop, p: np.ndarray, t: float, delta: float, rounds: int = 4) -> np.ndarray:
+    """``(N, 2)`` the points ``p`` moved into ``F`` built at them, shrunk by ``delta`` (those inside: unchanged).
+
+    Each round moves a point along its most violated half-plane's normal to slack ``delta``, ``F``
+    rebuilt at the new point (for a convex obstacle the nearest boundary point stays the same along
+    its normal, so one round suffices for one obstacle). The hold policy's prediction uses it
+    (``perception.max_held``, :func:`percopt_cli.runs.simulate.prediction`).
+    """
+    p = np.array(p, dtype=np.float64, copy=True)
+    rows = np.arange(p.shape[0])
+    for _ in range(rounds):
+        _, a, b = loop.free_space(p, t)
+        if a.shape[1] == 0:
+            break
+        excess = np.einsum("nmj,nj->nm", a, p) - (b - delta)
+        i = np.argmax(excess, axis=1)
+        worst = excess[rows, i]
+        move = worst > 0
+        if not move.any():
+            break
+        p = np.where(move[:, None], p - worst[:, None] * a[rows, i], p)
+    return p

@@ -297,10 +297,20 @@ def gate(exp: Experiment, state: LoopState, x_hat: np.ndarray) -> np.ndarray:
         return state.alive & (jump > reach + float(slack))  # a non-finite estimate is never gated (it is a fault)
 
 
-def prediction(exp: Experiment, state: LoopState, k: int) -> np.ndarray:
-    """``(E, 2)`` ``h(u_{k-1})``: where the held input leads the plant (the steady position ``H u + c``)."""
-    H, c = exp.loop.plant.output_map(k * exp.loop.tau)
-    return state.u_prev @ H.T + c
+def prediction(exp: Experiment, state: LoopState, k: int, rounds: int = 4) -> np.ndarray:
+    """``(E, 2)`` ``h(u_{k-1})``, where the held input leads the plant (the steady position ``H u + c``),
+    moved into ``F_k`` shrunk by ``bounds.delta`` where it lies outside.
+
+    Inside the a priori tube ``h(u_{k-1})`` keeps slack ``>= delta`` (the tube checks it) and is
+    used as it is; outside it (a loop the certificate does not cover) a prediction inside an
+    inflated obstacle would be a fault again and the loop could stop there
+    (:func:`~percopt_cli.control.loop.into_free_space`).
+    """
+    from percopt_cli.control.loop import into_free_space
+
+    t = k * exp.loop.tau
+    H, c = exp.loop.plant.output_map(t)
+    return into_free_space(exp.loop, state.u_prev @ H.T + c, t, float(exp.config.bounds.delta), rounds)
 
 
 def decide(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, k: int):
@@ -311,7 +321,8 @@ def decide(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarra
     and after ``H`` holds in a row a rejected estimate is replaced by the prediction
     :func:`prediction`, a gradient step from ``x_hat_k = h(u_{k-1})``, so no run of holds is
     longer than ``H`` and the input keeps moving (no deadlock: the image changes because the
-    vehicle does). Returns ``(u, fault, held, predicted, x_used, geo_hat, halfplanes)``.
+    vehicle does; a prediction outside ``F_k`` is moved into it, :func:`prediction`). Returns
+    ``(u, fault, held, predicted, x_used, geo_hat, halfplanes)``.
     """
     H = exp.config.perception.max_held
     E = x_hat.shape[0]

@@ -25,7 +25,7 @@ from percopt_cli.control.bounds.theorem import BoundInputs
 from percopt_cli.control.bounds.tube import TubeCheck, check_tube
 from percopt_cli.control.loop import ControlLoop
 
-__all__ = ["AprioriVerdict", "apriori_verdict", "holds_possible", "needs_region"]
+__all__ = ["AprioriVerdict", "apriori_for", "apriori_verdict", "holds_possible", "needs_region"]
 
 
 @dataclass(frozen=True)
@@ -100,3 +100,12 @@ def apriori_verdict(loop: ControlLoop, inp: BoundInputs, report: BoundReport, *,
     certified = not reasons and not post
     return AprioriVerdict(certified=certified, reasons=tuple(reasons + post), tube=tube,
                           a_priori_inputs=not post, notes=tuple(notes))
+
+
+def apriori_for(cfg, loop: ControlLoop, inp: BoundInputs, report: BoundReport, *, variant: str,
+                eps: EpsSpec | None) -> AprioriVerdict:
+    """:func:`apriori_verdict` with the config's ``bounds.delta``, vehicle size, ``perception`` and horizon."""
+    reads_images = cfg.perception.kind in ("network", "centroid")
+    return apriori_verdict(loop, inp, report, variant=variant, eps=eps, delta=cfg.bounds.delta,
+                           vehicle_size=cfg.render.vehicle_size, max_held=cfg.perception.max_held,
+                           can_hold=holds_possible(cfg.perception, reads_images), K1=cfg.simulation.horizon + 1)

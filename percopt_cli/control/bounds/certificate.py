@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from percopt_cli.control.bounds.apriori import AprioriVerdict
 from percopt_cli.control.bounds.derive import Scales, scheduled_drift
 from percopt_cli.control.bounds.eps import EpsSpec
 from percopt_cli.control.bounds.recursion import a_posteriori_bound, scheduled_bound
@@ -32,14 +33,16 @@ from percopt_cli.control.bounds.region import (
     Region,
     RunArrays,
     Violation,
+    _check,
     run_constants,
     run_geometry,
     skipped_steps,
+    step_modes,
     violations,
 )
 from percopt_cli.control.bounds.report import BoundReport, LogComparison, compare_with_log, compute_report
 from percopt_cli.control.bounds.theorem import BoundInputs
-from percopt_cli.control.loop import ControlLoop
+from percopt_cli.control.loop import ControlLoop, into_free_space
 
 __all__ = ["Certificate", "certificate_json", "certify_run", "dense_errors", "tightness"]
 
@@ -61,10 +64,13 @@ class Certificate:
     K: int
     deciding: str = "corrected"
     ratios: dict[str, Any] = field(default_factory=dict)
+    verdict: AprioriVerdict | None = None  # the a priori verdict (tube, a priori inputs), None: not checked
 
     @property
     def certified_apriori(self) -> bool:
-        return self.apriori.variants[self.deciding].certified and not self.violations
+        """The a priori constants certify, the run stayed in their region, and the tube and inputs are a priori."""
+        ok = self.verdict is None or self.verdict.certified
+        return ok and self.apriori.variants[self.deciding].certified and not self.violations
 
     @property
     def certified_run(self) -> bool:
@@ -89,6 +95,40 @@ class Certificate:
         for name, b in self.posterior.items():
             out[name] = np.max(np.where(np.isfinite(b), b, np.inf), axis=0)
         return out
+
+
+def _with_predictions(loop: ControlLoop, run: RunArrays, predicted: np.ndarray, delta: float) -> RunArrays:
+    """The run with ``x_hat_k`` replaced by the estimate the step used where it was predicted."""
+    if not predicted.any():
+        return run
+    x_hat = run.x_hat.copy()
+    for e, k in np.argwhere(predicted):
+        H, c = loop.plant.output_map(float(run.t[k]))
+        u_prev = loop.u0 if k == 0 else run.u[e, k - 1]
+        x_hat[e, k] = into_free_space(loop, (u_prev @ H.T + c)[None], float(run.t[k]), delta)[0]
+    return replace(run, x_hat=x_hat)
+
+
+def _dense_region(loop: ControlLoop, run: RunArrays, region: Region) -> list[Violation]:
+    """The dense path between samples: the body's clearance (its corners) from every obstacle."""
+    if run.dense_x is None or run.dense_t is None or run.dense_x.shape[0] == 0 or loop.scene.n_obstacles == 0:
+        return []
+    L, J, _ = run.dense_x.shape
+    pos = loop.plant.position(run.dense_x.reshape(-1, run.dense_x.shape[-1]))
+    t = np.broadcast_to(run.dense_t[None], (L, J)).reshape(-1)
+    clear = loop.scene.obstacle_clearance(pos, t).min(axis=-1).reshape(L, J)
+    K1 = run.z_norm.shape[1]
+    sub = max(1, (J - 1) // max(K1 - 1, 1))
+    k_of = np.minimum(np.arange(J) // sub, K1 - 1)
+    per_k = np.full((L, K1), np.inf)  # the smallest clearance on each interval [t_k, t_k+1]
+    np.minimum.at(per_k, (slice(None), k_of), clear)
+    out: list[Violation] = []
+    if region.body is not None:
+        body = per_k - region.body
+        live = run.live[:L]
+        _check(out, "body clearance", "the vehicle's body (its corners) clear of every obstacle between samples",
+               body, live & (body < 0), largest=False, fmt="a corner {:.4g} m from an obstacle (dense path)")
+    return out
 
 
 def _run_inputs(inp: BoundInputs, run: RunArrays, sup: dict[str, float], sc: Scales) -> BoundInputs:
@@ -160,14 +200,22 @@ def tightness(bound: np.ndarray, z: np.ndarray, live: np.ndarray) -> dict[str, f
 
 
 def certify_run(loop: ControlLoop, inp: BoundInputs, run: RunArrays, *, variant: str, region: Region,
-                eps: EpsSpec, sc: Scales, x_star: np.ndarray) -> Certificate:
+                eps: EpsSpec, sc: Scales, x_star: np.ndarray, verdict: AprioriVerdict | None = None) -> Certificate:
     """Check ``run`` against the a priori constants ``inp`` and ``region``; see :class:`Certificate`."""
     K1 = run.z_norm.shape[1]
     k_seq = K1 - 1
     apriori = compute_report(inp, variant=variant, k=k_seq)
+    d_pred = region.delta if region.delta is not None else 0.0
+    held, predicted, other = step_modes(loop, run, d_pred)
+    run = _with_predictions(loop, run, predicted, d_pred)
     geom = run_geometry(loop, run)
-    skipped = skipped_steps(loop, run)
-    viol = tuple(violations(run, geom, region, skipped))
+    if region.max_held is None:
+        skipped = skipped_steps(loop, run)
+        viol = violations(run, geom, region, skipped)
+    else:
+        skipped = held
+        viol = violations(run, geom, region, other, held=held)
+    viol = tuple(viol + _dense_region(loop, run, region))
     rc = run_constants(run, geom, loop.margin, bool(loop.cost.psi.barrier))
     sup = rc.sup(run.valid)
     run_inp = _run_inputs(inp, run, sup, sc)
@@ -183,7 +231,7 @@ def certify_run(loop: ControlLoop, inp: BoundInputs, run: RunArrays, *, variant:
                        run_info={"min_slack": rc.min_slack, "min_slack_at": list(rc.where), **sup, "mu": inp.mu,
                                  "drift": run_inp.drift, "z0": run_inp.z0, "eps": run_inp.eps},
                        scheduled=scheduled, posterior=posterior, comparisons={}, dense={}, eps=eps, K=K1,
-                       deciding=deciding)
+                       deciding=deciding, verdict=verdict)
     dense = dense_errors(loop, run, x_star)
     live = run.live
     comps, dchecks, ratios = {}, {}, {}
@@ -223,7 +271,10 @@ def certificate_json(cert: Certificate) -> dict[str, Any]:
     cmp = [c.to_dict() for c in cert.comparisons.values()]
     return {
         "verdicts": {"variant": cert.deciding, "certified_a_priori": cert.certified_apriori,
-                     "certified_for_this_run": cert.certified_run},
+                     "certified_for_this_run": cert.certified_run,
+                     "verdict": "certified a priori" if cert.certified_apriori else
+                     "certified for this run" if cert.certified_run else "not certified"},
+        "a_priori": None if cert.verdict is None else cert.verdict.to_dict(cert.apriori.inputs.tau),
         "region": cert.region.lines(), "violations": [v.to_dict() for v in cert.violations],
         "run_constants": {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
                           for k, v in cert.run_info.items()},

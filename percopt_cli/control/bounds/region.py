@@ -26,10 +26,10 @@ import numpy as np
 
 from percopt_cli.control.bounds.freespace import curvature_radii, obstacle_kinds
 from percopt_cli.control.controller import step
-from percopt_cli.control.loop import ControlLoop
+from percopt_cli.control.loop import ControlLoop, into_free_space
 
 __all__ = ["RunArrays", "RunGeometry", "Violation", "run_geometry", "violations", "run_constants",
-           "skipped_steps", "Region", "RunConstants"]
+           "skipped_steps", "step_modes", "longest_runs", "Region", "RunConstants"]
 
 
 @dataclass(frozen=True)
@@ -128,6 +128,51 @@ def run_geometry(loop: ControlLoop, run: RunArrays) -> RunGeometry:
                        cell_change=shape(change), enclosure=enclosure, rho0=curvature_radii(loop.scene))
 
 
+def step_modes(loop: ControlLoop, run: RunArrays, delta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(held, predicted, other)`` ``(E, K1)`` bool: how each ``u_k`` came about, recomputed from the log.
+
+    A step is Algorithm 1's from ``x_hat_k`` (none of the three), a step from the prediction
+    ``h(u_{k-1})`` moved into ``F`` shrunk by ``delta`` where outside (``predicted``:
+    perception.max_held, :func:`~percopt_cli.control.loop.into_free_space`), a hold (``u_k = u_{k-1}``) or
+    something else (``other``).
+    """
+    E, K1, m = run.u.shape
+    held = np.zeros((E, K1), dtype=bool)
+    pred = np.zeros((E, K1), dtype=bool)
+    step_ok = np.zeros((E, K1), dtype=bool)
+    u_prev = np.broadcast_to(loop.u0, (E, m)).copy()
+    for k in range(K1):
+        t = float(run.t[k])
+        H, c = loop.plant.output_map(t)
+        r_d = loop.schedule.target(run.waypoint[:, k])
+        scale = 1e-9 * (1.0 + np.max(np.abs(run.u[:, k]), axis=1))
+
+        args = (loop, u_prev, k, t, r_d, H, run.u[:, k], scale)
+        ok = step_ok[:, k] = _matches(run.x_hat[:, k], *args)
+        pred[:, k] = ~ok & _matches(into_free_space(loop, u_prev @ H.T + c, t, delta), *args)
+        held[:, k] = ~ok & ~pred[:, k] & (np.max(np.abs(run.u[:, k] - u_prev), axis=1) <= scale)
+        u_prev = run.u[:, k]
+    return held, pred, ~(step_ok | held | pred)
+
+
+def _matches(x_used: np.ndarray, loop: ControlLoop, u_prev: np.ndarray, k: int, t: float, r_d: np.ndarray,
+             H: np.ndarray, u_k: np.ndarray, tol: np.ndarray) -> np.ndarray:
+    """``(E,)`` whether ``u_k`` is Algorithm 1's step from ``u_prev`` with the estimate ``x_used`` (no fault)."""
+    finite = np.all(np.isfinite(x_used), axis=1)
+    x0 = np.where(finite[:, None], x_used, 0.0)
+    _, a, b = loop.free_space(x0, t)
+    u_new, fault = step(u_prev, x0, k, loop.cost, loop.uc, loop.eta, r_d=r_d, a=a, b=b, H=H)
+    return finite & ~fault & (np.max(np.abs(u_new - u_k), axis=1) <= tol)
+
+
+def longest_runs(mask: np.ndarray) -> np.ndarray:
+    """``(E, K1)`` the length of the run of True ending at each sample."""
+    out = np.zeros(mask.shape, dtype=np.int64)
+    for k in range(mask.shape[1]):
+        out[:, k] = np.where(mask[:, k], (out[:, k - 1] if k else 0) + 1, 0)
+    return out
+
+
 def skipped_steps(loop: ControlLoop, run: RunArrays) -> np.ndarray:
     """``(E, K1)`` bool: ``u_k`` is not Algorithm 1's projected-gradient step from ``u_{k-1}`` and ``x_hat_k``.
 
@@ -202,6 +247,8 @@ class Region:
     drift_points: bool
     box: tuple[np.ndarray, np.ndarray] | None
     no_delta: str = ""  # why no slack is assumed (delta None)
+    max_held: int | None = None  # perception.max_held: holds allowed, at most this many in a row
+    body: float | None = None  # the vehicle's corner radius (render.vehicle_size / sqrt 2): the body's clearance
 
     def lines(self) -> list[str]:
         """The region in words, one line per assumption."""
@@ -209,8 +256,14 @@ class Region:
                "between them in their own F_k; h(u_k-1) and h(u*_k) in F(r_k))" if self.delta is not None else
                f"no slack assumed ({self.no_delta or 'the constants were given by hand'})",
                "headings: all (the unicycle's c_w is the worst heading's contraction)",
-               "a projected-gradient step from x_hat_k at every sample k >= 1; the optimum u*_k found; no episode ends",
-               f"|x_hat_k - r_k| <= eps = {self.eps:.4g} m at every sample"]
+               ("a projected-gradient step from x_hat_k at every sample k >= 1" if self.max_held is None else
+                f"a projected-gradient step from x_hat_k, or from the prediction h(u_k-1) after {self.max_held} "
+                f"holds, at every sample; at most {self.max_held} holds in a row")
+               + "; the optimum u*_k found; no episode ends",
+               f"|x_hat_k - r_k| <= eps = {self.eps:.4g} m at every accepted sample"]
+        if self.body is not None:
+            out.append(f"the vehicle's body (corners, {self.body:.4g} m from its centre) clear of every obstacle at "
+                       "every sample and on the dense path between samples")
         if self.box is not None:
             out.append(f"inputs in U_c = [{_vec(self.box[0])}, {_vec(self.box[1])}]")
         if self.drift is not None:
@@ -225,8 +278,14 @@ def _vec(v: np.ndarray) -> str:
     return "(" + ", ".join(f"{x:.4g}" for x in np.atleast_1d(v)) + ")"
 
 
-def violations(run: RunArrays, geom: RunGeometry, region: Region, skipped: np.ndarray) -> list[Violation]:
-    """Every assumption of ``region`` the run broke, one :class:`Violation` each (empty: the region contains the run)."""
+def violations(run: RunArrays, geom: RunGeometry, region: Region, skipped: np.ndarray,
+               held: np.ndarray | None = None) -> list[Violation]:
+    """Every assumption of ``region`` the run broke, one :class:`Violation` each (empty: the region contains the run).
+
+    ``skipped``: samples whose ``u_k`` is no step the region allows; ``held``: the holds (with
+    ``region.max_held``: allowed, at most that many in a row; the perception bound is checked
+    on the accepted samples only).
+    """
     out: list[Violation] = []
     valid = run.valid
     ended = ~run.alive[:, 1:].all(axis=1) if run.alive.shape[1] > 1 else np.zeros(run.alive.shape[0], bool)
@@ -247,14 +306,21 @@ def violations(run: RunArrays, geom: RunGeometry, region: Region, skipped: np.nd
         s = mn(np.nan_to_num(geom.u_star_prev, nan=np.inf), axis=-1)
         _check(out, "slack of h(u*_k-1) in F(r_k)", f"slack of h(u*_k-1) in F(r_k) >= delta = {d:g} m (the derived "
                "drift compares problems k-1 and k there)", s, valid & (s < d), largest=False)
-    _check(out, "gradient step", "a projected-gradient step from x_hat_k at every sample (Algorithm 1)",
+    _check(out, "gradient step", "a projected-gradient step from x_hat_k at every sample (Algorithm 1)" if
+           region.max_held is None else "a gradient step from x_hat_k or the prediction h(u_k-1), or a hold",
            skipped.astype(float), valid & skipped, largest=True, fmt="a skipped or held step ({:.0f})")
+    accepted = valid & ~skipped
+    if region.max_held is not None and held is not None:
+        runs = longest_runs(held & run.live).astype(float)
+        _check(out, "holds in a row", f"at most perception.max_held = {region.max_held} holds in a row", runs,
+               run.live & (runs > region.max_held), largest=True, fmt="{:.0f} holds in a row")
+        accepted = accepted & ~held
     no_opt = valid & ~run.optimum_ok
     _check(out, "optimum", "the optimum u*_k of every sample's problem", no_opt.astype(float), no_opt, largest=True,
            fmt="no optimum found ({:.0f})")
     e = run.e
     _check(out, "perception bound", f"|x_hat_k - r_k| <= eps = {region.eps:.4g} m", e,
-           valid & (e > region.eps * (1 + 1e-9)), largest=True)
+           accepted & (e > region.eps * (1 + 1e-9)), largest=True)
     if region.drift is not None:
         dr = np.zeros_like(run.z_norm)
         dr[:, 1:] = np.linalg.norm(np.diff(run.u_star, axis=1), axis=-1)

@@ -177,6 +177,8 @@ def check_tube(loop: ControlLoop, inp: BoundInputs, sc: Scales, *, variant: str,
     drift = scheduled_drift(loop, sc, inp.mu, K1)
     if targets is None or drift is None:
         return None
+    if not inp.sources.get("drift", "").startswith("derived"):
+        drift = np.full(K1, inp.drift)  # a drift given by hand (or measured) bounds every sample's
     p = nominal_positions(loop, targets)
     r0, omega0, rho_r = _start(loop, inp, sc, eps_r, max_held)
     omega, bound = switched_omega(inp, variant, drift, max_held, omega0)
