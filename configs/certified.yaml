@@ -6,32 +6,26 @@
 # the theorem's constants needs, found with `percopt bounds configs/certified.yaml --derive
 # --design` and checked with `percopt bounds ... --log`:
 #
-# * route (scene.start, scene.waypoints, controller.schedule.period 6 -> 4 s): 12 waypoints
-#   instead of 5. The free space F_k keeps, for each obstacle, the half-plane tangent at the
-#   point nearest the vehicle; a waypoint beyond that line (the default route's, behind the
-#   island and past the parked car) puts u*_k on the constraint, where the slack is about
-#   lambda / (how far beyond) and the local l_x = 1 + lambda sum 1/s^2 is 10-100. Every target
-#   of this route is inside F_k, with slack >= 0.12 m, from every point of the chord that leads
-#   to it (west road 3.5 cm south of its centre to pass the parked car; the ring at 0.45 m from
-#   its centre, at most 28 degrees per step). Largest jump 0.30 m (the drift).
+# * route (scene.start, scene.waypoints, controller.schedule.period 6 -> 2 s): 34 waypoints, the
+#   12 of the previous route with two more between each pair (every target inside F_k with slack
+#   >= 0.12 m from the chord that leads to it: the west road 3.5 cm south of its centre past the
+#   parked car, the ring at 0.45 m from its centre); the largest jump 0.056 m. The a priori tube
+#   (docs/theory.md, "The a priori tube") is as wide as the drift after a switch; short jumps keep
+#   it inside the region. The start is 5 cm before the first waypoint.
 # * cost.lambda0 0.002 -> 5e-6, cost.safety 0.02 -> 0: l_x = 1 + lambda0 M / delta^2 = 1.017.
-#   The asymptotic gain grows like l_x^2 (eta must stay below 2 mu / l^2), and no barrier weight
-#   keeps a constrained optimum >= delta away with l_x near 1, so the route keeps the constraints
-#   inactive and the barrier is a weak safeguard; the certificate's region check (every slack
-#   >= bounds.delta at every sample) is what verifies that the vehicle kept clear. With safety
-#   0 the vehicle's body stays >= bounds.delta = 3 cm from every obstacle at every sample.
-# * simulation.tau 0.05 -> 1 s (kappa tau = 4: the worst heading contracts by c_w = 0.038 per
-#   sample; the corrected M1 needs c_w < g / (1 + g), g = mu / (2 l_x), i.e. tau > 0.46 s),
-#   horizon 52 samples (the 12 waypoints x 4 s + 4 s), substeps 20 (RK4 step 0.05 s as before).
-# * controller.eta 0.05 -> 0.95 (close to mu / l^2: one step nearly reaches the optimum).
-# * perception: the network (pass --model MODEL_DIR), never held (reject_below 0, gate null): the theorem
-#   assumes a gradient step at every sample.
-# * bounds: eps is the model's split-conformal eps_hat at delta = 1e-4 per sample, so the bound
-#   holds for all 53 samples of an episode with probability >= 1 - 53e-4; bounds.delta = 0.03 m.
+#   The asymptotic gain grows like l_x^2, so the route keeps the constraints inactive and the
+#   barrier is a weak safeguard; the tube check proves the vehicle keeps clear (its corners too).
+# * simulation.tau 0.05 -> 1 s (kappa tau = 4: c_w = 0.038), horizon 70 (34 waypoints x 2 s + 2 s),
+#   substeps 20 (RK4 step 0.05 s as before); controller.eta 0.05 -> 0.95.
+# * perception: the network (--model MODEL_DIR) with the confidence gate on (reject_below auto,
+#   the motion gate 4 cm) and perception.max_held 2: at most 2 holds in a row, then a step from
+#   the prediction h(u_k-1); the a priori bound covers every such pattern.
+# * bounds: eps over accepted estimates; bounds.delta = 0.03 m.
 #
-# The route is designed for perception errors up to about 4 cm (1.3 px): beyond that the
-# estimate or the commanded position comes closer than delta to an obstacle somewhere and
-# `percopt bounds --log` says where (exit 1).
+# `percopt bounds configs/certified.yaml --derive --set perception.kind=noisy --set
+# perception.noise=0.02` certifies a priori (the tube with 2 cm errors). With a network, eps must
+# be about 2 cm or less over the accepted estimates for the tube to stay in the region: today's
+# networks do not get there (docs/theory.md, "A certified roundabout": the numbers).
 name: certified
 seed: 0
 scene:
@@ -83,20 +77,42 @@ scene:
     - [1.0, -1.0]
     - [1.0, 1.0]
     - [-1.0, 1.0]
-  start: [-0.8, -0.235, 0.0]
+  start: [-0.55, -0.235, 0.0]
   waypoints:
-  - [-0.5, -0.235]
-  - [-0.382, -0.235]
-  - [-0.291, -0.235]
-  - [-0.128, -0.235]
-  - [-0.042, -0.377]
-  - [0.076, -0.488]
-  - [0.226, -0.55]
-  - [0.388, -0.555]
-  - [0.541, -0.502]
-  - [0.666, -0.398]
-  - [0.745, -0.256]
-  - [0.78, -0.24]
+  - [-0.5000, -0.2350]
+  - [-0.4607, -0.2350]
+  - [-0.4213, -0.2350]
+  - [-0.3820, -0.2350]
+  - [-0.3517, -0.2350]
+  - [-0.3213, -0.2350]
+  - [-0.2910, -0.2350]
+  - [-0.2367, -0.2350]
+  - [-0.1823, -0.2350]
+  - [-0.1280, -0.2350]
+  - [-0.0993, -0.2823]
+  - [-0.0707, -0.3297]
+  - [-0.0420, -0.3770]
+  - [-0.0027, -0.4140]
+  - [0.0367, -0.4510]
+  - [0.0760, -0.4880]
+  - [0.1260, -0.5087]
+  - [0.1760, -0.5293]
+  - [0.2260, -0.5500]
+  - [0.2800, -0.5517]
+  - [0.3340, -0.5533]
+  - [0.3880, -0.5550]
+  - [0.4390, -0.5373]
+  - [0.4900, -0.5197]
+  - [0.5410, -0.5020]
+  - [0.5827, -0.4673]
+  - [0.6243, -0.4327]
+  - [0.6660, -0.3980]
+  - [0.6923, -0.3507]
+  - [0.7187, -0.3033]
+  - [0.7450, -0.2560]
+  - [0.7567, -0.2507]
+  - [0.7683, -0.2453]
+  - [0.7800, -0.2400]
 camera:
   size: 64
   center: [0.0, 0.0]
@@ -152,21 +168,21 @@ controller:
   eta: 0.95
   Uc: {kind: box, lower: null, upper: null, vertices: null}
   u0: null
-  schedule: {kind: time, period: 4.0, radius: 0.05}
+  schedule: {kind: time, period: 2.0, radius: 0.05}
 simulation:
   tau: 1.0
-  horizon: 52
+  horizon: 70
   substeps: 20
   integrator: rk4
   episodes: 1
   start_spread: [0.02, 0.2]
   log_images: true
   log_episodes: 4
-perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: 0.0, gate: null}
+perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: auto, gate: 0.04, max_held: 2}
 bounds:
   variant: all
   constants: {d1: null, d2: null, d3: null, mu: null, l_u: null, l_x: null, l_hu: null, sigma_w: null, drift: null,
     eps: null, z0: null}
   eps: {kind: conformal, delta: 0.0001}
   delta: 0.03
-  k: 52
+  k: 70

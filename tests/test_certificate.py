@@ -43,7 +43,9 @@ def test_certified_config_certifies_and_the_bound_holds(certified_run):
     res = cli("bounds", CFG, "--derive", "--log", certified_run, "--json", *NOISY)
     assert res.exit_code == 0, res.output
     d = json.loads(res.stdout)
-    assert d["verdicts"] == {"variant": "corrected", "certified_a_priori": True, "certified_for_this_run": True}
+    assert d["verdicts"] == {"variant": "corrected", "certified_a_priori": True, "certified_for_this_run": True,
+                             "verdict": "certified a priori"}
+    assert d["a_priori"]["tube"]["ok"] and d["a_priori"]["tube"]["body_clearance"] > 0
     assert d["violations"] == []
     cmp = {c["variant"]: c for c in d["comparisons"]}
     for name in ("corrected", "tight", "scheduled", "run_corrected", "run_tight", "a_posteriori"):
@@ -92,8 +94,8 @@ def test_leaving_the_region_is_exit_1_naming_the_assumption_and_sample(tmp_path)
     assert res.exit_code == 1, res.output
     lines = [ln for ln in res.stderr.splitlines() if ln.startswith("verdict:")] if res.stderr else []
     text = res.output
-    assert "slack of the optimum's position h(u*_k) in F(r_k) >= delta = 0.03 m" in text
-    assert "at episode" in text and "sample" in text
+    assert "in F(r_k) >= delta = 0.03 m" in text and "at episode" in text  # the run's violation, named
+    assert "tube check: at sample" in text  # and the a priori tube, refused before any run
     del lines
 
 
@@ -111,8 +113,10 @@ def test_a_cli_config_that_contradicts_the_log_is_refused(certified_run):
 
 def test_eps_from_log_is_a_posteriori(certified_run):
     res = cli("bounds", CFG, "--derive", "--log", certified_run, "--eps-from-log", "--json", *NOISY)
-    assert res.exit_code == 0, res.output
+    assert res.exit_code == 1, res.output  # an a posteriori eps: certified for this run, never a priori
     d = json.loads(res.stdout)
+    assert d["verdicts"]["verdict"] == "certified for this run" and not d["verdicts"]["certified_a_priori"]
+    assert any("eps is a posteriori" in r for r in d["a_priori"]["reasons"])
     assert d["eps"]["kind"] == "a_posteriori" and 0 < d["eps"]["value"] <= 0.02
     assert "a posteriori" in d["guarantee"]
 
@@ -147,7 +151,7 @@ def test_design_finds_a_certified_point_and_writes_its_overlay(tmp_path):
     # The overlay keeps the run's duration and the RK4 step.
     over = best["overlay"]
     tau = best["params"]["tau"]
-    assert over["simulation"]["horizon"] == int(np.ceil(52 * 1.0 / tau - 1e-9))
+    assert over["simulation"]["horizon"] == int(np.ceil(70 * 1.0 / tau - 1e-9))
     assert over["simulation"]["substeps"] == int(np.ceil(20 * tau - 1e-9))
     # The radius it reports is what `bounds --derive` computes at that point (an independent path).
     res = cli("bounds", out / "design-config.yaml", "--derive", "--variant", "tight", "--json", *NOISY)

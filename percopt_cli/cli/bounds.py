@@ -175,7 +175,10 @@ def contradictions(cert: Certificate) -> list[str]:
 def _verdict_lines(cert: Certificate) -> list[str]:
     lines = [f"{cert.deciding}: {v.reason}" for n, v in cert.apriori.variants.items()
              if n == cert.deciding and not v.certified]
-    return lines + [v.line() for v in cert.violations] + contradictions(cert)
+    apriori = list(cert.verdict.reasons) if cert.verdict is not None else []
+    if cert.certified_run and not cert.certified_apriori:
+        apriori.append("certified for this run only (not a priori)")
+    return lines + apriori + [v.line() for v in cert.violations] + contradictions(cert)
 
 
 def _check_options(derive: bool, design: bool, log: Path | None, eps_from_log: bool, model: Path | None,
