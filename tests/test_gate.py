@@ -186,3 +186,72 @@ def wrong_bound():
     with pytest.raises(ConfigError, match=r"displacement_bound\(r, u, tau\) returned shape \[\]; expected \[3\]"):
         Experiment.from_config(load_config(None, ["plant.kind=python", "plant.factory=lag_plants_wrong:wrong_bound",
                                                   "cost.barrier=false"]))
+
+
+class _Stuck:
+    """An image estimator that reads episode 1 inside the first obstacle from sample 5 on (outside F_k: a fault)."""
+
+    needs_images = True
+
+    def __init__(self, inside) -> None:
+        self.k = 0
+        self.inside = np.asarray(inside, dtype=np.float64)
+
+    def estimate(self, frames):
+        x = np.asarray(frames, dtype=np.float64)[:, :2].copy()
+        if self.k >= 5:
+            x[1] = self.inside
+        self.k += 1
+        return x
+
+
+def _stuck(overrides):
+    cfg = load_config(None, ["simulation.horizon=30", "perception.gate=null", *overrides])
+    inside = cfg.scene.obstacles[0].center
+    exp = Experiment.from_config(cfg, estimator=_Stuck(inside))
+    exp.__dict__["renderer"] = _PoseImages()
+    return exp
+
+
+def test_without_max_held_an_estimate_outside_f_deadlocks_the_step():
+    tr = simulate(_stuck([]), episodes=2, keep_dense=False)
+    assert tr.fault[1, 5:].all() and not tr.fault[0].any()
+    np.testing.assert_array_equal(tr.u[1, 5:], np.broadcast_to(tr.u[1, 4], tr.u[1, 5:].shape))  # never moves again
+
+
+@pytest.mark.parametrize("H", [0, 2])
+def test_max_held_bounds_the_holds_and_steps_from_the_prediction(H):
+    from percopt_cli.control.bounds.region import longest_runs
+    from percopt_cli.control.controller import step
+
+    exp = _stuck([f"perception.max_held={H}"])
+    tr = simulate(exp, episodes=2, keep_dense=False)
+    assert longest_runs(tr.held).max() == H  # never more than H holds in a row
+    assert not tr.held[0].any() and not tr.predicted[0].any()
+    pred = np.flatnonzero(tr.predicted[1])
+    assert pred.size and pred[0] == 5 + H and np.all(np.diff(pred) == H + 1)
+    loop = exp.loop
+    for k in pred:  # the predicted step is Algorithm 1's from x_hat = h(u_k-1) = u_k-1 (the unicycle), independently
+        u_prev, t = tr.u[1, k - 1][None], k * loop.tau
+        _, a, b = loop.free_space(u_prev, t)
+        u_k, fault = step(u_prev, u_prev, k, loop.cost, loop.uc, loop.eta, r_d=loop.schedule.target(tr.waypoint[1, k:k + 1]),
+                          a=a, b=b, H=np.eye(2))
+        assert not fault[0]
+        np.testing.assert_allclose(tr.u[1, k], u_k[0], rtol=0, atol=1e-12)
+    assert np.linalg.norm(tr.u[1, -1] - tr.u[1, 5]) > 1e-3  # the input keeps moving: no deadlock
+
+
+@pytest.mark.parametrize("value, message", [("-1", "must be >= 0"), ("1.5", "whole number"), ("abc", "whole number"),
+                                            ("true", "whole number")])
+def test_max_held_bad_input_one_line_exit_2(tmp_path, value, message):
+    from typer.testing import CliRunner
+
+    from percopt_cli.cli.main import app
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("perception: {kind: exact}\n")
+    res = CliRunner().invoke(app, ["config", "show", str(cfg), "--set", f"perception.max_held={value}"])
+    assert res.exit_code == 2, res.output
+    errors = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "perception.max_held" in errors[0] and message in errors[0], res.output
+    assert "Traceback" not in res.output
