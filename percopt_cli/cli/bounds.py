@@ -9,7 +9,7 @@ import numpy as np
 import typer
 
 from percopt_cli.cli import bounds_view as view
-from percopt_cli.cli.bounds_inputs import eps_spec, region_of
+from percopt_cli.cli.bounds_inputs import covering_check, eps_spec, region_of
 from percopt_cli.cli.common import (
     ConfigArg,
     SeedOpt,
@@ -267,13 +267,20 @@ def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | No
         files = _write_outputs(Path(out), report, np.arange(k_seq + 1) * loop.tau, None, None, loop, cfg, None, extra)
     region = region_of(cfg, loop, inp, derive, eps).lines()
     verdict = apriori_for(cfg, loop, inp, report, variant=name, eps=eps)
+    covering = None
+    if eps.kind == "covering" and verdict.tube is not None and verdict.tube.ok:
+        from dataclasses import replace
+
+        covering = covering_check(cfg, model, verdict.tube, eps)
+        if not covering.verified:
+            verdict = replace(verdict, certified=False, reasons=verdict.reasons + (covering.line(),))
     if verdict.tube is not None:
         scheduled["held-aware"] = verdict.tube.bound
     if as_json:
         d = report.to_dict()
         d.update(eps=eps.to_dict(K), guarantee=eps.guarantee(K), region=region,
                  scheduled={n: [float(x) for x in b] for n, b in scheduled.items()},
-                 a_priori=verdict.to_dict(loop.tau),
+                 a_priori=verdict.to_dict(loop.tau), covering=None if covering is None else covering.to_dict(),
                  verdict="certified a priori" if verdict.certified else "not certified a priori")
         if files:
             d["files"] = [str(f) for f in files]
@@ -281,7 +288,7 @@ def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | No
     else:
         view.print_report(report, eps.guarantee(K), scheduled)
         view.print_region(region, "region the constants are valid on (percopt bounds --log checks a run):")
-        view.print_apriori(verdict, loop.tau)
+        view.print_apriori(verdict, loop.tau, covering)
     if not verdict.certified:
         raise Verdict(*(verdict.reasons or report.verdict_lines()))
 

@@ -21,6 +21,20 @@ def eps_spec(cfg: ExperimentConfig, model: Path | None, from_log: bool, run: Run
         return EpsSpec(float(e.max()) if e.size else 0.0, "a_posteriori", "log: the largest |x_hat_k - r_k| the run saw",
                        n_set=int(e.size))
     given = cfg.bounds.constants.eps
+    if kind == "covering":
+        from percopt_cli.control.bounds.covering import check_covering
+
+        cov = cfg.bounds.eps.covering
+        problems = [] if given is not None else [
+            "bounds.constants.eps: needed with bounds.eps.kind covering (the eps the covering checks)"]
+        try:
+            check_covering(cov.spacing, cov.headings, cov.renderings, cov.confidence, delta, cfg.bounds.delta)
+        except ConfigError as exc:
+            problems += list(exc.problems)
+        if problems:
+            raise ConfigError(*problems)
+        return EpsSpec(float(given), "covering", "config: bounds.constants.eps, checked on a covering of the tube",
+                       delta=delta)
     if given is not None:
         if kind == "conformal" and delta is None:
             raise ConfigError("bounds.eps.delta: needed with bounds.eps.kind conformal and a hand-given "
@@ -53,3 +67,30 @@ def region_of(cfg: ExperimentConfig, loop, inp, derive: bool, eps: EpsSpec | Non
                   eps=eps.value if eps is not None else inp.eps, drift=inp.drift if derived("drift") else None,
                   z0=inp.z0 if derived("z0") else None, drift_points=derived("drift"), box=box,
                   max_held=cfg.perception.max_held, body=body)
+
+
+def covering_check(cfg: ExperimentConfig, model: Path | None, tube, eps: EpsSpec):
+    """``bounds.eps.kind covering``: render the covering of ``tube`` and check ``eps`` per state (a CoveringResult)."""
+    import numpy as np
+
+    from percopt_cli.cli.common import progress_bar
+    from percopt_cli.control.bounds.covering import covering_states, verify_eps
+    from percopt_cli.perception.estimators import resolve_reject_below
+    from percopt_cli.runs.experiment import Experiment
+    from percopt_cli.runs.simulate import perceive
+
+    cov = cfg.bounds.eps.covering
+    exp = Experiment.from_config(cfg, model_dir=model)
+    est, renderer = exp.estimator, exp.renderer
+    reject = resolve_reject_below(cfg.perception.reject_below, est)
+    states = covering_states(tube, cov.spacing, cov.headings)
+
+    def estimate(poses, rng):
+        frames = renderer.render(poses, rng) if getattr(est, "needs_images", False) else None
+        return perceive(est, frames, poses)
+
+    total = states.shape[0] * cov.renderings
+    with progress_bar("covering the tube", total, unit="img") as advance:
+        return verify_eps(estimate, states, eps=eps.value, spacing=cov.spacing, renderings=cov.renderings,
+                          delta=float(eps.delta), confidence=cov.confidence, reject_below=float(reject or 0.0),
+                          rng=np.random.default_rng(cov.seed), batch=cfg.perception.batch_size, progress=advance)

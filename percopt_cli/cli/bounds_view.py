@@ -102,13 +102,15 @@ def print_report(report: BoundReport, eps_line: str, scheduled: dict[str, np.nda
     _say(f"perception bound: {eps_line}")
 
 
-def print_apriori(verdict, tau: float) -> None:
+def print_apriori(verdict, tau: float, covering=None) -> None:
     """The a priori verdict: the tube's margins, the body's clearance and every reason it fails."""
     if verdict.tube is not None:
         t = verdict.tube
         _say(f"a priori tube ({'every hold pattern with at most ' + str(t.max_held) + ' holds in a row' if t.max_held is not None else 'a step at every sample'}): "
              f"bound on |z_k| at most {float(t.bound.max()):.4g}, the body's corners >= {t.body_clearance:.4g} m from "
              "every obstacle" + ("" if t.ok else " (not in the region: see below)"))
+    if covering is not None:
+        _say(f"covering: {covering.line()}")
     for line in verdict.notes:
         _say(f"note: {line}")
     _say("certified a priori" if verdict.certified else "not certified a priori")

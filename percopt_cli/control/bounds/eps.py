@@ -28,7 +28,7 @@ from percopt_cli.core.errors import ModelError
 
 __all__ = ["EPS_KINDS", "EpsSpec", "eps_from_meta"]
 
-EPS_KINDS = ("sup", "conformal")
+EPS_KINDS = ("sup", "conformal", "covering")
 """The kinds a config may ask for (``bounds.eps.kind``); ``a_posteriori`` comes from ``--eps-from-log``."""
 
 
@@ -56,7 +56,7 @@ class EpsSpec:
     @property
     def level(self) -> float | None:
         """``1 - delta`` for a conformal bound, 1 for a supremum, None a posteriori."""
-        if self.kind == "conformal":
+        if self.kind in ("conformal", "covering"):
             return None if self.delta is None else 1.0 - self.delta
         return 1.0 if self.kind == "sup" else None
 
@@ -71,6 +71,12 @@ class EpsSpec:
                                "probability is certified; lower bounds.eps.delta")
             return head + (f"the bound holds for all K = {K} samples with probability >= 1 - K delta = {p:.6g} "
                            "(union bound, images exchangeable with the calibration set)")
+        if self.kind == "covering":
+            p = 1.0 - K * float(self.delta)
+            return (f"eps = {self.value:.4g} m over accepted estimates, checked per state on a covering of the a priori "
+                    f"tube (P(error > eps | state) <= delta = {self.delta:g}, Clopper-Pearson upper limit): the bound "
+                    f"holds for all K = {K} samples with probability >= 1 - K delta = {p:.6g} (union bound over fresh "
+                    "renderings; no exchangeability assumed; the covering's resolution is the stated assumption)")
         if self.kind == "a_posteriori":
             return (f"a posteriori: eps = {self.value:.4g} m is the largest perception error this run saw; the bound "
                     "is checked on this run, not guaranteed for another")

@@ -71,6 +71,16 @@ class TubeCheck:
     failures: tuple[TubeFailure, ...] = ()
     max_held: int | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
+    balls: tuple[tuple[np.ndarray, np.ndarray], ...] = ()  # (centres (K1, 2), radii (K1,)) holding r_k
+
+    def covers(self, points: np.ndarray) -> np.ndarray:
+        """``(N,)`` whether each point lies in one of the true position's balls (at some sample)."""
+        inside = np.zeros(points.shape[0], dtype=bool)
+        for c, r in self.balls:
+            ok = np.isfinite(r)
+            d = np.linalg.norm(points[:, None] - c[None, ok], axis=-1)
+            inside |= np.any(d <= r[None, ok], axis=1)
+        return inside
 
     def lines(self, tau: float) -> list[str]:
         return [f.line(tau) for f in self.failures] + list(self.notes)
@@ -261,4 +271,5 @@ def check_tube(loop: ControlLoop, inp: BoundInputs, sc: Scales, *, variant: str,
     body_clear = float(min(np.min(d_r, initial=math.inf), np.min(d_b, initial=math.inf)))
     radius = np.minimum(R, motion)
     return TubeCheck(ok=not failures and bool(np.all(np.isfinite(bound))), bound=bound, omega=omega, radius=radius,
-                     margins=margins, body_clearance=body_clear, failures=tuple(failures), max_held=max_held)
+                     margins=margins, body_clearance=body_clear, failures=tuple(failures), max_held=max_held,
+                     balls=((p, R), (pm1, motion)))

@@ -28,12 +28,26 @@ class BoundConstants(Section):
     jump: float | None = Field(None, description="Largest jump of grad psi(r; F(r)) (an enclosure's medial axis; default 0).")
 
 
+class CoveringConfig(Section):
+    """kind covering: how eps is checked per state on a covering of the a priori tube (docs/theory.md)."""
+
+    spacing: float = Field(0.02, gt=0, description="Grid spacing of the covering's positions, metres (its radius "
+                                                   "spacing / sqrt 2 must stay below bounds.delta).")
+    headings: int = Field(4, ge=1, description="Headings per position.")
+    renderings: int = Field(3000, ge=1, description="Fresh renderings per state (enough for delta at the confidence).")
+    confidence: float = Field(0.95, gt=0, lt=1, description="Confidence of the Clopper-Pearson upper limits.")
+    seed: int = Field(0, ge=0, description="Seed of the covering's rendering stream.")
+
+
 class EpsBoundConfig(Section):
     """In what sense the perception bound eps holds (docs/theory.md)."""
 
-    kind: Literal["sup", "conformal"] = Field(
+    kind: Literal["sup", "conformal", "covering"] = Field(
         "sup", description="sup: a supremum (by hand, the estimator's, or the largest error over a model's calibration "
-                           "set); conformal: a split-conformal eps_hat at level 1 - delta per sample.")
+                           "set); conformal: a split-conformal eps_hat at level 1 - delta per sample; covering: "
+                           "bounds.constants.eps checked per state on a covering of the a priori tube "
+                           "(P(accepted error > eps | state) <= delta, Clopper-Pearson), valid in closed loop.")
+    covering: CoveringConfig = Field(default_factory=CoveringConfig, description="kind covering: the covering.")
     delta: float | None = Field(None, gt=0, lt=1, description="conformal: the per-sample miscoverage (default: the "
                                                             "model's train.delta); model.json must have eps_hat at it.")
 
