@@ -23,7 +23,14 @@ from percopt_cli.cli.common import (
 )
 from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, resolve_inputs
 from percopt_cli.control.bounds.apriori import apriori_for
-from percopt_cli.control.bounds.certificate import Certificate, certificate_json, certify_run, dense_errors
+from percopt_cli.control.bounds.certificate import (
+    Certificate,
+    certificate_json,
+    certify_run,
+    contradictions,
+    dense_errors,
+    verdict_lines,
+)
 from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
 from percopt_cli.control.bounds.region import RunArrays
 from percopt_cli.core.config import ExperimentConfig, config_to_dict, flat_fields, load_config
@@ -158,29 +165,6 @@ def _yaml(cfg: ExperimentConfig) -> str:
     return config_to_yaml(cfg)
 
 
-def contradictions(cert: Certificate) -> list[str]:
-    """Samples above a bound whose premises the run met: none should exist (one line each bound)."""
-    premise = {"corrected": cert.certified_apriori, "tight": cert.certified_apriori,
-               "scheduled": cert.certified_apriori, "run_corrected": cert.certified_run,
-               "run_tight": cert.certified_run, "a_posteriori": not cert.hard_violations}
-    out = []
-    for name, c in cert.comparisons.items():
-        if premise.get(name) and c.violations:
-            e, k, z, b = c.violations[0]
-            out.append(f"the run exceeds the {name} bound, whose assumptions it met, at episode {e}, sample {k}: "
-                       f"|z| = {z:.4g} > {b:.4g} ({len(c.violations)} samples); please report this")
-    return out
-
-
-def _verdict_lines(cert: Certificate) -> list[str]:
-    lines = [f"{cert.deciding}: {v.reason}" for n, v in cert.apriori.variants.items()
-             if n == cert.deciding and not v.certified]
-    apriori = list(cert.verdict.reasons) if cert.verdict is not None else []
-    if cert.certified_run and not cert.certified_apriori:
-        apriori.append("certified for this run only (not a priori)")
-    return lines + apriori + [v.line() for v in cert.violations] + contradictions(cert)
-
-
 def _check_options(derive: bool, design: bool, log: Path | None, eps_from_log: bool, model: Path | None,
                    ranges: dict[str, str | None]) -> dict[str, tuple[float, float]]:
     """Every option problem before any work starts (ArgumentError: exit 2, nothing written)."""
@@ -275,7 +259,7 @@ def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | No
         if not covering.verified:
             verdict = replace(verdict, certified=False, reasons=verdict.reasons + (covering.line(),))
     if verdict.tube is not None:
-        scheduled["held-aware"] = verdict.tube.bound
+        scheduled["held_aware"] = verdict.tube.bound
     if as_json:
         d = report.to_dict()
         d.update(eps=eps.to_dict(K), guarantee=eps.guarantee(K), region=region,
@@ -306,5 +290,5 @@ def _main_log(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, mod
     else:
         view.print_certificate(cert, log)
     if not cert.certified_apriori or contradictions(cert):
-        raise Verdict(*_verdict_lines(cert))
+        raise Verdict(*verdict_lines(cert))
 

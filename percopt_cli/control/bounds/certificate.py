@@ -44,7 +44,8 @@ from percopt_cli.control.bounds.report import BoundReport, LogComparison, compar
 from percopt_cli.control.bounds.theorem import BoundInputs
 from percopt_cli.control.loop import ControlLoop, into_free_space
 
-__all__ = ["Certificate", "certificate_json", "certify_run", "dense_errors", "tightness"]
+__all__ = ["Certificate", "certificate_json", "certify_run", "contradictions", "dense_errors", "tightness",
+           "verdict_lines"]
 
 
 @dataclass(frozen=True)
@@ -225,6 +226,8 @@ def certify_run(loop: ControlLoop, inp: BoundInputs, run: RunArrays, *, variant:
     scheduled = {}
     if drift_seq is not None and _certifies(apriori, "tight", inp):
         scheduled["scheduled"] = scheduled_bound(inp, "tight", drift_seq)
+    if verdict is not None and verdict.tube is not None and verdict.tube.bound.shape[0] >= K1:
+        scheduled["held_aware"] = verdict.tube.bound[:K1]  # the tube's bound: every hold pattern max_held allows
     posterior = _posterior(inp, run, rc, sc, skipped)
     deciding = "corrected" if variant == "all" else variant
     cert = Certificate(apriori=apriori, region=region, violations=viol, run_report=run_report,
@@ -284,3 +287,31 @@ def certificate_json(cert: Certificate) -> dict[str, Any]:
         "scheduled": {n: [float(x) for x in b] for n, b in cert.scheduled.items()},
         "eps": cert.eps.to_dict(cert.K), "guarantee": cert.eps.guarantee(cert.K),
     }
+
+
+def contradictions(cert: Certificate) -> list[str]:
+    """Samples above a bound whose premises the run met: none should exist (one line each bound)."""
+    premise = {"corrected": cert.certified_apriori, "tight": cert.certified_apriori,
+               "scheduled": cert.certified_apriori, "held_aware": cert.certified_apriori, "run_corrected": cert.certified_run,
+               "run_tight": cert.certified_run, "a_posteriori": not cert.hard_violations}
+    out = []
+    for name, c in cert.comparisons.items():
+        if premise.get(name) and c.violations:
+            e, k, z, b = c.violations[0]
+            out.append(f"the run exceeds the {name} bound, whose assumptions it met, at episode {e}, sample {k}: "
+                       f"|z| = {z:.4g} > {b:.4g} ({len(c.violations)} samples); please report this")
+        dense = cert.dense.get(name)
+        if premise.get(name) and dense and dense["above"]:
+            out.append(f"the dense path exceeds the {name} bound between samples, whose assumptions the run met, at "
+                       f"{dense['above']} points (max ratio {dense['max_ratio']:.4g}); please report this")
+    return out
+
+
+def verdict_lines(cert: Certificate) -> list[str]:
+    """Why the run is not certified a priori, one line each (the exit-1 lines of ``bounds --log``)."""
+    lines = [f"{cert.deciding}: {v.reason}" for n, v in cert.apriori.variants.items()
+             if n == cert.deciding and not v.certified]
+    apriori = list(cert.verdict.reasons) if cert.verdict is not None else []
+    if cert.certified_run and not cert.certified_apriori:
+        apriori.append("certified for this run only (not a priori)")
+    return lines + apriori + [v.line() for v in cert.violations] + contradictions(cert)
