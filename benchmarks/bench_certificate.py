@@ -37,7 +37,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from percopt_cli.cli.bounds_inputs import eps_spec, region_of  # noqa: E402
-from percopt_cli.control.bounds import EpsSpec, RunArrays, resolve_inputs  # noqa: E402
+from percopt_cli.control.bounds import EpsSpec, RunArrays, compute_report, resolve_inputs  # noqa: E402
+from percopt_cli.control.bounds.apriori import apriori_for  # noqa: E402
 from percopt_cli.control.bounds.certificate import certify_run  # noqa: E402
 from percopt_cli.control.bounds.derive import loop_scales  # noqa: E402
 from percopt_cli.core.config import load_config  # noqa: E402
@@ -47,13 +48,13 @@ from percopt_cli.runs.experiment import Experiment  # noqa: E402
 from percopt_cli.runs.simulate import DENSE_EPISODES, simulate  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-BOUNDS = ("printed", "corrected", "tight", "scheduled", "run_corrected", "run_tight", "a_posteriori")
+BOUNDS = ("printed", "corrected", "tight", "scheduled", "held_aware", "run_corrected", "run_tight", "a_posteriori")
 
 
 
 def arrays(tr) -> RunArrays:
     return RunArrays(t=tr.t, r=tr.r, x_hat=tr.x_hat, u=tr.u, u_star=tr.u_star, z_norm=tr.z_norm, waypoint=tr.waypoint,
-                     alive=tr.alive, fault=tr.fault | (tr.held if tr.held is not None else False),
+                     alive=tr.alive, fault=tr.fault,
                      optimum_ok=tr.optimum_ok, lam=tr.lambda_k, dense_t=tr.dense_t, dense_x=tr.dense_x)
 
 
@@ -73,6 +74,10 @@ class Tally:
         self.certified_apriori = True
         self.z_curves: list[np.ndarray] = []
         self.bounds_seq: dict[str, np.ndarray] = {}
+        self.left_tube = 0  # episodes with a sample outside the a priori tube
+        self.eps_exceeded = 0  # episodes with an accepted estimate farther than eps
+        self.max_run_held = 0
+        self.verdict = None
 
     def add(self, cert, run: RunArrays) -> None:
         self.episodes += run.z_norm.shape[0]
@@ -100,7 +105,25 @@ class Tally:
                 self.bounds_seq.setdefault(b, seqs[b])
         for v in cert.violations:
             self.violated[v.assumption] = self.violated.get(v.assumption, 0) + 1
-        self.certified_apriori &= cert.apriori.variants[cert.deciding].certified
+        self.certified_apriori &= cert.certified_apriori
+        self.verdict = cert.verdict
+        if cert.verdict is not None and cert.verdict.tube is not None:
+            tube = cert.verdict.tube
+            out = np.zeros(run.r.shape[:2], dtype=bool)
+            for c, rad in tube.balls:
+                d = np.linalg.norm(run.r - c[None, : run.r.shape[1]], axis=-1)
+                out |= d > rad[None, : run.r.shape[1]] * (1 + 1e-9)
+            self.left_tube += int(np.any(out & run.live, axis=1).sum())
+
+    def add_holds(self, tr, eps: float) -> None:
+        from percopt_cli.control.bounds.region import longest_runs
+
+        held = tr.held if tr.held is not None else np.zeros(tr.z_norm.shape, dtype=bool)
+        pred = tr.predicted if tr.predicted is not None else np.zeros_like(held)
+        accepted = tr.alive & ~held & ~pred
+        err = np.linalg.norm(tr.x_hat - tr.r, axis=-1)
+        self.eps_exceeded += int(np.any(accepted & (err > eps), axis=1).sum())
+        self.max_run_held = max(self.max_run_held, int(longest_runs(held & tr.alive).max()))
 
 
 def run_loop(cfg, model: Path | None, label: str, episodes: int, noise: float | None) -> tuple[Tally, dict]:
@@ -123,11 +146,18 @@ def run_loop(cfg, model: Path | None, label: str, episodes: int, noise: float | 
         eps = eps or EpsSpec(inp.eps, "sup", inp.sources.get("eps", ""), what="estimator")
         region = region_of(c, exp.loop, inp, True, eps)
         run = arrays(tr)
+        verdict = apriori_for(c, exp.loop, inp, compute_report(inp, variant="all", k=0), variant="all", eps=eps)
         cert = certify_run(exp.loop, inp, run, variant="all", region=region, eps=eps,
-                           sc=loop_scales(exp.loop, c.bounds.delta), x_star=tr.x_star)
+                           sc=loop_scales(exp.loop, c.bounds.delta), x_star=tr.x_star, verdict=verdict)
         tally.add(cert, run)
+        tally.add_holds(tr, eps.value)
+        tube = verdict.tube
         info = {"eps": eps.to_dict(run.z_norm.shape[1]), "tight_radius": cert.apriori.variants["tight"].asymptotic,
-                "corrected_radius": cert.apriori.variants["corrected"].asymptotic}
+                "corrected_radius": cert.apriori.variants["corrected"].asymptotic,
+                "verdict": verdict.to_dict(exp.loop.tau) | {"tube": None},
+                "held_aware_radius": None if tube is None else float(np.max(tube.bound[tube.bound.shape[0] // 2:])),
+                "body_clearance": None if tube is None else tube.body_clearance, "K": int(run.z_norm.shape[1]),
+                "delta": eps.delta}
         done += n
         b += 1
         print(f"  {label}: {done}/{episodes} episodes", file=sys.stderr, flush=True)
@@ -139,6 +169,17 @@ def report(label: str, t: Tally, info: dict) -> dict:
           f"largest perception error {t.e_max:.4g} m; eps {info['eps']['value']:.4g} m ({info['eps']['kind']})")
     print(f"  guarantee: {info['eps']['guarantee']}")
     print(f"  episodes that left the derivation's region: {t.violated or 'none'}")
+    v = info.get("verdict") or {}
+    print(f"  a priori: {'certified a priori' if v.get('certified_a_priori') else 'not certified a priori'}; "
+          f"episodes outside the a priori tube: {t.left_tube}; longest run of holds: {t.max_run_held}")
+    for r in (v.get("reasons") or [])[:4]:
+        print(f"    {r}")
+    if info.get("delta"):
+        allowed = t.episodes * info["K"] * info["delta"]
+        print(f"  episodes with an accepted error above eps: {t.eps_exceeded} (the stated probability allows about "
+              f"{allowed:.1f}: E K delta = {t.episodes} x {info['K']} x {info['delta']:g})")
+    else:
+        print(f"  episodes with an accepted error above eps: {t.eps_exceeded} (eps is a supremum: 0 allowed)")
     print(f"  {'bound':15s} {'samples above':>15s} {'dense above':>17s} {'max |z|/bound':>14s} {'bound end':>10s} "
           f"{'max bound / max |z| (last half)':>32s}")
     out = {}
@@ -153,7 +194,8 @@ def report(label: str, t: Tally, info: dict) -> dict:
         out[b] = {"samples": s, "above": a, "fraction_above": a / s, "dense_points": dp, "dense_above": da,
                   "max_ratio": t.ratio[b], "bound_end": end, "bound_last_half_over_z_last_half": tight}
     return {"episodes": t.episodes, "z_max": t.z_max, "z_max_last_half": t.z_last_half, "e_max": t.e_max,
-            "violated_assumptions": t.violated, "bounds": out, **info}
+            "violated_assumptions": t.violated, "bounds": out, "left_tube": t.left_tube,
+            "eps_exceeded_episodes": t.eps_exceeded, "max_run_held": t.max_run_held, **info}
 
 
 def design_timing(config: Path, model: Path | None, noise_sets: list[str]) -> dict:
@@ -227,8 +269,13 @@ def main() -> None:
     out = {"config": str(args.config), "model": str(args.model) if args.model else None, "noise": args.noise,
            "sets": sets, "cpu": cpu_model(), "simulate_and_check_s": sim_s,
            "perception": report("perception loop", perc, perc_info), "oracle": report("oracle twin", orac, orac_info)}
+    hr = perc_info.get("held_aware_radius")
+    ratio = hr / out["perception"]["z_max_last_half"] if hr and out["perception"]["z_max_last_half"] else None
     print(f"\ntight a priori radius {perc_info['tight_radius']:.4g} (corrected {perc_info['corrected_radius']:.4g}); "
-          f"simulate and check: {sim_s:.1f} s")
+          f"held-aware (scheduled) bound over the last half {hr if hr is not None else float('nan'):.4g} = "
+          f"{ratio if ratio is not None else float('nan'):.3g}x the largest |z_k| there; body clearance "
+          f"{perc_info.get('body_clearance')}; simulate and check: {sim_s:.1f} s")
+    out["held_aware_over_z"] = ratio
     if not args.no_design:
         out["design"] = design_timing(args.config, args.model, [x for s in sets for x in ("--set", s)])
     if args.figure is not None:
