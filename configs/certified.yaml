@@ -18,8 +18,10 @@
 # * simulation.tau 0.05 -> 1 s (kappa tau = 4: c_w = 0.038), horizon 70 (34 waypoints x 2 s + 2 s),
 #   substeps 20 (RK4 step 0.05 s as before); controller.eta 0.05 -> 0.95.
 # * perception: the network (--model MODEL_DIR) with the confidence gate on (reject_below auto,
-#   the motion gate 4 cm) and perception.max_held 2: at most 2 holds in a row, then a step from
-#   the prediction h(u_k-1); the a priori bound covers every such pattern.
+#   the motion gate 4 cm) and perception.max_held 0: a rejected estimate is replaced at once by the
+#   prediction h(u_k-1) (no hold). Measured with `percopt bounds --derive`: with H = 0 the tube
+#   certifies eps up to 2.19 cm, as without the gate; with H = 1, 2, 3 it certifies nothing even
+#   with exact estimates (a hold at a waypoint switch leaves u behind by a whole jump).
 # * bounds: eps over accepted estimates; bounds.delta = 0.03 m.
 #
 # `percopt bounds configs/certified.yaml --derive --set perception.kind=noisy --set
@@ -178,7 +180,7 @@ simulation:
   start_spread: [0.02, 0.2]
   log_images: true
   log_episodes: 4
-perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: auto, gate: 0.04, max_held: 2}
+perception: {kind: network, noise: 0.0, noise_kind: bounded, batch_size: 1024, reject_below: auto, gate: 0.04, max_held: 0}
 bounds:
   variant: all
   constants: {d1: null, d2: null, d3: null, mu: null, l_u: null, l_x: null, l_hu: null, sigma_w: null, drift: null,
