@@ -311,7 +311,7 @@ def verdict_lines(cert: Certificate) -> list[str]:
     """Why the run is not certified a priori, one line each (the exit-1 lines of ``bounds --log``)."""
     lines = [f"{cert.deciding}: {v.reason}" for n, v in cert.apriori.variants.items()
              if n == cert.deciding and not v.certified]
-    apriori = list(cert.verdict.reasons) if cert.verdict is not None else []
+    apriori = [r for r in (cert.verdict.reasons if cert.verdict is not None else ()) if r not in lines]
     if cert.certified_run and not cert.certified_apriori:
         apriori.append("certified for this run only (not a priori)")
     return lines + apriori + [v.line() for v in cert.violations] + contradictions(cert)
