@@ -23,6 +23,55 @@ FIELDS = {"tau": "simulation.tau", "eta": "controller.eta", "kappa": "plant.kapp
           "safety": "cost.safety"}
 CHECK_EPISODES = 8
 CHECK_CANDIDATES = 5
+TUBE_CANDIDATES = 8  # best (tau, eta) points whose schedules are tried against the a priori tube
+DENSIFY = (1, 2, 3)  # waypoint subdivisions tried (closer waypoints: a smaller tube after each switch)
+PERIOD_FACTORS = (1.0, 2.0)  # schedule period per subdivided leg, times period / densify
+
+
+def schedules(cfg: ExperimentConfig) -> list[dict[str, Any]]:
+    """The schedule variants the design tries: waypoints subdivided ``d`` times, period ``f period / d``.
+
+    Only for a time schedule (another kind switches when the run says). The horizon keeps every
+    waypoint's share and one more period at the end.
+    """
+    sch = cfg.controller.schedule
+    if sch.kind != "time":
+        return [{}]
+    wp = np.asarray(cfg.scene.waypoints, dtype=np.float64)
+    out = []
+    for d in DENSIFY:
+        pts = [wp[0]] + [a + (b - a) * j / d for a, b in zip(wp[:-1], wp[1:]) for j in range(1, d + 1)]
+        for f in PERIOD_FACTORS:
+            period = float(sch.period) * f / d
+            horizon = int(math.ceil((len(pts) + 1) * period / cfg.simulation.tau - 1e-9))
+            out.append({"densify": d, "period": period, "waypoints": [[float(x), float(y)] for x, y in pts],
+                        "horizon_s": horizon * cfg.simulation.tau})
+    return out
+
+
+def with_schedule(cfg: ExperimentConfig, sched: dict[str, Any], tau: float) -> ExperimentConfig:
+    """``cfg`` with a schedule variant of :func:`schedules` (its horizon in samples of ``tau``)."""
+    if not sched:
+        return cfg
+    data = config_to_dict(cfg)
+    data["scene"]["waypoints"] = sched["waypoints"]
+    data["controller"]["schedule"]["period"] = sched["period"]
+    data["simulation"]["horizon"] = int(math.ceil(sched["horizon_s"] / tau - 1e-9))
+    data["bounds"]["k"] = data["simulation"]["horizon"]
+    return ExperimentConfig.model_validate(data)
+
+
+def tube_pass(cfg: ExperimentConfig, model: Path | None) -> tuple[bool, float | None, list[str]]:
+    """The a priori verdict of ``cfg`` (the tube included): ``(certified, held-aware bound, reasons)``."""
+    from percopt_cli.cli.bounds_inputs import eps_spec
+    from percopt_cli.control.bounds import compute_report
+    from percopt_cli.control.bounds.apriori import apriori_for
+
+    loop = ControlLoop.from_config(cfg)
+    eps = eps_spec(cfg, model, False, None)
+    inp = resolve_inputs(loop, cfg.bounds, cfg.perception, derive=True, eps=eps)
+    v = apriori_for(cfg, loop, inp, compute_report(inp, variant="tight", k=0), variant="tight", eps=eps)
+    return v.certified, None if v.tube is None else float(np.max(v.tube.bound)), list(v.reasons)
 
 
 def overlay(cfg: ExperimentConfig, params: dict[str, float]) -> dict[str, Any]:
@@ -94,18 +143,36 @@ def run_design(cfg: ExperimentConfig, variant: str, ranges: dict[str, tuple[floa
     with progress_bar("design", outer * TAU_POINTS, unit="points", enabled=not as_json) as advance:
         res = search(lambda o: _derive_at(cfg, o, eps), name, ranges, defaults, progress=advance)
     search_s = time.perf_counter() - t0
-    checks = []
+    checks, tubes = [], []
     best = None
-    for point in res.ranked[:CHECK_CANDIDATES]:
+    for point in res.ranked[:TUBE_CANDIDATES]:  # the a priori tube, over the schedule variants
         over = overlay(cfg, point.params)
-        problems, info = check_point(apply(cfg, over), model, CHECK_EPISODES)
-        checks.append({"params": point.params, "radius": point.radius, "violations": problems, **info})
-        if not problems:
-            best = (point, over)
+        for sched in schedules(cfg):
+            c = with_schedule(apply(cfg, over), sched, point.params["tau"])
+            ok, tube_bound, reasons = tube_pass(c, model)
+            tubes.append({"params": point.params, "densify": sched.get("densify"), "period": sched.get("period"),
+                          "certified_a_priori": ok, "tube_bound": tube_bound, "reason": reasons[0] if reasons else ""})
+            if not ok:
+                continue
+            problems, info = check_point(c, model, CHECK_EPISODES)
+            checks.append({"params": point.params, "radius": point.radius, "densify": sched.get("densify"),
+                           "period": sched.get("period"), "violations": problems, **info})
+            if not problems:
+                if sched:
+                    sch = {**config_to_dict(cfg)["controller"]["schedule"], "period": sched["period"]}
+                    over = {**over, "scene": {**over.get("scene", {}), "waypoints": sched["waypoints"]},
+                            "controller": {**over.get("controller", {}), "schedule": sch},
+                            "simulation": {**over["simulation"], "horizon": c.simulation.horizon},
+                            "bounds": {**over.get("bounds", {}), "k": c.simulation.horizon}}
+                best = (point, over)
+                break
+            if len(checks) >= CHECK_CANDIDATES:
+                break
+        if best is not None or len(checks) >= CHECK_CANDIDATES:
             break
     wall = time.perf_counter() - t0
     summary = {"variant": name, "evaluated": res.evaluated, "outer_points": res.outer, "certified_points": len(res.ranked),
-               "search_s": search_s, "wall_s": wall, "checks": checks,
+               "search_s": search_s, "wall_s": wall, "checks": checks, "tube_checks": tubes,
                "best": None if best is None else {"params": best[0].params, "radius": best[0].radius,
                                                   "overlay": best[1]}}
     files = _write(out, cfg, best, summary) if out is not None and best is not None else []
@@ -113,6 +180,8 @@ def run_design(cfg: ExperimentConfig, variant: str, ranges: dict[str, tuple[floa
     _print(summary, as_json)
     if best is None:
         why = ("no point of the search is certified" if not res.ranked else
+               f"no schedule of the {TUBE_CANDIDATES} best points keeps the a priori tube in the region "
+               f"({tubes[0]['reason'] if tubes else ''})" if not checks else
                f"the {len(checks)} best certified points each left the derivation's region on a {CHECK_EPISODES}-episode run")
         raise Verdict(f"--design: {why}; widen the ranges or change the scene (docs/theory.md)")
 
