@@ -4,6 +4,8 @@
 #
 #   scripts/paper.sh [OUT=paper-out] [N=94500] [BUDGET=5m] [--set KEY=VALUE ...]
 #
+# BUDGET caps training's wall clock; pass "" to let train.steps alone decide.
+#
 # Extra --set overrides go to every step (the tests use them to shorten the run).
 set -euo pipefail
 OUT=${1:-paper-out}
@@ -21,8 +23,11 @@ rm -rf "$OUT"
 mkdir -p "$OUT/work"
 echo "== 1/4 gen-data: $N images of the paper's scene"
 $P gen-data "$CFG" --out "$OUT/work/data" --n "$N" "${T[@]}" "${SETS[@]}"
-echo "== 2/4 train: the cell classifier (model.preset: paper), budget $BUDGET"
-$P train "$CFG" --data "$OUT/work/data" --out "$OUT/work/model" --budget "$BUDGET" --quiet "${T[@]}" "${SETS[@]}"
+# BUDGET is a wall-clock cap for train (an empty BUDGET: train.steps alone decides when it stops).
+B=()
+[ -n "$BUDGET" ] && B=(--budget "$BUDGET")
+echo "== 2/4 train: the cell classifier (model.preset: paper), budget ${BUDGET:-none (train.steps)}"
+$P train "$CFG" --data "$OUT/work/data" --out "$OUT/work/model" "${B[@]}" --quiet "${T[@]}" "${SETS[@]}"
 echo "== 3/4 simulate: the network in the loop and the perfect-state twin"
 rc=0
 $P simulate "$CFG" --model "$OUT/work/model" --out "$OUT/work/run" "${T[@]}" "${SETS[@]}" || rc=$?
@@ -47,7 +52,7 @@ echo "  fig2-trajectories.png   Fig. 2: the path with perception (blue) and with
 echo "  fig3-tracking-error.png Fig. 3: |r(t) - r*(t)| of both loops, waypoint switches dotted"
 echo "  theorem1.txt / .json    the Theorem 1 table (printed, corrected, tight), checked against the run"
 echo "  theorem1-bound.png      the bound over the run's |z_k|"
-echo "  summary.json            faults, clearances, errors of both loops"
+echo "  summary.json            faults, holds (at most perception.max_held in a row), clearances, errors of both loops"
 echo "  work/                   the dataset, the model (train.mcap) and the run (run.mcap: open it in Foxglove)"
 [ "$rc" -eq 1 ] && echo "(simulate exit 1: an episode did not end ok; see summary.json)"
 [ "$brc" -eq 1 ] && echo "(bounds exit 1: the theorem certifies nothing for these constants; see docs/theory.md)"
