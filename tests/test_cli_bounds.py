@@ -158,3 +158,21 @@ def test_end_to_end_with_a_simulated_lti_run(tmp_path):
     assert d["constants"]["drift"]["source"].startswith("derived")
     assert d["run"]["constants"]["drift"]["source"].startswith("log")
     assert (tmp_path / "run" / "bounds.png").exists() and (tmp_path / "run" / "bounds.mcap").exists()
+
+
+def test_a_given_l_x_that_contradicts_the_derived_region_is_bad_input(tmp_path):
+    from pathlib import Path
+
+    cfg = Path(__file__).resolve().parents[1] / "configs" / "certified.yaml"
+    out = tmp_path / "o"
+    res = run(cfg, "--derive", "--out", out, "--set", "perception.kind=noisy", "--set", "perception.noise=0.02",
+              "--set", "bounds.constants.l_x=1.005")
+    assert res.exit_code == 2, res.output
+    errors = [ln for ln in res.output.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "bounds.constants.l_x = 1.005" in errors[0], res.output
+    assert "l_F" in errors[0] and "bounds.delta = 0.03" in errors[0] and "1.01667" in errors[0]
+    assert not out.exists() and "Traceback" not in res.output
+    # A given l_x at or above the region's value is consistent (and keeps the region's checks).
+    res = run(cfg, "--derive", "--set", "perception.kind=noisy", "--set", "perception.noise=0.02",
+              "--set", "bounds.constants.l_x=1.02")
+    assert res.exit_code == 0, res.output

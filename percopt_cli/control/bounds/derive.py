@@ -437,6 +437,7 @@ def resolve_inputs(loop: ControlLoop, bounds, perception, derive: bool = False, 
             values["z0"], sources["z0"] = z0, "log: max over episodes of |z_0|"
     missing = [k for k, v in values.items() if v is None]
     if derive and missing:
+        _region_contradictions(loop, bounds.delta, perception, values, missing)
         dv, ds, kappa, sc = derive_constants(loop, delta=bounds.delta, perception=perception, eps=eps, log=log,
                                              given_eps=values["eps"], names=missing)
         values.update(dv)
@@ -448,6 +449,41 @@ def resolve_inputs(loop: ControlLoop, bounds, perception, derive: bool = False, 
         values["eps"], sources["eps"] = eps.value, eps.source
     return BoundInputs.from_mapping(values, tau=loop.tau, eta=loop.eta, sources=sources, unicycle_kappa=kappa,
                                     h_shift=h_shift)
+
+
+REGION_LOWER = ("l_x", "l_F", "l_self", "jump")
+"""Constants that only grow as the slacks shrink: a given value below the derived one holds on a smaller region."""
+
+
+def _region_contradictions(loop: ControlLoop, delta: float, perception, values: Mapping[str, float | None],
+                           missing: Sequence[str]) -> None:
+    """ConfigError where a given region constant is valid only on a region narrower than ``bounds.delta``.
+
+    The derived constants (``missing``) hold on ``{every slack >= delta}``; a hand-given ``l_x``
+    (``l_F``, ``l_self``, ``jump``) below the derived value there holds only where the slacks are
+    larger, so the two sets of constants describe different regions: both are named.
+    """
+    given = [k for k in REGION_LOWER if values.get(k) is not None]
+    on_region = [k for k in missing if k in REGION_LOWER + ("drift", "z0")]
+    if not given or not on_region:
+        return
+    try:
+        dv, _, _, _ = derive_constants(loop, delta=delta, perception=perception, names=given)
+    except ConfigError:
+        return
+    sc = scales(loop, delta)
+    problems = []
+    for k in given:
+        v, d = float(values[k]), float(dv[k])
+        if v < d * (1 - 1e-12):
+            where = ""
+            if k == "l_x" and sc.lam0 > 0 and v > 1:
+                where = f" (it holds where every slack is >= {math.sqrt(sc.lam0 * sc.n_con / (v - 1)):.4g} m)"
+            problems.append(f"bounds.constants.{k} = {v:g} contradicts the region of the derived "
+                            f"{', '.join(on_region)}: on bounds.delta = {delta:g} m the derivation gives {k} = {d:.6g}"
+                            f"{where}; give {k} >= {d:.6g} or a larger bounds.delta")
+    if problems:
+        raise ConfigError(*problems)
 
 
 def missing_log_fields(path, what: str) -> DataError:
