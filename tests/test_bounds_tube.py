@@ -199,3 +199,37 @@ def test_a_gate_without_max_held_is_refused_a_priori():
     rep = compute_report(inp, variant="tight", k=0)
     v = apriori_for(cfg, loop, inp, rep, variant="tight", eps=EpsSpec(0.02, "sup", "config"))
     assert not v.certified and any("perception.max_held: unset" in r for r in v.reasons)
+
+
+def test_log_checks_the_longest_run_of_holds_and_the_eps_over_accepted_estimates():
+    """A run with 2 holds in a row is refused against max_held 1 (naming the sample) and passes max_held 2."""
+    from test_gate import _stuck
+
+    from percopt_cli.control.bounds import Region, RunArrays
+    from percopt_cli.control.bounds.certificate import certify_run
+
+    exp = _stuck(["perception.max_held=2"])
+    from percopt_cli.runs.simulate import simulate
+
+    tr = simulate(exp, episodes=2, keep_dense=False)
+    run = RunArrays(t=tr.t, r=tr.r, x_hat=tr.x_hat, u=tr.u, u_star=tr.u_star, z_norm=tr.z_norm, waypoint=tr.waypoint,
+                    alive=tr.alive, fault=tr.fault, optimum_ok=tr.optimum_ok, lam=tr.lambda_k)
+    cfg = exp.config
+    inp = resolve_inputs(exp.loop, cfg.bounds, cfg.perception, derive=True,
+                         eps=EpsSpec(0.0, "sup", "exact", what="estimator"))
+    sc = loop_scales(exp.loop, cfg.bounds.delta)
+
+    def viol(H):
+        region = Region(delta=cfg.bounds.delta, eps=1e-9, drift=None, z0=None, drift_points=False, box=None,
+                        max_held=H)
+        cert = certify_run(exp.loop, inp, run, variant="tight", region=region, eps=EpsSpec(0.0, "sup", "x"), sc=sc,
+                           x_star=tr.x_star)
+        return {v.assumption: v for v in cert.violations}
+
+    v1 = viol(1)
+    assert "holds in a row" in v1 and v1["holds in a row"].episode == 1 and v1["holds in a row"].k == 6
+    assert "2 holds in a row" in v1["holds in a row"].line()
+    v2 = viol(2)
+    assert "holds in a row" not in v2 and "gradient step" not in v2  # holds and predictions are recognised
+    # The stuck estimates (inside the island, far beyond eps) are never accepted: no perception-bound violation.
+    assert "perception bound" not in v2

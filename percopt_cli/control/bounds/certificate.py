@@ -110,6 +110,17 @@ def _with_predictions(loop: ControlLoop, run: RunArrays, predicted: np.ndarray, 
     return replace(run, x_hat=x_hat)
 
 
+def _body_at_samples(loop: ControlLoop, run: RunArrays, geom, region: Region) -> list[Violation]:
+    """The body's clearance (its corners) at every sample of every episode, from ``r_k``'s own slack."""
+    if region.body is None or geom.self_r.shape[-1] == 0:
+        return []
+    body = np.min(geom.self_r, axis=-1) + loop.margin - region.body
+    out: list[Violation] = []
+    _check(out, "body clearance at the samples", "the vehicle's body (its corners) clear of every obstacle at every "
+           "sample", body, run.live & (body < 0), largest=False, fmt="a corner {:.4g} m from an obstacle")
+    return out
+
+
 def _dense_region(loop: ControlLoop, run: RunArrays, region: Region) -> list[Violation]:
     """The dense path between samples: the body's clearance (its corners) from every obstacle."""
     if run.dense_x is None or run.dense_t is None or run.dense_x.shape[0] == 0 or loop.scene.n_obstacles == 0:
@@ -215,8 +226,8 @@ def certify_run(loop: ControlLoop, inp: BoundInputs, run: RunArrays, *, variant:
         viol = violations(run, geom, region, skipped)
     else:
         skipped = held
-        viol = violations(run, geom, region, other, held=held)
-    viol = tuple(viol + _dense_region(loop, run, region))
+        viol = violations(run, geom, region, other, held=held, predicted=predicted)
+    viol = tuple(viol + _body_at_samples(loop, run, geom, region) + _dense_region(loop, run, region))
     rc = run_constants(run, geom, loop.margin, bool(loop.cost.psi.barrier))
     sup = rc.sup(run.valid)
     run_inp = _run_inputs(inp, run, sup, sc)

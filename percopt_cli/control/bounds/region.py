@@ -279,7 +279,7 @@ def _vec(v: np.ndarray) -> str:
 
 
 def violations(run: RunArrays, geom: RunGeometry, region: Region, skipped: np.ndarray,
-               held: np.ndarray | None = None) -> list[Violation]:
+               held: np.ndarray | None = None, predicted: np.ndarray | None = None) -> list[Violation]:
     """Every assumption of ``region`` the run broke, one :class:`Violation` each (empty: the region contains the run).
 
     ``skipped``: samples whose ``u_k`` is no step the region allows; ``held``: the holds (with
@@ -314,7 +314,7 @@ def violations(run: RunArrays, geom: RunGeometry, region: Region, skipped: np.nd
         runs = longest_runs(held & run.live).astype(float)
         _check(out, "holds in a row", f"at most perception.max_held = {region.max_held} holds in a row", runs,
                run.live & (runs > region.max_held), largest=True, fmt="{:.0f} holds in a row")
-        accepted = accepted & ~held
+        accepted = accepted & ~held & (~predicted if predicted is not None else True)
     no_opt = valid & ~run.optimum_ok
     _check(out, "optimum", "the optimum u*_k of every sample's problem", no_opt.astype(float), no_opt, largest=True,
            fmt="no optimum found ({:.0f})")
