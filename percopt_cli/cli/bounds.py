@@ -22,7 +22,7 @@ from percopt_cli.cli.common import (
     set_threads,
 )
 from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, resolve_inputs
-from percopt_cli.control.bounds.apriori import apriori_for
+from percopt_cli.control.bounds.apriori import apriori_for, apriori_json
 from percopt_cli.control.bounds.certificate import (
     Certificate,
     certificate_json,
@@ -261,11 +261,7 @@ def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | No
     if verdict.tube is not None:
         scheduled["held_aware"] = verdict.tube.bound
     if as_json:
-        d = report.to_dict()
-        d.update(eps=eps.to_dict(K), guarantee=eps.guarantee(K), region=region,
-                 scheduled={n: [float(x) for x in b] for n, b in scheduled.items()},
-                 a_priori=verdict.to_dict(loop.tau), covering=None if covering is None else covering.to_dict(),
-                 verdict="certified a priori" if verdict.certified else "not certified a priori")
+        d = apriori_json(report, verdict, eps, K, region, scheduled, covering, loop.tau)
         if files:
             d["files"] = [str(f) for f in files]
         typer.echo(json_text(d))

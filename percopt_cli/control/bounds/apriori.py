@@ -25,7 +25,7 @@ from percopt_cli.control.bounds.theorem import BoundInputs
 from percopt_cli.control.bounds.tube import TubeCheck, check_tube
 from percopt_cli.control.loop import ControlLoop
 
-__all__ = ["AprioriVerdict", "apriori_for", "apriori_verdict", "holds_possible", "needs_region"]
+__all__ = ["AprioriVerdict", "apriori_for", "apriori_json", "apriori_verdict", "holds_possible", "needs_region"]
 
 
 @dataclass(frozen=True)
@@ -109,3 +109,14 @@ def apriori_for(cfg, loop: ControlLoop, inp: BoundInputs, report: BoundReport, *
     return apriori_verdict(loop, inp, report, variant=variant, eps=eps, delta=cfg.bounds.delta,
                            vehicle_size=cfg.render.vehicle_size, max_held=cfg.perception.max_held,
                            can_hold=holds_possible(cfg.perception, reads_images), K1=cfg.simulation.horizon + 1)
+
+
+def apriori_json(report: BoundReport, verdict: AprioriVerdict, eps: EpsSpec, K: int, region: list[str],
+                 scheduled: dict, covering, tau: float) -> dict[str, Any]:
+    """``percopt bounds --json`` without ``--log``: the theorem's report, eps, the region and the a priori verdict."""
+    d = report.to_dict()
+    d.update(eps=eps.to_dict(K), guarantee=eps.guarantee(K), region=region,
+             scheduled={n: [float(x) for x in b] for n, b in scheduled.items()},
+             a_priori=verdict.to_dict(tau), covering=None if covering is None else covering.to_dict(),
+             verdict="certified a priori" if verdict.certified else "not certified a priori")
+    return d
