@@ -8,7 +8,10 @@ constants; :mod:`.contraction` is the unicycle's worst-heading contraction ``J``
 region the derivation assumed and gives the constants over the region it visited;
 :mod:`.recursion` drives the recursion with a drive sequence (a time schedule's, or a log's);
 :mod:`.eps` states in what sense ``eps`` holds; :mod:`.design` searches the loop's parameters
-for the smallest certified radius. docs/theory.md derives every line.
+for the smallest certified radius; :mod:`.report` gives each variant's verdict; :mod:`.tube`
+checks the a priori tube against the region and :mod:`.apriori` decides "certified a priori";
+:mod:`.covering` checks ``eps`` per state on a covering of the tube. docs/theory.md derives
+every line.
 """
 
 from percopt_cli.control.bounds.contraction import unicycle_J, unicycle_tau_for_J

@@ -11,6 +11,8 @@ bound on ``omega_k`` and ``|z_k| <= |P omega_k|``. Two uses:
 * :func:`scheduled_bound` (a priori): constant matrices, the drift of a time schedule known in
   advance (a waypoint jump only where the schedule switches, the barrier's motion between), the
   perception bound ``eps`` at every sample;
+* :func:`switched_omega` (a priori): the same with every hold pattern ``perception.max_held``
+  allows (steps, holds, predicted steps), the bound the a priori tube (:mod:`.tube`) is built from;
 * :func:`a_posteriori_bound`: per episode, the drift and perception error measured in a log and
   the constants of the region each sample visited -- a check of the recursion on that run, not
   a guarantee for other runs.
