@@ -229,12 +229,13 @@ def check_tube(loop: ControlLoop, inp: BoundInputs, sc: Scales, *, variant: str,
         out = []
         for i, rp in pts:
             for j, rq in qs:
-                dist = (0.0 if i == j else gap)[..., None] if i != j else 0.0
+                dist = gap[:, None] if i != j else 0.0
                 rq2, rp2 = rq[:, None], rp[:, None]
                 d_lo = S[j] + loop.margin - rq2 + rho0
                 with np.errstate(divide="ignore", invalid="ignore"):
                     turn = np.where(d_lo > 0, rq2 / np.where(d_lo > 0, d_lo, 1.0), np.inf)
                 fine = cross[(i, j)] - 2 * rq2 - rp2 - np.minimum(turn, 2.0) * (dist + rp2 + rq2)
+                fine = np.where(enclosure, -np.inf, fine)  # the enclosure's normal jumps: no turn bound
                 crude = S[j] - 2 * rq2 - rp2 - dist
                 own = np.where(enclosure, S[i] - rp2, -np.inf)
                 out.append(np.maximum(np.maximum(fine, crude), own))
