@@ -9,7 +9,7 @@ import numpy as np
 import typer
 
 from percopt_cli.cli import bounds_view as view
-from percopt_cli.cli.bounds_inputs import eps_spec, region_of
+from percopt_cli.cli.bounds_inputs import covering_check, eps_spec, region_of
 from percopt_cli.cli.common import (
     ConfigArg,
     SeedOpt,
@@ -22,11 +22,19 @@ from percopt_cli.cli.common import (
     set_threads,
 )
 from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, resolve_inputs
-from percopt_cli.control.bounds.certificate import Certificate, certify_run, dense_errors
+from percopt_cli.control.bounds.apriori import apriori_for, apriori_json
+from percopt_cli.control.bounds.certificate import (
+    Certificate,
+    certificate_json,
+    certify_run,
+    contradictions,
+    dense_errors,
+    verdict_lines,
+)
 from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
 from percopt_cli.control.bounds.region import RunArrays
 from percopt_cli.core.config import ExperimentConfig, config_to_dict, flat_fields, load_config
-from percopt_cli.core.errors import ArgumentError, DataError, PercoptError, Verdict
+from percopt_cli.core.errors import ArgumentError, Verdict
 from percopt_cli.runs.experiment import Experiment
 
 DeriveOpt = Annotated[bool, typer.Option("--derive", help="Derive the constants the config leaves out from the plant, cost, perception and schedule.")]
@@ -84,21 +92,6 @@ def config_differences(cli: ExperimentConfig, logged: ExperimentConfig) -> list[
     return [p for p in used if a.get(p) != b.get(p)]
 
 
-def read_log(path: Path):
-    """The run log (a :class:`~percopt_cli.io.runlog.RunLog`); DataError for a file that is not a percopt run."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: no such file; --log takes RUN_DIR/run.mcap written by percopt simulate")
-    from percopt_cli.io.runlog import read_run
-
-    try:
-        return read_run(path)
-    except PercoptError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - any parser failure means: not a percopt run
-        raise DataError(f"{path}: not a percopt run log ({exc.__class__.__name__}: {exc})") from None
-
-
 def _model_check(model: Path | None, runlog) -> None:
     if model is None or not runlog.model_hash:
         return
@@ -111,7 +104,7 @@ def _model_check(model: Path | None, runlog) -> None:
 
 def _certify(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, model: Path | None,
              eps_from_log: bool) -> tuple[Certificate, ExperimentConfig, RunArrays, np.ndarray, Any]:
-    from percopt_cli.io.boundslog import run_arrays
+    from percopt_cli.io.boundslog import read_log, run_arrays
 
     runlog = read_log(log)
     run, x_star = run_arrays(log, runlog)
@@ -129,8 +122,9 @@ def _certify(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, mode
     inp = resolve_inputs(loop, cfg.bounds, cfg.perception, derive=derive, eps=eps, log=None if derive else log_dict)
     eps = eps or EpsSpec(inp.eps, "sup", inp.sources.get("eps", "config"))
     region = region_of(cfg, loop, inp, derive, eps)
+    verdict = apriori_for(cfg, loop, inp, compute_report(inp, variant=name, k=0), variant=name, eps=eps)
     cert = certify_run(loop, inp, run, variant=name, region=region, eps=eps,
-                       sc=loop_scales(loop, cfg.bounds.delta), x_star=x_star)
+                       sc=loop_scales(loop, cfg.bounds.delta), x_star=x_star, verdict=verdict)
     return cert, cfg, run, x_star, loop
 
 
@@ -169,43 +163,6 @@ def _yaml(cfg: ExperimentConfig) -> str:
     from percopt_cli.core.config import config_to_yaml
 
     return config_to_yaml(cfg)
-
-
-def certificate_json(cert: Certificate) -> dict[str, Any]:
-    """The certificate's verdicts, region, violations, run constants and checks (JSON-ready)."""
-    cmp = [c.to_dict() for c in cert.comparisons.values()]
-    return {
-        "verdicts": {"variant": cert.deciding, "certified_a_priori": cert.certified_apriori,
-                     "certified_for_this_run": cert.certified_run},
-        "region": cert.region.lines(), "violations": [v.to_dict() for v in cert.violations],
-        "run_constants": {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
-                          for k, v in cert.run_info.items()},
-        "run": cert.run_report.to_dict(), "comparisons": cmp, "dense": cert.dense,
-        "tightness": {n: {k: (None if v is None or not np.isfinite(v) else v) for k, v in d.items()}
-                      for n, d in cert.ratios.items()},
-        "scheduled": {n: [float(x) for x in b] for n, b in cert.scheduled.items()},
-        "eps": cert.eps.to_dict(cert.K), "guarantee": cert.eps.guarantee(cert.K),
-    }
-
-
-def contradictions(cert: Certificate) -> list[str]:
-    """Samples above a bound whose premises the run met: none should exist (one line each bound)."""
-    premise = {"corrected": cert.certified_apriori, "tight": cert.certified_apriori,
-               "scheduled": cert.certified_apriori, "run_corrected": cert.certified_run,
-               "run_tight": cert.certified_run, "a_posteriori": not cert.hard_violations}
-    out = []
-    for name, c in cert.comparisons.items():
-        if premise.get(name) and c.violations:
-            e, k, z, b = c.violations[0]
-            out.append(f"the run exceeds the {name} bound, whose assumptions it met, at episode {e}, sample {k}: "
-                       f"|z| = {z:.4g} > {b:.4g} ({len(c.violations)} samples); please report this")
-    return out
-
-
-def _verdict_lines(cert: Certificate) -> list[str]:
-    lines = [f"{cert.deciding}: {v.reason}" for n, v in cert.apriori.variants.items()
-             if n == cert.deciding and not v.certified]
-    return lines + [v.line() for v in cert.violations] + contradictions(cert)
 
 
 def _check_options(derive: bool, design: bool, log: Path | None, eps_from_log: bool, model: Path | None,
@@ -293,18 +250,27 @@ def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | No
                  "verdicts": {"variant": "corrected" if name == "all" else name, "certified": report.certified}}
         files = _write_outputs(Path(out), report, np.arange(k_seq + 1) * loop.tau, None, None, loop, cfg, None, extra)
     region = region_of(cfg, loop, inp, derive, eps).lines()
+    verdict = apriori_for(cfg, loop, inp, report, variant=name, eps=eps)
+    covering = None
+    if eps.kind == "covering" and verdict.tube is not None and verdict.tube.ok:
+        from dataclasses import replace
+
+        covering = covering_check(cfg, model, verdict.tube, eps)
+        if not covering.verified:
+            verdict = replace(verdict, certified=False, reasons=verdict.reasons + (covering.line(),))
+    if verdict.tube is not None:
+        scheduled["held_aware"] = verdict.tube.bound
     if as_json:
-        d = report.to_dict()
-        d.update(eps=eps.to_dict(K), guarantee=eps.guarantee(K), region=region,
-                 scheduled={n: [float(x) for x in b] for n, b in scheduled.items()})
+        d = apriori_json(report, verdict, eps, K, region, scheduled, covering, loop.tau)
         if files:
             d["files"] = [str(f) for f in files]
         typer.echo(json_text(d))
     else:
         view.print_report(report, eps.guarantee(K), scheduled)
         view.print_region(region, "region the constants are valid on (percopt bounds --log checks a run):")
-    if not report.certified:
-        raise Verdict(*report.verdict_lines())
+        view.print_apriori(verdict, loop.tau, covering)
+    if not verdict.certified:
+        raise Verdict(*(verdict.reasons or report.verdict_lines()))
 
 
 def _main_log(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, model: Path | None, eps_from_log: bool,
@@ -320,5 +286,5 @@ def _main_log(cfg_cli: ExperimentConfig, log: Path, name: str, derive: bool, mod
     else:
         view.print_certificate(cert, log)
     if not cert.certified_apriori or contradictions(cert):
-        raise Verdict(*_verdict_lines(cert))
+        raise Verdict(*verdict_lines(cert))
 

@@ -23,11 +23,11 @@ import numpy as np
 from percopt_cli.control.bounds.contraction import unicycle_J
 from percopt_cli.control.bounds.eps import EpsSpec
 from percopt_cli.control.bounds.freespace import freespace_constants
+from percopt_cli.control.bounds.report import drift_from_u_star
 from percopt_cli.control.bounds.theorem import (
     CONSTANT_NAMES,
     PERCEPTION_NAMES,
     BoundInputs,
-    drift_from_u_star,
     spectral_norm,
 )
 from percopt_cli.control.controller import Box
@@ -37,7 +37,7 @@ from percopt_cli.control.plant import LTI, PythonPlant, Unicycle
 from percopt_cli.core.errors import ConfigError, DataError
 
 __all__ = ["derive_constants", "resolve_inputs", "lti_constants", "unicycle_constants", "eps_constant",
-           "drift_constant", "z0_constant", "missing_log_fields", "perception_constants", "scheduled_drift",
+           "drift_constant", "z0_constant", "z0_parts", "missing_log_fields", "perception_constants", "scheduled_drift",
            "Scales", "scales", "loop_scales"]
 
 
@@ -277,7 +277,13 @@ def _spread(loop: ControlLoop, sc: Scales) -> tuple[float, float]:
     return pos * math.sqrt(loop.plant.n), pos * math.sqrt(loop.plant.n) * sc.c_norm
 
 
-def z0_constant(loop: ControlLoop, sc: Scales, eps_r: float) -> tuple[float, str]:
+def z0_constant(loop: ControlLoop, sc: Scales, eps_r: float, held0: bool = False) -> tuple[float, str]:
+    """``|z_0|`` over every episode's start (:func:`z0_parts`): ``hypot(|x_0 - x*_0|, |u_0 - u*_0|)``."""
+    dx, du, _, text = z0_parts(loop, sc, eps_r, held0)
+    return math.hypot(dx, du), text
+
+
+def z0_parts(loop: ControlLoop, sc: Scales, eps_r: float, held0: bool = False) -> tuple[float, float, float, str]:
     """``|z_0|`` over every episode's start: the nominal start's error plus what the barrier, spread and estimate move.
 
     Nominal: ``u_0`` one gradient step from ``u_{-1}`` at the start, ``u*_0`` the box-constrained
@@ -285,7 +291,9 @@ def z0_constant(loop: ControlLoop, sc: Scales, eps_r: float) -> tuple[float, str
     most ``rho_b = |H| lambda0 M / (delta mu)`` (sensitivity of a ``mu``-strongly convex problem;
     ``h(u*_0)`` keeps slack ``>= delta``), a start within ``simulation.start_spread`` moves the
     state by ``rho_x`` (position ``rho_r``), and the step sees ``x_hat_0`` within ``eps + rho_r`` of
-    the nominal start and the barrier's gradient ``<= lambda0 M / delta``.
+    the nominal start and the barrier's gradient ``<= lambda0 M / delta``. ``held0``: the step at
+    ``k = 0`` may be held (``u_0 = u_{-1}``, perception.max_held), so ``|u_0 - u*_0|`` also covers that.
+    Returns ``(|x_0 - x*_0|, |u_0 - u*_0|, rho_r, source)`` with ``rho_r`` the start spread in position.
     """
     from scipy.optimize import lsq_linear
 
@@ -319,7 +327,9 @@ def z0_constant(loop: ControlLoop, sc: Scales, eps_r: float) -> tuple[float, str
     dx = float(plant.state_error(x0[None], x_star[None])[0]) + rho_x + rho_b * float(spectral_norm(_state_map(plant)))
     du = (float(np.linalg.norm(u0 - u_star)) + rho_b
           + loop.eta * float(spectral_norm(H)) * (eps_r + rho_r + sc.barrier_grad))
-    return math.hypot(dx, du), (
+    if held0:
+        du = max(du, float(np.linalg.norm(u_prev - u_star)) + rho_b)
+    return dx, du, rho_r, (
         f"derived: nominal start (u_0 one gradient step from u_-1, u*_0 the box-constrained optimum for the first "
         f"waypoint, no barrier), plus the barrier's shift of u*_0 ({rho_b:.3g}), the start spread ({rho_x:.3g}) and "
         f"eta |H| (eps + spread + lambda0 M / delta) for u_0")
@@ -427,6 +437,7 @@ def resolve_inputs(loop: ControlLoop, bounds, perception, derive: bool = False, 
             values["z0"], sources["z0"] = z0, "log: max over episodes of |z_0|"
     missing = [k for k, v in values.items() if v is None]
     if derive and missing:
+        _region_contradictions(loop, bounds.delta, perception, values, missing)
         dv, ds, kappa, sc = derive_constants(loop, delta=bounds.delta, perception=perception, eps=eps, log=log,
                                              given_eps=values["eps"], names=missing)
         values.update(dv)
@@ -438,6 +449,41 @@ def resolve_inputs(loop: ControlLoop, bounds, perception, derive: bool = False, 
         values["eps"], sources["eps"] = eps.value, eps.source
     return BoundInputs.from_mapping(values, tau=loop.tau, eta=loop.eta, sources=sources, unicycle_kappa=kappa,
                                     h_shift=h_shift)
+
+
+REGION_LOWER = ("l_x", "l_F", "l_self", "jump")
+"""Constants that only grow as the slacks shrink: a given value below the derived one holds on a smaller region."""
+
+
+def _region_contradictions(loop: ControlLoop, delta: float, perception, values: Mapping[str, float | None],
+                           missing: Sequence[str]) -> None:
+    """ConfigError where a given region constant is valid only on a region narrower than ``bounds.delta``.
+
+    The derived constants (``missing``) hold on ``{every slack >= delta}``; a hand-given ``l_x``
+    (``l_F``, ``l_self``, ``jump``) below the derived value there holds only where the slacks are
+    larger, so the two sets of constants describe different regions: both are named.
+    """
+    given = [k for k in REGION_LOWER if values.get(k) is not None]
+    on_region = [k for k in missing if k in REGION_LOWER + ("drift", "z0")]
+    if not given or not on_region:
+        return
+    try:
+        dv, _, _, _ = derive_constants(loop, delta=delta, perception=perception, names=given)
+    except ConfigError:
+        return
+    sc = scales(loop, delta)
+    problems = []
+    for k in given:
+        v, d = float(values[k]), float(dv[k])
+        if v < d * (1 - 1e-12):
+            where = ""
+            if k == "l_x" and sc.lam0 > 0 and v > 1:
+                where = f" (it holds where every slack is >= {math.sqrt(sc.lam0 * sc.n_con / (v - 1)):.4g} m)"
+            problems.append(f"bounds.constants.{k} = {v:g} contradicts the region of the derived "
+                            f"{', '.join(on_region)}: on bounds.delta = {delta:g} m the derivation gives {k} = {d:.6g}"
+                            f"{where}; give {k} >= {d:.6g} or a larger bounds.delta")
+    if problems:
+        raise ConfigError(*problems)
 
 
 def missing_log_fields(path, what: str) -> DataError:
