@@ -237,3 +237,39 @@ def test_outputs_do_not_race_between_check_and_rename_in_one_script(tmp_path):
     finally:
         with contextlib.suppress(ProcessLookupError):
             first.kill()
+
+
+# ------------------------------------------------------------------ never through a link (issue 33)
+
+
+def test_a_symlinked_lock_file_is_refused_and_its_target_untouched(tmp_path):
+    precious = tmp_path / "precious.txt"
+    precious.write_text("the user's words\n")
+    target = tmp_path / "out"
+    os.symlink(precious, lock_path(target))
+    with pytest.raises(ArgumentError, match=r"the lock file .*\.out\.lock is a symbolic link; percopt never writes"):
+        with output_lock(target):
+            pass
+    assert precious.read_text() == "the user's words\n"
+    assert lock_path(target).is_symlink()  # left as it was: not ours to remove
+
+
+def test_a_dangling_symlink_lock_is_not_followed_to_create_a_file(tmp_path):
+    target = tmp_path / "out"
+    os.symlink(tmp_path / "elsewhere", lock_path(target))
+    res = invoke("simulate", CONFIG, "--out", target, "--set", "simulation.horizon=3")
+    assert res.exit_code == 2
+    assert res.stderr.strip().splitlines()[0].endswith("is a symbolic link; percopt never writes through one "
+                                                       "(remove it if it is not yours)"), res.stderr
+    assert not (tmp_path / "elsewhere").exists() and not target.exists()
+
+
+def test_a_hard_linked_lock_file_is_refused_and_its_target_untouched(tmp_path):
+    precious = tmp_path / "precious.txt"
+    precious.write_text("the user's words\n")
+    target = tmp_path / "out"
+    os.link(precious, lock_path(target))
+    with pytest.raises(ArgumentError, match="is a hard link to another file"):
+        with output_lock(target):
+            pass
+    assert precious.read_text() == "the user's words\n"

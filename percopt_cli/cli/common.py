@@ -76,9 +76,11 @@ def claim(target: Path, force: bool, what: str = "output directory", check: bool
     a second writer of the same --out is refused, and the check cannot race another writer.
     ``check=False``: only the lock (a command with its own rules for an existing target)."""
     from percopt_cli.core.atomic import claim_output, output_lock
+    from percopt_cli.core.safepaths import check_overlap
 
     if not _CLAIMS:
         raise RuntimeError("claim() holds a lock for a command: call it inside one wrapped by handle_errors")
+    check_overlap(target, inside=check)  # before the lock file is made beside it
     _CLAIMS[-1].enter_context(claim_output(target, force, what) if check else output_lock(target))
 
 
@@ -89,16 +91,32 @@ def check_resources(footprint: Any, no_space_check: bool = False) -> None:
     check(footprint, space_check=not no_space_check)
 
 
+_INPUT_NAMES = {"config": "config", "model_dir": "model directory", "model": "model directory",
+                "data": "dataset", "log": "log", "images": "image folder", "labels": "labels file",
+                "sweep_file": "sweep file", "run_dir": "run directory", "verify": "dataset"}
+OUTPUT_ARGS = ("out",)
+
+
+def command_inputs(kwargs: dict[str, Any]) -> list[tuple[str, Path]]:
+    """The path arguments of a command but its output: what ``--out`` must never overlap."""
+    return [(_INPUT_NAMES.get(k, k.replace("_", " ")), v) for k, v in kwargs.items()
+            if isinstance(v, Path) and k not in OUTPUT_ARGS]
+
+
 def handle_errors(fn: Callable) -> Callable:
     """Turn PercoptError into one line per problem + its exit code, Ctrl-C into 130.
 
-    Output locks taken with :func:`claim` are released when the command ends, however it ends.
+    The command's path arguments but ``--out`` are noted as its inputs, which no output
+    may overlap (:mod:`~percopt_cli.core.safepaths`). Output locks taken with
+    :func:`claim` are released when the command ends, however it ends.
     """
+    from percopt_cli.core.safepaths import noting_inputs
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             with contextlib.ExitStack() as stack:
+                stack.enter_context(noting_inputs(command_inputs(kwargs)))
                 _CLAIMS.append(stack)
                 try:
                     return fn(*args, **kwargs)

@@ -16,16 +16,19 @@ next writer of the same target (:func:`remove_stale_partials`).
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import os
 import re
 import secrets
 import shutil
 import signal
+import stat
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from percopt_cli.core.errors import ArgumentError, BusyError
+from percopt_cli.core.safepaths import check_name, check_overlap
 
 PARTIAL_TAG = ".partial-"
 LOCK_SUFFIX = ".lock"
@@ -34,10 +37,15 @@ LOCK_SUFFIX = ".lock"
 def check_output_path(target: Path, force: bool, what: str = "output") -> None:
     """Refuse an unusable output path before any work starts.
 
-    Raises :class:`ArgumentError` when the target exists (without ``force``), is a file
-    where a directory is expected, or its parent is missing or not writable.
+    Raises :class:`ArgumentError` when the target has no name of its own (``.``, ``''``) or
+    one too long for its temporary sibling, equals, contains or lies inside an input of the
+    command (:func:`~percopt_cli.core.safepaths.check_overlap`), exists (without
+    ``force``), is a file where a directory is expected, or its parent is missing or not
+    writable.
     """
+    check_name(target)
     target = Path(target)
+    check_overlap(target)
     parent = target.parent if str(target.parent) else Path(".")
     if target.exists() or target.is_symlink():
         if not force:
@@ -53,8 +61,10 @@ def check_output_path(target: Path, force: bool, what: str = "output") -> None:
 
 
 def lock_path(target: Path) -> Path:
-    """The lock file of ``target``: ``.NAME.lock`` beside it."""
+    """The lock file of ``target``: ``.NAME.lock`` beside it (``.`` and ``..`` by their real name)."""
     target = Path(target)
+    if target.name in ("", ".", ".."):
+        target = Path(os.path.abspath(target))
     return target.with_name(f".{target.name}{LOCK_SUFFIX}")
 
 
@@ -89,11 +99,7 @@ def _acquire(target: Path, path: Path, hint: str) -> int:
     if not parent.is_dir():
         raise ArgumentError(f"{target}: parent directory {parent} does not exist")
     while True:
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
-        except OSError as exc:
-            raise ArgumentError(f"{target}: cannot create the lock file {path} ({exc.strerror}); "
-                                f"is {parent} writable?") from None
+        fd = _open_lock(target, path)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -110,6 +116,26 @@ def _acquire(target: Path, path: Path, hint: str) -> int:
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
             return fd
         os.close(fd)
+
+
+def _open_lock(target: Path, path: Path) -> int:
+    """Open (or create) the lock file without following a symlink, and refuse anything but
+    a plain file of its own (a hard link to a user's file would be truncated through it)."""
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW | os.O_NONBLOCK, 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP or path.is_symlink():
+            raise ArgumentError(f"{target}: the lock file {path} is a symbolic link; percopt never writes "
+                                "through one (remove it if it is not yours)") from None
+        raise ArgumentError(f"{target}: cannot create the lock file {path} ({exc.strerror}); "
+                            f"is {path.parent} writable?") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink > 1:
+        os.close(fd)
+        kind = "a hard link to another file" if stat.S_ISREG(st.st_mode) else "not a plain file"
+        raise ArgumentError(f"{target}: the lock file {path} is {kind}; percopt never writes through one "
+                            "(remove it if it is not yours)")
+    return fd
 
 
 @contextlib.contextmanager
@@ -246,8 +272,10 @@ def atomic_dir(target: Path, force: bool = False, keep_partial: bool = False) ->
 
 def replace_onto(tmp: Path, target: Path) -> None:
     """Rename the finished ``tmp`` onto ``target``, moving an existing target aside first
-    (a kill in between leaves no target, and a partial that the next writer removes)."""
+    (a kill in between leaves no target, and a partial that the next writer removes).
+    An input of the command is never moved aside (:func:`~percopt_cli.core.safepaths.check_overlap`)."""
     if target.exists() or target.is_symlink():
+        check_overlap(target)
         old = partial_name(target)
         os.replace(target, old)
         os.replace(tmp, target)
