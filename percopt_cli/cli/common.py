@@ -56,15 +56,22 @@ def one_line(text: str) -> str:
     return _CONTROL.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), str(text))
 
 
+MAX_PROBLEMS = 20
+"""At most this many problem lines; the rest are counted on one more ("and 999,990 more")."""
+
+
 def fail(*problems: str, code: int = 2) -> None:
-    """Print one line per problem to stderr and exit with ``code``.
+    """Print one line per problem to stderr (at most :data:`MAX_PROBLEMS`) and exit with ``code``.
 
     Code 2 (bad input) lines start with ``error:``; code 1 is a verdict, not an error,
     and its lines start with ``verdict:``.
     """
     prefix = "verdict" if code == 1 else "error"
-    for p in problems:
-        err_console.print(f"{prefix}: {one_line(p)}", markup=False, highlight=False)
+    shown = problems[:MAX_PROBLEMS] if len(problems) > MAX_PROBLEMS + 1 else problems
+    for p in shown:
+        err_console.print(f"{prefix}: {one_line(p)[:2000]}", markup=False, highlight=False)
+    if len(shown) < len(problems):
+        err_console.print(f"{prefix}: and {len(problems) - len(shown):,} more", markup=False, highlight=False)
     raise typer.Exit(code)
 
 
@@ -104,18 +111,22 @@ def command_inputs(kwargs: dict[str, Any]) -> list[tuple[str, Path]]:
 
 
 def handle_errors(fn: Callable) -> Callable:
-    """Turn PercoptError into one line per problem + its exit code, Ctrl-C into 130.
+    """Turn PercoptError into one line per problem + its exit code, an OS error of the machine
+    (a full disk, :mod:`~percopt_cli.cli.exits`) into one line + exit 2, Ctrl-C into 130;
+    a signal after an output was renamed into place waits for the end of the command (exit 0).
 
     The command's path arguments but ``--out`` are noted as its inputs, which no output
     may overlap (:mod:`~percopt_cli.core.safepaths`). Output locks taken with
     :func:`claim` are released when the command ends, however it ends.
     """
+    from percopt_cli.cli.exits import deferring_after_commit, os_error_line
     from percopt_cli.core.safepaths import noting_inputs
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             with contextlib.ExitStack() as stack:
+                stack.enter_context(deferring_after_commit())
                 stack.enter_context(noting_inputs(command_inputs(kwargs)))
                 _CLAIMS.append(stack)
                 try:
@@ -124,6 +135,11 @@ def handle_errors(fn: Callable) -> Callable:
                     _CLAIMS.remove(stack)
         except PercoptError as exc:
             fail(*exc.problems, code=exc.exit_code)
+        except (OSError, RuntimeError) as exc:
+            line = os_error_line(exc)
+            if line is None:
+                raise
+            fail(line)
         except KeyboardInterrupt:
             err_console.print("interrupted: no complete output was written", markup=False)
             raise typer.Exit(130) from None

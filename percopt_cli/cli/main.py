@@ -61,6 +61,11 @@ def main() -> None:
     except ImportError:  # pragma: no cover
         import click
 
+    from percopt_cli.cli.exits import PROCESS_EXITS
+
+    # The process ends with the command (not a caller's in-process run, whose streams are
+    # redirected): a signal after an output is complete stays deferred through the exit.
+    PROCESS_EXITS[0] = sys.stdout is sys.__stdout__ and sys.stderr is sys.__stderr__
     try:
         rv = command()(standalone_mode=False, prog_name="percopt")  # also under python -m percopt_cli
     except click.exceptions.UsageError as exc:

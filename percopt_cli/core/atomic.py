@@ -231,7 +231,13 @@ def sigterm_as_interrupt() -> Iterator[None]:
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if signal.getsignal(signal.SIGTERM) is handler:  # not replaced by an on-commit deferral
+            signal.signal(signal.SIGTERM, previous)
+
+
+ON_COMMIT: list[Callable[[], None]] = []
+"""Called just before an output is renamed into place (the CLI defers SIGINT and SIGTERM
+from there: once the output is complete, the command has succeeded)."""
 
 
 def partial_name(target: Path) -> Path:
@@ -273,7 +279,10 @@ def atomic_dir(target: Path, force: bool = False, keep_partial: bool = False) ->
 def replace_onto(tmp: Path, target: Path) -> None:
     """Rename the finished ``tmp`` onto ``target``, moving an existing target aside first
     (a kill in between leaves no target, and a partial that the next writer removes).
-    An input of the command is never moved aside (:func:`~percopt_cli.core.safepaths.check_overlap`)."""
+    An input of the command is never moved aside (:func:`~percopt_cli.core.safepaths.check_overlap`).
+    The :data:`ON_COMMIT` hooks run first."""
+    for hook in ON_COMMIT:
+        hook()
     if target.exists() or target.is_symlink():
         check_overlap(target)
         old = partial_name(target)

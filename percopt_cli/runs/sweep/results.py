@@ -12,13 +12,12 @@ import contextlib
 import csv
 import io
 import json
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, check_output_path, output_lock
+from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, check_output_path, output_lock, replace_onto
 from percopt_cli.core.errors import ArgumentError, DataError
 
 from .points import BOUND_FIELDS, BOUND_VARIANTS, METRIC_COLUMNS
@@ -200,17 +199,7 @@ def final_rows(plan: SweepPlan, work: Path) -> list[dict[str, Any]]:
 
 def finish(prepared: Prepared) -> None:
     """Rename the partial directory onto the target (replacing an old one)."""
-    target, work = prepared.target, prepared.work
-    if target.exists() or target.is_symlink():
-        old = target.with_name(f".{target.name}{PARTIAL_TAG}old-{os.getpid()}")
-        os.replace(target, old)
-        os.replace(work, target)
-        if old.is_dir():
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            old.unlink(missing_ok=True)
-    else:
-        os.replace(work, target)
+    replace_onto(prepared.work, prepared.target)  # an input is never moved aside; signals deferred from here
 
 
 # --------------------------------------------------------------------------- results.csv
