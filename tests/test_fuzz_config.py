@@ -137,3 +137,84 @@ def test_the_fuzzer_tried_what_it_says():
     assert STATS["mutants"] >= EXAMPLES and STATS["clean"] == STATS["mutants"]
     assert STATS["runs"] >= 3  # valid mutants really ran simulate and gen-data
     print(f"\nfuzz: {STATS}")
+
+
+# ------------------------------------------------------------------ YAML structure (issue 33)
+
+from percopt_cli.core.yamlio import MAX_BYTES, MAX_DEPTH, MAX_NODES  # noqa: E402
+
+STRUCTURE_EXAMPLES = int(os.environ.get("PERCOPT_FUZZ_STRUCTURE_EXAMPLES", "200"))
+TEXTS = [to_yaml(b).splitlines() for b in BASES]
+
+
+@st.composite
+def structures(draw):
+    """A shipped config's text with one structural mutation, and what its answer must say
+    (None: any clean answer). Aliases ("billion laughs"), nesting, duplicate keys at the top
+    or inside a section, huge strings and integers."""
+    b = draw(st.integers(0, len(BASES) - 1))
+    lines = list(TEXTS[b])
+    op = draw(st.sampled_from(["laughs", "nest", "dup", "dup_inner", "huge_str", "huge_int"]))
+    if op == "laughs":
+        levels, width = draw(st.integers(1, 9)), draw(st.integers(2, 10))
+        lines.append(f"_l0: &l0 [{', '.join(['lol'] * width)}]")
+        lines += [f"_l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * width)}]" for i in range(1, levels + 1)]
+        total = width ** (levels + 1)
+        expect = "its aliases expand to more than" if total > MAX_NODES else (None if total > MAX_NODES / 20
+                                                                              else "unknown key")
+    elif op == "nest":
+        depth = draw(st.integers(1, 1200))
+        i = next(k for k, ln in enumerate(lines) if ln.startswith("seed:"))
+        lines[i] = "seed: " + "[" * depth + "0" + "]" * depth
+        # past libyaml's own limit (1000) its parser says "exceeded maximum nesting depth"
+        expect = "nest" if depth + 1 > MAX_DEPTH else None
+    elif op == "dup":
+        tops = [k for k, ln in enumerate(lines) if ln and not ln.startswith((" ", "-")) and ln.endswith(":") is False]
+        i = draw(st.sampled_from(tops))
+        key = lines[i].split(":")[0]
+        lines.append(lines[i])
+        expect = f"c.yaml:{len(lines)}: duplicate key {key} (first at line {i + 1}); keep one"
+    elif op == "dup_inner":
+        inner = [k for k, ln in enumerate(lines) if ln.startswith("  ") and not ln.startswith("   ")
+                 and not ln.lstrip().startswith("-") and not ln.endswith(":")]
+        i = draw(st.sampled_from(inner))
+        key = lines[i].strip().split(":")[0]
+        lines.insert(i + 1, lines[i])
+        expect = f"c.yaml:{i + 2}: duplicate key {key} (first at line {i + 1}); keep one"
+    elif op == "huge_str":
+        n = draw(st.sampled_from([1_000, 100_000, MAX_BYTES + 1]))
+        lines[0] = "name: " + "x" * n
+        expect = f"is larger than {MAX_BYTES // 2**20} MiB" if n > MAX_BYTES else None
+    else:
+        digits = draw(st.sampled_from([10, 4301, 100_000]))
+        i = next(k for k, ln in enumerate(lines) if ln.startswith("seed:"))
+        lines[i] = "seed: " + "7" * digits
+        expect = "an integer has more than 4300 digits" if digits > 4300 else None
+    return op, "\n".join(lines) + "\n", expect
+
+
+STRUCT_STATS: dict[str, int] = {}
+
+
+@settings(max_examples=STRUCTURE_EXAMPLES, derandomize=True, deadline=None, database=None, print_blob=True,
+          suppress_health_check=list(HealthCheck), phases=[Phase.explicit, Phase.generate])
+@given(structures())
+def test_every_structural_mutant_is_read_within_bounds_and_answered_cleanly(m):
+    op, text, expect = m
+    with tempfile.TemporaryDirectory() as d:
+        cfg = Path(d) / "c.yaml"
+        cfg.write_text(text)
+        show = run_cli("config", "show", cfg)
+    assert show.exception is None, (op, repr(show.exception))
+    if show.code != 0:
+        assert not clean_failure(show), (op, clean_failure(show), show.stderr[-300:])
+    if expect is not None:
+        assert show.code == 2 and expect in show.stderr, (op, expect, show.stderr[-300:])
+    STRUCT_STATS[op] = STRUCT_STATS.get(op, 0) + 1
+
+
+def test_the_structure_fuzzer_tried_every_kind():
+    if not STRUCT_STATS:
+        return  # deselected
+    assert set(STRUCT_STATS) == {"laughs", "nest", "dup", "dup_inner", "huge_str", "huge_int"}, STRUCT_STATS
+    assert sum(STRUCT_STATS.values()) >= STRUCTURE_EXAMPLES
