@@ -448,6 +448,9 @@ def read_model_meta(directory) -> dict:
     for key in ("architecture", "camera", "normalization"):
         if key not in meta:
             raise ModelError(f"{directory / META_FILE}: '{key}' missing; retrain the model")
+    from percopt_cli.perception.modelfile import validate_meta
+
+    validate_meta(meta, directory / META_FILE)  # types, finiteness, bounds of what loading reads
     return meta
 
 
@@ -467,6 +470,7 @@ def load_model_dir(directory, device: str = "cpu") -> tuple[PerceptionNet, dict]
     from pathlib import Path
 
     from percopt_cli.core.errors import ModelError
+    from percopt_cli.perception.modelfile import check_archive, check_fits
 
     directory = Path(directory)
     meta = read_model_meta(directory)
@@ -474,10 +478,14 @@ def load_model_dir(directory, device: str = "cpu") -> tuple[PerceptionNet, dict]
         arch = Architecture.from_dict(meta["architecture"])
         if arch.head not in HEADS or arch.stem not in STEMS:
             raise ValueError(f"unknown head {arch.head!r} or stem {arch.stem!r}")
+        if arch.image_size % arch.stride:
+            raise ValueError(f"image_size {arch.image_size} is not divisible by the stride {arch.stride}")
+        check_fits(arch, directory / META_FILE)  # by arithmetic, before a tensor is allocated
         model = PerceptionNet(arch)
     except (TypeError, ValueError, KeyError) as exc:
         raise ModelError(f"{directory / META_FILE}: architecture is invalid ({exc}); retrain the model") from None
     path = directory / WEIGHTS_FILE
+    check_archive(path, arch)  # the archive's sizes, before torch reads it
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
