@@ -28,7 +28,7 @@ import multiprocessing as mp
 import signal
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,10 +36,11 @@ import numpy as np
 
 from percopt_cli import __version__
 from percopt_cli.core import resources
-from percopt_cli.core.atomic import PARTIAL_TAG, atomic_dir, check_output_path, output_lock
+from percopt_cli.core.atomic import atomic_dir, check_output_path, output_lock
 from percopt_cli.core.config import ExperimentConfig, config_hash, config_to_dict, flat_fields
 from percopt_cli.core.errors import ArgumentError, ConfigError, DataError
 from percopt_cli.imaging.render import Renderer
+from percopt_cli.io.manifest import FORMAT_VERSION, MANIFEST, DatasetManifest, read_manifest
 from percopt_cli.world.camera import Camera
 from percopt_cli.world.cells import CellTable, road_cells
 from percopt_cli.world.sampling import acceptance as _acceptance
@@ -55,105 +56,12 @@ __all__ = [
     "check_compatible",
 ]
 
-FORMAT_VERSION = 1
 MAX_SHARD_BYTES = (1 << 30) - (1 << 20)  # every shard file stays under 1 GiB
-MANIFEST = "manifest.json"
 PREVIEW = "preview.png"
 # Sections whose values shape the images and labels: a model or a run must agree on them.
 COMPATIBLE_SECTIONS = ("camera", "scene", "render", "dataset.cells")
 
 Progress = Callable[..., None]
-
-
-# --------------------------------------------------------------------------- manifest
-
-
-@dataclass(frozen=True)
-class DatasetManifest:
-    """What ``manifest.json`` says about a dataset (written last; it marks the dataset complete).
-
-    ``shards`` lists, per shard: ``index``, ``start`` (global index of its first image),
-    ``n``, the three file names (``images``, ``states``, ``cells``) and ``sha256`` (a
-    mapping from those keys to the hex digest of each file).
-    """
-
-    format_version: int
-    percopt_version: str
-    config: dict[str, Any]
-    config_hash: str
-    seed: int
-    n: int
-    image_shape: tuple[int, int, int]
-    camera: dict[str, Any]
-    cells: dict[str, Any]
-    n_classes: int
-    shards: tuple[dict[str, Any], ...]
-    chunk_size: int
-    shard_size: int
-    r_tr: float
-    sampling_box: tuple[float, float, float, float]
-    render: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "format_version": self.format_version,
-            "percopt_version": self.percopt_version,
-            "seed": self.seed,
-            "n": self.n,
-            "image_shape": list(self.image_shape),
-            "camera": self.camera,
-            "n_classes": self.n_classes,
-            "chunk_size": self.chunk_size,
-            "shard_size": self.shard_size,
-            "r_tr": self.r_tr,
-            "sampling_box": list(self.sampling_box),
-            "render": self.render,
-            "shards": [dict(s) for s in self.shards],
-            "config_hash": self.config_hash,
-            "config": self.config,
-            "cells": self.cells,
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str = MANIFEST) -> "DatasetManifest":
-        if not isinstance(d, dict):
-            raise DataError(f"{source}: must be a JSON object")
-        required = [
-            "format_version", "percopt_version", "config", "config_hash", "seed", "n", "image_shape", "camera",
-            "cells", "n_classes", "shards", "chunk_size", "shard_size", "r_tr", "sampling_box",
-        ]
-        missing = [k for k in required if k not in d]
-        if missing:
-            raise DataError(f"{source}: missing {', '.join(missing)}; regenerate the dataset with percopt gen-data")
-        if d["format_version"] != FORMAT_VERSION:
-            raise DataError(
-                f"{source}: format_version is {d['format_version']} but this percopt reads {FORMAT_VERSION}; "
-                "regenerate the dataset"
-            )
-        try:
-            return cls(
-                format_version=int(d["format_version"]),
-                percopt_version=str(d["percopt_version"]),
-                config=dict(d["config"]),
-                config_hash=str(d["config_hash"]),
-                seed=int(d["seed"]),
-                n=int(d["n"]),
-                image_shape=tuple(int(v) for v in d["image_shape"]),
-                camera=dict(d["camera"]),
-                cells=dict(d["cells"]),
-                n_classes=int(d["n_classes"]),
-                shards=tuple(dict(s) for s in d["shards"]),
-                chunk_size=int(d["chunk_size"]),
-                shard_size=int(d["shard_size"]),
-                r_tr=float(d["r_tr"]),
-                sampling_box=tuple(float(v) for v in d["sampling_box"]),
-                render=dict(d.get("render", {})),
-            )
-        except (TypeError, ValueError) as exc:
-            raise DataError(f"{source}: malformed field ({exc}); regenerate the dataset") from None
-
-    def to_json(self) -> bytes:
-        return (json.dumps(self.to_dict(), indent=1) + "\n").encode()
 
 
 # --------------------------------------------------------------------------- plan and workers
@@ -611,28 +519,6 @@ class Dataset:
         check_compatible(self.manifest, cfg, source=f"{self.path}/{MANIFEST}")
 
 
-def _read_manifest(path: Path) -> tuple[DatasetManifest, bytes]:
-    path = Path(path)
-    if PARTIAL_TAG in path.name:
-        raise DataError(f"{path}: is an incomplete dataset left by an interrupted gen-data; delete it and regenerate")
-    if not path.exists():
-        raise DataError(f"{path}: dataset directory not found")
-    if not path.is_dir():
-        raise DataError(f"{path}: is not a directory; pass the dataset directory written by percopt gen-data")
-    mf = path / MANIFEST
-    if not mf.is_file():
-        raise DataError(f"{mf}: missing; {path} is not a complete percopt dataset (regenerate it with percopt gen-data)")
-    try:
-        raw = mf.read_bytes()
-        data = json.loads(raw)
-    except OSError as exc:
-        raise DataError(f"{mf}: cannot read ({exc})") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        where = f":{exc.lineno}:{exc.colno}" if isinstance(exc, json.JSONDecodeError) else ""
-        raise DataError(f"{mf}{where}: not valid JSON; the dataset is corrupt, regenerate it") from None
-    return DatasetManifest.from_dict(data, source=str(mf)), raw
-
-
 def open_dataset(path: Path, verify: bool = False) -> Dataset:
     """Open a dataset directory: manifest read, shard shapes checked, shards memory-mapped.
 
@@ -641,7 +527,7 @@ def open_dataset(path: Path, verify: bool = False) -> Dataset:
     path = Path(path)
     if verify:
         verify_dataset(path)
-    manifest, raw = _read_manifest(path)
+    manifest, raw = read_manifest(path)
     images, states, cells = _open_shards(path, manifest, str(path))
     return Dataset(path, manifest, hashlib.sha256(raw).hexdigest(), images, states, cells)
 
@@ -658,11 +544,18 @@ def _file_sha256(path: Path) -> str:
 
 
 def verify_dataset(path: Path) -> DatasetManifest:
-    """Re-check the SHA-256 and shape of every shard file; returns the manifest or raises DataError."""
+    """Re-check what ``train`` reads: the manifest's schema, every shard's shape, SHA-256,
+    finite states and labels among the ``n_classes`` cells; returns the manifest or raises DataError."""
     path = Path(path)
-    manifest, _ = _read_manifest(path)
-    _open_shards(path, manifest, str(path))  # shapes and dtypes
+    manifest, _ = read_manifest(path)
+    _, states, labels = _open_shards(path, manifest, str(path))  # shapes and dtypes
     problems = []
+    if states.size and not np.isfinite(states).all():
+        problems.append(f"{path}: {int((~np.isfinite(states)).any(axis=1).sum())} states are not finite; "
+                        "regenerate the dataset")
+    if labels.size and (labels.min() < 0 or labels.max() >= max(manifest.n_classes, 1)):
+        problems.append(f"{path}: road-cell labels span {labels.min()}..{labels.max()}, outside the "
+                        f"{manifest.n_classes} cells of the manifest; regenerate the dataset")
     for s in manifest.shards:
         for key in ("images", "states", "cells"):
             f = path / s[key]
@@ -673,7 +566,6 @@ def verify_dataset(path: Path) -> DatasetManifest:
     if problems:
         raise DataError(*problems)
     return manifest
-
 
 
 def _section(d: dict[str, Any], dotted: str) -> Any:

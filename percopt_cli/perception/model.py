@@ -431,9 +431,11 @@ def read_model_meta(directory) -> dict:
         raise ModelError(
             f"{directory}: incomplete model directory, {' and '.join(missing)} missing; retrain with `percopt train`"
         )
+    if (directory / META_FILE).stat().st_size > 64 << 20:
+        raise ModelError(f"{directory / META_FILE}: is larger than 64 MiB, not a percopt model.json; retrain the model")
     try:
         meta = json.loads((directory / META_FILE).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise ModelError(f"{directory / META_FILE}: not valid JSON ({exc}); retrain the model") from None
     if not isinstance(meta, dict):
         raise ModelError(f"{directory / META_FILE}: expected a JSON object; retrain the model")
