@@ -192,3 +192,47 @@ def test_an_import_too_large_for_the_disk_is_refused_before_any_output(folder, t
     assert res.exit_code == 2 and res.stderr.startswith("error: import-data needs about"), res.stderr
     assert "--no-space-check" in res.stderr and not out.exists() and list(tmp_path.iterdir()) == []
     assert _run("import-data", imgs, labels, "--out", out, "--config", cfg_path, "--no-space-check").exit_code == 0
+
+
+# ------------------------------------------------------------------ bounded for any input (issue 33)
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG whose header claims ``width x height`` (8-bit RGB) with one empty IDAT: no pixels behind it."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"")) + chunk(b"IEND", b"")
+
+
+def test_a_png_header_claiming_100000_squared_pixels_is_one_line(small, tmp_path):
+    imgs, labels, out = small
+    name = sorted(imgs.iterdir())[2]
+    name.write_bytes(_png_header(100_000, 100_000))
+    res = _run("import-data", imgs, labels, "--out", out, "--config", CONFIG)
+    _bad(tmp_path, res, f"{name.name}: its header claims more than")
+    assert "decompression bomb" in res.stderr and "Warning" not in res.stderr
+
+
+def test_a_header_of_a_million_columns_is_capped(small, tmp_path):
+    imgs, labels, out = small
+    text = labels.read_text().splitlines()
+    labels.write_text(",".join(["theta", "image", "a", "b"] + [f"c{i}" for i in range(1_000_000)]) + "\n"
+                      + "\n".join(text[1:]) + "\n")
+    res = _run("import-data", imgs, labels, "--out", out, "--config", CONFIG)
+    texts = ["unknown column 'c"] * 20 + ["... and 999,980 more problems in the header"]
+    assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 21, res.stderr[-500:]
+    _bad(tmp_path, res, *texts)
+
+
+def test_a_200k_character_field_is_one_line(small, tmp_path):
+    imgs, labels, out = small
+    rows = labels.read_text().splitlines()
+    rows[3] = rows[3] + "x" * 200_000
+    labels.write_text("\n".join(rows) + "\n")
+    res = _run("import-data", imgs, labels, "--out", out, "--config", CONFIG)
+    _bad(tmp_path, res, "labels.csv:4: a field is longer than 131,072 characters; not a labels file")

@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import math
+import warnings
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -72,7 +73,7 @@ class Labels:
 def _capped(lines: list[str], what: str) -> list[str]:
     if len(lines) <= MAX_LINES:
         return lines
-    return lines[:MAX_LINES] + [f"... and {len(lines) - MAX_LINES} more {what}"]
+    return lines[:MAX_LINES] + [f"... and {len(lines) - MAX_LINES:,} more {what}"]
 
 
 def _header(path: Path, header: list[str] | None) -> dict[str, int]:
@@ -85,7 +86,7 @@ def _header(path: Path, header: list[str] | None) -> dict[str, int]:
     problems += [f"{path}:1: missing column {c!r}; the header must name {', '.join(COLUMNS)}"
                  for c in COLUMNS if c not in cols]
     if problems:
-        raise DataError(*problems)
+        raise DataError(*_capped(problems, "problems in the header"))
     return {c: cols.index(c) for c in COLUMNS}
 
 
@@ -111,6 +112,14 @@ def read_labels(path: Path) -> Labels:
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: cannot read it as UTF-8 text ({exc})") from None
     rows = csv.reader(text.splitlines())
+    try:
+        return _parse_rows(path, raw, rows)
+    except csv.Error as exc:  # a field past the csv module's limit (131,072 characters), a NUL byte
+        why = "a field is longer than 131,072 characters" if "field limit" in str(exc) else str(exc)
+        raise DataError(f"{path}:{rows.line_num}: {why}; not a labels file of {', '.join(COLUMNS)}") from None
+
+
+def _parse_rows(path: Path, raw: bytes, rows) -> Labels:
     col = _header(path, next(rows, None))
     names, states, problems, seen = [], [], [], {}
     for line, row in enumerate(rows, start=2):
@@ -214,9 +223,15 @@ def _check_sizes(paths: list[Path], size: int, images_dir: Path) -> None:
     sizes = _Sizes(size, images_dir)
     for p in paths:
         try:
-            with Image.open(p) as im:
-                wh = (int(im.size[0]), int(im.size[1])) if im.format in ("PNG", "JPEG", "MPO") else None
-        except (OSError, UnidentifiedImageError, ValueError):
+            with warnings.catch_warnings():  # a large header is refused below, not warned about
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                with Image.open(p) as im:
+                    wh = (int(im.size[0]), int(im.size[1])) if im.format in ("PNG", "JPEG", "MPO") else None
+        except Image.DecompressionBombError:
+            sizes.unreadable.append(f"{p}: its header claims more than {2 * Image.MAX_IMAGE_PIXELS:,} pixels (a "
+                                    f"decompression bomb); not decoded, every image must be {size}x{size}")
+            continue
+        except (OSError, UnidentifiedImageError, ValueError, SyntaxError):
             wh = None
         sizes.see(p, wh)
     problems = sizes.problems()
