@@ -10,6 +10,8 @@ import contextlib
 import http.server
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -249,4 +251,44 @@ def test_sweep_against_an_http_server_is_one_line_exit_2_and_leaves_nothing(tmp_
     lines = res.stderr.strip().splitlines()
     assert lines == [f"error: --scheduler {address}: not a Dask scheduler: it accepted the connection but sent no "
                      "greeting within 1 s (a scheduler greets at once; a TLS one needs tls://)"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny.yaml"]
+
+
+# ------------------------------------------------------------------ quiet peers (issue 33)
+
+
+def _greeting() -> bytes:
+    """A Dask-like handshake frame, as a scheduler sends it first: it passes the probe."""
+    from distributed.protocol.core import dumps
+    from distributed.protocol.utils import pack_frames
+
+    payload = pack_frames(dumps({"op": "handshake", "python": (3, 12, 0), "pickle-protocol": 5}))
+    return struct.pack("<Q", len(payload)) + payload
+
+
+@pytest.mark.parametrize("timeout", ["inf", "nan", "-inf"])
+def test_a_non_finite_connect_timeout_is_bad_input(timeout):
+    for fn in (dask_peer.probe, dask_peer.connect):
+        with pytest.raises(ArgumentError, match=rf"--connect-timeout: must be a finite number of seconds > 0 \(got "
+                                                 rf"{timeout}\)"):
+            fn("tcp://127.0.0.1:1", float(timeout))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("after", ["junk", "huge"])
+def test_a_peer_that_greets_then_misbehaves_gets_one_line_and_no_library_log(after, tmp_path):
+    """After a good greeting, junk or a 1 TiB frame length: distributed's own WARNING or logged
+    CRITICAL traceback used to follow the line. A subprocess: distributed logs to the real stderr."""
+    pytest.importorskip("distributed")
+    tail = b"\x07junk that is no msgpack frame" * 4 if after == "junk" else struct.pack("<Q", 1 << 40)
+    base = Path(__file__).resolve().parents[1] / "configs" / "roundabout.yaml"
+    grid = tmp_path / "tiny.yaml"
+    grid.write_text(f"name: tiny\nbase: {base}\nset: {{simulation.horizon: 6}}\naxes:\n  controller.eta: [0.1, 0.3]\n")
+    with fake_peer(_greeting() + tail) as port:
+        res = subprocess.run([sys.executable, "-m", "percopt_cli", "sweep", str(grid), "--out", str(tmp_path / "o"),
+                              "--scheduler", f"tcp://127.0.0.1:{port}", "--connect-timeout", "2"],
+                             capture_output=True, text=True, timeout=120)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert res.returncode == 2, res.stderr
+    assert len(lines) == 1 and lines[0].startswith(f"error: --scheduler tcp://127.0.0.1:{port}: "), res.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny.yaml"]

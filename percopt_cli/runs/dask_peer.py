@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import logging
+import math
 import socket
 import struct
 import sys
@@ -110,6 +112,7 @@ def probe(address: str, timeout: float) -> None:
         length). ``tls://`` peers are only checked for reachability here (their greeting
         comes after the TLS handshake, which :func:`connect` bounds).
     """
+    check_timeout(timeout)
     scheme, host, port = split_address(address)
     deadline = _Deadline(timeout)
     try:
@@ -152,6 +155,7 @@ def connect(address: str, timeout: float) -> Any:
     ArgumentError
         From :func:`probe`, or any failure of the client (TLS errors included) in one line.
     """
+    check_timeout(timeout)
     from distributed import Client  # before the clock starts: importing it takes a second or two
 
     deadline = _Deadline(timeout)
@@ -165,10 +169,16 @@ def connect(address: str, timeout: float) -> Any:
             got["error"] = (type(exc).__name__, str(exc))
 
     # A daemon thread: a peer that stalls distributed past its own timeout cannot hold the exit.
+    # distributed's and asyncio's own reports of a failing peer (a WARNING, a logged CRITICAL
+    # traceback) are silenced while it runs: the user gets the one line below. They stay
+    # silenced if the thread outlives the deadline (it may still log on its way out).
+    quiet = _QuietLoggers()
     with _quiet_client_del():
         t = threading.Thread(target=attempt, name="percopt-dask-connect", daemon=True)
         t.start()
         t.join(deadline.left() + 1.0)
+    if not t.is_alive():
+        quiet.restore()
     _, _, port = split_address(address)
     if t.is_alive():
         raise _not_dask(address, port, f"the Dask handshake did not finish within {timeout:g} s")
@@ -186,6 +196,30 @@ def _client_error(address: str, port: int, timeout: float, what: str, text: str)
     if what in ("OSError", "TimeoutError", "ConnectionRefusedError", "CommClosedError"):
         return _unreachable(address, port, timeout, f"{what}: {text[:120]}" if text else what)
     return _not_dask(address, port, f"the Dask handshake failed ({what}: {text[:120]})")
+
+
+def check_timeout(timeout: float) -> None:
+    """A connect timeout is a finite number of seconds > 0 (inf or nan are bad input, not a hang)."""
+    if not isinstance(timeout, (int, float)) or not math.isfinite(timeout) or timeout <= 0:
+        raise ArgumentError(f"--connect-timeout: must be a finite number of seconds > 0 (got {timeout})")
+
+
+QUIET = ("distributed", "asyncio", "tornado")
+
+
+class _QuietLoggers:
+    """Disable the loggers under :data:`QUIET` (each existing child too: a disabled parent
+    still passes its children's records to its handlers) until :meth:`restore`."""
+
+    def __init__(self) -> None:
+        names = [n for n in logging.root.manager.loggerDict if n.split(".")[0] in QUIET] + list(QUIET)
+        self.saved = [(lg, lg.disabled) for lg in map(logging.getLogger, set(names))]
+        for lg, _ in self.saved:
+            lg.disabled = True
+
+    def restore(self) -> None:
+        for lg, was in self.saved:
+            lg.disabled = was
 
 
 @contextlib.contextmanager
