@@ -27,6 +27,7 @@ from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
 from percopt_cli.control.bounds.region import RunArrays
 from percopt_cli.core.config import ExperimentConfig, config_to_dict, flat_fields, load_config
 from percopt_cli.core.errors import ArgumentError, DataError, PercoptError, Verdict
+from percopt_cli.core.resources import format_bytes
 from percopt_cli.runs.experiment import Experiment
 
 DeriveOpt = Annotated[bool, typer.Option("--derive", help="Derive the constants the config leaves out from the plant, cost, perception and schedule.")]
@@ -270,13 +271,21 @@ def main(
     return _main_plain(cfg, name, derive, model, k, out, as_json)
 
 
+MAX_K = 100_000
+"""Longest bound sequence ``bounds`` computes (10^5 samples: about a second, 5 MB per array)."""
+
+
 def _main_plain(cfg: ExperimentConfig, name: str, derive: bool, model: Path | None, k: int | None, out: Path | None,
                 as_json: bool) -> None:
+    k_seq = cfg.bounds.k if k is None else k
+    if k_seq > MAX_K:  # before any array of k + 1 samples exists (issue 33: 10^12 asked for 14.6 TiB)
+        raise ArgumentError(f"{'--k' if k is not None else 'bounds.k'} {k_seq:,}: at most {MAX_K:,} samples of the "
+                            f"bound sequence (it would need about {format_bytes(48 * (k_seq + 1))} and minutes; "
+                            "the bound settles to its asymptotic radius long before)")
     loop = Experiment.from_config(cfg).loop
     eps = eps_spec(cfg, model, False, None)
     inp = resolve_inputs(loop, cfg.bounds, cfg.perception, derive=derive, eps=eps)
     eps = eps or EpsSpec(inp.eps, "sup", inp.sources.get("eps", "config"))
-    k_seq = cfg.bounds.k if k is None else k
     report = compute_report(inp, variant=name, k=k_seq)
     K = cfg.simulation.horizon + 1
     scheduled = {}
