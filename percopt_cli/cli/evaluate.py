@@ -119,14 +119,18 @@ def main(
     no_space_check: NoSpaceCheckOpt = False,
 ) -> None:
     """Error tail (mean, p50, p99, p99.9, max, share > 1 and > 2 px), eps_hat per level and the confidence."""
+    from percopt_cli.perception.modelfile import precheck
+
+    if out is not None:
+        claim(out, force)  # one writer of --out, before it is checked
+    precheck(model_dir)  # model.json, the architecture's memory, model.pt's sizes: before torch is imported
+
     from percopt_cli.cli.common import set_threads
     from percopt_cli.core.errors import ArgumentError
     from percopt_cli.perception.estimators import NetworkEstimator, resolve_reject_below
     from percopt_cli.perception.model import META_FILE
     from percopt_cli.perception.train import resolve_device, set_torch_threads
 
-    if out is not None:
-        claim(out, force)  # one writer of --out, before it is checked
     if data is None and fresh == 0:
         raise ArgumentError("--fresh 0 without --data: nothing to evaluate; give --data DIR or --fresh N")
     thr_given = _reject_below_option(reject_below)

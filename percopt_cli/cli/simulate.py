@@ -147,6 +147,10 @@ def main(
                                 " or choose --set perception.kind=exact")
     if model is not None and not model.is_dir():
         raise ArgumentError(f"--model {model}: no such directory")
+    if model is not None and cfg.perception.kind == "network":
+        from percopt_cli.perception.modelfile import precheck
+
+        precheck(model)  # model.json, the architecture's memory, model.pt's sizes: before torch is imported
     n_threads = set_threads(threads)
     if cfg.perception.kind == "network":  # torch is not loaded yet, so set_threads could not reach it
         from percopt_cli.perception.train import set_torch_threads

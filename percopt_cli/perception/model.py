@@ -387,11 +387,7 @@ def flops_per_image(arch: Architecture) -> int:
 
 # --------------------------------------------------------------------------- model directory
 
-FORMAT_VERSION = 1
-"""Version of the model directory format (``model.json`` ``format_version``)."""
-
-WEIGHTS_FILE = "model.pt"
-META_FILE = "model.json"
+from percopt_cli.perception.modelfile import FORMAT_VERSION, META_FILE, WEIGHTS_FILE  # noqa: E402 - the format's names
 
 
 def save_model_dir(directory, model: PerceptionNet, meta: dict) -> None:
@@ -410,50 +406,10 @@ def save_model_dir(directory, model: PerceptionNet, meta: dict) -> None:
 
 
 def read_model_meta(directory) -> dict:
-    """Read and check ``model.json`` of a model directory.
+    """Read and check ``model.json`` of a model directory (:func:`~percopt_cli.perception.modelfile.read_meta`)."""
+    from percopt_cli.perception.modelfile import read_meta
 
-    Raises
-    ------
-    ModelError
-        The directory or a file is missing, the JSON is corrupt, or it is from a newer
-        format version.
-    """
-    import json
-    from pathlib import Path
-
-    from percopt_cli.core.errors import ModelError
-
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise ModelError(f"{directory}: model directory not found; train one with `percopt train`")
-    missing = [f for f in (META_FILE, WEIGHTS_FILE) if not (directory / f).is_file()]
-    if missing:
-        raise ModelError(
-            f"{directory}: incomplete model directory, {' and '.join(missing)} missing; retrain with `percopt train`"
-        )
-    if (directory / META_FILE).stat().st_size > 64 << 20:
-        raise ModelError(f"{directory / META_FILE}: is larger than 64 MiB, not a percopt model.json; retrain the model")
-    try:
-        meta = json.loads((directory / META_FILE).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
-        raise ModelError(f"{directory / META_FILE}: not valid JSON ({exc}); retrain the model") from None
-    if not isinstance(meta, dict):
-        raise ModelError(f"{directory / META_FILE}: expected a JSON object; retrain the model")
-    version = meta.get("format_version")
-    if not isinstance(version, int):
-        raise ModelError(f"{directory / META_FILE}: format_version missing or not an integer; retrain the model")
-    if version > FORMAT_VERSION:
-        raise ModelError(
-            f"{directory / META_FILE}: format_version {version} is newer than this percopt reads "
-            f"({FORMAT_VERSION}); upgrade percopt"
-        )
-    for key in ("architecture", "camera", "normalization"):
-        if key not in meta:
-            raise ModelError(f"{directory / META_FILE}: '{key}' missing; retrain the model")
-    from percopt_cli.perception.modelfile import validate_meta
-
-    validate_meta(meta, directory / META_FILE)  # types, finiteness, bounds of what loading reads
-    return meta
+    return read_meta(directory)
 
 
 def load_model_dir(directory, device: str = "cpu") -> tuple[PerceptionNet, dict]:

@@ -11,6 +11,7 @@ members decompressed as a stream, up to a budget) before ``torch.load`` sees it.
 
 from __future__ import annotations
 
+import json
 import zipfile
 from pathlib import Path
 from typing import Annotated, Any, Literal, Optional
@@ -101,6 +102,71 @@ def validate_meta(meta: Any, where: Path) -> None:
             msg = "must be a finite number" if err["type"] == "finite_number" else err["msg"]
             lines.append(f"{where}: {_loc(err['loc']) or '(top level)'}: {msg}{got}; retrain the model")
         raise ModelError(*lines[:20], *([f"{where}: and {len(lines) - 20} more"] if len(lines) > 20 else [])) from None
+
+
+# ---------------------------------------------------------------------------- reading
+
+FORMAT_VERSION = 1
+"""Version of the model directory format (``model.json`` ``format_version``)."""
+
+WEIGHTS_FILE = "model.pt"
+META_FILE = "model.json"
+
+
+def read_meta(directory) -> dict:
+    """Read and check ``model.json`` of a model directory.
+
+    Raises
+    ------
+    ModelError
+        The directory or a file is missing, the JSON is corrupt, or it is from a newer
+        format version.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ModelError(f"{directory}: model directory not found; train one with `percopt train`")
+    missing = [f for f in (META_FILE, WEIGHTS_FILE) if not (directory / f).is_file()]
+    if missing:
+        raise ModelError(
+            f"{directory}: incomplete model directory, {' and '.join(missing)} missing; retrain with `percopt train`"
+        )
+    if (directory / META_FILE).stat().st_size > 64 << 20:
+        raise ModelError(f"{directory / META_FILE}: is larger than 64 MiB, not a percopt model.json; retrain the model")
+    try:
+        meta = json.loads((directory / META_FILE).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise ModelError(f"{directory / META_FILE}: not valid JSON ({exc}); retrain the model") from None
+    if not isinstance(meta, dict):
+        raise ModelError(f"{directory / META_FILE}: expected a JSON object; retrain the model")
+    version = meta.get("format_version")
+    if not isinstance(version, int):
+        raise ModelError(f"{directory / META_FILE}: format_version missing or not an integer; retrain the model")
+    if version > FORMAT_VERSION:
+        raise ModelError(
+            f"{directory / META_FILE}: format_version {version} is newer than this percopt reads "
+            f"({FORMAT_VERSION}); upgrade percopt"
+        )
+    for key in ("architecture", "camera", "normalization"):
+        if key not in meta:
+            raise ModelError(f"{directory / META_FILE}: '{key}' missing; retrain the model")
+    validate_meta(meta, directory / META_FILE)  # types, finiteness, bounds of what loading reads
+    return meta
+
+
+def precheck(directory) -> dict:
+    """Everything about a model directory that can be checked without torch (a second and
+    200 MB to import): ``model.json`` by schema, the architecture's memory, ``model.pt``'s
+    archive sizes. Returns the meta. Commands call it before they import torch."""
+    directory = Path(directory)
+    meta = read_meta(directory)
+    arch = ArchitectureSchema.model_validate(meta["architecture"])
+    stride = arch.stem_stride * 2 ** (len(arch.depth) - 1)
+    if arch.image_size % stride:
+        raise ModelError(f"{directory / META_FILE}: architecture is invalid (image_size {arch.image_size} is not "
+                         f"divisible by the stride {stride}); retrain the model")
+    check_fits(arch, directory / META_FILE)
+    check_archive(directory / WEIGHTS_FILE, arch)
+    return meta
 
 
 # ---------------------------------------------------------------------------- sizes
