@@ -80,13 +80,19 @@ def _header(path: Path, header: list[str] | None) -> dict[str, int]:
     if header is None:
         raise DataError(f"{path}: is empty; write a header row {','.join(COLUMNS)} and one row per image")
     cols = [h.strip() for h in header]
-    problems = [f"{path}:1: column {c!r} appears {n} times" for c, n in Counter(cols).items() if n > 1]
-    problems += [f"{path}:1: unknown column {c!r}; the columns are {', '.join(COLUMNS)}"
-                 for c in cols if c not in COLUMNS]
-    problems += [f"{path}:1: missing column {c!r}; the header must name {', '.join(COLUMNS)}"
-                 for c in COLUMNS if c not in cols]
+    # Lines are made for the first few problems only: a header of 10^6 columns is counted, not listed.
+    dups = [(c, n) for c, n in Counter(cols).items() if n > 1]
+    unknown = [c for c in cols if c not in COLUMNS]
+    missing = [c for c in COLUMNS if c not in cols]
+    total = len(dups) + len(unknown) + len(missing)
+    problems = [f"{path}:1: column {c[:60]!r} appears {n} times" for c, n in dups[:MAX_LINES + 1]]
+    problems += [f"{path}:1: unknown column {c[:60]!r}; the columns are {', '.join(COLUMNS)}"
+                 for c in unknown[:MAX_LINES + 1]]
+    problems += [f"{path}:1: missing column {c!r}; the header must name {', '.join(COLUMNS)}" for c in missing]
     if problems:
-        raise DataError(*_capped(problems, "problems in the header"))
+        shown = problems[:MAX_LINES] if total > MAX_LINES else problems
+        more = [f"... and {total - len(shown):,} more problems in the header"] if total > len(shown) else []
+        raise DataError(*shown, *more)
     return {c: cols.index(c) for c in COLUMNS}
 
 
