@@ -115,3 +115,16 @@ def test_a_name_whose_temporary_sibling_is_too_long_is_refused_before_work(tmp_p
                              catch_exceptions=False)
     assert res.exit_code == 2 and "the name is 240 bytes" in res.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_sweep_whose_out_contains_its_sweep_file_is_refused(inputs):
+    (inputs / "proj" / "s.yaml").write_text(f"base: {PAPER}\naxes:\n  controller.eta: [0.1, 0.2]\n")
+    before = tree(inputs)
+    for extra in ([], ["--resume"], ["--force"]):
+        res = CliRunner().invoke(app, ["sweep", "proj/s.yaml", "--out", "proj", "--scheduler", "sequential", *extra],
+                                 catch_exceptions=False)
+        assert res.exit_code == 2, res.output
+        assert res.stderr.strip().splitlines() == [
+            f"error: --out proj: contains the sweep file {inputs}/proj/s.yaml; choose another --out "
+            "(replacing it would delete an input of this command)"], res.stderr
+    assert tree(inputs) == before
