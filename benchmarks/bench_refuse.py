@@ -19,8 +19,10 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import statistics
 import struct
+import subprocess
 import sys
 import tempfile
 import time
@@ -36,31 +38,30 @@ from percopt_cli.core.machine import cpu_model  # noqa: E402
 CONFIG = ROOT / "configs" / "roundabout.yaml"
 PAPER = ROOT / "configs" / "paper.yaml"
 SECONDS, MEGABYTES = 2.0, 200
+TIME = shutil.which("time", path="/usr/bin:/bin") or "/usr/bin/time"  # GNU time: the child's peak RSS
 
 
 def percopt(args, cwd: Path, limit_fsize: bool = False) -> tuple[float, int, int, str]:
     """``(wall s, peak RSS bytes, exit code, stderr)`` of one fresh ``percopt ARGS`` in ``cwd``.
 
-    Started with ``posix_spawn`` (no copy of this process's memory, whose high-water mark
-    Linux would carry into the child's across ``exec``), through ``sh`` where a file-size
-    limit is set (``ulimit -f``, SIGXFSZ ignored: a write past it fails with EFBIG)."""
-    argv = [sys.executable, "-m", "percopt_cli", *map(str, args)]
-    if limit_fsize:
-        argv = ["/bin/sh", "-c", 'trap "" XFSZ; ulimit -f 128; exec "$@"', "sh", *argv]
-    with tempfile.TemporaryFile() as err, open(os.devnull, "wb") as null:
-        env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        old = os.getcwd()
-        os.chdir(cwd)
-        try:
-            t0 = time.perf_counter()
-            pid = os.posix_spawn(argv[0], argv, env, file_actions=[(os.POSIX_SPAWN_DUP2, null.fileno(), 1),
-                                                                  (os.POSIX_SPAWN_DUP2, err.fileno(), 2)])
-            _, status, usage = os.wait4(pid, 0)
-            wall = time.perf_counter() - t0
-        finally:
-            os.chdir(old)
+    The peak is GNU time's ``%M`` of its own child: Linux carries the high-water mark of
+    the memory a process replaces at ``exec`` into its own, so a child of this (large)
+    process would report this one's peak; time's child starts from time's few MB. Through
+    ``sh`` where a file-size limit is set (``ulimit -f``, SIGXFSZ ignored: a write past it
+    fails with EFBIG)."""
+    with tempfile.NamedTemporaryFile("r") as rss, tempfile.TemporaryFile() as err:
+        argv = [TIME, "-f", "%M", "-o", rss.name, sys.executable, "-m", "percopt_cli", *map(str, args)]
+        if limit_fsize:
+            argv = ["/bin/sh", "-c", 'trap "" XFSZ; ulimit -f 128; exec "$@"', "sh", *argv]
+        t0 = time.perf_counter()
+        res = subprocess.run(argv, cwd=cwd, stdout=subprocess.DEVNULL, stderr=err,
+                             env={**os.environ, "PYTHONPATH": str(ROOT)})
+        wall = time.perf_counter() - t0
         err.seek(0)
-        return wall, usage.ru_maxrss * 1024, os.waitstatus_to_exitcode(status), err.read().decode("utf-8", "replace")
+        text = err.read().decode("utf-8", "replace")
+        lines = rss.read().split()
+        peak = int(lines[-1]) * 1024 if lines and lines[-1].isdigit() else 0
+        return wall, peak, res.returncode, text
 
 
 def snapshot(root: Path) -> dict[str, str]:

@@ -224,7 +224,7 @@ def test_a_header_of_a_million_columns_is_capped(small, tmp_path):
     labels.write_text(",".join(["theta", "image", "a", "b"] + [f"c{i}" for i in range(1_000_000)]) + "\n"
                       + "\n".join(text[1:]) + "\n")
     res = _run("import-data", imgs, labels, "--out", out, "--config", CONFIG)
-    texts = ["unknown column 'c"] * 20 + ["... and 999,980 more problems in the header"]
+    texts = ["unknown column 'c"] * 20 + ["... and 999,980 more problems in the header (it has 1,000,004 columns"]
     assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 21, res.stderr[-500:]
     _bad(tmp_path, res, *texts)
 

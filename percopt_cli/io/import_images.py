@@ -58,6 +58,7 @@ COLUMNS = ("image", "a", "b", "theta")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 #: Problems of one kind listed one per line before the rest are counted in one line.
 MAX_LINES = 20
+MAX_COLUMNS = 64  # a header longer than this is not a labels file (it has 4 columns)
 SOURCE = "import-data"
 
 
@@ -79,8 +80,14 @@ def _capped(lines: list[str], what: str) -> list[str]:
 def _header(path: Path, header: list[str] | None) -> dict[str, int]:
     if header is None:
         raise DataError(f"{path}: is empty; write a header row {','.join(COLUMNS)} and one row per image")
+    if len(header) > MAX_COLUMNS:  # a header of 10^6 columns: the first ones named, the rest counted
+        head = [h.strip() for h in header[:MAX_LINES + len(COLUMNS)]]
+        shown = [f"{path}:1: unknown column {c[:60]!r}; the columns are {', '.join(COLUMNS)}"
+                 for c in head if c not in COLUMNS][:MAX_LINES]
+        extra = len(header) - len(COLUMNS) - len(shown)
+        raise DataError(*shown, f"... and {extra:,} more problems in the header (it has {len(header):,} columns; "
+                                f"a labels file has {len(COLUMNS)}: {', '.join(COLUMNS)})")
     cols = [h.strip() for h in header]
-    # Lines are made for the first few problems only: a header of 10^6 columns is counted, not listed.
     dups = [(c, n) for c, n in Counter(cols).items() if n > 1]
     unknown = [c for c in cols if c not in COLUMNS]
     missing = [c for c in COLUMNS if c not in cols]
