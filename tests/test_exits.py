@@ -122,3 +122,22 @@ def test_a_signal_after_the_rename_is_success_and_before_it_no_output(sigs, tmp_
             assert res.stderr.strip().splitlines()[-1] == "interrupted: no complete output was written"
             assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["after"]
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_gen_data_on_a_full_disk_is_one_line_from_a_worker_too(workers, tmp_path, monkeypatch):
+    """ENOSPC raised where a shard is written: in the command's process, and in a forked worker
+    (whose error reaches the parent pickled, errno and all)."""
+    import percopt_cli.io.dataset as dataset
+
+    def full(arr):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp_path / ".d.partial-1-abcdef01" / "x.npy"))
+
+    monkeypatch.setattr(dataset, "_npy_bytes", full)
+    res = CliRunner().invoke(app, ["gen-data", str(PAPER), "--out", str(tmp_path / "d"), "--n", "20", "--workers",
+                                   workers, "--set", "dataset.shard_size=8", "--set", "camera.size=16"],
+                             catch_exceptions=False)
+    lines = [ln for ln in res.stderr.splitlines() if ln.startswith(("error", "Traceback"))]
+    assert res.exit_code == 2 and lines == [f"error: {tmp_path}/d/x.npy: no space left on the device (ENOSPC); nothing "
+                                            "was written (the partial output was removed)"], res.stderr
+    assert list(tmp_path.iterdir()) == []
