@@ -99,3 +99,10 @@ def test_every_shipped_config_reads(tmp_path):
     assert len(files) >= 3
     for f in files:
         read_yaml(f)  # no duplicate keys, no over-deep nesting in what we ship
+
+
+def test_keys_of_different_types_are_not_duplicates(tmp_path):
+    f = tmp_path / "types.yaml"
+    f.write_text('m:\n  1: int\n  "1": str\n')
+    data, _ = read_yaml(f)
+    assert data["m"] == {1: "int", "1": "str"}

@@ -152,10 +152,10 @@ def _check_nodes(path: Path, root: yaml.Node) -> None:
             seen: dict[Any, int] = {}
             for k, v in node.value:
                 if isinstance(k, yaml.ScalarNode) and k.tag != "tag:yaml.org,2002:merge":
-                    if k.value in seen:
+                    if (k.tag, k.value) in seen:  # the tag too: 1 and "1" are two keys
                         raise ConfigError(f"{path}:{k.start_mark.line + 1}: duplicate key {_short(k.value)} "
-                                          f"(first at line {seen[k.value]}); keep one")
-                    seen[k.value] = k.start_mark.line + 1
+                                          f"(first at line {seen[k.tag, k.value]}); keep one")
+                    seen[k.tag, k.value] = k.start_mark.line + 1
                 n += walk(k) + walk(v)
         elif isinstance(node, yaml.SequenceNode):
             n += sum(walk(item) for item in node.value)
