@@ -58,8 +58,7 @@ __all__ = [
 
 MAX_SHARD_BYTES = (1 << 30) - (1 << 20)  # every shard file stays under 1 GiB
 PREVIEW = "preview.png"
-# Sections whose values shape the images and labels: a model or a run must agree on them.
-COMPATIBLE_SECTIONS = ("camera", "scene", "render", "dataset.cells")
+COMPATIBLE_SECTIONS = ("camera", "scene", "render", "dataset.cells")  # what shapes images and labels: must agree
 
 Progress = Callable[..., None]
 
@@ -551,11 +550,10 @@ def verify_dataset(path: Path) -> DatasetManifest:
     _, states, labels = _open_shards(path, manifest, str(path))  # shapes and dtypes
     problems = []
     if states.size and not np.isfinite(states).all():
-        problems.append(f"{path}: {int((~np.isfinite(states)).any(axis=1).sum())} states are not finite; "
-                        "regenerate the dataset")
+        problems.append(f"{path}: {int((~np.isfinite(states)).any(axis=1).sum())} states are not finite; regenerate it")
     if labels.size and (labels.min() < 0 or labels.max() >= max(manifest.n_classes, 1)):
-        problems.append(f"{path}: road-cell labels span {labels.min()}..{labels.max()}, outside the "
-                        f"{manifest.n_classes} cells of the manifest; regenerate the dataset")
+        problems.append(f"{path}: road-cell labels span {labels.min()}..{labels.max()}, outside the manifest's "
+                        f"{manifest.n_classes} cells; regenerate the dataset")
     for s in manifest.shards:
         for key in ("images", "states", "cells"):
             f = path / s[key]
