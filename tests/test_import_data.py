@@ -236,3 +236,14 @@ def test_a_200k_character_field_is_one_line(small, tmp_path):
     labels.write_text("\n".join(rows) + "\n")
     res = _run("import-data", imgs, labels, "--out", out, "--config", CONFIG)
     _bad(tmp_path, res, "labels.csv:4: a field is longer than 131,072 characters; not a labels file")
+
+
+def test_the_python_api_never_imports_onto_its_own_images(small, tmp_path):
+    from percopt_cli.core.errors import ArgumentError
+    from percopt_cli.io.import_images import import_images
+
+    imgs, labels, _ = small
+    before = sorted(p.name for p in imgs.iterdir())
+    with pytest.raises(ArgumentError, match="is the image folder"):
+        import_images(load_config(CONFIG), imgs, labels, imgs, force=True)
+    assert sorted(p.name for p in imgs.iterdir()) == before

@@ -39,6 +39,7 @@ from percopt_cli import __version__
 from percopt_cli.core.atomic import atomic_dir, check_output_path
 from percopt_cli.core.config import ExperimentConfig, config_hash, config_to_dict
 from percopt_cli.core.errors import ConfigError, DataError
+from percopt_cli.core.safepaths import noting_inputs
 from percopt_cli.io.dataset import (
     FORMAT_VERSION,
     MANIFEST,
@@ -299,7 +300,8 @@ def import_images(cfg: ExperimentConfig, images_dir: Path, labels_csv: Path, out
         One line per problem; nothing is left at ``out``.
     """
     images_dir, labels_csv, out = Path(images_dir), Path(labels_csv), Path(out)
-    check_output_path(out, force, "output directory")
+    with noting_inputs([("image folder", images_dir), ("labels file", labels_csv)]):  # called from Python too
+        check_output_path(out, force, "output directory")
     labels = read_labels(labels_csv)
     paths = _match(labels, _image_files(images_dir), labels_csv, images_dir)
     camera = Camera.from_config(cfg.camera)
