@@ -27,6 +27,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import math
+import warnings
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -38,6 +39,7 @@ from percopt_cli import __version__
 from percopt_cli.core.atomic import atomic_dir, check_output_path
 from percopt_cli.core.config import ExperimentConfig, config_hash, config_to_dict
 from percopt_cli.core.errors import ConfigError, DataError
+from percopt_cli.core.safepaths import noting_inputs
 from percopt_cli.io.dataset import (
     FORMAT_VERSION,
     MANIFEST,
@@ -57,6 +59,7 @@ COLUMNS = ("image", "a", "b", "theta")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 #: Problems of one kind listed one per line before the rest are counted in one line.
 MAX_LINES = 20
+MAX_COLUMNS = 64  # a header longer than this is not a labels file (it has 4 columns)
 SOURCE = "import-data"
 
 
@@ -72,20 +75,32 @@ class Labels:
 def _capped(lines: list[str], what: str) -> list[str]:
     if len(lines) <= MAX_LINES:
         return lines
-    return lines[:MAX_LINES] + [f"... and {len(lines) - MAX_LINES} more {what}"]
+    return lines[:MAX_LINES] + [f"... and {len(lines) - MAX_LINES:,} more {what}"]
 
 
 def _header(path: Path, header: list[str] | None) -> dict[str, int]:
     if header is None:
         raise DataError(f"{path}: is empty; write a header row {','.join(COLUMNS)} and one row per image")
+    if len(header) > MAX_COLUMNS:  # a header of 10^6 columns: the first ones named, the rest counted
+        head = [h.strip() for h in header[:MAX_LINES + len(COLUMNS)]]
+        shown = [f"{path}:1: unknown column {c[:60]!r}; the columns are {', '.join(COLUMNS)}"
+                 for c in head if c not in COLUMNS][:MAX_LINES]
+        extra = len(header) - len(COLUMNS) - len(shown)
+        raise DataError(*shown, f"... and {extra:,} more problems in the header (it has {len(header):,} columns; "
+                                f"a labels file has {len(COLUMNS)}: {', '.join(COLUMNS)})")
     cols = [h.strip() for h in header]
-    problems = [f"{path}:1: column {c!r} appears {n} times" for c, n in Counter(cols).items() if n > 1]
-    problems += [f"{path}:1: unknown column {c!r}; the columns are {', '.join(COLUMNS)}"
-                 for c in cols if c not in COLUMNS]
-    problems += [f"{path}:1: missing column {c!r}; the header must name {', '.join(COLUMNS)}"
-                 for c in COLUMNS if c not in cols]
+    dups = [(c, n) for c, n in Counter(cols).items() if n > 1]
+    unknown = [c for c in cols if c not in COLUMNS]
+    missing = [c for c in COLUMNS if c not in cols]
+    total = len(dups) + len(unknown) + len(missing)
+    problems = [f"{path}:1: column {c[:60]!r} appears {n} times" for c, n in dups[:MAX_LINES + 1]]
+    problems += [f"{path}:1: unknown column {c[:60]!r}; the columns are {', '.join(COLUMNS)}"
+                 for c in unknown[:MAX_LINES + 1]]
+    problems += [f"{path}:1: missing column {c!r}; the header must name {', '.join(COLUMNS)}" for c in missing]
     if problems:
-        raise DataError(*problems)
+        shown = problems[:MAX_LINES] if total > MAX_LINES else problems
+        more = [f"... and {total - len(shown):,} more problems in the header"] if total > len(shown) else []
+        raise DataError(*shown, *more)
     return {c: cols.index(c) for c in COLUMNS}
 
 
@@ -111,6 +126,14 @@ def read_labels(path: Path) -> Labels:
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: cannot read it as UTF-8 text ({exc})") from None
     rows = csv.reader(text.splitlines())
+    try:
+        return _parse_rows(path, raw, rows)
+    except csv.Error as exc:  # a field past the csv module's limit (131,072 characters), a NUL byte
+        why = "a field is longer than 131,072 characters" if "field limit" in str(exc) else str(exc)
+        raise DataError(f"{path}:{rows.line_num}: {why}; not a labels file of {', '.join(COLUMNS)}") from None
+
+
+def _parse_rows(path: Path, raw: bytes, rows) -> Labels:
     col = _header(path, next(rows, None))
     names, states, problems, seen = [], [], [], {}
     for line, row in enumerate(rows, start=2):
@@ -214,9 +237,15 @@ def _check_sizes(paths: list[Path], size: int, images_dir: Path) -> None:
     sizes = _Sizes(size, images_dir)
     for p in paths:
         try:
-            with Image.open(p) as im:
-                wh = (int(im.size[0]), int(im.size[1])) if im.format in ("PNG", "JPEG", "MPO") else None
-        except (OSError, UnidentifiedImageError, ValueError):
+            with warnings.catch_warnings():  # a large header is refused below, not warned about
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                with Image.open(p) as im:
+                    wh = (int(im.size[0]), int(im.size[1])) if im.format in ("PNG", "JPEG", "MPO") else None
+        except Image.DecompressionBombError:
+            sizes.unreadable.append(f"{p}: its header claims more than {2 * Image.MAX_IMAGE_PIXELS:,} pixels (a "
+                                    f"decompression bomb); not decoded, every image must be {size}x{size}")
+            continue
+        except (OSError, UnidentifiedImageError, ValueError, SyntaxError):
             wh = None
         sizes.see(p, wh)
     problems = sizes.problems()
@@ -271,7 +300,8 @@ def import_images(cfg: ExperimentConfig, images_dir: Path, labels_csv: Path, out
         One line per problem; nothing is left at ``out``.
     """
     images_dir, labels_csv, out = Path(images_dir), Path(labels_csv), Path(out)
-    check_output_path(out, force, "output directory")
+    with noting_inputs([("image folder", images_dir), ("labels file", labels_csv)]):  # called from Python too
+        check_output_path(out, force, "output directory")
     labels = read_labels(labels_csv)
     paths = _match(labels, _image_files(images_dir), labels_csv, images_dir)
     camera = Camera.from_config(cfg.camera)

@@ -387,11 +387,7 @@ def flops_per_image(arch: Architecture) -> int:
 
 # --------------------------------------------------------------------------- model directory
 
-FORMAT_VERSION = 1
-"""Version of the model directory format (``model.json`` ``format_version``)."""
-
-WEIGHTS_FILE = "model.pt"
-META_FILE = "model.json"
+from percopt_cli.perception.modelfile import FORMAT_VERSION, META_FILE, WEIGHTS_FILE  # noqa: E402 - the format's names
 
 
 def save_model_dir(directory, model: PerceptionNet, meta: dict) -> None:
@@ -410,45 +406,10 @@ def save_model_dir(directory, model: PerceptionNet, meta: dict) -> None:
 
 
 def read_model_meta(directory) -> dict:
-    """Read and check ``model.json`` of a model directory.
+    """Read and check ``model.json`` of a model directory (:func:`~percopt_cli.perception.modelfile.read_meta`)."""
+    from percopt_cli.perception.modelfile import read_meta
 
-    Raises
-    ------
-    ModelError
-        The directory or a file is missing, the JSON is corrupt, or it is from a newer
-        format version.
-    """
-    import json
-    from pathlib import Path
-
-    from percopt_cli.core.errors import ModelError
-
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise ModelError(f"{directory}: model directory not found; train one with `percopt train`")
-    missing = [f for f in (META_FILE, WEIGHTS_FILE) if not (directory / f).is_file()]
-    if missing:
-        raise ModelError(
-            f"{directory}: incomplete model directory, {' and '.join(missing)} missing; retrain with `percopt train`"
-        )
-    try:
-        meta = json.loads((directory / META_FILE).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ModelError(f"{directory / META_FILE}: not valid JSON ({exc}); retrain the model") from None
-    if not isinstance(meta, dict):
-        raise ModelError(f"{directory / META_FILE}: expected a JSON object; retrain the model")
-    version = meta.get("format_version")
-    if not isinstance(version, int):
-        raise ModelError(f"{directory / META_FILE}: format_version missing or not an integer; retrain the model")
-    if version > FORMAT_VERSION:
-        raise ModelError(
-            f"{directory / META_FILE}: format_version {version} is newer than this percopt reads "
-            f"({FORMAT_VERSION}); upgrade percopt"
-        )
-    for key in ("architecture", "camera", "normalization"):
-        if key not in meta:
-            raise ModelError(f"{directory / META_FILE}: '{key}' missing; retrain the model")
-    return meta
+    return read_meta(directory)
 
 
 def load_model_dir(directory, device: str = "cpu") -> tuple[PerceptionNet, dict]:
@@ -467,6 +428,7 @@ def load_model_dir(directory, device: str = "cpu") -> tuple[PerceptionNet, dict]
     from pathlib import Path
 
     from percopt_cli.core.errors import ModelError
+    from percopt_cli.perception.modelfile import check_archive, check_fits
 
     directory = Path(directory)
     meta = read_model_meta(directory)
@@ -474,10 +436,14 @@ def load_model_dir(directory, device: str = "cpu") -> tuple[PerceptionNet, dict]
         arch = Architecture.from_dict(meta["architecture"])
         if arch.head not in HEADS or arch.stem not in STEMS:
             raise ValueError(f"unknown head {arch.head!r} or stem {arch.stem!r}")
+        if arch.image_size % arch.stride:
+            raise ValueError(f"image_size {arch.image_size} is not divisible by the stride {arch.stride}")
+        check_fits(arch, directory / META_FILE)  # by arithmetic, before a tensor is allocated
         model = PerceptionNet(arch)
     except (TypeError, ValueError, KeyError) as exc:
         raise ModelError(f"{directory / META_FILE}: architecture is invalid ({exc}); retrain the model") from None
     path = directory / WEIGHTS_FILE
+    check_archive(path, arch)  # the archive's sizes, before torch reads it
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
