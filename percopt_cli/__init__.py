@@ -49,12 +49,16 @@ if TYPE_CHECKING:  # pragma: no cover - for readers and type checkers only
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None,
                 seed: int | None = None) -> ExperimentConfig:
-    """The validated experiment of a YAML file (None: the built-in defaults), with ``--set``-style overrides.
+    """The validated experiment of a YAML file or a shipped config's name (``"paper"``; None: the built-in
+    defaults), with ``--set``-style overrides (names: ``percopt_cli.core.shipped.shipped_names()``).
 
     Raises :class:`~percopt_cli.core.errors.ConfigError` with one line per problem.
     """
     from percopt_cli.core.config import load_config as _load
+    from percopt_cli.core.shipped import is_shipped_name, shipped_path
 
+    if isinstance(path, str) and is_shipped_name(path):
+        path = shipped_path(path)
     return _load(path, overrides, seed)
 
 

@@ -30,6 +30,7 @@ import numpy as np
 from percopt_cli.control.controller import step
 from percopt_cli.control.optimum import build_problem, solve_optimum
 from percopt_cli.control.plant import integrate_interval
+from percopt_cli.control.plugin import controller_step
 from percopt_cli.core import numerics, resources
 from percopt_cli.core.config import ExperimentConfig, config_to_dict
 from percopt_cli.core.errors import SimulationError
@@ -40,7 +41,12 @@ __all__ = [
     "Trajectory",
     "RunResult",
     "LoopState",
+    "reset",
+    "perceive",
     "gate",
+    "act",
+    "optimum",
+    "flow",
     "simulate",
     "run_experiment",
     "as_experiment",
@@ -289,13 +295,15 @@ def gate(exp: Experiment, state: LoopState, x_hat: np.ndarray) -> np.ndarray:
         return state.alive & (jump > reach + float(slack))  # a non-finite estimate is never gated (it is a fault)
 
 
-def act(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, k: int):
+def act(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, k: int, controller=None):
     """Algorithm 1 at sample ``k``: the waypoint, ``F_k`` at ``x_hat``, the projected-gradient step.
 
     Where ``held`` (the estimate was rejected), the estimate counts as missing: the waypoint
     does not advance on it and ``u_k = u_{k-1}`` (not a fault). Returns ``(u, fault, geo_hat,
     (a_hat, b_hat))``; ``geo_hat`` is None where an estimate is not finite (such an estimate
-    has no free space: nan half-planes make its step a fault).
+    has no free space: nan half-planes make its step a fault). ``controller`` (an object with
+    ``step(x_hat, k) -> u``: ``controller.kind: python``, an environment's action) replaces
+    Algorithm 1's step (:func:`percopt_cli.control.plugin.controller_step`).
     """
     loop = exp.loop
     t_k = k * loop.tau
@@ -309,7 +317,10 @@ def act(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, 
         _, a_hat, b_hat = loop.free_space(np.nan_to_num(x_hat), t_k)
         b_hat[~np.all(np.isfinite(x_hat), axis=1)] = np.nan
     H, _ = loop.plant.output_map(t_k)
-    u, fault = step(state.u_prev, x_hat, k, loop.cost, loop.uc, loop.eta, r_d=r_d, a=a_hat, b=b_hat, H=H)
+    if controller is None:
+        u, fault = step(state.u_prev, x_hat, k, loop.cost, loop.uc, loop.eta, r_d=r_d, a=a_hat, b=b_hat, H=H)
+    else:
+        u, fault = controller_step(controller, loop, state.u_prev, x_hat, k, a_hat, b_hat)
     u = np.where((state.alive & ~held)[:, None], u, state.u_prev)
     return u, fault & state.alive & ~held, geo_hat, (a_hat, b_hat)
 
@@ -332,11 +343,13 @@ def optimum(exp: Experiment, state: LoopState, r: np.ndarray, x_hat: np.ndarray,
     return u_star, x_star, u_star @ H.T + c, ok, geo
 
 
-def flow(exp: Experiment, state: LoopState, u: np.ndarray, k: int, rec: _Recorder) -> None:
-    """The plant over ``[t_k, t_{k+1})`` with ``u_k`` held; episodes that diverge or leave the workspace stop."""
+def flow(exp: Experiment, state: LoopState, u: np.ndarray, k: int, rec: _Recorder | None = None) -> None:
+    """The plant over ``[t_k, t_{k+1})`` with ``u_k`` held; episodes that diverge or leave the workspace stop.
+
+    ``rec`` (None: nothing recorded) keeps the substep path of its leading episodes."""
     loop, plant = exp.loop, exp.loop.plant
     x, alive = state.x, state.alive
-    L = rec.dense.shape[0] if rec.dense is not None else 0
+    L = rec.dense.shape[0] if rec is not None and rec.dense is not None else 0
     x_next, path = integrate_interval(loop.integrator, plant, x, u, k * loop.tau, loop.tau, loop.substeps,
                                       dense=bool(L))
     with np.errstate(invalid="ignore"):
