@@ -32,6 +32,8 @@ __all__ = [
     "simulate",
     "bounds",
     "read_run",
+    "write_run",
+    "summarize",
     "sweep",
     "trajectory_figure",
     "error_figure",
@@ -190,6 +192,29 @@ def read_run(path: str | Path, *, salvage: bool = False) -> Any:
     from percopt_cli.io.runlog import read_run as _read
 
     return _read(Path(path), salvage=salvage)
+
+
+def write_run(run: RunResult, cfg: ExperimentConfig | Experiment, path: str | Path, *,
+              force: bool = False) -> Path:
+    """Write a run as ``run.mcap`` at ``path`` (as ``percopt simulate`` does; :func:`read_run` reads it back).
+
+    ``cfg`` is the config the run came from (kept in the log for ``report`` and ``bounds``).
+    An existing file is refused (FileExistsError) unless ``force``; the file appears whole or not at all.
+    """
+    from percopt_cli.io.runlog import write_run as _write
+
+    path = Path(path)
+    if path.exists() and not force:
+        raise FileExistsError(f"{path}: exists; pass force=True to replace it")
+    return _write(path, run, cfg.config if hasattr(cfg, "loop") else cfg)
+
+
+def summarize(run: RunResult) -> dict[str, Any]:
+    """The figures of merit of both loops, per episode and aggregated: ``summary.json`` of ``percopt simulate``
+    (:func:`percopt_cli.runs.report.summarize` says what each key holds)."""
+    from percopt_cli.runs.report import summarize as _summarize
+
+    return _summarize(run)
 
 
 def sweep(sweep_file: str | Path, out: str | Path, *, scheduler: str = "local", workers: int | None = None,

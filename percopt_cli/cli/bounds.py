@@ -25,6 +25,7 @@ from percopt_cli.control.bounds import VARIANTS, EpsSpec, compute_report, resolv
 from percopt_cli.control.bounds.certificate import Certificate, certify_run, dense_errors
 from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
 from percopt_cli.control.bounds.region import RunArrays
+from percopt_cli.control.plugin import THEOREM_SCOPE
 from percopt_cli.core.config import ExperimentConfig, config_to_dict, flat_fields, load_config
 from percopt_cli.core.errors import ArgumentError, DataError, PercoptError, Verdict
 from percopt_cli.runs.experiment import Experiment
@@ -253,6 +254,8 @@ def main(
     when it does not (one line per reason), 2 for bad input.
     """
     cfg = load_config(config, set_, seed)
+    if cfg.controller.kind != "algorithm1":  # the one line (control/plugin.py THEOREM_SCOPE): keep it
+        err_console.print(f"note: {THEOREM_SCOPE}", markup=False)
     set_threads(threads)
     name = variant if variant is not None else cfg.bounds.variant
     if name not in VARIANTS + ("all",):

@@ -155,6 +155,7 @@ def main(
     exp = Experiment.from_config(cfg, model_dir=model)
     with err_console.status("loading the estimator (perception.backend: auto times the inference backends)"):
         est = exp.estimator  # bad input (setup, model) is reported before any progress bar is drawn
+    exp.controller  # noqa: B018 - and a bad controller.factory (controller.kind: python)
     if getattr(est, "choice", None) is not None:
         err_console.print(est.choice.line(), markup=False)
     if cfg.perception.reject_below == "auto" and hasattr(est, "estimate_with_confidence"):

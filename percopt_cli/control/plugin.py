@@ -26,7 +26,12 @@ import numpy as np
 from percopt_cli.core.errors import SimulationError
 from percopt_cli.core.plugins import call_factory, check_members
 
-__all__ = ["Controller", "PROTOCOL", "make_controller", "controller_step", "describe_uc", "uc_problem"]
+__all__ = ["Controller", "PROTOCOL", "THEOREM_SCOPE", "make_controller", "reset_controller", "controller_step", "describe_uc",
+           "uc_problem"]
+
+THEOREM_SCOPE = ("controller.kind is python: Theorem 1 covers Algorithm 1 only; what follows is about Algorithm 1 "
+                 "with this config's parameters, not about your controller")
+"""What ``percopt bounds`` says, in one line, when the config names your controller."""
 
 PROTOCOL = ("reset", "step")
 """The members a controller object must have."""
@@ -56,6 +61,14 @@ def make_controller(exp: Any) -> Controller | None:
     obj = call_factory(c.factory, "controller.factory", exp, **c.params)
     check_members(obj, PROTOCOL, "controller.factory", "a controller (reset, step; docs/api.md)")
     return obj
+
+
+def reset_controller(controller: Any, episodes: int) -> None:
+    """``controller.reset(episodes)``; whatever it raises is one SimulationError line."""
+    try:
+        controller.reset(int(episodes))
+    except Exception as exc:  # noqa: BLE001 - the user's controller failed: one line naming it
+        raise SimulationError(f"controller: reset({episodes}) raised {type(exc).__name__}: {exc}") from None
 
 
 def describe_uc(uc: Any) -> str:

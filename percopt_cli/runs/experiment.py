@@ -88,6 +88,7 @@ class Experiment:
     model_dir : the model directory of a network estimator, if any.
     estimator : ``x_hat_k = estimator(zeta_k)`` (built on first use: a network loads torch).
     renderer : ``q(x)`` (built on first use: it compiles the drawing kernels).
+    controller : your controller (``controller.kind: python``), else None: Algorithm 1.
     """
 
     config: ExperimentConfig
@@ -125,9 +126,18 @@ class Experiment:
     def with_estimator(self, estimator: Estimator) -> Experiment:
         """The same experiment seen through another estimator (the perfect-state twin, say)."""
         twin = replace(self, given_estimator=estimator)
-        if "renderer" in self.__dict__:
-            twin.__dict__["renderer"] = self.__dict__["renderer"]  # built once, shared
+        for part in ("renderer", "controller"):
+            if part in self.__dict__:
+                twin.__dict__[part] = self.__dict__[part]  # built once, shared
         return twin
+
+    @functools.cached_property
+    def controller(self) -> Any:
+        """None for Algorithm 1, else the object ``controller.factory`` returns (``controller.kind: python``;
+        :mod:`percopt_cli.control.plugin`); built on first use, shared with :meth:`with_estimator`'s twin."""
+        from percopt_cli.control.plugin import make_controller
+
+        return make_controller(self)
 
     @functools.cached_property
     def renderer(self) -> Any:

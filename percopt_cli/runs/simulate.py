@@ -30,7 +30,7 @@ import numpy as np
 from percopt_cli.control.controller import step
 from percopt_cli.control.optimum import build_problem, solve_optimum
 from percopt_cli.control.plant import integrate_interval
-from percopt_cli.control.plugin import controller_step
+from percopt_cli.control.plugin import controller_step, reset_controller
 from percopt_cli.core import numerics, resources
 from percopt_cli.core.config import ExperimentConfig, config_to_dict
 from percopt_cli.core.errors import SimulationError
@@ -480,6 +480,9 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
                     min(E, DENSE_EPISODES) if keep_dense else 0, exp.loop.substeps)
     timings = {"render": 0.0, "inference": 0.0, "control": 0.0, "optimum": 0.0, "dynamics": 0.0}
     state = reset(exp, x0)
+    controller = exp.controller  # None: Algorithm 1
+    if controller is not None:
+        reset_controller(controller, E)
     if rec.dense is not None:
         rec.dense[:, 0] = state.x[:rec.dense.shape[0]]
     for k in range(S):
@@ -497,7 +500,7 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
         held |= gated
         state.x_hat_prev = x_hat.copy()
         t2 = time.perf_counter()
-        u, fault, geo_hat, halfplanes = act(exp, state, x_hat, held, k)
+        u, fault, geo_hat, halfplanes = act(exp, state, x_hat, held, k, controller)
         t3 = time.perf_counter()
         u_star, x_star, r_star, ok, geo = optimum(exp, state, r, x_hat, geo_hat, u, k)
         t4 = time.perf_counter()

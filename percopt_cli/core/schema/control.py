@@ -135,12 +135,26 @@ class ScheduleConfig(Section):
 
 
 class ControllerConfig(Section):
-    """Algorithm 1: u_k = Proj_Uc{u_{k-1} - eta (grad phi_k + H^T grad psi_k(x_hat_k))}."""
+    """Algorithm 1: u_k = Proj_Uc{u_{k-1} - eta (grad phi_k + H^T grad psi_k(x_hat_k))}; or your own controller."""
 
+    kind: Literal["algorithm1", "python"] = Field(
+        "algorithm1", description="The controller; 'python': the object controller.factory returns, with reset(E) "
+        "and step(x_hat, k) -> u (runs that code; docs/api.md). Theorem 1 covers Algorithm 1 only.")
+    factory: str | None = Field(
+        None, description="python: 'package.module:function' called as factory(experiment, **params).")
+    params: dict[str, Any] = Field(default_factory=dict, description="python: keyword arguments of controller.factory.")
     eta: float = Field(0.05, gt=0, description="Step size of the projected-gradient update (eta / tau = kappa / 4: critically damped).")
     Uc: UcConfig = Field(default_factory=UcConfig, description="Input constraint set.")
     u0: list[float] | None = Field(None, description="Initial input u_{-1}; default the start position.")
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig, description="Waypoint schedule.")
+
+    _check_factory = field_validator("factory")(_factory_spec)
+
+    @model_validator(mode="after")
+    def _python(self) -> "ControllerConfig":
+        if self.kind == "python" and self.factory is None:
+            raise ValueError("a python controller needs controller.factory: 'package.module:function'")
+        return self
 
 
 class SimulationConfig(Section):
