@@ -3,9 +3,11 @@
 percopt calls ``make_plant(**plant.params)`` and checks the object it returns against the
 Plant protocol (docs/api.md): ``n``, ``m``, ``f``, the steady-state map ``h`` and the
 Jacobian ``H`` of the steady position; ``constants()`` is optional and lets
-``percopt bounds --derive`` certify the loop.
+``percopt bounds --derive`` certify the loop (without it ``pc.bounds`` returns an
+uncertified report naming the missing constants).
 
-    python examples/custom_plant.py          # simulates, prints the tracking error and Theorem 1's verdict
+    python examples/custom_plant.py          # simulates, prints the tracking error and Theorem 1's verdict,
+                                             # its radius against the map and the measured |z_k|
 """
 
 from __future__ import annotations
@@ -56,7 +58,19 @@ def main() -> None:
     print(f"final |r - r*|: {run.perception.r_err[:, -1].max():.2e} m over {run.perception.episodes} episodes")
     report = pc.bounds(cfg, derive=True, log=run)
     v = report.variants["corrected"]
-    print(f"Theorem 1 (corrected): certified={v.certified}, rho(M1)={v.rho:.3f}, asymptotic radius={v.asymptotic}")
+    if not v.certified:
+        print(f"Theorem 1 (corrected): not certified: {v.reason}")
+        return
+    ws = cfg.scene.workspace
+    size = float(np.hypot(ws.a[1] - ws.a[0], ws.b[1] - ws.b[0]))
+    measured = float(np.nanmax(run.perception.z_norm))
+    print(f"Theorem 1 (corrected): certified, rho(M1) = {v.rho:.3f}; asymptotic radius {v.asymptotic:.3g} "
+          f"against the map's diagonal {size:.3g} m and the measured max |z_k| {measured:.3g}")
+    if v.asymptotic > size:
+        inp = report.inputs  # what drives the radius: the drift of the optimum (the waypoints switch) and eps
+        print(f"  the radius is larger than the map: the certificate holds but bounds nothing useful here; its driver "
+              f"is the drift sup |u*_(k+1) - u*_k| = {inp.drift:.3g} m of the switching waypoints (eps = "
+              f"{inp.eps:.3g}, sigma_w = {inp.sigma_w:.3g}), through the gain b = {v.b:.3g} (docs/theory.md)")
 
 
 if __name__ == "__main__":

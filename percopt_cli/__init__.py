@@ -42,11 +42,17 @@ __all__ = [
 
 if TYPE_CHECKING:  # pragma: no cover - for readers and type checkers only
     import numpy as np
+    from matplotlib.figure import Figure
 
     from percopt_cli.control.bounds import BoundReport
+    from percopt_cli.control.uncertified import UncertifiedReport
     from percopt_cli.core.config import ExperimentConfig
+    from percopt_cli.io.dataset import Dataset, DatasetManifest
+    from percopt_cli.io.runread import RunLog
+    from percopt_cli.perception.train import TrainResult
     from percopt_cli.runs.experiment import Experiment
     from percopt_cli.runs.simulate import RunResult
+    from percopt_cli.runs.sweep.run import SweepOutcome
 
 
 def load_config(path: str | Path | None = None, overrides: list[str] | None = None,
@@ -73,8 +79,11 @@ def experiment(cfg: ExperimentConfig, *, model_dir: str | Path | None = None, es
 
 
 def _as_experiment(cfg: Any, **kw: Any) -> Experiment:
+    """A built experiment from an Experiment, a config, or a YAML path / shipped name (loaded here)."""
     from percopt_cli.runs.experiment import Experiment
 
+    if isinstance(cfg, (str, Path)):
+        cfg = load_config(cfg)
     return cfg if isinstance(cfg, Experiment) else experiment(cfg, **kw)
 
 
@@ -90,14 +99,14 @@ def render(cfg: ExperimentConfig, states: np.ndarray, *, seed: int | None = None
 
 
 def write_dataset(cfg: ExperimentConfig, out: str | Path, *, n: int | None = None, workers: int | None = None,
-                  force: bool = False, preview: bool = False, progress: Any = None) -> Any:
+                  force: bool = False, preview: bool = False, progress: Any = None) -> DatasetManifest:
     """Render the training set into a dataset directory (as ``percopt gen-data``); returns its manifest."""
     from percopt_cli.io.dataset import write_dataset as _write
 
     return _write(cfg, Path(out), n=n, workers=workers, force=force, preview=preview, progress=progress)
 
 
-def open_dataset(path: str | Path, verify: bool = False) -> Any:
+def open_dataset(path: str | Path, verify: bool = False) -> Dataset:
     """A dataset directory written by ``percopt gen-data`` (or ``import-data``), opened for reading."""
     from percopt_cli.io.dataset import open_dataset as _open
 
@@ -106,7 +115,7 @@ def open_dataset(path: str | Path, verify: bool = False) -> Any:
 
 def train(cfg: ExperimentConfig, *, out: str | Path, data: str | Path | None = None, epochs: int | None = None,
           budget: str | float | None = None, device: str | None = None, force: bool = False,
-          resume: bool = False, progress: Any = None) -> Any:
+          resume: bool = False, progress: Any = None) -> TrainResult:
     """Train the perception network and write the model directory ``out`` (as ``percopt train``).
 
     ``data``: a dataset directory; None trains on fresh images rendered from ``cfg`` as it
@@ -133,10 +142,11 @@ def train(cfg: ExperimentConfig, *, out: str | Path, data: str | Path | None = N
     return result
 
 
-def simulate(cfg: ExperimentConfig | Experiment, estimator: Any = None, *, model_dir: str | Path | None = None,
+def simulate(cfg: ExperimentConfig | Experiment | str | Path, estimator: Any = None, *, model_dir: str | Path | None = None,
              episodes: int | None = None, keep_images: int = 0, progress: Any = None) -> RunResult:
     """The closed loop with perception and its perfect-state twin from the same initial conditions.
 
+    ``cfg``: a config, a built experiment, or a YAML path or shipped name (loaded with no overrides).
     ``estimator`` replaces the one ``perception.kind`` names; ``model_dir`` is the network's
     model directory (``perception.kind: network``). Returns a
     :class:`~percopt_cli.runs.simulate.RunResult` (``.perception``, ``.oracle``: Trajectory).
@@ -162,13 +172,17 @@ def _log_arrays(log: Any) -> dict | None:
     return {"z_norm": traj.z_norm, "u_star": traj.u_star}
 
 
-def bounds(cfg: ExperimentConfig | Experiment, *, derive: bool = True, model_dir: str | Path | None = None,
-           log: Any = None, variant: str = "all", k: int | None = None) -> BoundReport:
+def bounds(cfg: ExperimentConfig | Experiment | str | Path, *, derive: bool = True,
+           model_dir: str | Path | None = None, log: Any = None, variant: str = "all",
+           k: int | None = None) -> BoundReport | UncertifiedReport:
     """Theorem 1 for an experiment: constants (given, or derived with ``derive``), conditions, the bound.
 
     ``log`` (a RunResult, a RunLog or a run.mcap path) supplies the measured drift and
     ``|z_0|``; the bound sequence then covers the run. Returns a
-    :class:`~percopt_cli.control.bounds.BoundReport` (``.variants[name].certified``, ``.bound`` ...).
+    :class:`~percopt_cli.control.bounds.BoundReport` (``.variants[name].certified``, ``.bound`` ...); where
+    constants are missing (a python plant without ``constants()``), an
+    :class:`~percopt_cli.control.uncertified.UncertifiedReport` that names them (``.missing``).
+    ``cfg`` may be a YAML path or a shipped name.
     """
     from percopt_cli.control.bounds import compute_report, resolve_inputs
 
@@ -180,14 +194,23 @@ def bounds(cfg: ExperimentConfig | Experiment, *, derive: bool = True, model_dir
         from percopt_cli.io.modelmeta import eps_from_model
 
         eps = eps_from_model(Path(model_dir), c.bounds.eps.kind, c.bounds.eps.delta)
-    inputs = resolve_inputs(exp.loop, c.bounds, c.perception, derive=derive, eps=eps, log=arrays)
+    from percopt_cli.control.uncertified import from_problems
+    from percopt_cli.core.errors import ConfigError
+
+    try:
+        inputs = resolve_inputs(exp.loop, c.bounds, c.perception, derive=derive, eps=eps, log=arrays)
+    except ConfigError as err:
+        uncertified = from_problems(err.problems, variant)
+        if uncertified is None:
+            raise
+        return uncertified
     k_seq = c.bounds.k if k is None else k
     if arrays is not None:
         k_seq = max(k_seq, arrays["z_norm"].shape[1] - 1)
     return compute_report(inputs, variant=variant, k=k_seq)
 
 
-def read_run(path: str | Path, *, salvage: bool = False) -> Any:
+def read_run(path: str | Path, *, salvage: bool = False) -> RunLog:
     """A ``run.mcap`` read back: ``.run`` (RunResult), ``.config()``, ``.complete`` (docs/simulate.md)."""
     from percopt_cli.io.runlog import read_run as _read
 
@@ -219,7 +242,7 @@ def summarize(run: RunResult) -> dict[str, Any]:
 
 def sweep(sweep_file: str | Path, out: str | Path, *, scheduler: str = "local", workers: int | None = None,
           overrides: list[str] | None = None, seed: int | None = None, resume: bool = False, force: bool = False,
-          figures: bool = True, progress: Any = None) -> Any:
+          figures: bool = True, progress: Any = None) -> SweepOutcome:
     """Run a parameter study (as ``percopt sweep``) into ``out``; returns its ``SweepOutcome``.
 
     ``scheduler``: ``sequential``, ``local`` (a process pool), ``local:N`` (a Dask LocalCluster)
@@ -237,7 +260,7 @@ def sweep(sweep_file: str | Path, out: str | Path, *, scheduler: str = "local", 
         return sw.run_sweep(plan, prepared, executor, progress=progress, figures=figures)
 
 
-def trajectory_figure(run: RunResult, cfg: ExperimentConfig | Experiment) -> Any:
+def trajectory_figure(run: RunResult, cfg: ExperimentConfig | Experiment) -> Figure:
     """The paper's Fig. 2 for a run: a matplotlib ``Figure`` (save it with :func:`save_figure` or ``fig.savefig``)."""
     from percopt_cli.perception.estimators import ExactEstimator
     from percopt_cli.runs.report import trajectory_figure as _fig
@@ -245,14 +268,14 @@ def trajectory_figure(run: RunResult, cfg: ExperimentConfig | Experiment) -> Any
     return _fig(run, _as_experiment(cfg, estimator=ExactEstimator()))
 
 
-def error_figure(run: RunResult) -> Any:
+def error_figure(run: RunResult) -> Figure:
     """The paper's Fig. 3 for a run, ``|r(t) - r*(t)|``: a matplotlib ``Figure``."""
     from percopt_cli.runs.report import error_figure as _fig
 
     return _fig(run)
 
 
-def save_figure(fig: Any, path: str | Path) -> Path:
+def save_figure(fig: Figure, path: str | Path) -> Path:
     """Write a figure as PNG (atomically; the same figure gives the same bytes)."""
     from percopt_cli.runs.report import save_figure as _save
 

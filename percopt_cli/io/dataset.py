@@ -39,6 +39,7 @@ from percopt_cli.core import resources
 from percopt_cli.core.atomic import PARTIAL_TAG, atomic_dir, check_output_path, output_lock
 from percopt_cli.core.config import ExperimentConfig, config_hash, config_to_dict, flat_fields
 from percopt_cli.core.errors import ArgumentError, ConfigError, DataError
+from percopt_cli.core.reprs import short_repr
 from percopt_cli.imaging.render import Renderer
 from percopt_cli.world.camera import Camera
 from percopt_cli.world.cells import CellTable, road_cells
@@ -76,6 +77,8 @@ class DatasetManifest:
     ``n``, the three file names (``images``, ``states``, ``cells``) and ``sha256`` (a
     mapping from those keys to the hex digest of each file).
     """
+
+    __repr__ = short_repr
 
     format_version: int
     percopt_version: str
@@ -547,6 +550,9 @@ class Dataset:
     path, manifest, n, image_shape, camera (:class:`Camera`), cells (:class:`CellTable`),
     manifest_hash (SHA-256 of ``manifest.json``), images (list of shard memmaps).
     """
+
+    def __repr__(self) -> str:
+        return f"<Dataset {str(self.path)!r}: {self.n:,} images {list(self.image_shape)}>"
 
     def __init__(self, path: Path, manifest: DatasetManifest, manifest_hash: str,
                  images: list[np.ndarray], states: np.ndarray, cells: np.ndarray) -> None:

@@ -27,6 +27,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from percopt_cli import __version__
 from percopt_cli.core.config import ExperimentConfig
 from percopt_cli.core.errors import DataError
+from percopt_cli.core.reprs import short_repr
 from percopt_cli.io.records import BATCH, BATCH_FIELDS, message_class
 from percopt_cli.io.runformat import FORMAT_VERSION, LOOPS, V1_BATCH_FIELDS, time_ns, topic
 from percopt_cli.runs.simulate import RunResult, Trajectory
@@ -54,6 +55,8 @@ class RunLog:
     problem : why the file is incomplete ('' when complete).
     format : the run-file format version (1 or 2).
     """
+
+    __repr__ = short_repr
 
     run: RunResult
     config_yaml: str

@@ -53,6 +53,7 @@ from percopt_cli.core.atomic import (
 )
 from percopt_cli.core.config import config_hash, config_to_dict
 from percopt_cli.core.errors import ArgumentError, ConfigError
+from percopt_cli.core.reprs import short_repr
 from percopt_cli.perception.metrics import (
     EPS_LEVELS,
     calibration_needed,
@@ -417,6 +418,8 @@ class HardPool:
 @dataclass(frozen=True)
 class TrainResult:
     """What a training run produced (also stored in ``model.json``)."""
+
+    __repr__ = short_repr
 
     directory: Path
     architecture: Architecture

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -101,6 +102,18 @@ class Trajectory:
     x0 : (E, n) initial states.
     """
 
+    def __repr__(self) -> str:
+        ok = sum(s == "ok" for s in self.status)
+        return (f"<Trajectory {self.label}: {self.episodes} episodes x {self.samples} samples "
+                f"(t = 0..{float(self.t[-1]) if self.samples else 0.0:.4g} s), {ok} ok, "
+                f"{int(self.fault.sum())} faults, {int(self.held.sum()) if self.held is not None else 0} held>")
+
+    def to_pandas(self) -> Any:
+        """A long table, one row per episode and sample (columns: :func:`percopt_cli.runs.table.trajectory_frame`)."""
+        from percopt_cli.runs.table import trajectory_frame
+
+        return trajectory_frame(self)
+
     t: np.ndarray
     x: np.ndarray
     r: np.ndarray
@@ -142,6 +155,19 @@ class Trajectory:
 @dataclass(frozen=True)
 class RunResult:
     """A perception loop and its perfect-state twin from the same initial conditions (the paper's Fig. 2)."""
+
+    def __repr__(self) -> str:
+        p = self.perception
+        name = self.config.get("name", "?") if isinstance(self.config, dict) else "?"
+        return (f"<RunResult {name!r} seed {self.seed}: {p.episodes} episodes x {p.samples} samples; "
+                f"{self.perception!r}, {self.oracle!r}>")
+
+    def to_pandas(self) -> Any:
+        """Both loops as one long table, one row per loop, episode and sample
+        (columns: :func:`percopt_cli.runs.table.trajectory_frame`; needs pandas: ``pip install 'percopt[pandas]'``)."""
+        from percopt_cli.runs.table import run_frame
+
+        return run_frame(self)
 
     perception: Trajectory
     oracle: Trajectory

@@ -39,6 +39,7 @@ from percopt_cli.control.bounds.region import (
 )
 from percopt_cli.control.bounds.theorem import BoundInputs, BoundReport, LogComparison, compare_with_log, compute_report
 from percopt_cli.control.loop import ControlLoop
+from percopt_cli.core.reprs import short_repr
 
 __all__ = ["Certificate", "certify_run", "dense_errors", "tightness"]
 
@@ -46,6 +47,8 @@ __all__ = ["Certificate", "certify_run", "dense_errors", "tightness"]
 @dataclass(frozen=True)
 class Certificate:
     """Everything ``bounds --log`` concludes about one run (see the module docstring)."""
+
+    __repr__ = short_repr
 
     apriori: BoundReport
     region: Region

@@ -34,6 +34,7 @@ from percopt_cli.control.bounds.theorem import (
     spectral_radius,
     theorem_matrices,
 )
+from percopt_cli.core.reprs import short_repr
 
 __all__ = ["DesignPoint", "DesignResult", "asymptotic_radius", "retime", "search"]
 
@@ -56,6 +57,8 @@ class DesignPoint:
 @dataclass(frozen=True)
 class DesignResult:
     """The ranked certified points (best first) and how many points were evaluated."""
+
+    __repr__ = short_repr
 
     ranked: tuple[DesignPoint, ...]
     evaluated: int

@@ -37,6 +37,7 @@ import numpy as np
 
 from percopt_cli.control.bounds.contraction import unicycle_tau_for_J
 from percopt_cli.core.errors import ConfigError
+from percopt_cli.core.reprs import short_repr
 
 CONSTANT_NAMES: tuple[str, ...] = (
     "d1", "d2", "d3", "mu", "l_u", "l_x", "l_hu", "sigma_w", "drift", "eps", "z0",
@@ -531,6 +532,8 @@ class VariantReport:
     certified : the variant gives a bound; ``reason`` says why not otherwise.
     """
 
+    __repr__ = short_repr
+
     name: str
     M1: np.ndarray | None
     M2: np.ndarray | None
@@ -589,6 +592,8 @@ class BoundReport:
     (``0 < eta < 2 mu / l^2``), ``tau_min_schur`` and ``eta_max_schur`` per variant family and
     ``schur_margin`` per variant; ``warnings`` lists inconsistent constants.
     """
+
+    __repr__ = short_repr
 
     inputs: BoundInputs
     l: float  # noqa: E741 - the paper's name

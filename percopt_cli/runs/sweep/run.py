@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from percopt_cli.core.atomic import atomic_file, sigterm_as_interrupt
+from percopt_cli.core.reprs import short_repr
 
 from .executors import PointFn, SweepExecutor, stream_rows
 from .figures import draw_figures
@@ -19,6 +20,8 @@ from .spec import SweepPlan, label
 @dataclass(frozen=True)
 class SweepOutcome:
     """What a finished sweep wrote: directory, counts and the figure paths."""
+
+    __repr__ = short_repr
 
     out: Path
     points: int
