@@ -45,11 +45,15 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests
 
 # The documented install without the Makefile, from nothing, into a throw-away venv (minutes).
+# The wheel is built first and installed as a pip user installs it (its configs are package data).
 install-check:
-	rm -rf build/install-check && $(PY) -m venv build/install-check
+	rm -rf build/install-check build/wheel && $(PY) -m venv build/install-check
 	build/install-check/bin/python -m pip install -q torch==2.13.0
-	build/install-check/bin/python -m pip install -q '.[dask]'
+	build/install-check/bin/python -m pip wheel -q --no-deps -w build/wheel .
+	build/install-check/bin/python -m pip install -q "$$(ls build/wheel/percopt-*.whl)[dask,pandas]"
 	cd build && install-check/bin/percopt --version && install-check/bin/percopt config show ../configs/roundabout.yaml > /dev/null
+	cd build && install-check/bin/python -c "import percopt_cli as pc; cfg = pc.load_config('paper'); print('install-check: paper config', cfg.name, 'from', pc.__file__)"
+	cd build && rm -rf install-check-init && install-check/bin/percopt config init certified install-check-init > /dev/null && install-check/bin/percopt config show install-check-init/certified.yaml > /dev/null
 	cd build && install-check/bin/python -c "import percopt_cli as pc; r = pc.simulate(pc.load_config(None, ['simulation.horizon=5'])); print('install-check: ok', r.perception.samples, 'samples')"
 
 schema: $(STAMP)

@@ -67,6 +67,12 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
 
     if isinstance(path, str) and is_shipped_name(path):
         path = shipped_path(path)
+    elif isinstance(path, str) and "/" not in path and "." not in path and not Path(path).exists():
+        from percopt_cli.core.errors import ConfigError
+        from percopt_cli.core.shipped import shipped_names
+
+        raise ConfigError(f"{path}: no such file, and no shipped config of that name "
+                          f"(the names: {', '.join(shipped_names())})")
     return _load(path, overrides, seed)
 
 

@@ -51,3 +51,17 @@ def test_the_wheel_has_every_package_and_states_ranges(tmp_path):
     assert r.returncode == 0 and str(venv) in r.stdout, r.stdout + r.stderr
     r = subprocess.run([str(venv / "bin" / "percopt"), "--version"], capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 0 and r.stdout.strip() == "percopt 0.1.0", r.stdout + r.stderr
+    # the configs, the layout template, py.typed and the license travel in the wheel: a pip user's copy works
+    for name in ("percopt_cli/configs/paper.yaml", "percopt_cli/configs/schema.json", "percopt_cli/py.typed",
+                 "percopt_cli/configs/sweeps/noise.yaml", "percopt_cli/io/foxglove_layout.json"):
+        assert name in names, name
+    assert any(n.endswith("licenses/LICENSE") for n in names) and "License-Expression: MIT" in meta
+    assert any(r.startswith("psutil") for r in requires) and any(r.startswith("gymnasium") for r in requires)
+    code = ("import percopt_cli as pc; cfg = pc.load_config('paper'); from percopt_cli.core.shipped import config_dir; "
+            "print(cfg.name, config_dir())")
+    r = subprocess.run([str(py), "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0 and r.stdout.split()[0] == "paper" and str(venv) in r.stdout, r.stdout + r.stderr
+    r = subprocess.run([str(venv / "bin" / "percopt"), "config", "init", "certified", str(tmp_path / "mine")],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "mine" / "certified.yaml").read_text() == (ROOT / "configs" / "certified.yaml").read_text()

@@ -6,10 +6,12 @@ import json
 
 import typer
 
+from percopt_cli.cli import config_init
 from percopt_cli.cli.common import ConfigArg, JsonOpt, SeedOpt, SetOpt, console, handle_errors
 from percopt_cli.core.config import ExperimentConfig, config_to_dict, config_to_yaml, load_config
 
 app = typer.Typer(help="Inspect experiment files.", no_args_is_help=True)
+config_init.register(app)  # percopt config init NAME DIR (cli/config_init.py)
 
 
 @app.command("show")

@@ -5,7 +5,18 @@ from __future__ import annotations
 import typer
 
 from percopt_cli import __version__
-from percopt_cli.cli import bounds, config_cmd, evaluate, gen_data, import_data, report, simulate, sweep, train
+from percopt_cli.cli import (
+    bounds,
+    config_cmd,
+    evaluate,
+    foxglove_layout,
+    gen_data,
+    import_data,
+    report,
+    simulate,
+    sweep,
+    train,
+)
 
 app = typer.Typer(
     name="percopt",
@@ -39,6 +50,7 @@ app.command("report")(report.main)
 app.command("bounds")(bounds.main)
 app.command("sweep")(sweep.main)
 app.add_typer(config_cmd.app, name="config")
+app.command("foxglove-layout")(foxglove_layout.main)
 
 
 _COMMAND: list = []
