@@ -6,6 +6,7 @@ import json
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
@@ -187,7 +188,7 @@ def test_log_times_are_epoch_plus_simulated_time_and_foxglove_messages_decode(wr
     path, run, cfg = written
     tau = cfg.simulation.tau
     seen, schemas, attachments, metadata = _read_all(path)
-    for name in ("foxglove.FrameTransforms", "foxglove.PosesInFrame", "foxglove.RawImage", "foxglove.SceneUpdate"):
+    for name in ("foxglove.FrameTransforms", "foxglove.PosesInFrame", "foxglove.CompressedImage", "foxglove.SceneUpdate"):
         assert schemas[name].encoding == "protobuf"
     for name, data in JSON_SCHEMAS.items():
         assert schemas[name].encoding == "jsonschema" and schemas[name].data == data
@@ -206,8 +207,9 @@ def test_log_times_are_epoch_plus_simulated_time_and_foxglove_messages_decode(wr
         theta = 2 * math.atan2(tf.rotation.z, tf.rotation.w)
         assert theta == pytest.approx(want[2], abs=1e-12)
     cam = seen[topic("perception", 0, "camera")]
-    assert cam[3][1].encoding == "rgb8" and cam[3][1].width == H
-    assert np.frombuffer(cam[3][1].data, np.uint8).reshape(H, H, 3).tolist() == run.perception.images[0, 3].tolist()
+    assert cam[3][1].format == "png"  # simulation.image_encoding's default: lossless (test_foxglove.py: raw, jpeg)
+    png = cv2.imdecode(np.frombuffer(cam[3][1].data, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    assert png.tolist() == run.perception.images[0, 3].tolist()
     assert topic("perception", 2, "metrics") not in seen  # only log_episodes = 2 in full
     assert topic("oracle", 0, "camera") not in seen
     assert seen["/episode_0/metrics"][5][1]["z_norm"] == run.perception.z_norm[0, 5]
@@ -431,7 +433,7 @@ def test_foxglove_layout_names_topics_and_fields_the_run_has(written):
     for name in shown:
         assert name in channels, name
     assert {"/poses", "/oracle/poses", "/scene", "/tf"} <= set(shown)  # every episode; bodies and estimates
-    assert channels[panels["Image!percopt-camera"]["imageMode"]["imageTopic"]].name == "foxglove.RawImage"
+    assert channels[panels["Image!percopt-camera"]["imageMode"]["imageTopic"]].name == "foxglove.CompressedImage"
     plotted = [p["value"] for key, cfg in panels.items() if key.startswith("Plot") for p in cfg["paths"]]
     assert "/episode_0/metrics.z_norm" in plotted and "/oracle/episode_0/metrics.z_norm" in plotted
     assert "/episodes.z_norm[3]" in plotted

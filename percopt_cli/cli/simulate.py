@@ -37,10 +37,24 @@ ModelOpt = Annotated[
     typer.Option("--model", metavar="DIR", help="Model directory written by percopt train (needed by perception.kind: network)."),
 ]
 OutOpt = Annotated[Path, typer.Option("--out", metavar="DIR", help="Run directory to write (must not exist unless --force).")]
+LiveOpt = Annotated[
+    Optional[int],
+    typer.Option("--live", metavar="PORT", help="Serve the run over the Foxglove WebSocket protocol on "
+                 "127.0.0.1:PORT once it is written (needs percopt[live]; io/live.py)."),
+]
 EpisodesOpt = Annotated[
     Optional[int],
     typer.Option("--episodes", metavar="N", help="Episodes simulated as one batch (replaces simulation.episodes)."),
 ]
+
+
+def _live_server(port: int | None):
+    """The ``--live`` server (listening from now on), or None."""
+    if port is None:
+        return None
+    from percopt_cli.io.live import LiveServer
+
+    return LiveServer(port)
 
 
 def model_hash(model_dir: Path | None) -> str | None:
@@ -122,6 +136,7 @@ def main(
     threads: ThreadsOpt = None,
     as_json: JsonOpt = False,
     no_space_check: NoSpaceCheckOpt = False,
+    live: LiveOpt = None,
 ) -> None:
     """Run the closed loop with perception and its perfect-state twin; write run.mcap,
     summary.json, trajectory.png and error.png into RUN_DIR.
@@ -147,6 +162,7 @@ def main(
                                 " or choose --set perception.kind=exact")
     if model is not None and not model.is_dir():
         raise ArgumentError(f"--model {model}: no such directory")
+    server = _live_server(live)  # a port in use is bad input before anything runs
     n_threads = set_threads(threads)
     if cfg.perception.kind == "network":  # torch is not loaded yet, so set_threads could not reach it
         from percopt_cli.perception.train import set_torch_threads
@@ -183,6 +199,9 @@ def main(
             write_run(tmp / "run.mcap", run, cfg, model_hash=model_hash(model), progress=advance)
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
         write_figures(run, exp, tmp)
+    if server is not None:
+        with server:
+            server.serve(out / "run.mcap", announce=lambda line: err_console.print(line, markup=False))
     finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
                     f"{run.perception.samples - 1} samples of tau = {cfg.simulation.tau} s",
            f"wrote {out}/run.mcap, summary.json, trajectory.png, error.png", as_json=as_json, out=out)

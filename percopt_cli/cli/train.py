@@ -174,6 +174,8 @@ def main(
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
     no_space_check: NoSpaceCheckOpt = False,
     as_json: JsonOpt = False,
+    live: Annotated[Optional[int], typer.Option("--live", metavar="PORT", help="Serve train.mcap over the Foxglove "
+                                                "WebSocket protocol on 127.0.0.1:PORT when written (percopt[live]).")] = None,
 ) -> None:
     """Train p_hat (images -> position) on fresh images or a dataset; write model.pt, model.json, train.mcap."""
     from percopt_cli.io.dataset import open_dataset
@@ -182,6 +184,7 @@ def main(
     if budget is not None and epochs is not None:
         raise ArgumentError("--budget and --epochs: give one of them, not both")
     claim(out, force)  # one writer of --out, before it is checked
+    server = _live_server(live)  # a port in use is bad input before anything runs
     ds = None
     if data is not None:
         ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway
@@ -224,7 +227,19 @@ def main(
             err_console.print(f"interrupted: checkpoint saved in {progress.workdir}; rerun the same command with "
                               "--resume to continue", markup=False)
             raise typer.Exit(130) from None
+    if server is not None:
+        with server:
+            server.serve(out / "train.mcap", longest=10.0, announce=lambda line: err_console.print(line, markup=False))
     _report(result, out, data, as_json)
+
+
+def _live_server(port: int | None):
+    """The ``--live`` server (listening from now on), or None (io/live.py)."""
+    if port is None:
+        return None
+    from percopt_cli.io.live import LiveServer
+
+    return LiveServer(port)
 
 
 def _report(result, out: Path, data: Path | None, as_json: bool) -> None:

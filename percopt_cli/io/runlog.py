@@ -14,9 +14,11 @@ Topics (``P`` is ``""`` for the loop with perception and ``"/oracle"`` for the t
 topic                         schema                     content
 ============================  =========================  ===========================================
 ``/tf``                       foxglove.FrameTransforms   ``map -> [oracle/]episode_E/vehicle``: true pose
-``/scene``                    foxglove.SceneUpdate       road, obstacles, waypoints, vehicle bodies; per
-                                                         sample: estimates x_hat_k (spheres), half-planes
-``P/episode_E/camera``        foxglove.RawImage (rgb8)   image the controller saw (when kept)
+``/scene``                    foxglove.SceneUpdate       road, obstacles, waypoints, vehicle bodies with their
+                                                         heading; per sample: estimates x_hat_k (spheres),
+                                                         half-planes, r*_k (rings) and u_k (crosses)
+``P/episode_E/camera``        foxglove.CompressedImage   image the controller saw (when kept): png or jpeg,
+                              or RawImage (rgb8)         or raw rgb8 (``simulation.image_encoding``)
 ``P/episode_E/control``       percopt.Control (JSON)     u_k, u*_k, x*_k, r*_k, lambda_k, waypoint
 ``P/episode_E/metrics``       percopt.Metrics (JSON)     |z_k|, |r - r*|, |x_hat - r|, clearance, held
 ``P/episodes``                percopt.Batch (protobuf)   every episode at sample k: repeated doubles
@@ -41,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
@@ -176,6 +179,7 @@ class RunWriter:
         self._scene = Scene.from_config(config.scene)
         self._size = float(config.render.vehicle_size)
         self._heading = config.plant.kind == "unicycle"  # x[:, 2] is the heading theta
+        self._image_encoding = config.simulation.image_encoding
         self._moving = any(any(v != 0.0 for v in obs.velocity) for obs in config.scene.obstacles)
 
     # ------------------------------------------------------------- context
@@ -211,7 +215,8 @@ class RunWriter:
         self._writer.add_attachment(EPOCH_NS, EPOCH_NS, "config.yaml", "application/yaml", cfg_yaml.encode())
         self._proto("/scene", runscene.static_scene(self.config.scene, self._scene, EPOCH_NS), EPOCH_NS)
         if self.full_episodes:
-            bodies = runscene.vehicle_bodies({label: self.full_episodes for label in LOOPS}, self._size, EPOCH_NS)
+            bodies = runscene.vehicle_bodies({label: self.full_episodes for label in LOOPS}, self._size, EPOCH_NS,
+                                             heading=self._heading)
             self._proto("/scene", bodies, EPOCH_NS)
         return self
 
@@ -326,10 +331,7 @@ class RunWriter:
             entities.append(runscene.estimate_entity(label, e, x_hat[e], self._size, ns))
             images = a["images"]
             if images is not None and e < len(images):
-                img = np.ascontiguousarray(images[e], dtype=np.uint8)
-                h, w = img.shape[:2]
-                self._proto(topic(label, e, "camera"), RawImage(timestamp=ts, frame_id=fid, width=w, height=h,
-                                                                encoding="rgb8", step=3 * w, data=img.tobytes()), ns)
+                self._proto(topic(label, e, "camera"), self._image(images[e], ts, fid), ns)
             hp = None if a["halfplanes"] is None else np.asarray(a["halfplanes"][e], dtype=np.float64).reshape(-1, 3)
             self._json(topic(label, e, "control"), "percopt.Control", {
                 "k": int(k), "t": float(t), "u": lists["u"][e], "u_star": lists["u_star"][e],
@@ -347,10 +349,29 @@ class RunWriter:
             }, ns)
             if hp is not None:
                 entities.append(runscene.halfplane_entity(label, e, x_hat[e], hp, ns))
+            u_e = np.asarray(a["u"][e], dtype=np.float64)
+            entities.append(runscene.markers_entity(label, e, np.asarray(a["r_star"][e], dtype=np.float64),
+                                                    u_e if u_e.size == 2 else None, self._size, ns))
         self._proto("/tf", FrameTransforms(transforms=tfs), ns)
         if self._moving and label == "perception":
             entities.append(runscene.obstacle_entity(self._scene, t, ns))
         self._proto("/scene", SceneUpdate(entities=entities), ns)
+
+    def _image(self, image: np.ndarray, ts: Any, fid: str) -> RawImage | CompressedImage:
+        """One camera image as ``simulation.image_encoding`` asks: RawImage rgb8, or a png / jpeg CompressedImage."""
+        img = np.ascontiguousarray(image, dtype=np.uint8)
+        h, w = img.shape[:2]
+        if self._image_encoding == "raw":
+            return RawImage(timestamp=ts, frame_id=fid, width=w, height=h, encoding="rgb8", step=3 * w,
+                            data=img.tobytes())
+        import cv2
+
+        params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if self._image_encoding == "jpeg" else \
+            [cv2.IMWRITE_PNG_COMPRESSION, 3]
+        ok, buf = cv2.imencode(f".{self._image_encoding}", img[..., ::-1], params)  # OpenCV wants BGR
+        if not ok:  # pragma: no cover - OpenCV encodes any 8-bit image
+            raise RuntimeError(f"cv2 could not encode a {w}x{h} image as {self._image_encoding}")
+        return CompressedImage(timestamp=ts, frame_id=fid, format=self._image_encoding, data=buf.tobytes())
 
     def finish(
         self,
@@ -380,6 +401,9 @@ class RunWriter:
         self._writer.finish()
         self._finished = True
 
+
+JPEG_QUALITY = 90
+"""``simulation.image_encoding: jpeg``'s quality (OpenCV's 0-100)."""
 
 _BLOCK = 64  # samples per block of the sample-major copy in write_run
 

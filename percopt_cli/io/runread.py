@@ -157,8 +157,19 @@ class _Scanner:
                     return
                 self.image_decoder[ch.id] = dec
             img = dec(rec.data)
-            col.images.setdefault((label, e), {})[rec.log_time] = (
-                np.frombuffer(img.data, dtype=np.uint8).reshape(img.height, img.width, 3))
+            col.images.setdefault((label, e), {})[rec.log_time] = _pixels(img)
+
+
+def _pixels(img) -> np.ndarray:
+    """``(H, W, 3)`` uint8 RGB of a foxglove RawImage (rgb8) or CompressedImage (png, jpeg)."""
+    if hasattr(img, "format"):
+        import cv2
+
+        bgr = cv2.imdecode(np.frombuffer(img.data, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"a camera image ({img.format}) does not decode")
+        return np.ascontiguousarray(bgr[..., ::-1])
+    return np.frombuffer(img.data, dtype=np.uint8).reshape(img.height, img.width, 3)
 
 
 def _records(path: Path, col: _Collect) -> None:

@@ -1,11 +1,14 @@
 """What a run looks like in Foxglove's 3D panel: the ``foxglove.SceneUpdate`` entities of run.mcap.
 
 * ``road``, ``obstacles``, ``waypoints`` in ``map`` (once; obstacles again each sample when they move);
-* ``[oracle/]episode_E/vehicle/body``: a cube of the vehicle's size, frame-locked to the
-  vehicle's frame, so it moves with ``/tf`` (written once);
+* ``[oracle/]episode_E/vehicle/body``: a cube of the vehicle's size with an arrow along its
+  heading (a plant with a heading: the unicycle's theta), frame-locked to the vehicle's
+  frame, so it moves and turns with ``/tf`` (written once);
 * ``[oracle/]episode_E/estimate``: the estimate ``x_hat_k`` as what it is, a position
   with no heading (a sphere in ``map``);
-* ``[oracle/]episode_E/vehicle/halfplanes``: the boundary lines of ``F_k``.
+* ``[oracle/]episode_E/vehicle/halfplanes``: the boundary lines of ``F_k``;
+* ``[oracle/]episode_E/markers``: the optimum's position ``r*_k`` (a ring, the loop's colour)
+  and the input ``u_k`` where it is a position (two inputs: a cross), in ``map``.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from foxglove_schemas_protobuf.ArrowPrimitive_pb2 import ArrowPrimitive
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
 from foxglove_schemas_protobuf.CylinderPrimitive_pb2 import CylinderPrimitive
@@ -30,7 +34,8 @@ from percopt_cli.core.config import SceneConfig
 from percopt_cli.io.runformat import frame, stamp
 from percopt_cli.world.scene import Scene
 
-__all__ = ["static_scene", "obstacle_entity", "halfplane_entity", "vehicle_bodies", "estimate_entity", "quat", "f0"]
+__all__ = ["static_scene", "obstacle_entity", "halfplane_entity", "vehicle_bodies", "estimate_entity", "markers_entity",
+           "quat", "f0"]
 
 WHITE = Color(r=1.0, g=1.0, b=1.0, a=1.0)
 ROAD = Color(r=0.45, g=0.45, b=0.45, a=1.0)
@@ -105,8 +110,9 @@ def static_scene(cfg: SceneConfig, scene: Scene, ns: int) -> SceneUpdate:
     ])
 
 
-def vehicle_bodies(labels: dict[str, int], size: float, ns: int) -> SceneUpdate:
-    """A cube of side ``size`` per logged episode, frame-locked to ``[oracle/]episode_E/vehicle``.
+def vehicle_bodies(labels: dict[str, int], size: float, ns: int, heading: bool = True) -> SceneUpdate:
+    """A cube of side ``size`` per logged episode, frame-locked to ``[oracle/]episode_E/vehicle``,
+    with (``heading``) a white arrow on its top along the frame's x axis: the vehicle's heading.
 
     ``labels`` maps each loop to its number of logged episodes. Written once: a
     frame-locked entity follows its frame's transforms in ``/tf``.
@@ -116,9 +122,31 @@ def vehicle_bodies(labels: dict[str, int], size: float, ns: int) -> SceneUpdate:
         for e in range(count):
             cube = CubePrimitive(pose=_at(0.0, 0.0, size / 2), size=Vector3(x=size, y=size, z=size),
                                  color=LOOP_COLOR[label])
+            arrows = [ArrowPrimitive(pose=_at(-0.4 * size, 0.0, 1.05 * size), shaft_length=0.6 * size,
+                                     shaft_diameter=0.12 * size, head_length=0.3 * size, head_diameter=0.3 * size,
+                                     color=WHITE)] if heading else []
             entities.append(SceneEntity(timestamp=stamp(ns), frame_id=frame(label, e), id=f"{frame(label, e)}/body",
-                                        frame_locked=True, cubes=[cube]))
+                                        frame_locked=True, cubes=[cube], arrows=arrows))
     return SceneUpdate(entities=entities)
+
+
+def markers_entity(label: str, e: int, r_star: np.ndarray, u: np.ndarray | None, size: float, ns: int) -> SceneEntity:
+    """``r*_k`` as a ring of the loop's colour and ``u_k`` (a 2-D input: the commanded position) as a cross."""
+    ring = []
+    if math.isfinite(float(r_star[0])) and math.isfinite(float(r_star[1])):
+        ang = np.linspace(0.0, 2 * np.pi, 25).tolist()
+        rad = 0.4 * size
+        ring = [LinePrimitive(type=LinePrimitive.LINE_STRIP, thickness=0.004, scale_invariant=False, color=LOOP_COLOR[label],
+                              pose=_IDENT, points=[p3(float(r_star[0]) + rad * math.cos(a),
+                                                      float(r_star[1]) + rad * math.sin(a), 0.012) for a in ang])]
+    cross = []
+    if u is not None and len(u) == 2 and math.isfinite(float(u[0])) and math.isfinite(float(u[1])):
+        ua, ub, d = float(u[0]), float(u[1]), 0.3 * size
+        cross = [LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=0.004, scale_invariant=False, color=WHITE,
+                               pose=_IDENT, points=[p3(ua - d, ub - d, 0.014), p3(ua + d, ub + d, 0.014),
+                                                    p3(ua - d, ub + d, 0.014), p3(ua + d, ub - d, 0.014)])]
+    return SceneEntity(timestamp=stamp(ns), frame_id="map", id=f"{frame(label, e)[:-len('/vehicle')]}/markers",
+                       lines=ring + cross)
 
 
 def estimate_entity(label: str, e: int, x_hat: np.ndarray, size: float, ns: int) -> SceneEntity:

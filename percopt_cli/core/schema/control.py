@@ -169,6 +169,9 @@ class SimulationConfig(Section):
         (0.02, 0.2), description="Spread of the initial conditions: position (metres) and heading (radians)."
     )
     log_images: bool = Field(True, description="Log the camera images to run.mcap.")
+    image_encoding: Literal["raw", "png", "jpeg"] = Field(
+        "png", description="How run.mcap stores the camera images: raw (foxglove.RawImage), png (lossless) or jpeg "
+        "(quality 90; read_run gives the decoded, not the original, pixels) as foxglove.CompressedImage.")
     log_episodes: int = Field(4, ge=0, description="Episodes logged in full to run.mcap (0: all).")
 
     @model_validator(mode="after")
