@@ -63,16 +63,9 @@ def load_config(path: str | Path | None = None, overrides: list[str] | None = No
     Raises :class:`~percopt_cli.core.errors.ConfigError` with one line per problem.
     """
     from percopt_cli.core.config import load_config as _load
-    from percopt_cli.core.shipped import is_shipped_name, shipped_path
+    from percopt_cli.core.shipped import resolve
 
-    if isinstance(path, str) and is_shipped_name(path):
-        path = shipped_path(path)
-    elif isinstance(path, str) and "/" not in path and "." not in path and not Path(path).exists():
-        from percopt_cli.core.errors import ConfigError
-        from percopt_cli.core.shipped import shipped_names
-
-        raise ConfigError(f"{path}: no such file, and no shipped config of that name "
-                          f"(the names: {', '.join(shipped_names())})")
+    path = resolve(path)
     return _load(path, overrides, seed)
 
 

@@ -39,6 +39,7 @@ ALLOWED: dict[str, set[str]] = {
     "perception": {"core", "world", "imaging"},
     "runs": {"core", "world", "imaging", "control", "perception"},
     "io": {"core", "world", "imaging", "control", "perception", "runs"},
+    "envs": {"core", "world", "imaging", "control", "perception", "runs"},  # Gymnasium over runs/simulate's steps
     "cli": {"core", "world", "imaging", "control", "perception", "runs", "io"},
 }
 TOP = {"__init__", "__main__"}  # the API facade and the entry point: above everything

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from percopt_cli.core.errors import ConfigError
 
-__all__ = ["config_dir", "shipped_names", "shipped_path", "is_shipped_name"]
+__all__ = ["config_dir", "shipped_names", "shipped_path", "is_shipped_name", "resolve"]
 
 
 def config_dir() -> Path:
@@ -39,3 +39,16 @@ def shipped_path(name: str) -> Path:
     if name not in shipped_names():
         raise ConfigError(f"no shipped config named {name!r}; the names are: {', '.join(shipped_names())}")
     return config_dir() / f"{name}.yaml"
+
+
+def resolve(path: str | Path | None) -> str | Path | None:
+    """What ``load_config`` reads for ``path``: a shipped config's file for its bare name, else ``path``.
+
+    A bare word (no ``/``, no ``.``) that is neither a file nor a shipped name is a ConfigError
+    that lists the names."""
+    if isinstance(path, str) and is_shipped_name(path):
+        return shipped_path(path)
+    if isinstance(path, str) and "/" not in path and "." not in path and not Path(path).exists():
+        raise ConfigError(f"{path}: no such file, and no shipped config of that name "
+                          f"(the names: {', '.join(shipped_names())})")
+    return path

@@ -8,6 +8,10 @@
 
 ``gymnasium.make("percopt_cli.envs:percopt/Roundabout-v0")`` imports this module itself.
 Spaces, reward and ``info``: :mod:`percopt_cli.envs.single` and :mod:`percopt_cli.envs.core`.
+
+Owns: the environments (single, vector), their batch of the loop (core) and what ``config=`` may be.
+Paper: the closed loop of Algorithm 1 (Sec. 3), with the agent's input in place of the controller's step.
+May import: core, world, imaging, control, perception, runs.
 """
 
 from __future__ import annotations

@@ -5,7 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from percopt_cli.core.config import ExperimentConfig
+from percopt_cli.core.config import ExperimentConfig, load_config
+from percopt_cli.core.shipped import resolve
 from percopt_cli.runs.experiment import Experiment
 
 __all__ = ["experiment_of"]
@@ -22,9 +23,7 @@ def experiment_of(config: Any, *, overrides: list[str] | None = None, seed: int 
     if isinstance(config, Experiment):
         return config
     if not isinstance(config, ExperimentConfig):
-        import percopt_cli as pc
-
-        config = pc.load_config(config, overrides=overrides, seed=seed)
+        config = load_config(resolve(config), overrides, seed)
     elif overrides or seed is not None:
         raise ValueError("overrides and seed apply to a config file or name, not to a loaded ExperimentConfig")
     return Experiment.from_config(config, model_dir=Path(model_dir) if model_dir is not None else None)
