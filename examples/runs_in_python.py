@@ -1,11 +1,15 @@
 """Runs in and out of Python: simulate a shipped config, tabulate it with pandas, write and read run.mcap.
 
-    python examples/runs_in_python.py OUT_DIR      # writes OUT_DIR/run.mcap (and copies a config there)
+    python examples/runs_in_python.py OUT_DIR      # writes OUT_DIR/run.mcap, layout.json and a copy of a config
+
+The command-line halves: ``percopt config init paper OUT_DIR/configs`` (a shipped config with
+its schema, to edit) and ``percopt foxglove-layout OUT_DIR/run.mcap > OUT_DIR/layout.json``.
 """
 
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -29,6 +33,11 @@ def main() -> None:
     back = pc.read_run(path)
     print(f"read back: complete={back.complete}, {back.run.perception.episodes} episodes; "
           f"the config in the log is the one run: {back.config() == cfg}")
+    percopt = [sys.executable, "-m", "percopt_cli"]
+    subprocess.run(percopt + ["config", "init", "paper", str(out / "configs"), "--force"], check=True)
+    print("the copy loads as the shipped one:", pc.load_config(out / "configs" / "paper.yaml") == pc.load_config("paper"))
+    layout = subprocess.run(percopt + ["foxglove-layout", str(path)], check=True, capture_output=True, text=True).stdout
+    (out / "layout.json").write_text(layout)
     report = pc.bounds(cfg, derive=True, log=run)
     print(f"Theorem 1 (corrected): certified={report.variants['corrected'].certified}")
 
