@@ -67,11 +67,9 @@ def test_the_scene_has_the_heading_arrow_and_the_markers(tmp_path):
     k = 5
     step = [m for m in msgs if any(e.id == "episode_1/markers" for e in m.entities)][k]
     (marks,) = [e for e in step.entities if e.id == "episode_1/markers"]
-    ring, cross = marks.lines
-    centre = np.mean([[p.x, p.y] for p in ring.points[:-1]], axis=0)
-    np.testing.assert_allclose(centre, run.perception.r_star[1, k], atol=1e-12)
-    mid = np.mean([[p.x, p.y] for p in cross.points], axis=0)
-    np.testing.assert_allclose(mid, run.perception.u[1, k], atol=1e-12)
+    (disc,), (diamond,) = marks.cylinders, marks.cubes
+    np.testing.assert_allclose([disc.pose.position.x, disc.pose.position.y], run.perception.r_star[1, k], atol=1e-12)
+    np.testing.assert_allclose([diamond.pose.position.x, diamond.pose.position.y], run.perception.u[1, k], atol=1e-12)
 
 
 def _decoder(channel):

@@ -16,7 +16,7 @@ topic                         schema                     content
 ``/tf``                       foxglove.FrameTransforms   ``map -> [oracle/]episode_E/vehicle``: true pose
 ``/scene``                    foxglove.SceneUpdate       road, obstacles, waypoints, vehicle bodies with their
                                                          heading; per sample: estimates x_hat_k (spheres),
-                                                         half-planes, r*_k (rings) and u_k (crosses)
+                                                         half-planes, r*_k (discs) and u_k (diamonds)
 ``P/episode_E/camera``        foxglove.CompressedImage   image the controller saw (when kept): png or jpeg,
                               or RawImage (rgb8)         or raw rgb8 (``simulation.image_encoding``)
 ``P/episode_E/control``       percopt.Control (JSON)     u_k, u*_k, x*_k, r*_k, lambda_k, waypoint

@@ -7,8 +7,8 @@
 * ``[oracle/]episode_E/estimate``: the estimate ``x_hat_k`` as what it is, a position
   with no heading (a sphere in ``map``);
 * ``[oracle/]episode_E/vehicle/halfplanes``: the boundary lines of ``F_k``;
-* ``[oracle/]episode_E/markers``: the optimum's position ``r*_k`` (a ring, the loop's colour)
-  and the input ``u_k`` where it is a position (two inputs: a cross), in ``map``.
+* ``[oracle/]episode_E/markers``: the optimum's position ``r*_k`` (a flat disc, the loop's
+  colour) and the input ``u_k`` where it is a position (two inputs: a white diamond), in ``map``.
 """
 
 from __future__ import annotations
@@ -131,22 +131,23 @@ def vehicle_bodies(labels: dict[str, int], size: float, ns: int, heading: bool =
 
 
 def markers_entity(label: str, e: int, r_star: np.ndarray, u: np.ndarray | None, size: float, ns: int) -> SceneEntity:
-    """``r*_k`` as a ring of the loop's colour and ``u_k`` (a 2-D input: the commanded position) as a cross."""
-    ring = []
+    """``r*_k`` as a flat disc of the loop's colour and ``u_k`` (a 2-D input: the commanded position) as a
+    white diamond: one primitive each (no point lists: cheap to build for every sample)."""
+    discs, cubes = [], []
     if math.isfinite(float(r_star[0])) and math.isfinite(float(r_star[1])):
-        ang = np.linspace(0.0, 2 * np.pi, 25).tolist()
-        rad = 0.4 * size
-        ring = [LinePrimitive(type=LinePrimitive.LINE_STRIP, thickness=0.004, scale_invariant=False, color=LOOP_COLOR[label],
-                              pose=_IDENT, points=[p3(float(r_star[0]) + rad * math.cos(a),
-                                                      float(r_star[1]) + rad * math.sin(a), 0.012) for a in ang])]
-    cross = []
+        c = LOOP_COLOR[label]
+        discs = [CylinderPrimitive(pose=_at(float(r_star[0]), float(r_star[1]), 0.012),
+                                   size=Vector3(x=0.8 * size, y=0.8 * size, z=0.004), bottom_scale=1.0, top_scale=1.0,
+                                   color=Color(r=c.r, g=c.g, b=c.b, a=0.5))]
     if u is not None and len(u) == 2 and math.isfinite(float(u[0])) and math.isfinite(float(u[1])):
-        ua, ub, d = float(u[0]), float(u[1]), 0.3 * size
-        cross = [LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=0.004, scale_invariant=False, color=WHITE,
-                               pose=_IDENT, points=[p3(ua - d, ub - d, 0.014), p3(ua + d, ub + d, 0.014),
-                                                    p3(ua - d, ub + d, 0.014), p3(ua + d, ub - d, 0.014)])]
+        d = 0.35 * size
+        cubes = [CubePrimitive(pose=Pose(position=Vector3(x=float(u[0]), y=float(u[1]), z=0.016), orientation=_DIAMOND),
+                               size=Vector3(x=d, y=d, z=0.004), color=WHITE)]
     return SceneEntity(timestamp=stamp(ns), frame_id="map", id=f"{frame(label, e)[:-len('/vehicle')]}/markers",
-                       lines=ring + cross)
+                       cylinders=discs, cubes=cubes)
+
+
+_DIAMOND = Quaternion(x=0.0, y=0.0, z=math.sin(math.pi / 8), w=math.cos(math.pi / 8))  # a square turned 45 degrees
 
 
 def estimate_entity(label: str, e: int, x_hat: np.ndarray, size: float, ns: int) -> SceneEntity:
