@@ -10,7 +10,6 @@ from typer.testing import CliRunner
 
 from percopt_cli.cli.main import app
 from percopt_cli.core.config import load_config
-from percopt_cli.core.errors import ConfigError
 from percopt_cli.perception.estimators import ExactEstimator
 from percopt_cli.runs.simulate import simulate
 
@@ -111,9 +110,9 @@ def test_a_python_plant_without_constants_names_what_to_give_by_hand(plugins):
         import my_plugins
 
         mp.delattr(my_plugins.Lag, "constants")
-        with pytest.raises(ConfigError) as exc:
-            pc.bounds(cfg, derive=True)
-    assert any("bounds.constants.d3: the python plant gives no d3" in p for p in exc.value.problems)
+        report = pc.bounds(cfg, derive=True)  # an uncertified report that names what to give (issue 32)
+    assert not report.certified and "d3" in report.missing
+    assert any("bounds.constants.d3: the python plant gives no d3" in p for p in report.verdict_lines())
 
 
 def test_a_python_estimator_factory(plugins):
