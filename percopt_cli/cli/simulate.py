@@ -169,7 +169,7 @@ def main(
 
         set_torch_threads(n_threads)
     exp = Experiment.from_config(cfg, model_dir=model)
-    with err_console.status("loading the estimator (perception.backend: auto times the inference backends)"):
+    with err_console.status("loading the estimator"):
         est = exp.estimator  # bad input (setup, model) is reported before any progress bar is drawn
     exp.controller  # noqa: B018 - and a bad controller.factory (controller.kind: python)
     if getattr(est, "choice", None) is not None:
