@@ -110,6 +110,7 @@ def test_an_input_outside_uc_names_the_bound(ctl):
         pc.simulate(cfg)
 
 
+@pytest.mark.slow
 def test_simulate_report_and_bounds_through_the_cli(ctl, tmp_path):
     sets = [a for o in ["simulation.horizon=12", "simulation.log_episodes=1", "controller.kind=python",
                         f"controller.factory={ctl}:make_again"] for a in ("--set", o)]

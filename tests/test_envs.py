@@ -17,6 +17,7 @@ from percopt_cli.runs.simulate import simulate
 SHORT = ["simulation.horizon=12"]
 
 
+@pytest.mark.slow
 def test_both_ids_pass_gymnasiums_checker():
     check_env(gym.make("percopt/Roundabout-v0").unwrapped)
     env = gym.make("percopt/Loop-v0", config="paper", overrides=SHORT + ["perception.kind=centroid"],
