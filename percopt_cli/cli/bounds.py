@@ -33,6 +33,7 @@ from percopt_cli.control.bounds.certificate import (
 )
 from percopt_cli.control.bounds.derive import loop_scales, scheduled_drift
 from percopt_cli.control.bounds.region import RunArrays
+from percopt_cli.control.plugin import THEOREM_SCOPE
 from percopt_cli.core.config import ExperimentConfig, config_to_dict, flat_fields, load_config
 from percopt_cli.core.errors import ArgumentError, Verdict
 from percopt_cli.core.resources import format_bytes
@@ -211,6 +212,8 @@ def main(
     when it does not (one line per reason), 2 for bad input.
     """
     cfg = load_config(config, set_, seed)
+    if cfg.controller.kind != "algorithm1":  # the one line (control/plugin.py THEOREM_SCOPE): keep it
+        err_console.print(f"note: {THEOREM_SCOPE}", markup=False)
     set_threads(threads)
     name = variant if variant is not None else cfg.bounds.variant
     if name not in VARIANTS + ("all",):

@@ -455,6 +455,9 @@ class Dataset:
     manifest_hash (SHA-256 of ``manifest.json``), images (list of shard memmaps).
     """
 
+    def __repr__(self) -> str:
+        return f"<Dataset {str(self.path)!r}: {self.n:,} images {list(self.image_shape)}>"
+
     def __init__(self, path: Path, manifest: DatasetManifest, manifest_hash: str,
                  images: list[np.ndarray], states: np.ndarray, cells: np.ndarray) -> None:
         self.path = Path(path)

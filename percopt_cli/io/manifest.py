@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, Validat
 
 from percopt_cli.core.atomic import PARTIAL_TAG
 from percopt_cli.core.errors import DataError
+from percopt_cli.core.reprs import short_repr
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -164,6 +165,8 @@ class DatasetManifest:
     ``n``, the three file names (``images``, ``states``, ``cells``) and ``sha256`` (a
     mapping from those keys to the hex digest of each file).
     """
+
+    __repr__ = short_repr
 
     format_version: int
     percopt_version: str

@@ -27,6 +27,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from percopt_cli import __version__
 from percopt_cli.core.config import ExperimentConfig
 from percopt_cli.core.errors import DataError
+from percopt_cli.core.reprs import short_repr
 from percopt_cli.io.records import BATCH, BATCH_FIELDS, message_class
 from percopt_cli.io.runformat import FORMAT_VERSION, LOOPS, V1_BATCH_FIELDS, time_ns, topic
 from percopt_cli.runs.simulate import RunResult, Trajectory
@@ -54,6 +55,8 @@ class RunLog:
     problem : why the file is incomplete ('' when complete).
     format : the run-file format version (1 or 2).
     """
+
+    __repr__ = short_repr
 
     run: RunResult
     config_yaml: str
@@ -154,8 +157,19 @@ class _Scanner:
                     return
                 self.image_decoder[ch.id] = dec
             img = dec(rec.data)
-            col.images.setdefault((label, e), {})[rec.log_time] = (
-                np.frombuffer(img.data, dtype=np.uint8).reshape(img.height, img.width, 3))
+            col.images.setdefault((label, e), {})[rec.log_time] = _pixels(img)
+
+
+def _pixels(img) -> np.ndarray:
+    """``(H, W, 3)`` uint8 RGB of a foxglove RawImage (rgb8) or CompressedImage (png, jpeg)."""
+    if hasattr(img, "format"):
+        import cv2
+
+        bgr = cv2.imdecode(np.frombuffer(img.data, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"a camera image ({img.format}) does not decode")
+        return np.ascontiguousarray(bgr[..., ::-1])
+    return np.frombuffer(img.data, dtype=np.uint8).reshape(img.height, img.width, 3)
 
 
 def _records(path: Path, col: _Collect) -> None:

@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
 from percopt_cli.control.controller import step
 from percopt_cli.control.optimum import build_problem, solve_optimum
 from percopt_cli.control.plant import integrate_interval
+from percopt_cli.control.plugin import controller_step, reset_controller
 from percopt_cli.core import numerics, resources
 from percopt_cli.core.config import ExperimentConfig, config_to_dict
 from percopt_cli.core.errors import SimulationError
@@ -40,8 +42,13 @@ __all__ = [
     "Trajectory",
     "RunResult",
     "LoopState",
+    "reset",
+    "perceive",
     "gate",
     "decide",
+    "act",
+    "optimum",
+    "flow",
     "simulate",
     "run_experiment",
     "as_experiment",
@@ -99,6 +106,18 @@ class Trajectory:
     x0 : (E, n) initial states.
     """
 
+    def __repr__(self) -> str:
+        ok = sum(s == "ok" for s in self.status)
+        return (f"<Trajectory {self.label}: {self.episodes} episodes x {self.samples} samples "
+                f"(t = 0..{float(self.t[-1]) if self.samples else 0.0:.4g} s), {ok} ok, "
+                f"{int(self.fault.sum())} faults, {int(self.held.sum()) if self.held is not None else 0} held>")
+
+    def to_pandas(self) -> Any:
+        """A long table, one row per episode and sample (columns: :func:`percopt_cli.runs.table.trajectory_frame`)."""
+        from percopt_cli.runs.table import trajectory_frame
+
+        return trajectory_frame(self)
+
     t: np.ndarray
     x: np.ndarray
     r: np.ndarray
@@ -141,6 +160,19 @@ class Trajectory:
 @dataclass(frozen=True)
 class RunResult:
     """A perception loop and its perfect-state twin from the same initial conditions (the paper's Fig. 2)."""
+
+    def __repr__(self) -> str:
+        p = self.perception
+        name = self.config.get("name", "?") if isinstance(self.config, dict) else "?"
+        return (f"<RunResult {name!r} seed {self.seed}: {p.episodes} episodes x {p.samples} samples; "
+                f"{self.perception!r}, {self.oracle!r}>")
+
+    def to_pandas(self) -> Any:
+        """Both loops as one long table, one row per loop, episode and sample
+        (columns: :func:`percopt_cli.runs.table.trajectory_frame`; needs pandas: ``pip install 'percopt[pandas]'``)."""
+        from percopt_cli.runs.table import run_frame
+
+        return run_frame(self)
 
     perception: Trajectory
     oracle: Trajectory
@@ -313,7 +345,7 @@ def prediction(exp: Experiment, state: LoopState, k: int, rounds: int = 4) -> np
     return into_free_space(exp.loop, state.u_prev @ H.T + c, t, float(exp.config.bounds.delta), rounds)
 
 
-def decide(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, k: int):
+def decide(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, k: int, controller=None):
     """Algorithm 1's step with the hold policy ``perception.max_held = H`` (docs/theory.md).
 
     ``max_held`` null: :func:`act` as it is (a rejected estimate holds the step; an estimate
@@ -327,7 +359,7 @@ def decide(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarra
     H = exp.config.perception.max_held
     E = x_hat.shape[0]
     if H is None:
-        u, fault, geo_hat, hp = act(exp, state, x_hat, held, k)
+        u, fault, geo_hat, hp = act(exp, state, x_hat, held, k, controller=controller)
         return u, fault, held, np.zeros(E, dtype=bool), x_hat, geo_hat, hp
     if state.run_held is None:
         state.run_held = np.zeros(E, dtype=np.int64)
@@ -336,27 +368,29 @@ def decide(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarra
     predicted = held & due
     x_used = np.where(predicted[:, None], pred, x_hat)
     waypoint = state.waypoint.copy()
-    u, fault, geo_hat, hp = act(exp, state, x_used, held & ~predicted, k, blind=predicted)
+    u, fault, geo_hat, hp = act(exp, state, x_used, held & ~predicted, k, blind=predicted, controller=controller)
     redo = fault & ~predicted & due
     if redo.any():  # an estimate outside F_k after H holds: the prediction instead
         predicted = predicted | redo
         x_used = np.where(predicted[:, None], pred, x_hat)
         state.waypoint = waypoint
-        u, fault, geo_hat, hp = act(exp, state, x_used, held & ~predicted, k, blind=predicted)
+        u, fault, geo_hat, hp = act(exp, state, x_used, held & ~predicted, k, blind=predicted, controller=controller)
     held = (held & ~predicted) | fault  # a fault takes no step: a hold (also a failed prediction)
     state.run_held = np.where(held & state.alive, state.run_held + 1, 0)
     return u, fault, held, predicted, x_used, geo_hat, hp
 
 
 def act(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, k: int,
-        blind: np.ndarray | None = None):
+        blind: np.ndarray | None = None, controller=None):
     """Algorithm 1 at sample ``k``: the waypoint, ``F_k`` at ``x_hat``, the projected-gradient step.
 
     Where ``held`` (the estimate was rejected), the estimate counts as missing: the waypoint
     does not advance on it and ``u_k = u_{k-1}`` (not a fault). Returns ``(u, fault, geo_hat,
     (a_hat, b_hat))``; ``geo_hat`` is None where an estimate is not finite (such an estimate
     has no free space: nan half-planes make its step a fault). ``blind``: steps taken from a
-    prediction, on which the waypoint does not advance either.
+    prediction, on which the waypoint does not advance either. ``controller`` (an object with
+    ``step(x_hat, k) -> u``: ``controller.kind: python``, an environment's action) replaces
+    Algorithm 1's step (:func:`percopt_cli.control.plugin.controller_step`).
     """
     loop = exp.loop
     t_k = k * loop.tau
@@ -371,7 +405,10 @@ def act(exp: Experiment, state: LoopState, x_hat: np.ndarray, held: np.ndarray, 
         _, a_hat, b_hat = loop.free_space(np.nan_to_num(x_hat), t_k)
         b_hat[~np.all(np.isfinite(x_hat), axis=1)] = np.nan
     H, _ = loop.plant.output_map(t_k)
-    u, fault = step(state.u_prev, x_hat, k, loop.cost, loop.uc, loop.eta, r_d=r_d, a=a_hat, b=b_hat, H=H)
+    if controller is None:
+        u, fault = step(state.u_prev, x_hat, k, loop.cost, loop.uc, loop.eta, r_d=r_d, a=a_hat, b=b_hat, H=H)
+    else:
+        u, fault = controller_step(controller, loop, state.u_prev, x_hat, k, a_hat, b_hat)
     u = np.where((state.alive & ~held)[:, None], u, state.u_prev)
     return u, fault & state.alive & ~held, geo_hat, (a_hat, b_hat)
 
@@ -394,11 +431,13 @@ def optimum(exp: Experiment, state: LoopState, r: np.ndarray, x_hat: np.ndarray,
     return u_star, x_star, u_star @ H.T + c, ok, geo
 
 
-def flow(exp: Experiment, state: LoopState, u: np.ndarray, k: int, rec: _Recorder) -> None:
-    """The plant over ``[t_k, t_{k+1})`` with ``u_k`` held; episodes that diverge or leave the workspace stop."""
+def flow(exp: Experiment, state: LoopState, u: np.ndarray, k: int, rec: _Recorder | None = None) -> None:
+    """The plant over ``[t_k, t_{k+1})`` with ``u_k`` held; episodes that diverge or leave the workspace stop.
+
+    ``rec`` (None: nothing recorded) keeps the substep path of its leading episodes."""
     loop, plant = exp.loop, exp.loop.plant
     x, alive = state.x, state.alive
-    L = rec.dense.shape[0] if rec.dense is not None else 0
+    L = rec.dense.shape[0] if rec is not None and rec.dense is not None else 0
     x_next, path = integrate_interval(loop.integrator, plant, x, u, k * loop.tau, loop.tau, loop.substeps,
                                       dense=bool(L))
     with np.errstate(invalid="ignore"):
@@ -529,6 +568,9 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
                     min(E, DENSE_EPISODES) if keep_dense else 0, exp.loop.substeps)
     timings = {"render": 0.0, "inference": 0.0, "control": 0.0, "optimum": 0.0, "dynamics": 0.0}
     state = reset(exp, x0)
+    controller = exp.controller  # None: Algorithm 1
+    if controller is not None:
+        reset_controller(controller, E)
     if rec.dense is not None:
         rec.dense[:, 0] = state.x[:rec.dense.shape[0]]
     for k in range(S):
@@ -546,7 +588,7 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
         held |= gated
         state.x_hat_prev = x_hat.copy()
         t2 = time.perf_counter()
-        u, fault, held, predicted, x_used, geo_hat, halfplanes = decide(exp, state, x_hat, held, k)
+        u, fault, held, predicted, x_used, geo_hat, halfplanes = decide(exp, state, x_hat, held, k, controller)
         t3 = time.perf_counter()
         u_star, x_star, r_star, ok, geo = optimum(exp, state, r, x_used, geo_hat, u, k)
         t4 = time.perf_counter()

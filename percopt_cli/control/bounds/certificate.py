@@ -43,6 +43,7 @@ from percopt_cli.control.bounds.region import (
 from percopt_cli.control.bounds.report import BoundReport, LogComparison, compare_with_log, compute_report
 from percopt_cli.control.bounds.theorem import BoundInputs
 from percopt_cli.control.loop import ControlLoop, into_free_space
+from percopt_cli.core.reprs import short_repr
 
 __all__ = ["Certificate", "certificate_json", "certify_run", "contradictions", "dense_errors", "tightness",
            "verdict_lines"]
@@ -51,6 +52,8 @@ __all__ = ["Certificate", "certificate_json", "certify_run", "contradictions", "
 @dataclass(frozen=True)
 class Certificate:
     """Everything ``bounds --log`` concludes about one run (see the module docstring)."""
+
+    __repr__ = short_repr
 
     apriori: BoundReport
     region: Region

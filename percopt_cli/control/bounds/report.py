@@ -30,6 +30,7 @@ from percopt_cli.control.bounds.theorem import (
     theorem_matrices,
 )
 from percopt_cli.core.errors import ConfigError
+from percopt_cli.core.reprs import short_repr
 
 __all__ = ["VariantReport", "BoundReport", "LogComparison", "compute_report", "compare_with_log", "drift_from_u_star"]
 
@@ -53,6 +54,8 @@ class VariantReport:
     bound : the bound on ``|z_k|`` for ``k = 0..K_seq``.
     certified : the variant gives a bound; ``reason`` says why not otherwise.
     """
+
+    __repr__ = short_repr
 
     name: str
     M1: np.ndarray | None
@@ -112,6 +115,8 @@ class BoundReport:
     (``0 < eta < 2 mu / l^2``), ``tau_min_schur`` and ``eta_max_schur`` per variant family and
     ``schur_margin`` per variant; ``warnings`` lists inconsistent constants.
     """
+
+    __repr__ = short_repr
 
     inputs: BoundInputs
     l: float  # noqa: E741 - the paper's name
