@@ -95,8 +95,10 @@ model:
   window: 1           # soft-argmax over the 3x3 heatmap cells around the peak (docs/perception.md)
 
 train:
+  steps: 10000       # the stopping rule: the same bytes on a busy machine or a quiet one (docs/perception.md)
   epochs: null
-  budget: 5m
+  budget: null       # optional wall-clock cap on the whole run, e.g. 30m
+  snapshots: []
   batch_size: 64     # 4.8x the steps of 256 in the same budget, a quarter less error (docs/perception.md)
   lr: 0.006          # at batch 64: p99 and the accepted p99.9 lower than with 0.003 (docs/perception.md)
   weight_decay: 0.0001

@@ -98,33 +98,20 @@ def open_dataset(path: str | Path, verify: bool = False) -> Any:
     return _open(Path(path), verify=verify)
 
 
-def train(cfg: ExperimentConfig, *, out: str | Path, data: str | Path | None = None, epochs: int | None = None,
-          budget: str | float | None = None, device: str | None = None, force: bool = False,
-          resume: bool = False, progress: Any = None) -> Any:
-    """Train the perception network and write the model directory ``out`` (as ``percopt train``).
+def train(cfg: ExperimentConfig, *, out: str | Path, data: str | Path | None = None, steps: int | None = None,
+          epochs: int | None = None, budget: str | float | None = None, device: str | None = None,
+          force: bool = False, resume: bool = False, progress: Any = None) -> Any:
+    """Train the perception network and write the model directory ``out`` (what ``percopt train`` runs).
 
     ``data``: a dataset directory; None trains on fresh images rendered from ``cfg`` as it
-    trains. Exactly one of ``epochs`` and ``budget`` (seconds, or text such as ``'5m'``);
-    neither: the config's ``train.epochs`` / ``train.budget``. Returns the
-    :class:`~percopt_cli.perception.train.TrainResult`.
+    trains. ``steps`` or ``epochs`` replace the config's ``train.steps`` / ``train.epochs``;
+    ``budget`` (seconds, or text such as ``'5m'``) is an optional cap on the whole run.
+    Returns the :class:`~percopt_cli.perception.train.TrainResult`.
     """
-    from percopt_cli.io.trainlog import train_log_metadata, write_train_log
-    from percopt_cli.perception.train import parse_budget, resolve_device, resumable_dir
-    from percopt_cli.perception.train import train as _train
+    from percopt_cli.perception.train_job import Hooks, train_model
 
-    if epochs is None and budget is None:
-        epochs = cfg.train.epochs
-        budget = None if epochs is not None else cfg.train.budget
-    budget_s = parse_budget(str(budget)) if budget is not None else None
-    ds = None
-    if data is not None:
-        ds = open_dataset(data, verify=True)
-        ds.check_compatible(cfg)
-    with resumable_dir(Path(out), force=force, resume=resume) as workdir:
-        result = _train(cfg, ds, workdir, epochs=epochs, budget_s=budget_s,
-                        device=resolve_device(device or cfg.train.device), progress=progress)
-        write_train_log(workdir / "train.mcap", result.history, metadata=train_log_metadata(result, ds))
-    return result
+    return train_model(cfg, out, data=data, steps=steps, epochs=epochs, budget=budget, device=device, force=force,
+                       resume=resume, hooks=Hooks(progress=progress))
 
 
 def simulate(cfg: ExperimentConfig | Experiment, estimator: Any = None, *, model_dir: str | Path | None = None,

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
 from percopt_cli.core import numerics
@@ -391,6 +391,10 @@ HARD_EFFECTS_DEFAULT: dict[str, Any] = {
 }
 
 
+DEFAULT_TRAIN_STEPS = 10_000
+"""``train.steps``'s default (docs/perception.md, Stopping by steps)."""
+
+
 class FreshConfig(Section):
     """Fresh-image training (``percopt train`` without ``--data``): where the data are spent."""
 
@@ -413,8 +417,25 @@ class FreshConfig(Section):
 class TrainConfig(Section):
     """Training of the perception network (AdamW, one-cycle cosine schedule)."""
 
-    epochs: int | None = Field(None, ge=1, description="Epochs; null: use the budget.")
-    budget: str = Field("5m", description="Wall-clock budget, e.g. '90s', '5m', '1h'.")
+    steps: StrictInt | None = Field(
+        DEFAULT_TRAIN_STEPS, ge=1,
+        description="Optimizer steps: the stopping rule, so the same config, seed and thread count give the same "
+        "bytes on any load. The default meets every tail target on seeds 0-2 (docs/perception.md, Stopping by "
+        "steps); null: train.epochs.",
+    )
+    epochs: StrictInt | None = Field(
+        None, ge=1, description="Epochs of dataset.n images (or of --data) instead of train.steps; wins when set."
+    )
+    budget: str | None = Field(
+        None, description="Optional wall-clock cap, e.g. '90s', '5m', '1h', on the whole run including calibration "
+        "and evaluation; when it stops training early, model.json (training.stopped_by: budget) and the last "
+        "line say so. null: no cap.",
+    )
+    snapshots: list[StrictInt] = Field(
+        default_factory=list,
+        description="Steps at which the weights are also saved, as snapshots/step-<N>.pt in the model directory "
+        "(for a tail-against-steps study, benchmarks/bench_perception_tail.py --snapshots).",
+    )
     batch_size: int = Field(64, ge=1, description="Mini-batch size. 64: in the default 5-minute budget on a 2-core "
                             "CPU, 4.8 times the steps of 256 for about the same images, and a quarter less error "
                             "(docs/perception.md, Choices measured).")
@@ -440,6 +461,14 @@ class TrainConfig(Section):
         description="Fresh-image training: calibration images for eps_hat (delta = 1e-4 needs at least 9,999).",
     )
     fresh: FreshConfig = Field(default_factory=FreshConfig, description="Fresh-image training (no --data).")
+
+    @field_validator("snapshots")
+    @classmethod
+    def _snapshots(cls, v: list[int]) -> list[int]:
+        bad = [s for s in v if s < 1]
+        if bad:
+            raise ValueError(f"snapshot steps must be >= 1 (got {bad[0]})")
+        return sorted(set(v))
 
 
 # --------------------------------------------------------------------------- plant / cost / controller
