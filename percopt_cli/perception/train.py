@@ -62,7 +62,7 @@ from percopt_cli.perception.train_plan import (
 __all__ = [
     "parse_budget", "make_split", "Split", "resolve_device", "set_torch_threads", "train", "Trainer",
     "TrainResult", "predict", "predict_pixels", "resumable_dir", "find_partial", "check_calibration_size",
-    "CHECKPOINT_FILE", "lr_at", "HardPool", "heatmap_target", "GUARD_PX", "SNAPSHOT_DIR", "PerceptionNet",
+    "CHECKPOINT_FILE", "lr_at", "HardPool", "heatmap_target", "GUARD_PX", "threshold_record", "SNAPSHOT_DIR", "PerceptionNet",
 ]
 
 LOG_EVERY = 10  # steps between /train/loss messages
@@ -292,7 +292,6 @@ class Trainer:
         holds more instead of accepting confident gross errors). The accepted tail there too.
         """
         from percopt_cli.perception.confidence import AUTO_REJECT_SHARE, VIEW_SHARE, confidence, view_cut
-        from percopt_cli.perception.evaluate import reject_summary, tradeoff
 
         cut = view_cut(masses) if masses.size else None
         self.model.eval()
@@ -304,15 +303,11 @@ class Trainer:
         if not conf.size:
             return {"view_share": VIEW_SHARE, "view_below": cut, "reject_share": AUTO_REJECT_SHARE,
                     "reject_below": None, "images": 0, "on_calibration": {}}
-        by_share = tradeoff(err_px, conf, (AUTO_REJECT_SHARE,))[0]["threshold"]
-        bad = conf[err_px > GUARD_PX]
-        guard = float(np.nextafter(bad.max(), np.inf)) if bad.size else None
-        thr = max(v for v in (by_share, guard) if v is not None) if (by_share, guard) != (None, None) else None
-        row = reject_summary(err_px, conf, thr if thr is not None else -np.inf)
+        rec = threshold_record(err_px, conf)
         return {"view_share": VIEW_SHARE, "view_below": cut, "reject_share": AUTO_REJECT_SHARE,
-                "reject_below": thr, "reject_below_by_share": by_share, "guard_px": GUARD_PX,
-                "reject_below_by_guard": guard, "images": int(conf.size),
-                "on_calibration": {k: v for k, v in row.items() if k not in ("threshold", "target_share")}}
+                "reject_below": rec["reject_below"], "reject_below_by_share": rec["reject_below_by_share"],
+                "guard_px": GUARD_PX, "reject_below_by_guard": rec["reject_below_by_guard"], "images": int(conf.size),
+                "on_calibration": rec["on_calibration"]}
 
     def validate(self) -> dict:
         err, _ = self.held_out_errors("val")
@@ -461,6 +456,27 @@ class Trainer:
             "eps_hat": eps,
             "eps_hat_levels": levels,
         }
+
+
+def threshold_record(err_px: np.ndarray, conf: np.ndarray) -> dict:
+    """``perception.reject_below: auto``'s rule on calibration errors (px) and confidences.
+
+    The larger of the confidence at rank ``floor(AUTO_REJECT_SHARE n)`` and the next float
+    above the most confident image whose error exceeds :data:`GUARD_PX`; with the accepted
+    tail there (``on_calibration``).
+    """
+    from percopt_cli.perception.confidence import AUTO_REJECT_SHARE
+    from percopt_cli.perception.evaluate import reject_summary, tradeoff
+
+    err_px, conf = np.asarray(err_px, dtype=np.float64), np.asarray(conf, dtype=np.float64)
+    by_share = tradeoff(err_px, conf, (AUTO_REJECT_SHARE,))[0]["threshold"]
+    bad = conf[err_px > GUARD_PX]
+    guard = float(np.nextafter(bad.max(), np.inf)) if bad.size else None
+    found = [v for v in (by_share, guard) if v is not None]
+    thr = max(found) if found else None
+    row = reject_summary(err_px, conf, thr if thr is not None else -np.inf)
+    return {"reject_below": thr, "reject_below_by_share": by_share, "reject_below_by_guard": guard,
+            "on_calibration": {k: v for k, v in row.items() if k not in ("threshold", "target_share")}}
 
 
 def _eps_record(err_c: np.ndarray, delta: float, mpp: float) -> dict:
