@@ -182,7 +182,7 @@ def test_train_refuses_a_missing_or_corrupt_dataset(kind, needle, data, tmp_path
     [
         (["--set", "camera.extent=2.5"], "camera.extent is 2.0 but the config asks for 2.5"),
         (["--budget", "soon"], "--budget 'soon': not a duration"),
-        (["--budget", "5m", "--epochs", "1"], "give one of them, not both"),
+        (["--steps", "5", "--epochs", "1"], "give one of them, not both"),
         (["--set", "model.head=segment"], "model.head"),
         (["--set", "model.preset=huge"], "model.preset"),
         (["--set", "train.split=[0.5, 0.3, 0.3]"], "train.split"),
@@ -190,7 +190,7 @@ def test_train_refuses_a_missing_or_corrupt_dataset(kind, needle, data, tmp_path
 )
 def test_train_refuses_bad_input_in_one_line_and_writes_nothing(extra, needle, data, tmp_path):
     args = ["train", CONFIG, "--data", data / "d0", "--out", tmp_path / "m", *TRAIN, *extra]
-    if "--budget" not in extra:
+    if "--budget" not in extra and "--epochs" not in extra:
         args += ["--epochs", "1"]
     result = invoke(*args)
     assert result.exit_code == 2, result.stdout

@@ -296,7 +296,14 @@ def test_training_keeps_the_confidence_at_half_a_percent_of_its_calibration_imag
     assert rec["view_share"] == 0.5 and est.view_below == rec["view_below"]
     assert rec["view_below"] == pytest.approx(np.sort(masses)[200], rel=1e-6)
     assert 0.45 <= np.mean(masses < rec["view_below"] * (1 - 1e-6)) <= 0.5  # the views run on about half of them
-    assert rec["reject_below"] == pytest.approx(np.sort(conf)[3], abs=1e-6)
+    assert rec["reject_below_by_share"] == pytest.approx(np.sort(conf)[3], abs=1e-6)
+    # raised above every calibration image whose error exceeds the guard (errors computed here, from the estimates)
+    pos = np.concatenate([est.estimate_with_confidence(b.images)[0] for b in batches])
+    states = np.concatenate([b.states for b in batches])
+    err_px = np.linalg.norm(pos - states[:, :2], axis=1) / est._camera.metres_per_pixel
+    bad = conf[err_px > rec["guard_px"]]
+    guard = np.nextafter(bad.max(), np.inf) if bad.size else -np.inf
+    assert rec["reject_below"] == pytest.approx(max(np.sort(conf)[3], guard), abs=1e-6)
     assert est.reject_below == rec["reject_below"] == est.calibrated_reject_below
     assert rec["on_calibration"]["accepted"] == int((conf >= rec["reject_below"]).sum())
     assert resolve_reject_below(0.3, est) == 0.3
