@@ -1,11 +1,13 @@
-"""Benchmark: the default perception model against the paper preset, same wall-clock budget.
+"""Benchmark: the default perception model against the paper preset, same steps (or the same wall-clock cap).
 
-Trains each preset on the same dataset for the same budget, prints both validation
+Trains each preset on the same dataset for ``--steps`` steps (default ``train.steps``), or,
+with ``--budget``, for as many of them as a wall-clock cap allows (a capped run is not
+annealed: docs/perception.md, "Stopping by steps"), prints both validation
 error curves, the held-out metrics (test split, capped at ``--test`` images), the ratio
 of their max errors, batched inference throughput and batch-1 latency of the trained
 default model, and the load average seen. Not a test: no assertion on timings.
 
-    .venv/bin/python benchmarks/bench_train.py [--data DATA_DIR] [--n 94500] [--budget 5m]
+    .venv/bin/python benchmarks/bench_train.py [--data DATA_DIR] [--n 94500] [--steps N] [--budget 5m]
 
 Without ``--data`` a dataset of ``--n`` images is generated into a temporary directory
 with the default config (gen-data's writer).
@@ -36,7 +38,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=None, help="dataset directory (default: generate one)")
     ap.add_argument("--n", type=int, default=94_500, help="images to generate when --data is not given")
-    ap.add_argument("--budget", default="5m", help="training budget per preset (e.g. 90s, 5m)")
+    ap.add_argument("--steps", type=int, default=None, help="training steps per preset (default train.steps)")
+    ap.add_argument("--budget", default=None, help="optional wall-clock cap per preset (e.g. 90s, 5m)")
     ap.add_argument("--presets", default="default,paper", help="comma-separated presets; the first is the candidate")
     ap.add_argument("--test", type=int, default=5_000, help="held-out test images (train.max_test)")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
@@ -51,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     from percopt_cli.perception.train import parse_budget, train
 
     torch.set_num_threads(args.threads)
-    budget_s = parse_budget(args.budget)
+    budget_s = parse_budget(args.budget) if args.budget else None
     work = Path(tempfile.mkdtemp(prefix="bench_train_"))
     try:
         base = load_config(args.config, [f"train.max_test={args.test}"])
@@ -62,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
             write_dataset(base, data, n=args.n, workers=min(2, args.threads), force=False)
             print(f"generated {args.n} images in {time.perf_counter() - t0:.1f} s ({_load()})")
         ds = open_dataset(data)
-        print(f"dataset {data}: {ds.n} images {list(ds.image_shape)}; budget {budget_s:.0f} s per preset; "
+        print(f"dataset {data}: {ds.n} images {list(ds.image_shape)}; "
+              f"{'cap ' + format(budget_s, '.0f') + ' s' if budget_s else 'no cap'} per preset; "
               f"{args.threads} threads; {_load()}")
         results = {}
         for preset in args.presets.split(","):
@@ -70,10 +74,10 @@ def main(argv: list[str] | None = None) -> int:
             out = work / f"model-{preset}"
             out.mkdir()
             t0 = time.perf_counter()
-            r = train(cfg, ds, out, budget_s=budget_s)
+            r = train(cfg, ds, out, steps=args.steps, budget_s=budget_s)
             wall = time.perf_counter() - t0
             results[preset] = (r, out)
-            print(f"\n[{preset}] {r.steps} steps, {r.epochs:.2f} epochs in {r.elapsed_s:.0f} s of training "
+            print(f"\n[{preset}] {r.steps} steps ({r.stopped_by}), {r.epochs:.2f} epochs in {r.elapsed_s:.0f} s of training "
                   f"({wall:.0f} s with the final evaluation); {_load()}")
             print("  validation curve (epoch: mean px / max px):")
             for v in r.history["val"]:

@@ -19,25 +19,18 @@ Two signals, measured on fresh images (docs/perception.md, "Confidence"):
   is. This is what catches the *confident* gross errors the mass alone misses.
 
 The views cost forward passes, so they are consulted only where the mass leaves doubt:
-below the model's own ``view_below``, the median of its calibration images' masses
-(:data:`VIEW_SHARE`; measured by ``percopt train`` and kept in ``model.json``
-``confidence.view_below``, :func:`view_cut`). So the views run on about half of the images
-the model was made for, whatever its training made of the mass's scale. A fixed cut does
-not travel between models: 0.996, this rule's constant until the model kept its own cut
-(:data:`VIEW_BELOW_MASS`, still the cut of a model trained before), was one model's 20 %
-quantile of the mass and another's 3 %, and a confident 2.7 px mistake at its 20 % quantile
-went unseen (docs/perception.md, "Confidence"). :func:`confidence` is that rule: ``mass``
-where ``mass >= view_below``, else :func:`combine`. The decision is per image, so the
-result does not depend on the batch.
+below the model's own ``view_below``, the :data:`VIEW_SHARE` quantile of its calibration
+images' masses (``model.json`` ``confidence.view_below``, :func:`view_cut`), so they run on
+about half of the images the model was made for, whatever its training made of the mass's
+scale. :func:`confidence` is that rule: ``mass`` where ``mass >= view_below``, else
+:func:`combine`. The decision is per image, so the result does not depend on the batch.
 
 :func:`combine` gives ``confidence = mass * mean_v exp(-d_v / CONSISTENCY_PX)``: a view
-that loses the vehicle on its own (each view alone is a weaker estimator than the image
-as the camera took it) lowers the confidence by a quarter at most, while a mistake of the
-first view that every view sees through lowers it to the mass times ~0. Heads without a
-spatial distribution (``regress``) have mass 1. The views and :data:`CONSISTENCY_PX` were
-chosen on 20,000 calibration images and reported on 20,000 others
-(benchmarks/bench_confidence.py); the default ``perception.reject_below`` (0.65) is a
-calibration set's confidence at 0.75 % rejected, rounded up (benchmarks/study_threshold.py).
+that loses the vehicle on its own lowers the confidence by a quarter at most, while a
+mistake of the first view that every view sees through lowers it to the mass times ~0.
+Heads without a spatial distribution (``regress``) have mass 1. How the views, the
+constants and the thresholds were chosen, with the measurements: docs/perception.md,
+"Confidence" (its dated table).
 """
 
 from __future__ import annotations
@@ -56,18 +49,17 @@ CONSISTENCY_PX = 2.0
 """Disagreement between a view and the image (px) that divides that view's agreement by e."""
 
 AUTO_REJECT_SHARE = 0.0075
-"""``perception.reject_below: auto``: the threshold is the confidence below which this share of the
-model's calibration images falls (measured by ``percopt train``, kept in ``model.json``; the rule
-that chose the default 0.65 for the default scene, benchmarks/study_threshold.py)."""
+"""``perception.reject_below: auto`` (the default): the threshold is at least the confidence below
+which this share of the model's calibration images falls (``percopt train`` measures it and keeps
+it in ``model.json``; :func:`percopt_cli.perception.train.threshold_record` adds the error guard)."""
 
 VIEW_SHARE = 0.5
 """The share of a model's calibration images whose mass is below its ``view_below``
 (:func:`view_cut`): the views run on about this share of the images."""
 
 VIEW_BELOW_MASS = 0.996
-"""The cut of a model whose ``model.json`` has no ``confidence.view_below`` (trained before the
-model kept its own): the rule it was calibrated under, so its confidence and its ``auto``
-threshold stay what they were."""
+"""The cut of a model whose ``model.json`` has no ``confidence.view_below`` (an older model): the
+rule it was calibrated under, so its confidence stays what it was."""
 
 
 def peak_mass(out: dict, radius: float = RADIUS_PX) -> torch.Tensor:
