@@ -328,12 +328,13 @@ def test_ctrl_c_saves_a_checkpoint_exits_130_and_resume_matches_an_uninterrupted
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "-m", "percopt_cli", *args, "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 600  # a loaded machine starts slowly (imports, the time estimate)
     while time.monotonic() < deadline and proc.poll() is None:
         if any((p / "checkpoint.pt").exists() for p in tmp_path.glob(f".m{PARTIAL_TAG}*")):
             break
         time.sleep(0.02)
     assert proc.poll() is None, "training finished before it could be interrupted"
+    assert any((p / "checkpoint.pt").exists() for p in tmp_path.glob(f".m{PARTIAL_TAG}*")), "no checkpoint yet"
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr

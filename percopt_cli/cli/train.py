@@ -98,7 +98,8 @@ def main(
                                  force=force, resume=resume, hooks=hooks)
         except KeyboardInterrupt:
             bar.stack.close()
-            err_console.print(f"interrupted: checkpoint saved in {bar.workdir}; rerun the same command with "
+            err_console.print("interrupted before training started: nothing was written" if bar.workdir is None else
+                              f"interrupted: checkpoint saved in {bar.workdir}; rerun the same command with "
                               "--resume to continue", markup=False)
             raise typer.Exit(130) from None
     if as_json:
