@@ -182,7 +182,7 @@ def test_train_refuses_a_missing_or_corrupt_dataset(kind, needle, data, tmp_path
     [
         (["--set", "camera.extent=2.5"], "camera.extent is 2.0 but the config asks for 2.5"),
         (["--budget", "soon"], "--budget 'soon': not a duration"),
-        (["--budget", "5m", "--epochs", "1"], "give one of them, not both"),
+        (["--steps", "5", "--epochs", "1"], "give one of them, not both"),
         (["--set", "model.head=segment"], "model.head"),
         (["--set", "model.preset=huge"], "model.preset"),
         (["--set", "train.split=[0.5, 0.3, 0.3]"], "train.split"),
@@ -190,7 +190,7 @@ def test_train_refuses_a_missing_or_corrupt_dataset(kind, needle, data, tmp_path
 )
 def test_train_refuses_bad_input_in_one_line_and_writes_nothing(extra, needle, data, tmp_path):
     args = ["train", CONFIG, "--data", data / "d0", "--out", tmp_path / "m", *TRAIN, *extra]
-    if "--budget" not in extra:
+    if "--budget" not in extra and "--epochs" not in extra:
         args += ["--epochs", "1"]
     result = invoke(*args)
     assert result.exit_code == 2, result.stdout
@@ -328,12 +328,13 @@ def test_ctrl_c_saves_a_checkpoint_exits_130_and_resume_matches_an_uninterrupted
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "-m", "percopt_cli", *args, "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 600  # a loaded machine starts slowly (imports, the time estimate)
     while time.monotonic() < deadline and proc.poll() is None:
         if any((p / "checkpoint.pt").exists() for p in tmp_path.glob(f".m{PARTIAL_TAG}*")):
             break
         time.sleep(0.02)
     assert proc.poll() is None, "training finished before it could be interrupted"
+    assert any((p / "checkpoint.pt").exists() for p in tmp_path.glob(f".m{PARTIAL_TAG}*")), "no checkpoint yet"
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr

@@ -6,7 +6,7 @@ import json
 import math
 from typing import Any, Literal, Union
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, StrictInt, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
 from percopt_cli.core.schema.base import Section, _factory_spec
@@ -83,6 +83,10 @@ HARD_EFFECTS_DEFAULT: dict[str, Any] = {
 }
 
 
+DEFAULT_TRAIN_STEPS = 10_000
+"""``train.steps``'s default (docs/perception.md, Stopping by steps)."""
+
+
 class FreshConfig(Section):
     """Fresh-image training (``percopt train`` without ``--data``): where the data are spent."""
 
@@ -105,8 +109,25 @@ class FreshConfig(Section):
 class TrainConfig(Section):
     """Training of the perception network (AdamW, one-cycle cosine schedule)."""
 
-    epochs: int | None = Field(None, ge=1, description="Epochs; null: use the budget.")
-    budget: str = Field("5m", description="Wall-clock budget, e.g. '90s', '5m', '1h'.")
+    steps: StrictInt | None = Field(
+        DEFAULT_TRAIN_STEPS, ge=1,
+        description="Optimizer steps: the stopping rule, so the same config, seed and thread count give the same "
+        "bytes on any load. The default meets every tail target on seeds 0-2 (docs/perception.md, Stopping by "
+        "steps); null: train.epochs.",
+    )
+    epochs: StrictInt | None = Field(
+        None, ge=1, description="Epochs of dataset.n images (or of --data) instead of train.steps; wins when set."
+    )
+    budget: str | None = Field(
+        None, description="Optional wall-clock cap, e.g. '90s', '5m', '1h', on the whole run including calibration "
+        "and evaluation; when it stops training early, model.json (training.stopped_by: budget) and the last "
+        "line say so. null: no cap.",
+    )
+    snapshots: list[StrictInt] = Field(
+        default_factory=list,
+        description="Steps at which the weights are also saved, as snapshots/step-<N>.pt in the model directory "
+        "(for a tail-against-steps study, benchmarks/bench_perception_tail.py --snapshots).",
+    )
     batch_size: int = Field(64, ge=1, description="Mini-batch size. 64: in the default 5-minute budget on a 2-core "
                             "CPU, 4.8 times the steps of 256 for about the same images, and a quarter less error "
                             "(docs/perception.md, Choices measured).")
@@ -133,6 +154,14 @@ class TrainConfig(Section):
     )
     fresh: FreshConfig = Field(default_factory=FreshConfig, description="Fresh-image training (no --data).")
 
+    @field_validator("snapshots")
+    @classmethod
+    def _snapshots(cls, v: list[int]) -> list[int]:
+        bad = [s for s in v if s < 1]
+        if bad:
+            raise ValueError(f"snapshot steps must be >= 1 (got {bad[0]})")
+        return sorted(set(v))
+
 
 class PerceptionConfig(Section):
     """How x_hat_k is obtained: exact, noisy, a trained network or a colour-centroid."""
@@ -148,13 +177,13 @@ class PerceptionConfig(Section):
     noise_kind: Literal["bounded", "gaussian", "bias"] = Field("bounded", description="noisy: error law.")
     batch_size: int = Field(1024, ge=1, description="network: inference batch size.")
     reject_below: Union[float, Literal["auto"]] = Field(
-        0.65,
+        "auto",
         description="Hold the step (u_k = u_{k-1}, counted as held, not as a fault) where the estimator's "
-        "confidence is below this value; 0: never (estimators without a confidence are never held). The default "
-        "holds about 0.8 % of the default scene's fresh images with the default training (docs/perception.md, "
-        "Confidence); on hard images more (docs/perception-difficulty.md). 'auto': "
-        "the network model's own threshold, the confidence that percopt train measured at 0.75 % of its calibration "
-        "images (model.json confidence.reject_below).",
+        "confidence is below this value; 0: never (estimators without a confidence are never held). 'auto' (the "
+        "default): the network model's own threshold, measured by percopt train on its calibration images "
+        "(model.json confidence.reject_below): the confidence that holds 0.75 % of them, raised above every one "
+        "whose error exceeds 1.5 px, so an under-trained model holds more instead of passing confident gross "
+        "errors (docs/perception.md, Confidence).",
     )
 
     @field_validator("reject_below", mode="before")
