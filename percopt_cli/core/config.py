@@ -18,11 +18,13 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from percopt_cli.core import numerics
 from percopt_cli.core.errors import ConfigError
+from percopt_cli.core.geometry import obstacle_clearance
 from percopt_cli.core.overrides import _INDEX, _split_path, apply_overrides, format_loc, parse_overrides
 from percopt_cli.core.schema.base import _FACTORY, Channel, Section, Vec2, _factory_spec
 from percopt_cli.core.schema.bounds import BoundConstants, BoundsConfig, EpsBoundConfig
@@ -62,7 +64,6 @@ from percopt_cli.core.schema.scene import (
     _default_roads,
     _is_convex,
     _polygon_area,
-    _polygon_inside_distance,
     signed_distance_to_obstacle,
 )
 from percopt_cli.core.yamlio import _line_table, _num, _short, format_validation_error, read_yaml
@@ -129,9 +130,9 @@ class ExperimentConfig(Section):
             pts = [("scene.start", (self.scene.start[0], self.scene.start[1]))] + [
                 (f"scene.waypoints[{i}]", tuple(w)) for i, w in enumerate(self.scene.waypoints)
             ]
-            for name, p in pts:
-                for j, obs in enumerate(self.scene.obstacles):
-                    d = signed_distance_to_obstacle(obs, p)
+            clearance = obstacle_clearance(self.scene.obstacles, np.asarray([p for _, p in pts], dtype=np.float64))
+            for (name, p), row in zip(pts, clearance):
+                for j, (obs, d) in enumerate(zip(self.scene.obstacles, row)):
                     if 0 <= d < margin:
                         label = f" ({obs.name})" if obs.name else ""
                         problems.append(

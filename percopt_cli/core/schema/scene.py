@@ -1,7 +1,7 @@
 """The map and the camera: workspace, ring road, roads, obstacles, start, waypoints.
 
-The scalar obstacle geometry here only validates configuration values; the batched
-geometry the simulator uses lives in :mod:`percopt_cli.world.scene`.
+The obstacle checks use :mod:`percopt_cli.core.geometry`, the batched geometry the
+simulator's free space uses too.
 """
 
 from __future__ import annotations
@@ -9,8 +9,12 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal, Union
 
+import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from percopt_cli.core.geometry import is_convex as _is_convex
+from percopt_cli.core.geometry import obstacle_clearance
+from percopt_cli.core.geometry import polygon_area as _polygon_area
 from percopt_cli.core.schema.base import Section, Vec2
 
 
@@ -110,64 +114,9 @@ class EnclosureObstacle(MovingMixin):
 Obstacle = Annotated[Union[DiscObstacle, PolygonObstacle, EnclosureObstacle], Field(discriminator="kind")]
 
 
-def _polygon_area(v: list[Vec2]) -> float:
-    s = 0.0
-    for i in range(len(v)):
-        x0, y0 = v[i]
-        x1, y1 = v[(i + 1) % len(v)]
-        s += x0 * y1 - x1 * y0
-    return 0.5 * s
-
-
-def _is_convex(v: list[Vec2]) -> bool:
-    """Convex, with every edge of non-zero length (a repeated vertex would make an edge of
-    length 0, on which distances divide by zero)."""
-    if any(v[i] == v[(i + 1) % len(v)] for i in range(len(v))):
-        return False
-    sign = 0
-    n = len(v)
-    for i in range(n):
-        x0, y0 = v[i]
-        x1, y1 = v[(i + 1) % n]
-        x2, y2 = v[(i + 2) % n]
-        cross = (x1 - x0) * (y2 - y1) - (y1 - y0) * (x2 - x1)
-        if cross != 0:
-            s = 1 if cross > 0 else -1
-            if sign and s != sign:
-                return False
-            sign = s
-    return sign != 0
-
-
 def signed_distance_to_obstacle(obs: DiscObstacle | PolygonObstacle | EnclosureObstacle, p: Vec2) -> float:
-    """Signed distance from ``p`` to the obstacle's free side (negative: inside the keep-out).
-
-    A scalar helper used only to validate configuration values; the batched geometry
-    the simulator uses lives in :mod:`percopt_cli.world.scene`.
-    """
-    if isinstance(obs, DiscObstacle):
-        return math.hypot(p[0] - obs.center[0], p[1] - obs.center[1]) - obs.radius
-    inside, dist = _polygon_inside_distance(obs.vertices, p)
-    if isinstance(obs, PolygonObstacle):
-        return -dist if inside else dist
-    return dist if inside else -dist
-
-
-def _polygon_inside_distance(v: list[Vec2], p: Vec2) -> tuple[bool, float]:
-    n = len(v)
-    best = math.inf
-    orient = 1.0 if _polygon_area(v) > 0 else -1.0
-    inside = True
-    for i in range(n):
-        ax, ay = v[i]
-        bx, by = v[(i + 1) % n]
-        ex, ey = bx - ax, by - ay
-        t = ((p[0] - ax) * ex + (p[1] - ay) * ey) / (ex * ex + ey * ey)
-        t = min(1.0, max(0.0, t))
-        best = min(best, math.hypot(p[0] - ax - t * ex, p[1] - ay - t * ey))
-        if orient * (ex * (p[1] - ay) - ey * (p[0] - ax)) < 0:
-            inside = False
-    return inside, best
+    """Signed distance from ``p`` to the obstacle's free side (negative: inside the keep-out)."""
+    return float(obstacle_clearance([obs], np.asarray([p], dtype=np.float64))[0, 0])
 
 
 def _default_obstacles() -> list[Any]:
@@ -204,6 +153,8 @@ class SceneConfig(Section):
         points = [("start", (self.start[0], self.start[1]))] + [
             (f"waypoints[{i}]", tuple(w)) for i, w in enumerate(self.waypoints)
         ]
+        finite = [p for _, p in points if all(math.isfinite(c) for c in p)]
+        clearance = iter(obstacle_clearance(self.obstacles, np.asarray(finite, dtype=np.float64).reshape(-1, 2)))
         for name, p in points:
             if not all(math.isfinite(c) for c in p):
                 problems.append(f"{name}: must be finite (got {list(p)})")
@@ -212,8 +163,8 @@ class SceneConfig(Section):
                 problems.append(
                     f"{name}: {list(p)} is outside the workspace a in {list(ws.a)}, b in {list(ws.b)}"
                 )
-            for j, obs in enumerate(self.obstacles):
-                if signed_distance_to_obstacle(obs, p) < 0:
+            for j, (obs, d) in enumerate(zip(self.obstacles, next(clearance))):
+                if d < 0:
                     label = f" ({obs.name})" if obs.name else ""
                     problems.append(f"{name}: {list(p)} lies inside obstacles[{j}]{label}")
         if problems:
