@@ -28,6 +28,7 @@ __all__ = [
     "write_dataset",
     "open_dataset",
     "train",
+    "evaluate",
     "NetworkEstimator",
     "simulate",
     "bounds",
@@ -43,6 +44,7 @@ if TYPE_CHECKING:  # pragma: no cover - for readers and type checkers only
 
     from percopt_cli.control.bounds import BoundReport
     from percopt_cli.core.config import ExperimentConfig
+    from percopt_cli.perception.evaluate import Evaluation
     from percopt_cli.runs.experiment import Experiment
     from percopt_cli.runs.simulate import RunResult
 
@@ -125,6 +127,29 @@ def train(cfg: ExperimentConfig, *, out: str | Path, data: str | Path | None = N
                         device=resolve_device(device or cfg.train.device), progress=progress)
         write_train_log(workdir / "train.mcap", result.history, metadata=train_log_metadata(result, ds))
     return result
+
+
+def evaluate(model_dir: str | Path, *, data: str | Path | None = None, fresh: int = 20_000, seed: int = 0,
+             delta: float | None = None, reject_below: float | str | None = None, out: str | Path | None = None,
+             batch_size: int = 1024, device: str | None = None, backend: str = "eager", force: bool = False,
+             progress: Any = None) -> Evaluation:
+    """A trained model's error tail, eps_hat per level and confidence trade-off (as ``percopt evaluate``).
+
+    ``data``: a dataset directory (its held-out split if it is the model's own, else every
+    image); ``fresh``: also that many images rendered from the model's scene with ``seed``.
+    ``reject_below``: a number in [0, 1] or ``'auto'``. ``out``: write evaluation.json and
+    the figures there. Returns an :class:`~percopt_cli.perception.evaluate.Evaluation`
+    (``.record`` is evaluation.json's content, ``.sets`` the per-set results).
+    """
+    from percopt_cli.perception.estimators import NetworkEstimator
+    from percopt_cli.perception.evaluate import evaluate as _evaluate
+    from percopt_cli.perception.train import resolve_device
+
+    est = NetworkEstimator.load(Path(model_dir), device=resolve_device(device or "cpu", "device"), batch_size=batch_size,
+                                backend=backend)
+    ds = open_dataset(data, verify=True) if data is not None else None
+    return _evaluate(est, model_dir, dataset=ds, data=data, fresh=fresh, seed=seed, delta=delta,
+                     reject_below=reject_below, out=out, force=force, progress=progress)
 
 
 def simulate(cfg: ExperimentConfig | Experiment, estimator: Any = None, *, model_dir: str | Path | None = None,

@@ -58,3 +58,25 @@ def test_the_figures_are_pngs(tmp_path):
         again = tmp_path / "again.png"
         f(again, [res], *args)
         assert again.read_bytes() == path.read_bytes()  # no timestamp: the same bytes
+
+
+@pytest.mark.slow  # trains a tiny network (seconds)
+def test_pc_evaluate_reproduces_the_test_metrics_that_training_stored(tmp_path, tiny_dataset, one_torch_thread):
+    """``pc.evaluate`` (the pipeline ``percopt evaluate`` calls) on the model's own dataset: the
+    test split's metrics and eps_hat equal those training computed and stored in model.json."""
+    import json
+
+    import percopt_cli as pc
+    from conftest import CONFIG
+
+    cfg = pc.load_config(CONFIG, ["model.preset=tiny", "train.batch_size=32", "train.delta=0.05",
+                                  "train.split=[0.1, 0.25, 0.15]", "dataset.shard_size=128", "dataset.chunk_size=64"])
+    pc.train(cfg, out=tmp_path / "model", data=tiny_dataset, epochs=1)
+    ev = pc.evaluate(tmp_path / "model", data=tiny_dataset, fresh=0, out=tmp_path / "ev")
+    meta = json.loads((tmp_path / "model" / "model.json").read_text())
+    assert ev.record["subset"].startswith("test split") and ev.sets[0].errors_m.size == len(meta["split"]["test"])
+    for k, v in meta["metrics"]["test"].items():
+        assert ev.record["metrics"][k] == pytest.approx(v, rel=1e-6), k
+    assert ev.record["eps_hat"]["eps_hat_m"] == pytest.approx(meta["eps_hat"]["eps_hat_m"], rel=1e-6)
+    assert json.loads((tmp_path / "ev" / "evaluation.json").read_text()) == ev.record
+    assert "evaluation.json" in ev.written and ev.baseline is not None

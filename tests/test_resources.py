@@ -29,6 +29,8 @@ from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ResourceError
 from percopt_cli.core.resources import Footprint, Part, format_bytes
 from percopt_cli.imaging.effects import coverage_table
+from percopt_cli.imaging.footprint import render_setup_bytes
+from percopt_cli.runs import footprint as footprints
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "roundabout.yaml"
@@ -96,6 +98,20 @@ def test_recorded_arrays_are_exactly_their_estimate():
     assert parts["camera images kept"] == run.perception.images.nbytes
 
 
+def test_the_recorder_allocates_exactly_the_arrays_its_estimate_adds_up():
+    """runs/simulate._Recorder allocates from footprints.recorder_arrays: every array it holds
+    is on the list, and recorder_bytes is their nbytes to the byte."""
+    from percopt_cli.runs.simulate import _Recorder
+
+    E, S, n, m, n_obs = 7, 11, 3, 2, 4
+    rec = _Recorder(E, S, n, m, n_obs, dense=0, substeps=4)
+    held = {k: v for k, v in vars(rec).items() if isinstance(v, np.ndarray)}
+    assert set(held) == set(footprints.recorder_arrays(E, S, n, m, n_obs))
+    assert sum(v.nbytes for v in held.values()) == footprints.recorder_bytes(E, S, n, m, n_obs)
+    with_conf = footprints.recorder_bytes(E, S, n, m, n_obs, confidence=True)
+    assert with_conf - footprints.recorder_bytes(E, S, n, m, n_obs) == 8 * E * S  # one float64 per sample
+
+
 def test_a_runs_peak_memory_is_under_its_estimate(tmp_path):
     """Many episodes, few samples, no images: the per-episode parts dominate (tracemalloc sees numpy)."""
     from percopt_cli.io.runlog import write_run
@@ -113,7 +129,7 @@ def test_a_runs_peak_memory_is_under_its_estimate(tmp_path):
         peak = tracemalloc.get_traced_memory()[1] - base
     finally:
         tracemalloc.stop()
-    without_constants = fp.memory_bytes - resources.FIGURES - resources.FIXED
+    without_constants = fp.memory_bytes - footprints.FIGURES - resources.FIXED
     assert peak <= without_constants <= 3 * peak
 
 
@@ -129,7 +145,7 @@ def test_the_renderers_set_up_is_under_its_estimate():
         peak = tracemalloc.get_traced_memory()[1] - base
     finally:
         tracemalloc.stop()
-    est = resources.render_setup_bytes(64)
+    est = render_setup_bytes(64)
     assert peak <= est <= 2 * peak
 
 
@@ -306,7 +322,7 @@ def test_a_single_loop_refuses_in_the_api_too():
 def test_estimates_are_plain_numbers_of_the_config():
     """No estimate allocates what it estimates: a 10^12-episode config is estimated in microseconds."""
     cfg = load_config(CONFIG, ["simulation.episodes=1000000000000", "simulation.horizon=1000000000"])
-    fp = resources.simulate_footprint(cfg, keep_images=4)
+    fp = footprints.simulate_footprint(cfg, keep_images=4)
     assert fp.memory_bytes > 10**20 and json.dumps([p.nbytes for p in fp.memory])
 
 
@@ -328,13 +344,13 @@ def test_sweep_points_add_up_over_the_pool_and_fit_each_dask_worker():
     from percopt_cli.core.config import config_to_dict
 
     small, big = config_to_dict(base), config_to_dict(load_config(CONFIG, ["simulation.horizon=9000"]))
-    one = resources.sweep_point_bytes(big, 100)
-    assert one == sum(p.nbytes for p in resources.loop_parts(base.model_copy(update={
+    one = footprints.sweep_point_bytes(big, 100)
+    assert one == sum(p.nbytes for p in footprints.loop_parts(base.model_copy(update={
         "simulation": base.simulation.model_copy(update={"horizon": 9000})}), episodes=100, dense=False))
-    fp = resources.sweep_footprint([small, big, big], 100, 2, ["a", "b", "c"])
+    fp = footprints.sweep_footprint([small, big, big], 100, 2, ["a", "b", "c"])
     parts = {p.name: p.nbytes for p in fp.memory}
     assert parts["points running at once"] == 2 * one  # the two largest run together
-    assert parts["worker processes"] == 2 * resources.WORKER_PROCESS
+    assert parts["worker processes"] == 2 * footprints.WORKER_PROCESS
     assert "(the largest, b: 100 episodes x 9,001 samples)" in fp.job
 
     class FakeClient:

@@ -28,7 +28,7 @@ def _footprint(cfg, n: int, out: Path):
     """The dataset's files for ``n`` images of the config's camera (the shards' exact size)."""
     import dataclasses
 
-    from percopt_cli.core.resources import dataset_footprint
+    from percopt_cli.io.dataset_footprint import dataset_footprint
 
     size = int(cfg.camera.size)
     fp = dataset_footprint(n, (size, size, 3), shard_size=cfg.dataset.shard_size, chunk_size=1, workers=1,

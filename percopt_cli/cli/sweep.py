@@ -37,18 +37,19 @@ def _simulated(plan) -> tuple[list[dict], int | None, list[str]] | None:
 def check_points_fit(plan, spec) -> None:
     """Refuse a sweep whose points, as many at a time as the pool runs, do not fit in memory
     (before any output exists; each point's simulate() checks itself again on its worker)."""
-    from percopt_cli.core import resources
+    from percopt_cli.runs.footprint import sweep_footprint
 
     got = _simulated(plan)
     if got is None or spec.kind == "dask":
         return  # a remote cluster: per worker, once connected
     at_once = {"sequential": 1, "local": spec.workers or os.cpu_count() or 1, "dask-local": spec.workers}[spec.kind]
-    check_resources(resources.sweep_footprint(*got[:2], at_once, got[2]))
+    check_resources(sweep_footprint(*got[:2], at_once, got[2]))
 
 
 def check_points_fit_workers(plan, executor) -> None:
     """On a Dask cluster: the largest point must fit the smallest worker's memory limit."""
     from percopt_cli.core import resources
+    from percopt_cli.runs.footprint import sweep_footprint
 
     got = _simulated(plan)
     client = getattr(executor, "client", None)
@@ -60,7 +61,7 @@ def check_points_fit_workers(plan, executor) -> None:
         return
     limits = [m for m in limits if m > 0]
     if limits:
-        resources.check(resources.sweep_footprint(*got[:2], 1, got[2]), memory=min(limits),
+        resources.check(sweep_footprint(*got[:2], 1, got[2]), memory=min(limits),
                         memory_is="on the smallest Dask worker")
 
 

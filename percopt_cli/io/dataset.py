@@ -40,6 +40,7 @@ from percopt_cli.core.atomic import PARTIAL_TAG, atomic_dir, check_output_path, 
 from percopt_cli.core.config import ExperimentConfig, config_hash, config_to_dict, flat_fields
 from percopt_cli.core.errors import ArgumentError, ConfigError, DataError
 from percopt_cli.imaging.render import Renderer
+from percopt_cli.io.dataset_footprint import dataset_footprint
 from percopt_cli.world.camera import Camera
 from percopt_cli.world.cells import CellTable, road_cells
 from percopt_cli.world.sampling import acceptance as _acceptance
@@ -412,7 +413,7 @@ def check_fits(cfg: ExperimentConfig, out: Path, n: int, workers: int, *, previe
                space_check: bool = True, shard_size: int | None = None, acceptance: float = 1.0) -> None:
     """Refuse (ResourceError) a dataset of ``n`` images whose memory or disk does not fit; with the
     default ``acceptance`` a lower bound from the config alone (no renderer built)."""
-    resources.check(resources.dataset_footprint(
+    resources.check(dataset_footprint(
         n, (cfg.camera.size, cfg.camera.size, 3), shard_size=shard_size or cfg.dataset.shard_size,
         chunk_size=cfg.dataset.chunk_size, workers=workers, acceptance=acceptance, out=out, preview=preview),
         space_check=space_check)

@@ -1,7 +1,7 @@
 """How much memory the network needs per image, measured on the architecture itself.
 
-:mod:`percopt_cli.core.resources` adds up a job's needs from these figures before the
-job starts (``train``'s mini-batch, ``evaluate``'s and ``simulate``'s inference batches):
+:func:`train_footprint` (here), the evaluation's and the loop's footprints add up a job's
+needs from these figures before the job starts (mini-batches, inference batches):
 
 * *training*: the bytes autograd saves for the backward pass (every tensor the forward
   pass keeps, counted once per storage, the weights excluded), plus the activations'
@@ -19,12 +19,15 @@ computing (the same bytes, about a second of set-up: tests/test_resources.py).
 from __future__ import annotations
 
 import functools
+import math
 import weakref
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import nn
 
+from percopt_cli.core.resources import Footprint, Part
 from percopt_cli.perception.model import Architecture, PerceptionNet, count_parameters
 
 
@@ -131,3 +134,33 @@ def network_footprint(arch: Architecture) -> NetworkFootprint:
 def model_footprint(model: nn.Module) -> NetworkFootprint:
     """:func:`network_footprint` of a loaded model's architecture."""
     return network_footprint(model.arch)
+
+
+def train_footprint(*, n_images: int, image_shape: tuple[int, int, int], batch: int, params: int,
+                    train_per_image: int, infer_per_image: int, infer_batch: int = 1024,
+                    out: Path | None = None) -> Footprint:
+    """Memory and disk of ``percopt train``: a mini-batch through the network and back,
+    the weights with their gradients and AdamW's two moments, the dataset's labels, and
+    model.pt plus the checkpoint (weights and moments) on disk.
+
+    ``train_per_image`` / ``infer_per_image``: the network's working bytes per image
+    (activations kept for the backward pass, or one forward pass), from the perception
+    package.
+    """
+    img = int(math.prod(image_shape))
+    batch = max(1, min(batch, n_images))
+    ib = max(1, min(infer_batch, n_images))
+    job = f"{n_images:,} images, batches of {batch:,}"
+    mem = (
+        Part("mini-batch", batch * (img * 9 + train_per_image), "lower train.batch_size"),
+        Part("inference batch", ib * (img * 5 + infer_per_image), ""),
+        Part("weights, gradients, AdamW moments", 16 * params, "choose a smaller model (model.preset)"),
+        Part("labels and split", n_images * 64, ""),
+        Part("fixed", 256 << 20, ""),
+    )
+    disk = (
+        Part("model.pt", 4 * params + (64 << 10), "choose a smaller model (model.preset)"),
+        Part("checkpoint.pt", 12 * params + (64 << 10), "choose a smaller model (model.preset)"),
+        Part("train.mcap and model.json", 1 << 20, ""),
+    )
+    return Footprint("train", job, mem, disk, out)

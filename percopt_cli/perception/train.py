@@ -578,7 +578,7 @@ class Trainer:
         threshold; with it the accepted tail there.
         """
         from percopt_cli.perception.confidence import AUTO_REJECT_SHARE, VIEW_SHARE, confidence, mass, view_cut
-        from percopt_cli.perception.evaluate import tradeoff
+        from percopt_cli.perception.evalset import tradeoff
 
         def forward(images: np.ndarray) -> dict:
             return self.model(torch.from_numpy(np.ascontiguousarray(images)).to(self.device))

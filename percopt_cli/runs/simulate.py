@@ -34,6 +34,7 @@ from percopt_cli.core import numerics, resources
 from percopt_cli.core.config import ExperimentConfig, config_to_dict
 from percopt_cli.core.errors import SimulationError
 from percopt_cli.perception.estimators import Estimator, ExactEstimator, resolve_reject_below
+from percopt_cli.runs import footprint as footprints
 from percopt_cli.runs.experiment import STREAM_RENDER, Experiment
 
 __all__ = [
@@ -49,7 +50,7 @@ __all__ = [
     "check_integrator",
 ]
 
-DENSE_EPISODES = resources.DENSE_EPISODES
+DENSE_EPISODES = footprints.DENSE_EPISODES
 """The continuous-time path (``dense_x``) is kept for at most this many leading episodes."""
 
 
@@ -181,19 +182,12 @@ class _Recorder:
     """The output arrays of a run, filled sample by sample."""
 
     def __init__(self, E: int, S: int, n: int, m: int, n_obs: int, dense: int, substeps: int) -> None:
-        self.x, self.r, self.x_hat = np.empty((E, S, n)), np.empty((E, S, 2)), np.empty((E, S, 2))
-        self.u, self.u_star = np.empty((E, S, m)), np.empty((E, S, m))
-        self.x_star, self.r_star = np.empty((E, S, n)), np.empty((E, S, 2))
-        self.z, self.r_err = np.empty((E, S)), np.empty((E, S))
-        self.waypoint = np.empty((E, S), dtype=np.int64)
-        self.fault = np.zeros((E, S), dtype=bool)
-        self.held = np.zeros((E, S), dtype=bool)
-        self.gated = np.zeros((E, S), dtype=bool)
+        # the arrays the memory estimate adds up (runs/footprint.recorder_arrays), allocated from its list
+        arrays = footprints.recorder_arrays(E, S, n, m, n_obs, confidence=True)
+        self._confidence_spec = arrays.pop("confidence")  # allocated when an estimator gives one
+        for name, (shape, dtype, fill) in arrays.items():
+            setattr(self, name, np.empty(shape, dtype) if fill is None else np.full(shape, fill, dtype))
         self.confidence: np.ndarray | None = None
-        self.clearance = np.empty((E, S, n_obs))
-        self.alive = np.ones((E, S), dtype=bool)
-        self.halfplanes = np.empty((E, S, n_obs, 3))
-        self.ok = np.zeros((E, S), dtype=bool)
         self.dense = np.empty((dense, (S - 1) * substeps + 1, n)) if dense else None
         self.images: np.ndarray | None = None
 
@@ -217,7 +211,8 @@ class _Recorder:
         self.gated[:, k] = s.gated
         if s.confidence is not None:
             if self.confidence is None:
-                self.confidence = np.full(self.z.shape, np.nan)
+                shape, dtype, fill = self._confidence_spec
+                self.confidence = np.full(shape, fill, dtype)
             self.confidence[:, k] = s.confidence
 
     def trajectory(self, exp: Experiment, state: LoopState, x0: np.ndarray, label: str,
@@ -362,7 +357,7 @@ def flow(exp: Experiment, state: LoopState, u: np.ndarray, k: int, rec: _Recorde
 
 
 def _estimator_traits(est: Estimator) -> dict:
-    """What the memory estimate needs to know of an estimator (:func:`resources.loop_parts`)."""
+    """What the memory estimate needs to know of an estimator (:func:`footprints.loop_parts`)."""
     infer = 0
     model = getattr(est, "model", None)
     if model is not None and hasattr(model, "arch"):
@@ -391,8 +386,8 @@ def check_integrator(exp: Experiment) -> None:
 
 def footprint(exp: Experiment, *, keep_images: int = 0, out=None) -> resources.Footprint:
     """Memory and disk of :func:`run_experiment` plus its run directory (``percopt simulate``)."""
-    return resources.simulate_footprint(exp.config, keep_images=keep_images, out=out, dims=_dims(exp),
-                                        **_estimator_traits(exp.estimator))
+    return footprints.simulate_footprint(exp.config, keep_images=keep_images, out=out, dims=_dims(exp),
+                                         **_estimator_traits(exp.estimator))
 
 
 def as_experiment(obj: Experiment | ExperimentConfig, estimator: Estimator | None = None) -> Experiment:
@@ -418,8 +413,8 @@ def _check_loop_fits(exp: Experiment, episodes: int, keep_images: int, label: st
     (a sweep point, the API: the CLI checks the whole command before)."""
     check_integrator(exp)
     plant = exp.loop.plant
-    parts = resources.loop_parts(exp.config, episodes=episodes, keep_images=keep_images, dims=(plant.n, plant.m),
-                                 **_estimator_traits(exp.estimator))
+    parts = footprints.loop_parts(exp.config, episodes=episodes, keep_images=keep_images, dims=(plant.n, plant.m),
+                                  **_estimator_traits(exp.estimator))
     samples = exp.loop.horizon + 1
     resources.check(resources.Footprint(f"the {label} loop", f"{episodes:,} episodes x {samples:,} samples",
                                         tuple(parts)))
