@@ -66,8 +66,9 @@ def test_pc_evaluate_reproduces_the_test_metrics_that_training_stored(tmp_path, 
     test split's metrics and eps_hat equal those training computed and stored in model.json."""
     import json
 
-    import percopt_cli as pc
     from conftest import CONFIG
+
+    import percopt_cli as pc
 
     cfg = pc.load_config(CONFIG, ["model.preset=tiny", "train.batch_size=32", "train.delta=0.05",
                                   "train.split=[0.1, 0.25, 0.15]", "dataset.shard_size=128", "dataset.chunk_size=64"])
