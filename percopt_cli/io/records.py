@@ -6,10 +6,9 @@ compile -- and registered in the MCAP file with ``mcap-protobuf-support`` like t
 Foxglove types, so any protobuf reader (Foxglove, ``mcap_protobuf.decoder``, protobuf's
 ``descriptor_pool`` from the schema bytes) decodes them.
 
-Why an own encoder: a ``percopt.Batch`` of 1,000 episodes holds about 22,000 doubles,
-and filling a protobuf message with them (``msg.x.extend(array)``) costs about 5 ms per
-message (1,202 messages per run: 6 s, most of a 1,000-episode log's budget;
-benchmarks/bench_logging.py). Packed repeated fields are, on the wire, a tag, a length
+Why an own encoder: a ``percopt.Batch`` of 1,000 episodes holds about 22,000 doubles, and
+filling protobuf's generated classes with them (``msg.x.extend(array)``) takes most of a
+large log's time budget (docs/performance-logging.md). Packed repeated fields are, on the wire, a tag, a length
 and the little-endian bytes of the array, so :func:`encode_batch` writes them straight from
 numpy (``tobytes``) and writes the scalar fields by hand. It follows the message's
 descriptor (field numbers, types) and the tests decode its output with protobuf's own

@@ -271,7 +271,7 @@ def _local_cluster(spec: SchedulerSpec) -> tuple[Any, Any]:
                                dashboard_address=None)
     # direct_to_workers: the client fetches each row from the worker that holds it,
     # instead of asking the scheduler to fetch and relay it (two messages fewer per
-    # point in this process; measured about 1-2% of the run on 2 cores).
+    # point in this process; docs/performance-sweep.md).
     return Client(cluster, direct_to_workers=True), cluster
 
 
