@@ -12,7 +12,7 @@ PAPER_BUDGET ?= 5m
 # free space make install needs for .venv (about 1.8 GiB installed, pip's temporary files on top)
 INSTALL_NEEDS_MIB ?= 3072
 
-.PHONY: install warm demo paper test lint bench clean schema install-check
+.PHONY: install warm demo paper test test-fast lint bench clean schema install-check
 
 $(STAMP): pyproject.toml requirements.lock
 	bash scripts/check_disk.sh $(INSTALL_NEEDS_MIB)
@@ -43,6 +43,10 @@ paper: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 --dist loadfile tests
+
+# the fast lane (under 2 minutes on 2 cores): no subprocess kills, cold compiles or packaging builds
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -n 2 --dist loadfile -m "not slow" tests
 
 # The documented install without the Makefile, from nothing, into a throw-away venv (minutes).
 install-check:

@@ -226,15 +226,26 @@ def test_the_rk4_limit_is_where_the_integrator_itself_blows_up():
     assert "plant.A's fastest mode" in p and "raise simulation.substeps to 5 or more" in p
 
 
-def test_a_unicycle_past_the_limit_diverges_and_is_refused():
+def test_a_unicycle_past_the_limit_is_refused_and_grows_in_its_first_sample():
+    """Past RK4's limit the unicycle's path is chaotic from its second sample on (an RK4 stage
+    overshoots the target and turns the heading: a 1e-12 m change of the start moves the
+    distance after 2 samples from 0.56 to 1.02 m, and after 20 anywhere from 0.4 m to 1e6 m,
+    with the CPU's vector instructions). So the test asserts the refusal, the calm path's
+    convergence (an attractor: robust), and only the first sample's growth, whose rounding
+    is amplified about a thousand times, far below its margin; it checks that itself."""
     h = 0.05 / 4
     limit = numerics.RK4_REAL_LIMIT / h  # its distance's rate is up to kappa (core/numerics.rk4_problems)
     unicycle = load_config(CONFIG).plant
-    calm = _final_state(unicycle.model_copy(update={"kappa": 0.9 * limit}), [-0.1, 0.0, 0.3], [0.0, 0.0], 4)
-    wild = _final_state(unicycle.model_copy(update={"kappa": 1.5 * limit}), [-0.1, 0.0, 0.3], [0.0, 0.0], 4)
-    assert np.hypot(*calm[:2]) < 1e-6 and not np.hypot(*wild[:2]) < 1.0
     assert numerics.rk4_problems("unicycle", 0.9 * limit, None, 0.05, 4) == []
     assert numerics.rk4_problems("unicycle", 1.05 * limit, None, 0.05, 4)
+    start = [-0.1, 0.0, 0.3]  # 0.1 m from the target (0, 0)
+    calm = _final_state(unicycle.model_copy(update={"kappa": 0.9 * limit}), start, [0.0, 0.0], 4)
+    assert np.hypot(*calm[:2]) < 1e-6
+    wild = unicycle.model_copy(update={"kappa": 1.5 * limit})
+    first = np.hypot(*_final_state(wild, start, [0.0, 0.0], 4, samples=1)[:2])
+    nudged = np.hypot(*_final_state(wild, [-0.1 + 1e-12, 0.0, 0.3], [0.0, 0.0], 4, samples=1)[:2])
+    assert abs(nudged - first) < 1e-6  # not chaotic yet: a 1e-12 change stays tiny
+    assert first > 1.3 * 0.1  # 0.155 m: one sample moved it away from the target
 
 
 def simulate_lines(tmp_path, *sets: str) -> tuple[int, list[str]]:

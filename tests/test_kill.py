@@ -7,7 +7,8 @@ the output is either absent or complete and valid (a kill that lands after the f
 rename); afterwards a rerun without --force works (sweep: --resume), the lock files and
 the killed writers' partial directories are gone, ``train --resume`` and ``sweep --resume``
 keep every finished epoch or point, and ``report --salvage`` reads the valid part of a
-killed simulate's log. The counts are kept in ``KILLS`` for docs/reliability.md.
+killed simulate's log. The counts are kept in ``KILLS`` and printed with ``-s`` for
+docs/reliability.md. Every test here kills subprocesses: all are ``slow``.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from percopt_cli.core.atomic import PARTIAL_TAG, lock_path
 
@@ -30,6 +32,8 @@ PAPER = ROOT / "configs" / "paper.yaml"
 SEED = 16
 KILLS_PER_COMMAND = 5
 KILLS: dict[str, dict[str, int]] = {}
+
+pytestmark = pytest.mark.slow
 
 
 def spawn(args: list, cwd: Path) -> subprocess.Popen:
@@ -88,6 +92,13 @@ def count(command: str, killed: bool, looked_complete_but_was_not: bool) -> None
     k["false_complete"] += int(looked_complete_but_was_not)
 
 
+def counted(command: str) -> dict[str, int]:
+    """The command's counts, printed for docs/reliability.md (``pytest -s``); each test asserts on its own."""
+    k = KILLS[command]
+    print(f"\nkill -9 {command}: {k}")
+    return k
+
+
 def names(d: Path) -> list[str]:
     return sorted(p.name for p in d.iterdir() if not p.name.startswith(".log-"))
 
@@ -124,7 +135,7 @@ def test_gen_data_killed_anywhere(tmp_path):
     res = run(args, tmp_path)
     assert res.returncode == 0, res.stderr
     assert dataset_ok(out) and names(tmp_path) == ["D"]
-    assert KILLS["gen-data"]["false_complete"] == 0
+    assert counted("gen-data")["false_complete"] == 0
 
 
 # ------------------------------------------------------------------ simulate and report --salvage
@@ -172,7 +183,7 @@ def test_simulate_killed_anywhere_and_report_salvages_the_log(tmp_path):
     res = run(args, tmp_path)
     assert res.returncode == 0, res.stderr
     assert run_ok(out) and names(tmp_path) == ["run", "salvaged"]
-    assert KILLS["simulate"]["false_complete"] == 0
+    assert counted("simulate")["false_complete"] == 0
     # report --salvage: the killed writer's log (no run.mcap, its .run.mcap.partial-*) is read
     refused = run(["report", salvageable], tmp_path)
     assert refused.returncode == 2
@@ -209,6 +220,7 @@ def test_report_killed_anywhere_leaves_old_or_whole_files(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["error.png", "run.mcap", "summary.json", "trajectory.png"]
     assert names(tmp_path) == ["run"]
     assert json.loads(before)["loops"].keys() == json.loads((out / "summary.json").read_text())["loops"].keys()
+    assert counted("report")["false_complete"] == 0
 
 
 # ------------------------------------------------------------------ train --resume
@@ -265,7 +277,7 @@ def test_train_killed_anywhere_and_resume_keeps_the_finished_epochs(tiny_dataset
     assert len(val) == 6 and finished == len(kept["val"])
     for rec, msg in zip(kept["val"], val):  # protobuf doubles hold the checkpoint's numbers exactly
         assert {k: getattr(msg, k) for k in rec} == rec
-    assert KILLS["train"]["false_complete"] == 0
+    assert counted("train")["false_complete"] == 0
 
 
 # ------------------------------------------------------------------ sweep --resume
@@ -301,11 +313,4 @@ def test_sweep_killed_anywhere_and_resume_keeps_the_finished_points(tmp_path):
     for h, line in kept_rows.items():  # each finished point kept byte for byte (its timing included)
         assert got[h] == line
     assert names(tmp_path) == ["S", "s.yaml"]
-    assert KILLS["sweep"]["false_complete"] == 0
-
-
-def test_kill_counts(request):
-    """The numbers docs/reliability.md quotes (printed with -s; asserted when the kill tests ran)."""
-    for command, k in KILLS.items():
-        assert k["false_complete"] == 0, command
-        print(f"\nkill -9 {command}: {k}")
+    assert counted("sweep")["false_complete"] == 0
