@@ -361,7 +361,7 @@ def test_sweep_points_add_up_over_the_pool_and_fit_each_dask_worker():
         client = FakeClient()
         spec = type("S", (), {"kind": "dask"})()
 
-    from percopt_cli.cli.sweep import check_points_fit_workers
+    from percopt_cli.runs.footprint import check_points_fit_workers
     from percopt_cli.runs.sweep import Point, SweepPlan
 
     plan = SweepPlan(Path("s.yaml"), None, (), (Point(0, {"x": 1}, big, "h"),), {"simulate": {"episodes": 100}},

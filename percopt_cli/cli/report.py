@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -10,8 +9,9 @@ import typer
 
 from percopt_cli.cli.common import ForceOpt, JsonOpt, ThreadsOpt, err_console, handle_errors, set_threads
 from percopt_cli.cli.simulate import finish
-from percopt_cli.core.atomic import PARTIAL_TAG, atomic_file, output_lock, remove_stale_partials
-from percopt_cli.core.errors import ArgumentError, PercoptError
+from percopt_cli.core.atomic import PARTIAL_TAG, output_lock, remove_stale_partials
+from percopt_cli.core.errors import ArgumentError
+from percopt_cli.io.rundir import REPORT_FILES
 
 RunDirArg = Annotated[Path, typer.Argument(metavar="RUN_DIR", help="Run directory written by percopt simulate (or its run.mcap).",
                                            show_default=False)]
@@ -19,23 +19,7 @@ SalvageOpt = Annotated[bool, typer.Option("--salvage", help="Redraw from the rea
                                           "corrupt run.mcap instead of refusing it.")]
 
 
-def _keep_timings(summary: dict, old_path: Path) -> None:
-    """Carry the time per phase over from the summary.json simulate wrote.
-
-    run.mcap holds no wall-clock figures (the same run gives the same bytes), so the
-    timings can only come from the earlier summary; without one they stay empty.
-    """
-    try:
-        old = json.loads(old_path.read_text())
-        for label, loop in summary["loops"].items():
-            if not loop["timings"]:
-                loop["timings"] = dict(old["loops"][label]["timings"])
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        pass
-
-
-OUTPUTS = ("summary.json", "trajectory.png", "error.png")
-"""What ``percopt report`` writes (into RUN_DIR, or --out)."""
+OUTPUTS = REPORT_FILES
 
 
 def _targets(run_dir: Path, out: Path | None, salvage: bool = False) -> tuple[Path, Path]:
@@ -91,63 +75,24 @@ def main(run_dir: RunDirArg, salvage: SalvageOpt = False,
 
 
 def _report(mcap: Path, target: Path, salvage: bool, as_json: bool) -> None:
-    from percopt_cli.io.runlog import read_run
-    from percopt_cli.perception.estimators import ExactEstimator
-    from percopt_cli.runs.experiment import Experiment
-    from percopt_cli.runs.report import summarize, write_figures
+    from percopt_cli.io.rundir import read_bounds_entry, rebuild_report
 
-    log = read_run(mcap, salvage=salvage)
-    if not log.complete:
-        err_console.print(f"warning: {log.problem}: redrawing from {log.samples_read} of {log.samples_total} "
-                          "samples", markup=False)
-    cfg = log.config()
-    summary = summarize(log.run)
-    _keep_timings(summary, mcap.parent / "summary.json")
-    if not log.complete:
-        summary["salvaged"] = {"samples_read": log.samples_read, "samples_total": log.samples_total,
-                               "problem": log.problem}
-    bounds = _read_bounds(mcap.parent, log)
-    if bounds is not None:
-        summary["bounds"] = bounds[0]
-    exp = Experiment.from_config(cfg, estimator=ExactEstimator())
-    try:
-        target.mkdir(exist_ok=True)
-        with atomic_file(target / "summary.json") as tmp:
-            tmp.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        write_figures(log.run, exp, target)
-        if bounds is not None:
-            _redraw_bounds(mcap, target, log, bounds[1], exp.loop)
-    except OSError as exc:
-        raise ArgumentError(f"{target}: cannot write the report there ({exc.strerror or exc})") from None
-    run = log.run
-    finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
-                    f"{run.perception.samples - 1} samples (percopt {log.version})",
-           f"wrote {target}/summary.json, trajectory.png, error.png" + (", bounds.png (from bounds.mcap)" if bounds
-                                                                        else ""), as_json=as_json, out=target)
+    def warn(line: str) -> None:
+        err_console.print(line, markup=False)
 
+    def bounds(mcap, target, log, loop):
+        got = read_bounds_entry(mcap.parent, log, warn)
+        if got is not None:
+            _redraw_bounds(mcap, target, log, got[1], loop)
+        return None if got is None else got[0]
 
-def _read_bounds(out: Path, log):
-    """``(summary entry, BoundsLog)`` from ``out/bounds.mcap`` when it is there and belongs to this run, else None."""
-    from percopt_cli.io.boundslog import BOUNDS_FILE, read_bounds
-
-    path = out / BOUNDS_FILE
-    if not path.is_file():
-        return None
-    try:
-        b = read_bounds(path)
-    except PercoptError as exc:
-        err_console.print(f"warning: {exc.problems[0]}; bounds.png not redrawn", markup=False)
-        return None
-    if b["t"].shape != log.run.perception.t.shape:
-        err_console.print(f"warning: {path}: its samples do not match this run's; not used", markup=False)
-        return None
-    meta = b["meta"]
-    entry = {"file": str(path), **(meta.get("verdicts") or {}), "guarantee": meta.get("guarantee"),
-             "violations": [v["line"] for v in meta.get("violations") or []],
-             "tightness": meta.get("tightness"), "variants": {
-                 n: {"certified": v.get("certified"), "asymptotic": v.get("asymptotic")}
-                 for n, v in (meta.get("report") or {}).items() if isinstance(v, dict) and "certified" in v}}
-    return entry, b
+    rep = rebuild_report(mcap, target, salvage=salvage, warn=warn, bounds=bounds)
+    run, log = rep.log.run, rep.log
+    finish(rep.summary, f"{log.config().name}: {run.perception.episodes} episode(s), "
+                        f"{run.perception.samples - 1} samples (percopt {log.version})",
+           f"wrote {target}/summary.json, trajectory.png, error.png" + (", bounds.png (from bounds.mcap)"
+                                                                        if "bounds.png" in rep.written else ""),
+           as_json=as_json, out=target)
 
 
 def _redraw_bounds(mcap: Path, out: Path, log, b, loop) -> None:

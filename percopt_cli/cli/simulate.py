@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Annotated, Optional
@@ -28,9 +27,9 @@ from percopt_cli.cli.common import (
     progress_bar,
     set_threads,
 )
-from percopt_cli.core.atomic import atomic_dir
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError
+from percopt_cli.io.rundir import model_hash  # noqa: F401 - importable from here as before
 
 ModelOpt = Annotated[
     Optional[Path],
@@ -41,19 +40,6 @@ EpisodesOpt = Annotated[
     Optional[int],
     typer.Option("--episodes", metavar="N", help="Episodes simulated as one batch (replaces simulation.episodes)."),
 ]
-
-
-def model_hash(model_dir: Path | None) -> str | None:
-    """SHA-256 over the model directory's files (names and bytes, sorted by name)."""
-    if model_dir is None or not Path(model_dir).is_dir():
-        return None
-    h = hashlib.sha256()
-    for f in sorted(p for p in Path(model_dir).iterdir() if p.is_file()):
-        h.update(f.name.encode() + b"\0")
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
 
 
 def summary_table(summary: dict, title: str) -> Table:
@@ -129,10 +115,9 @@ def main(
     Exit code 0 when every episode ended ok, 1 when one diverged or left the
     workspace (the outputs are still written), 2 for bad input (nothing written).
     """
-    from percopt_cli.io.runlog import write_run
+    from percopt_cli.io.rundir import write_run_dir
     from percopt_cli.runs import simulate as sim
     from percopt_cli.runs.experiment import Experiment
-    from percopt_cli.runs.report import summarize, write_figures
 
     overrides = list(set_ or [])
     if episodes is not None:
@@ -176,12 +161,8 @@ def main(
     # run_experiment advances once per sample of each loop: 2 (K + 1) in all.
     with progress_bar("simulate", total=2 * (cfg.simulation.horizon + 1), unit="samples") as advance:
         run = sim.run_experiment(exp, progress=advance, keep_images=keep_images)
-    summary = summarize(run)
-    with atomic_dir(out, force=force) as tmp:
-        with progress_bar("log", total=run.perception.samples, unit="samples") as advance:
-            write_run(tmp / "run.mcap", run, cfg, model_hash=model_hash(model), progress=advance)
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        write_figures(run, exp, tmp)
+    summary = write_run_dir(out, run, exp, force=force, model_dir=model,
+                            log_progress=lambda what, n: progress_bar(what, total=n, unit="samples"))
     finish(summary, f"{cfg.name}: {run.perception.episodes} episode(s), "
                     f"{run.perception.samples - 1} samples of tau = {cfg.simulation.tau} s",
            f"wrote {out}/run.mcap, summary.json, trajectory.png, error.png", as_json=as_json, out=out)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -15,7 +14,6 @@ from percopt_cli.cli.common import (
     SeedOpt,
     SetOpt,
     ThreadsOpt,
-    check_resources,
     claim,
     err_console,
     handle_errors,
@@ -24,45 +22,7 @@ from percopt_cli.cli.common import (
 )
 from percopt_cli.core.errors import ArgumentError
 from percopt_cli.runs import sweep as sweep_mod
-from percopt_cli.runs.sweep.spec import label
-
-
-def _simulated(plan) -> tuple[list[dict], int | None, list[str]] | None:
-    sim = plan.compute.get("simulate")
-    if sim is None:
-        return None
-    return [p.config for p in plan.points], sim.get("episodes"), [label(p.values) for p in plan.points]
-
-
-def check_points_fit(plan, spec) -> None:
-    """Refuse a sweep whose points, as many at a time as the pool runs, do not fit in memory
-    (before any output exists; each point's simulate() checks itself again on its worker)."""
-    from percopt_cli.runs.footprint import sweep_footprint
-
-    got = _simulated(plan)
-    if got is None or spec.kind == "dask":
-        return  # a remote cluster: per worker, once connected
-    at_once = {"sequential": 1, "local": spec.workers or os.cpu_count() or 1, "dask-local": spec.workers}[spec.kind]
-    check_resources(sweep_footprint(*got[:2], at_once, got[2]))
-
-
-def check_points_fit_workers(plan, executor) -> None:
-    """On a Dask cluster: the largest point must fit the smallest worker's memory limit."""
-    from percopt_cli.core import resources
-    from percopt_cli.runs.footprint import sweep_footprint
-
-    got = _simulated(plan)
-    client = getattr(executor, "client", None)
-    if got is None or client is None or executor.spec.kind != "dask":
-        return
-    try:
-        limits = [int(w.get("memory_limit") or 0) for w in client.scheduler_info()["workers"].values()]
-    except Exception:  # noqa: BLE001 - a scheduler that does not say: nothing to check against
-        return
-    limits = [m for m in limits if m > 0]
-    if limits:
-        resources.check(sweep_footprint(*got[:2], 1, got[2]), memory=min(limits),
-                        memory_is="on the smallest Dask worker")
+from percopt_cli.runs.footprint import check_points_fit, check_points_fit_workers
 
 
 def _report(outcome, as_json: bool) -> None:

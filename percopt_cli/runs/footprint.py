@@ -8,11 +8,12 @@ checks them against ``nbytes``, ``tracemalloc`` peaks and the files of small run
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 
-from percopt_cli.core.resources import FIXED, Footprint, Part
+from percopt_cli.core.resources import FIXED, Footprint, Part, check
 from percopt_cli.imaging.footprint import render_setup_bytes
 
 DENSE_EPISODES = 32
@@ -198,3 +199,39 @@ def sweep_footprint(configs: list[dict], episodes: int | None, workers: int, lab
         Part("fixed", FIXED, ""),
     )
     return Footprint("sweep", job, mem)
+
+
+def _simulated(plan) -> tuple[list[dict], int | None, list[str]] | None:
+    """``(point configs, episodes, labels)`` of a sweep that simulates, else None."""
+    from percopt_cli.runs.sweep.spec import label
+
+    sim = plan.compute.get("simulate")
+    if sim is None:
+        return None
+    return [p.config for p in plan.points], sim.get("episodes"), [label(p.values) for p in plan.points]
+
+
+def check_points_fit(plan, spec) -> None:
+    """Refuse a sweep whose points, as many at a time as the pool runs, do not fit in memory
+    (before any output exists; each point's simulate() checks itself again on its worker)."""
+    got = _simulated(plan)
+    if got is None or spec.kind == "dask":
+        return  # a remote cluster: per worker, once connected
+    at_once = {"sequential": 1, "local": spec.workers or os.cpu_count() or 1, "dask-local": spec.workers}[spec.kind]
+    check(sweep_footprint(*got[:2], at_once, got[2]))
+
+
+def check_points_fit_workers(plan, executor) -> None:
+    """On a Dask cluster: the largest point must fit the smallest worker's memory limit."""
+    got = _simulated(plan)
+    client = getattr(executor, "client", None)
+    if got is None or client is None or executor.spec.kind != "dask":
+        return
+    try:
+        limits = [int(w.get("memory_limit") or 0) for w in client.scheduler_info()["workers"].values()]
+    except Exception:  # noqa: BLE001 - a scheduler that does not say: nothing to check against
+        return
+    limits = [m for m in limits if m > 0]
+    if limits:
+        check(sweep_footprint(*got[:2], 1, got[2]), memory=min(limits),
+                        memory_is="on the smallest Dask worker")
