@@ -34,6 +34,7 @@ def test_tradeoff_rejects_the_least_confident_first():
     assert r["p99.9_px"] == pytest.approx(np.quantile(err[conf >= 0.5], 0.999))
 
 
+@pytest.mark.slow  # matplotlib draws three figures twice (about 4 s on 2 cores)
 def test_the_figures_are_pngs(tmp_path):
     from percopt_cli.perception.evaluate import summarize
     from percopt_cli.perception.figures import errors_histogram, tradeoff_figure, worst_montage

@@ -216,3 +216,23 @@ def test_nothing_outside_the_cli_imports_the_cli():
     assert not new, "modules outside cli/ import the CLI:\n" + "\n".join(f"{f}: {m}" for f, m in sorted(new))
     stale = KNOWN_CLI_IMPORTS - found
     assert not stale, f"no longer imported, delete from KNOWN_CLI_IMPORTS: {sorted(stale)}"
+
+
+def test_every_slow_entry_names_a_test():
+    """conftest.SLOW_TESTS marks other files' slow tests: a renamed or deleted test would
+    leave a stale entry (and the new name in the fast lane)."""
+    from conftest import SLOW_TESTS
+
+    tests = PKG.parent / "tests"
+    stale = []
+    for entry in SLOW_TESTS:
+        file, _, test = entry.partition("::")
+        path = tests / file
+        if not path.is_file():
+            stale.append(f"{entry}: no such file")
+            continue
+        if test:
+            names = {n.name for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.FunctionDef)}
+            if test.split("[")[0] not in names:
+                stale.append(f"{entry}: no such test")
+    assert not stale, "\n".join(stale)
