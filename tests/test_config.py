@@ -185,3 +185,15 @@ def test_a_model_preset_fills_its_fields_and_a_conflicting_field_is_an_error(tmp
     printed = _write(tmp_path, config_to_yaml(cfg))
     assert config_to_dict(load_config(printed, ["model.preset=tiny"])) == config_to_dict(tiny)
     assert load_config(printed, ["model.preset=custom", "model.width=24"]).model.width == 24
+
+
+@pytest.mark.parametrize("override, line", [
+    ("simulaton.tau=1", "--set: simulaton: unknown key; did you mean 'simulation'?"),
+    ("simulation.horizn=3", "--set: simulation.horizn: unknown key; did you mean 'horizon'?"),
+    ("scene.obstacles[0].radiuss=0.1", "--set: scene.obstacles[0].radiuss: unknown key; did you mean 'radius'?"),
+    ("scene.obstacles[2].vertice=[]", "--set: scene.obstacles[2].vertice: unknown key; did you mean 'vertices'?"),
+    ("camera.zzz=1", "--set: camera.zzz: unknown key"),  # nothing close: no guess
+])
+def test_an_unknown_key_close_to_a_known_one_says_which(override, line):
+    """difflib's closest key of the same section (a disc's keys for a disc, the enclosure's for it)."""
+    assert _problems(CONFIG, [override]) == (line,)

@@ -163,7 +163,7 @@ def test_sweep_file_keys_are_validated(tmp_path):
     with pytest.raises(ConfigError) as exc:
         sweep.load_sweep(p)
     text = "\n".join(exc.value.problems)
-    assert text == f"{p}:4: comptue: unknown key"
+    assert text == f"{p}:4: comptue: unknown key; did you mean 'compute'?"
     p = write_sweep(tmp_path, "axes: {controller.eta: [0.1]}\nmode: random\n", "r.yaml")
     with pytest.raises(ConfigError) as exc:
         sweep.load_sweep(p)

@@ -203,7 +203,7 @@ def load_config(
     try:
         return ExperimentConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(*format_validation_error(exc, source, lines, overridden)) from None
+        raise ConfigError(*format_validation_error(exc, source, lines, overridden, ExperimentConfig)) from None
 
 
 def _drop_replaced_architecture(data: dict[str, Any], parsed: list[tuple[str, list[str | int], Any]]) -> None:

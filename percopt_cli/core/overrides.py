@@ -92,3 +92,45 @@ def apply_overrides(data: dict[str, Any], overrides: list[tuple[str, list[str | 
             problems.append(f"--set {key}: {exc.args[0]}")
     if problems:
         raise ConfigError(*problems)
+
+
+def _model_at(model: Any, loc: tuple) -> Any:
+    """The pydantic model that holds the last key of ``loc`` (an error's location, union tags
+    included), walking ``model``'s field annotations; None where the walk cannot follow."""
+    import typing
+
+    from pydantic import BaseModel
+
+    def models(tp: Any) -> list:
+        """Every model class an annotation can hold (inside Optional, list, dict, tuple, Annotated, Union)."""
+        if isinstance(tp, type) and issubclass(tp, BaseModel):
+            return [tp]
+        return [m for a in typing.get_args(tp) for m in models(a)]
+
+    here: list = [model]
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        tagged = [m for m in here if getattr(m.model_fields.get("kind"), "default", None) == part]
+        if tagged:
+            here = tagged
+            continue
+        nxt = [c for m in here if part in m.model_fields for c in models(m.model_fields[part].annotation)]
+        if not nxt:
+            return None
+        here = nxt
+    return here[0] if len(here) == 1 else None
+
+
+def did_you_mean(model: Any, loc: tuple) -> str:
+    """``"; did you mean 'radius'?"`` for an unknown key at ``loc`` close to a key of its
+    section (difflib), else ``""``."""
+    import difflib
+
+    if model is None or not loc or not isinstance(loc[-1], str):
+        return ""
+    holder = _model_at(model, tuple(loc))
+    if holder is None:
+        return ""
+    close = difflib.get_close_matches(loc[-1], list(holder.model_fields), n=1, cutoff=0.6)
+    return f"; did you mean '{close[0]}'?" if close else ""

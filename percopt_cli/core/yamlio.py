@@ -11,7 +11,7 @@ import yaml
 from pydantic import ValidationError
 
 from percopt_cli.core.errors import ConfigError
-from percopt_cli.core.overrides import format_loc
+from percopt_cli.core.overrides import did_you_mean, format_loc
 
 
 def _line_table(node: yaml.Node, prefix: tuple = (), table: dict | None = None) -> dict[tuple, int]:
@@ -51,8 +51,10 @@ def format_validation_error(
     source: str | None = None,
     lines: dict[tuple, int] | None = None,
     overridden: set[tuple] | None = None,
+    model: Any = None,
 ) -> list[str]:
-    """Turn a pydantic ValidationError into ``FILE:LINE: path: message`` lines."""
+    """Turn a pydantic ValidationError into ``FILE:LINE: path: message`` lines (``model``:
+    the validated class, for "did you mean" on an unknown key)."""
     out = []
     seen = set()
     for err in exc.errors(include_url=False):
@@ -61,7 +63,7 @@ def format_validation_error(
         msg = err["msg"]
         typ = err["type"]
         if typ == "extra_forbidden":
-            msg = "unknown key"
+            msg = "unknown key" + did_you_mean(model, tuple(err["loc"]))
         elif typ == "missing":
             msg = "required key is missing"
         elif typ == "value_error":

@@ -346,7 +346,7 @@ def _read_spec(path: Path) -> tuple[SweepSpec, dict[tuple[Any, ...], int]]:
     try:
         return SweepSpec.model_validate(data), lines
     except ValidationError as exc:
-        raise ConfigError(*format_validation_error(exc, str(path), lines)) from None
+        raise ConfigError(*format_validation_error(exc, str(path), lines, model=SweepSpec)) from None
 
 
 def _base_config(path: Path, spec: SweepSpec, where: Where, overrides: list[str] | None,
@@ -407,7 +407,7 @@ def _resolve_points(path: Path, base: dict[str, Any], axes: list[Axis], rows: li
             n_bad += 1
             if len(bad) < MAX_LISTED_PROBLEMS:
                 n_listed += 1
-                bad += [f"{path}: point {index} ({label(values)}): {msg}" for msg in format_validation_error(exc)]
+                bad += [f"{path}: point {index} ({label(values)}): {msg}" for msg in format_validation_error(exc, model=ExperimentConfig)]
             continue
         resolved = config_to_dict(cfg)
         points.append(Point(index, values, resolved, _point_hash(resolved, compute)))
