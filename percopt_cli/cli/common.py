@@ -28,10 +28,51 @@ from percopt_cli.core.errors import PercoptError
 console = Console()
 err_console = Console(stderr=True, highlight=False, soft_wrap=True)
 
+def complete_set(incomplete: str) -> list[str]:
+    """Shell completion of ``--set``: dotted keys of the experiment file, and after ``=`` the
+    values of an enumerated field (``perception.kind=`` -> exact, noisy, network, ...)."""
+    import typing
+
+    from pydantic import BaseModel
+
+    from percopt_cli.core.config import ExperimentConfig
+    from percopt_cli.core.overrides import _model_at
+
+    def literals(tp: Any) -> list[str]:
+        if tp is bool:
+            return ["true", "false"]
+        if typing.get_origin(tp) is typing.Literal:
+            return [str(a) for a in typing.get_args(tp)]
+        return [v for a in typing.get_args(tp) for v in literals(a)]
+
+    key, eq, value = incomplete.partition("=")
+    parts = tuple(key.split("."))
+    holder = _model_at(ExperimentConfig, parts)
+    if holder is None:
+        return []
+    if eq:
+        field = holder.model_fields.get(parts[-1])
+        values = literals(field.annotation) if field is not None else []
+        return [f"{key}={v}" for v in values if v.startswith(value)]
+    head = ".".join(parts[:-1])
+    out = []
+    for name, field in holder.model_fields.items():
+        if name.startswith(parts[-1]):
+            nested = isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel)
+            out.append(f"{head + '.' if head else ''}{name}{'.' if nested else '='}")
+    return out
+
+
+def choices(*values: str) -> Callable[[str], list[str]]:
+    """Shell completion of an option with enumerated values."""
+    return lambda incomplete: [v for v in values if v.startswith(incomplete)]
+
+
 ConfigArg = Annotated[Path, typer.Argument(help="Experiment YAML file.", show_default=False, metavar="CONFIG")]
 SetOpt = Annotated[
     Optional[list[str]],
-    typer.Option("--set", metavar="KEY=VALUE", help="Override a config value: section.key=value (value parsed as YAML). Repeatable."),
+    typer.Option("--set", metavar="KEY=VALUE", autocompletion=complete_set,
+                 help="Override a config value: section.key=value (value parsed as YAML). Repeatable."),
 ]
 SeedOpt = Annotated[Optional[int], typer.Option("--seed", metavar="N", help="Root seed (replaces the config's seed).")]
 ForceOpt = Annotated[bool, typer.Option("--force", help="Replace an existing output.")]
@@ -89,8 +130,19 @@ def check_resources(footprint: Any, no_space_check: bool = False) -> None:
     check(footprint, space_check=not no_space_check)
 
 
+def fail_json(*problems: str, code: int = 2) -> None:
+    """Under ``--json``: bad input (code 2) as one JSON object on stdout, ``{"ok": false,
+    "exit_code": 2, "problems": [...]}``, beside the same lines on stderr. A verdict (code 1)
+    comes after the command's own JSON report, so it stays on stderr alone."""
+    if code == 2:
+        typer.echo(json.dumps({"ok": False, "exit_code": code, "problems": [one_line(p) for p in problems]},
+                              indent=2))
+    fail(*problems, code=code)
+
+
 def handle_errors(fn: Callable) -> Callable:
-    """Turn PercoptError into one line per problem + its exit code, Ctrl-C into 130.
+    """Turn PercoptError into one line per problem + its exit code, Ctrl-C into 130; bad
+    input to a command called with ``--json`` (``as_json``) is also a JSON object on stdout.
 
     Output locks taken with :func:`claim` are released when the command ends, however it ends.
     """
@@ -105,7 +157,7 @@ def handle_errors(fn: Callable) -> Callable:
                 finally:
                     _CLAIMS.remove(stack)
         except PercoptError as exc:
-            fail(*exc.problems, code=exc.exit_code)
+            (fail_json if kwargs.get("as_json") else fail)(*exc.problems, code=exc.exit_code)
         except KeyboardInterrupt:
             err_console.print("interrupted: no complete output was written", markup=False)
             raise typer.Exit(130) from None

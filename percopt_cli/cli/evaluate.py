@@ -13,6 +13,7 @@ from percopt_cli.cli.common import (
     ForceOpt,
     NoSpaceCheckOpt,
     ThreadsOpt,
+    choices,
     claim,
     console,
     handle_errors,
@@ -22,6 +23,13 @@ from percopt_cli.cli.common import (
 )
 from percopt_cli.cli.train import _print_metrics, print_eps
 from percopt_cli.perception.evaluate import FRESH_DEFAULT
+
+
+def _backends(incomplete: str) -> list[str]:
+    """Completion of --backend: perception.backend's values (the schema's; torch stays unloaded)."""
+    from percopt_cli.cli.common import complete_set
+
+    return [v.split("=", 1)[1] for v in complete_set(f"perception.backend={incomplete}")]
 
 
 @handle_errors
@@ -49,8 +57,9 @@ def main(
                                     "perception.reject_below's default).")
     ] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", metavar="N", min=1, help="Inference batch size.")] = 1024,
-    device: Annotated[Optional[str], typer.Option("--device", metavar="DEVICE", help="auto, cpu or cuda (default cpu).")] = None,
-    backend: Annotated[str, typer.Option("--backend", metavar="NAME", help="Inference backend to evaluate (eager: the "
+    device: Annotated[Optional[str], typer.Option("--device", metavar="DEVICE", autocompletion=choices("auto", "cpu", "cuda"),
+                                                  help="auto, cpu or cuda (default cpu).")] = None,
+    backend: Annotated[str, typer.Option("--backend", metavar="NAME", autocompletion=_backends, help="Inference backend to evaluate (eager: the "
                                          "fp32 reference; int8 shows quantization's cost on the tail; "
                                          "docs/perception.md).")] = "eager",
     as_json: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,

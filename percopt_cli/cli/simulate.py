@@ -33,7 +33,7 @@ from percopt_cli.io.rundir import model_hash  # noqa: F401 - importable from her
 
 ModelOpt = Annotated[
     Optional[Path],
-    typer.Option("--model", metavar="DIR", help="Model directory written by percopt train (needed by perception.kind: network)."),
+    typer.Option("--model", metavar="DIR", help="Model directory written by percopt train; given alone (no --set perception.kind=...) it sets perception.kind: network and says so."),
 ]
 OutOpt = Annotated[Path, typer.Option("--out", metavar="DIR", help="Run directory to write (must not exist unless --force).")]
 EpisodesOpt = Annotated[
@@ -124,6 +124,11 @@ def main(
         if episodes < 1:
             raise ArgumentError(f"--episodes {episodes}: must be at least 1")
         overrides.append(f"simulation.episodes={episodes}")
+    if model is not None and not any(s.replace(" ", "").startswith("perception.kind=") for s in overrides):
+        kind = load_config(config, overrides, seed).perception.kind
+        if kind != "network":  # --model alone means: perceive with this network
+            overrides.append("perception.kind=network")
+            err_console.print(f"note: --model: perception.kind is network (the config says {kind})", markup=False)
     cfg = load_config(config, overrides, seed)
     claim(out, force)
     if cfg.perception.kind == "network":

@@ -14,6 +14,7 @@ from percopt_cli.cli.common import (
     SeedOpt,
     SetOpt,
     ThreadsOpt,
+    choices,
     claim,
     err_console,
     handle_errors,
@@ -52,7 +53,7 @@ def main(
     scheduler: Annotated[
         str,
         typer.Option(
-            "--scheduler", metavar="SCHEDULER",
+            "--scheduler", metavar="SCHEDULER", autocompletion=choices("local", "sequential", "local:2", "tcp://"),
             help="local (process pool over all cores), local:N (Dask LocalCluster, N workers), "
             "tcp://HOST:PORT (an existing Dask scheduler) or sequential.",
         ),
@@ -88,6 +89,10 @@ def main(
     set_threads(threads or 1)  # this process's points (sequential); pool and Dask workers run one thread each
     plan = sweep_mod.load_sweep(sweep_file, set_, seed)
     if dry_run:
+        if as_json:
+            typer.echo(json.dumps({"ok": True, "sweep": str(sweep_file), "points": len(plan.points),
+                                   "axes": [a.path for a in plan.axes], "mode": plan.spec.mode}, indent=2))
+            return
         typer.echo(f"{sweep_file}: {len(plan.points)} points over {', '.join(a.path for a in plan.axes)} "
                    f"({plan.spec.mode}); all valid")
         return
