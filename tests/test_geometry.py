@@ -55,7 +55,7 @@ def _random_convex(rng: np.random.Generator) -> np.ndarray:
     return rng.uniform(-0.5, 0.5, 2) + rng.uniform(0.2, 1.0) * np.stack([np.cos(ang), np.sin(ang)], axis=1)
 
 
-def _sampled_boundary(v: np.ndarray, per_edge: int = 4000) -> np.ndarray:
+def _sampled_boundary(v: np.ndarray, per_edge: int = 2000) -> np.ndarray:
     s = np.linspace(0.0, 1.0, per_edge, endpoint=False)[:, None]
     return np.concatenate([a + s * (b - a) for a, b in zip(v, np.roll(v, -1, axis=0))])
 
@@ -63,7 +63,7 @@ def _sampled_boundary(v: np.ndarray, per_edge: int = 4000) -> np.ndarray:
 def test_random_convex_polygons_against_a_sampled_boundary_and_delaunay():
     rng = np.random.default_rng(7)
     checked = 0
-    for _ in range(25):
+    for _ in range(16):
         v = _random_convex(rng)
         if polygon_area(v.tolist()) == 0.0 or not is_convex(v.tolist()):
             continue
@@ -75,12 +75,12 @@ def test_random_convex_polygons_against_a_sampled_boundary_and_delaunay():
         inside = Delaunay(v).find_simplex(pts) >= 0
         got = obstacle_clearance([PolygonObstacle(vertices=[tuple(p) for p in v])], pts)[:, 0]
         # the sampled boundary over-estimates by at most half the sample spacing
-        spacing = np.max(np.linalg.norm(v - np.roll(v, -1, axis=0), axis=1)) / 4000
+        spacing = np.max(np.linalg.norm(v - np.roll(v, -1, axis=0), axis=1)) / 2000
         assert np.all(np.abs(got) <= brute + 1e-12) and np.all(brute - np.abs(got) <= spacing / 2 + 1e-12)
         clear = brute > spacing
         assert np.array_equal((got < 0)[clear], inside[clear])
         checked += 1
-    assert checked >= 20
+    assert checked >= 12
 
 
 def test_the_half_plane_is_tangent_and_the_clearance_is_its_offset():

@@ -26,6 +26,7 @@ import numba and llvmlite.
 from __future__ import annotations
 
 import ast
+import functools
 import re
 from pathlib import Path
 
@@ -58,6 +59,7 @@ def _module(path: Path) -> str:
     return ".".join(["percopt_cli", *parts])
 
 
+@functools.cache  # each test walks every file: parse each once
 def _imports(path: Path) -> list[tuple[str, int]]:
     """Dotted modules imported by a file (absolute or relative, at any depth), with line numbers."""
     tree = ast.parse(path.read_text(), filename=str(path))
