@@ -96,6 +96,38 @@ def finish(summary: dict, title: str, wrote: str, as_json: bool = False, out: Pa
         raise typer.Exit(1)
 
 
+def _overrides(config: Path, set_, seed, episodes: int | None, model: Path | None) -> list[str]:
+    """``--set`` items with ``--episodes``, and ``perception.kind=network`` for ``--model`` given alone (said on stderr)."""
+    overrides = list(set_ or [])
+    if episodes is not None:
+        if episodes < 1:
+            raise ArgumentError(f"--episodes {episodes}: must be at least 1")
+        overrides.append(f"simulation.episodes={episodes}")
+    if model is not None and not any(s.replace(" ", "").startswith("perception.kind=") for s in overrides):
+        kind = load_config(config, overrides, seed).perception.kind
+        if kind != "network":  # --model alone means: perceive with this network
+            overrides.append("perception.kind=network")
+            err_console.print(f"note: --model: perception.kind is network (the config says {kind})", markup=False)
+    return overrides
+
+
+def _load_estimator(exp) -> None:
+    """Build the estimator before any progress bar (bad input first); say which backend auto chose and
+    what ``reject_below: auto`` resolved to."""
+    with err_console.status("loading the estimator (perception.backend: auto times the inference backends)"):
+        est = exp.estimator
+    if getattr(est, "choice", None) is not None:
+        err_console.print(est.choice.line(), markup=False)
+    if exp.config.perception.reject_below == "auto" and hasattr(est, "estimate_with_confidence"):
+        from percopt_cli.perception.estimators import resolve_reject_below
+
+        rec = est.meta.get("confidence") if isinstance(getattr(est, "meta", None), dict) else None
+        share = rec.get("reject_share") if isinstance(rec, dict) else None
+        at = f" at {share:.2%} rejected" if isinstance(share, float) else ""
+        err_console.print(f"perception.reject_below: auto = {resolve_reject_below('auto', est):.4g} (the model's "
+                          f"own: its calibration images' confidence{at})", markup=False)
+
+
 @handle_errors
 def main(
     config: ConfigArg,
@@ -119,16 +151,7 @@ def main(
     from percopt_cli.runs import simulate as sim
     from percopt_cli.runs.experiment import Experiment
 
-    overrides = list(set_ or [])
-    if episodes is not None:
-        if episodes < 1:
-            raise ArgumentError(f"--episodes {episodes}: must be at least 1")
-        overrides.append(f"simulation.episodes={episodes}")
-    if model is not None and not any(s.replace(" ", "").startswith("perception.kind=") for s in overrides):
-        kind = load_config(config, overrides, seed).perception.kind
-        if kind != "network":  # --model alone means: perceive with this network
-            overrides.append("perception.kind=network")
-            err_console.print(f"note: --model: perception.kind is network (the config says {kind})", markup=False)
+    overrides = _overrides(config, set_, seed, episodes, model)
     cfg = load_config(config, overrides, seed)
     claim(out, force)
     if cfg.perception.kind == "network":
@@ -143,18 +166,7 @@ def main(
 
         set_torch_threads(n_threads)
     exp = Experiment.from_config(cfg, model_dir=model)
-    with err_console.status("loading the estimator (perception.backend: auto times the inference backends)"):
-        est = exp.estimator  # bad input (setup, model) is reported before any progress bar is drawn
-    if getattr(est, "choice", None) is not None:
-        err_console.print(est.choice.line(), markup=False)
-    if cfg.perception.reject_below == "auto" and hasattr(est, "estimate_with_confidence"):
-        from percopt_cli.perception.estimators import resolve_reject_below
-
-        rec = est.meta.get("confidence") if isinstance(getattr(est, "meta", None), dict) else None
-        share = rec.get("reject_share") if isinstance(rec, dict) else None
-        at = f" at {share:.2%} rejected" if isinstance(share, float) else ""
-        err_console.print(f"perception.reject_below: auto = {resolve_reject_below('auto', est):.4g} (the model's "
-                          f"own: its calibration images' confidence{at})", markup=False)
+    _load_estimator(exp)
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
     sim.check_integrator(exp)
