@@ -25,6 +25,7 @@ through a cycle. The top-level ``percopt_cli/__init__.py`` (the Python API) and
 from __future__ import annotations
 
 import ast
+import functools
 import re
 from pathlib import Path
 
@@ -58,6 +59,7 @@ def _module(path: Path) -> str:
     return ".".join(["percopt_cli", *parts])
 
 
+@functools.cache  # each test walks every file: parse each once
 def _imports(path: Path) -> list[tuple[str, int]]:
     """Dotted modules imported by a file (absolute or relative, at any depth), with line numbers."""
     tree = ast.parse(path.read_text(), filename=str(path))
@@ -192,3 +194,47 @@ def test_the_import_walker_sees_relative_and_absolute_imports(tmp_path):
     # a relative import resolves against the file's own package
     tree_mod = ast.parse(fake.read_text())
     assert any(isinstance(n, ast.ImportFrom) and n.level == 2 for n in ast.walk(tree_mod))
+
+
+# Known imports of percopt_cli.cli from outside cli/, each another helper's to remove (the
+# certificate's read_log moves into io/). Delete an entry (and then this list) once it is gone:
+# the test fails on a stale entry as on a new import.
+KNOWN_CLI_IMPORTS = {("percopt_cli/__init__.py", "percopt_cli.cli.bounds")}
+
+
+def test_nothing_outside_the_cli_imports_the_cli():
+    """The CLI parses, calls and prints; every workflow lives below it, so the library and
+    the API never import ``percopt_cli.cli`` (``__main__``, the entry point, excepted)."""
+    found = set()
+    for path in _files():
+        rel = path.relative_to(PKG.parent).as_posix()
+        if _unit(path) == "cli" or rel == "percopt_cli/__main__.py":
+            continue
+        for mod, _line in _imports(path):
+            parts = mod.split(".")
+            if parts[:2] == ["percopt_cli", "cli"]:
+                found.add((rel, ".".join(parts[:3])))
+    new = found - KNOWN_CLI_IMPORTS
+    assert not new, "modules outside cli/ import the CLI:\n" + "\n".join(f"{f}: {m}" for f, m in sorted(new))
+    stale = KNOWN_CLI_IMPORTS - found
+    assert not stale, f"no longer imported, delete from KNOWN_CLI_IMPORTS: {sorted(stale)}"
+
+
+def test_every_slow_entry_names_a_test():
+    """conftest.SLOW_TESTS marks other files' slow tests: a renamed or deleted test would
+    leave a stale entry (and the new name in the fast lane)."""
+    from conftest import SLOW_TESTS
+
+    tests = PKG.parent / "tests"
+    stale = []
+    for entry in SLOW_TESTS:
+        file, _, test = entry.partition("::")
+        path = tests / file
+        if not path.is_file():
+            stale.append(f"{entry}: no such file")
+            continue
+        if test:
+            names = {n.name for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.FunctionDef)}
+            if test.split("[")[0] not in names:
+                stale.append(f"{entry}: no such test")
+    assert not stale, "\n".join(stale)

@@ -97,7 +97,7 @@ def config_differences(cli: ExperimentConfig, logged: ExperimentConfig) -> list[
 def _model_check(model: Path | None, runlog) -> None:
     if model is None or not runlog.model_hash:
         return
-    from percopt_cli.cli.simulate import model_hash
+    from percopt_cli.io.rundir import model_hash
 
     if model_hash(model) != runlog.model_hash:
         err_console.print(f"warning: --model {model}: its files differ from those of the model the run was made "

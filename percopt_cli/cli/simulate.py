@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Annotated, Optional
@@ -28,13 +27,13 @@ from percopt_cli.cli.common import (
     progress_bar,
     set_threads,
 )
-from percopt_cli.core.atomic import atomic_dir
 from percopt_cli.core.config import load_config
 from percopt_cli.core.errors import ArgumentError
+from percopt_cli.io.rundir import model_hash  # noqa: F401 - importable from here as before
 
 ModelOpt = Annotated[
     Optional[Path],
-    typer.Option("--model", metavar="DIR", help="Model directory written by percopt train (needed by perception.kind: network)."),
+    typer.Option("--model", metavar="DIR", help="Model directory written by percopt train; given alone (no --set perception.kind=...) it sets perception.kind: network and says so."),
 ]
 OutOpt = Annotated[Path, typer.Option("--out", metavar="DIR", help="Run directory to write (must not exist unless --force).")]
 LiveOpt = Annotated[
@@ -55,19 +54,6 @@ def _live_server(port: int | None):
     from percopt_cli.io.live import LiveServer
 
     return LiveServer(port)
-
-
-def model_hash(model_dir: Path | None) -> str | None:
-    """SHA-256 over the model directory's files (names and bytes, sorted by name)."""
-    if model_dir is None or not Path(model_dir).is_dir():
-        return None
-    h = hashlib.sha256()
-    for f in sorted(p for p in Path(model_dir).iterdir() if p.is_file()):
-        h.update(f.name.encode() + b"\0")
-        with open(f, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
 
 
 def summary_table(summary: dict, title: str) -> Table:
@@ -124,6 +110,38 @@ def finish(summary: dict, title: str, wrote: str, as_json: bool = False, out: Pa
         raise typer.Exit(1)
 
 
+def _overrides(config: Path, set_, seed, episodes: int | None, model: Path | None) -> list[str]:
+    """``--set`` items with ``--episodes``, and ``perception.kind=network`` for ``--model`` given alone (said on stderr)."""
+    overrides = list(set_ or [])
+    if episodes is not None:
+        if episodes < 1:
+            raise ArgumentError(f"--episodes {episodes}: must be at least 1")
+        overrides.append(f"simulation.episodes={episodes}")
+    if model is not None and not any(s.replace(" ", "").startswith("perception.kind=") for s in overrides):
+        kind = load_config(config, overrides, seed).perception.kind
+        if kind != "network":  # --model alone means: perceive with this network
+            overrides.append("perception.kind=network")
+            err_console.print(f"note: --model: perception.kind is network (the config says {kind})", markup=False)
+    return overrides
+
+
+def _load_estimator(exp) -> None:
+    """Build the estimator before any progress bar (bad input first); say which backend auto chose and
+    what ``reject_below: auto`` resolved to."""
+    with err_console.status("loading the estimator"):
+        est = exp.estimator
+    if getattr(est, "choice", None) is not None:
+        err_console.print(est.choice.line(), markup=False)
+    if exp.config.perception.reject_below == "auto" and hasattr(est, "estimate_with_confidence"):
+        from percopt_cli.perception.estimators import resolve_reject_below
+
+        rec = est.meta.get("confidence") if isinstance(getattr(est, "meta", None), dict) else None
+        share = rec.get("reject_share") if isinstance(rec, dict) else None
+        at = f" at {share:.2%} rejected" if isinstance(share, float) else ""
+        err_console.print(f"perception.reject_below: auto = {resolve_reject_below('auto', est):.4g} (the model's "
+                          f"own: its calibration images' confidence{at})", markup=False)
+
+
 @handle_errors
 def main(
     config: ConfigArg,
@@ -144,16 +162,11 @@ def main(
     Exit code 0 when every episode ended ok, 1 when one diverged or left the
     workspace (the outputs are still written), 2 for bad input (nothing written).
     """
-    from percopt_cli.io.runlog import write_run
+    from percopt_cli.io.rundir import write_run_dir
     from percopt_cli.runs import simulate as sim
     from percopt_cli.runs.experiment import Experiment
-    from percopt_cli.runs.report import summarize, write_figures
 
-    overrides = list(set_ or [])
-    if episodes is not None:
-        if episodes < 1:
-            raise ArgumentError(f"--episodes {episodes}: must be at least 1")
-        overrides.append(f"simulation.episodes={episodes}")
+    overrides = _overrides(config, set_, seed, episodes, model)
     cfg = load_config(config, overrides, seed)
     claim(out, force)
     if cfg.perception.kind == "network":
@@ -173,19 +186,8 @@ def main(
 
         set_torch_threads(n_threads)
     exp = Experiment.from_config(cfg, model_dir=model)
-    with err_console.status("loading the estimator"):
-        est = exp.estimator  # bad input (setup, model) is reported before any progress bar is drawn
+    _load_estimator(exp)
     exp.controller  # noqa: B018 - and a bad controller.factory (controller.kind: python)
-    if getattr(est, "choice", None) is not None:
-        err_console.print(est.choice.line(), markup=False)
-    if cfg.perception.reject_below == "auto" and hasattr(est, "estimate_with_confidence"):
-        from percopt_cli.perception.estimators import resolve_reject_below
-
-        rec = est.meta.get("confidence") if isinstance(getattr(est, "meta", None), dict) else None
-        share = rec.get("reject_share") if isinstance(rec, dict) else None
-        at = f" at {share:.2%} rejected" if isinstance(share, float) else ""
-        err_console.print(f"perception.reject_below: auto = {resolve_reject_below('auto', est):.4g} (the model's "
-                          f"own: its calibration images' confidence{at})", markup=False)
     keep = cfg.simulation.log_episodes or cfg.simulation.episodes
     keep_images = min(keep, cfg.simulation.episodes) if cfg.simulation.log_images else 0
     sim.check_integrator(exp)
@@ -197,12 +199,8 @@ def main(
     # run_experiment advances once per sample of each loop: 2 (K + 1) in all.
     with progress_bar("simulate", total=2 * (cfg.simulation.horizon + 1), unit="samples") as advance:
         run = sim.run_experiment(exp, progress=advance, keep_images=keep_images)
-    summary = summarize(run)
-    with atomic_dir(out, force=force) as tmp:
-        with progress_bar("log", total=run.perception.samples, unit="samples") as advance:
-            write_run(tmp / "run.mcap", run, cfg, model_hash=model_hash(model), progress=advance)
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-        write_figures(run, exp, tmp)
+    summary = write_run_dir(out, run, exp, force=force, model_dir=model,
+                            log_progress=lambda what, n: progress_bar(what, total=n, unit="samples"))
     if server is not None:
         with server:
             server.serve(out / "run.mcap", announce=lambda line: err_console.print(line, markup=False))

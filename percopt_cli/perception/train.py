@@ -469,7 +469,7 @@ def threshold_record(err_px: np.ndarray, conf: np.ndarray) -> dict:
     tail there (``on_calibration``).
     """
     from percopt_cli.perception.confidence import AUTO_REJECT_SHARE
-    from percopt_cli.perception.evaluate import reject_summary, tradeoff
+    from percopt_cli.perception.evalset import reject_summary, tradeoff
 
     err_px, conf = np.asarray(err_px, dtype=np.float64), np.asarray(conf, dtype=np.float64)
     by_share = tradeoff(err_px, conf, (AUTO_REJECT_SHARE,))[0]["threshold"]
