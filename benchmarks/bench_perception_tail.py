@@ -57,7 +57,7 @@ def _model(args, cfg, name: str, seed: int, sets: list[str]) -> Path:
         t = json.loads((given / "model.json").read_text())["training"]
         print(f"[{name}] model {given}: {t['steps']:,} steps ({t['stopped_by']}), {t.get('threads')} threads", flush=True)
         return given
-    from percopt_cli.perception.train_job import train_model
+    from percopt_cli.io.train_job import train_model
 
     out = (args.models or Path(tempfile.mkdtemp(prefix="bench_tail_"))) / name
     t0 = time.perf_counter()

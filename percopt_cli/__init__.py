@@ -124,7 +124,7 @@ def train(cfg: ExperimentConfig, *, out: str | Path, data: str | Path | None = N
     ``budget`` (seconds, or text such as ``'5m'``) is an optional cap on the whole run.
     Returns the :class:`~percopt_cli.perception.train.TrainResult`.
     """
-    from percopt_cli.perception.train_job import Hooks, train_model
+    from percopt_cli.io.train_job import Hooks, train_model
 
     return train_model(cfg, out, data=data, steps=steps, epochs=epochs, budget=budget, device=device, force=force,
                        resume=resume, hooks=Hooks(progress=progress))

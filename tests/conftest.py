@@ -81,7 +81,6 @@ SLOW_TESTS = (
     "test_train.py::test_resume_after_an_interruption_reaches_the_uninterrupted_weights",
     "test_locks.py::test_two_gen_data_into_one_out_exactly_one_wins",
     "test_simulate.py::test_rk4_and_scipy_agree_on_the_default_scene",
-    "test_codec.py::test_float_colour_conversion_is_jccolor_for_every_colour",
     "test_sweep.py::test_sequential_local_pool_and_dask_give_the_same_rows",
     "test_photometric.py::test_each_stage_is_its_formula_and_the_pass_is_the_stages_in_turn",
     "test_photometric.py::test_the_fused_run_draws_the_bytes_of_the_effects_one_by_one",
@@ -89,7 +88,6 @@ SLOW_TESTS = (
     "test_sweep_executors.py::test_the_real_point_function_gives_the_same_rows_on_every_executor",
     "test_cli_gen_data.py::test_python_dash_m_names_the_program_percopt",
     "test_examples.py::test_example_runs",
-    "test_warm.py::test_compile_jobs_shares_the_jobs_with_worker_processes",
     "test_cli_bounds.py::test_end_to_end_with_a_simulated_lti_run",
 )
 

@@ -218,6 +218,7 @@ def test_simulate_reports_the_backend_and_the_inference_share_and_is_reproducibl
     save_model_dir(model, _net("heatmap", 1), {
         "camera": {"size": 32, "center": list(cfg.camera.center), "extent": cfg.camera.extent},
         "scene": config_to_dict(cfg.scene), "normalization": {"mean": [100.0, 90.0, 80.0], "std": [50.0, 40.0, 30.0]},
+        "confidence": {"reject_below": 0.65},  # what perception.reject_below: auto (the default) reads
     })
 
     def run(out, backend):

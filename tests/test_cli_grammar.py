@@ -78,4 +78,4 @@ def test_backend_completion_is_the_schemas_list():
     from percopt_cli.core.config import PerceptionConfig
 
     assert _backends("") == list(typing.get_args(PerceptionConfig.model_fields["backend"].annotation))
-    assert _backends("wi") == ["winograd"]
+    assert _backends("ch") == ["channels_last"]

@@ -50,6 +50,7 @@ def _model_dir(tmp_path, cfg):
         "normalization": {"mean": [100.0, 90.0, 80.0], "std": [50.0, 40.0, 30.0]},
         "metrics": {"test": {"mean_m": 0.001}},
         "eps_hat": {"eps_hat_m": 0.004, "delta": 0.01},
+        "confidence": {"reject_below": 0.65},  # what perception.reject_below: auto (the default) reads
     }
     save_model_dir(tmp_path, model, meta)
     return model.eval()

@@ -196,12 +196,6 @@ def test_the_import_walker_sees_relative_and_absolute_imports(tmp_path):
     assert any(isinstance(n, ast.ImportFrom) and n.level == 2 for n in ast.walk(tree_mod))
 
 
-# Known imports of percopt_cli.cli from outside cli/, each another helper's to remove (the
-# certificate's read_log moves into io/). Delete an entry (and then this list) once it is gone:
-# the test fails on a stale entry as on a new import.
-KNOWN_CLI_IMPORTS = {("percopt_cli/__init__.py", "percopt_cli.cli.bounds")}
-
-
 def test_nothing_outside_the_cli_imports_the_cli():
     """The CLI parses, calls and prints; every workflow lives below it, so the library and
     the API never import ``percopt_cli.cli`` (``__main__``, the entry point, excepted)."""
@@ -214,10 +208,7 @@ def test_nothing_outside_the_cli_imports_the_cli():
             parts = mod.split(".")
             if parts[:2] == ["percopt_cli", "cli"]:
                 found.add((rel, ".".join(parts[:3])))
-    new = found - KNOWN_CLI_IMPORTS
-    assert not new, "modules outside cli/ import the CLI:\n" + "\n".join(f"{f}: {m}" for f, m in sorted(new))
-    stale = KNOWN_CLI_IMPORTS - found
-    assert not stale, f"no longer imported, delete from KNOWN_CLI_IMPORTS: {sorted(stale)}"
+    assert not found, "modules outside cli/ import the CLI:\n" + "\n".join(f"{f}: {m}" for f, m in sorted(found))
 
 
 def test_every_slow_entry_names_a_test():

@@ -42,7 +42,7 @@ def leftovers(parent: Path, name: str) -> list[str]:
 def test_the_same_config_seed_and_threads_give_the_same_bytes_beside_a_cpu_bound_process(tmp_path):
     """Two 24-step trainings, the second while a busy loop holds a core: model.pt, model.json and
     train.mcap are byte-identical (the stop is by steps; nothing timed goes into them)."""
-    from percopt_cli.perception.train_job import train_model
+    from percopt_cli.io.train_job import train_model
 
     cfg = load_config(None, [*TINY, "train.steps=24"])
     train_model(cfg, tmp_path / "quiet")
@@ -123,7 +123,7 @@ def test_snapshots_are_the_weights_of_a_run_stopped_at_that_step(tmp_path):
     16-step run resumed from a checkpoint at step 8 starts from (the same state dict)."""
     import torch
 
-    from percopt_cli.perception.train_job import train_model
+    from percopt_cli.io.train_job import train_model
 
     train_model(load_config(None, [*TINY, "train.steps=16", "train.snapshots=[8, 16, 99]"]), tmp_path / "a")
     snaps = sorted(p.name for p in (tmp_path / "a" / "snapshots").iterdir())
@@ -167,10 +167,10 @@ def test_an_under_trained_model_holds_more_instead_of_accepting_confident_gross_
     confidence.reject_below, what ``auto``, the default, reads) holds most images instead and
     accepts none far off. (Measured: 48 px accepted at 0.35 % held, against 2.2 px at 96 % held:
     for a network this weak the guard bounds the accepted error near GUARD_PX, not below 2 px.)"""
+    from percopt_cli.io.train_job import train_model
     from percopt_cli.perception.estimators import NetworkEstimator
     from percopt_cli.perception.evaluate import evaluate_set, reject_summary
     from percopt_cli.perception.sources import KEY_EVAL, Sampler, stream
-    from percopt_cli.perception.train_job import train_model
 
     sets = ["model.preset=tiny", "train.batch_size=32", "train.calibration=2000", "train.max_test=200",
             "train.steps=300", "perception.reject_below=auto"]

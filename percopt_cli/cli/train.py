@@ -1,6 +1,6 @@
 """``percopt train CONFIG [--data DATA_DIR] --out MODEL_DIR``: fit the perception network.
 
-Parses, calls :func:`percopt_cli.perception.train_job.train_model` (the API's ``train``
+Parses, calls :func:`percopt_cli.io.train_job.train_model` (the API's ``train``
 too) and prints: the time estimate, a progress bar in steps, the held-out metrics.
 """
 
@@ -32,7 +32,7 @@ from percopt_cli.cli.common import (
 )
 from percopt_cli.cli.train_report import _print_metrics, print_eps, print_estimate, report  # noqa: F401 (evaluate's)
 from percopt_cli.core.config import load_config
-from percopt_cli.perception.train_job import saved_lower_bound  # noqa: F401 (the name tests use)
+from percopt_cli.io.train_job import saved_lower_bound  # noqa: F401 (the name tests use)
 
 DataOpt = Annotated[Optional[Path], typer.Option(
     "--data", metavar="DIR", show_default=False,
@@ -84,8 +84,8 @@ def main(
     claim(out, force)  # one writer of --out, before it is checked
     server = _live_server(live)  # a port in use is bad input before anything runs
     n_threads = set_threads(threads or cfg.train.threads)
+    from percopt_cli.io.train_job import Hooks, train_model
     from percopt_cli.perception.run_dir import find_partial
-    from percopt_cli.perception.train_job import Hooks, train_model
     from percopt_cli.perception.train_plan import set_torch_threads
 
     set_torch_threads(n_threads)

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 import math
 import multiprocessing as mp
 import signal
@@ -37,11 +36,18 @@ import numpy as np
 from percopt_cli import __version__
 from percopt_cli.core import resources
 from percopt_cli.core.atomic import atomic_dir, check_output_path, output_lock
-from percopt_cli.core.config import ExperimentConfig, config_hash, config_to_dict, flat_fields
+from percopt_cli.core.config import ExperimentConfig, config_hash, config_to_dict
 from percopt_cli.core.errors import ArgumentError, ConfigError, DataError
 from percopt_cli.imaging.render import Renderer
 from percopt_cli.io.dataset_footprint import dataset_footprint
-from percopt_cli.io.manifest import FORMAT_VERSION, MANIFEST, DatasetManifest, read_manifest
+from percopt_cli.io.manifest import (  # noqa: F401 - check_compatible, COMPATIBLE_SECTIONS importable from here
+    COMPATIBLE_SECTIONS,
+    FORMAT_VERSION,
+    MANIFEST,
+    DatasetManifest,
+    check_compatible,
+    read_manifest,
+)
 from percopt_cli.world.camera import Camera
 from percopt_cli.world.cells import CellTable, road_cells
 from percopt_cli.world.sampling import acceptance as _acceptance
@@ -59,7 +65,6 @@ __all__ = [
 
 MAX_SHARD_BYTES = (1 << 30) - (1 << 20)  # every shard file stays under 1 GiB
 PREVIEW = "preview.png"
-COMPATIBLE_SECTIONS = ("camera", "scene", "render", "dataset.cells")  # what shapes images and labels: must agree
 
 Progress = Callable[..., None]
 
@@ -568,37 +573,3 @@ def verify_dataset(path: Path) -> DatasetManifest:
     if problems:
         raise DataError(*problems)
     return manifest
-
-
-def _section(d: dict[str, Any], dotted: str) -> Any:
-    for part in dotted.split("."):
-        d = d.get(part, {}) if isinstance(d, dict) else {}
-    return d
-
-
-def check_compatible(manifest: DatasetManifest, cfg: ExperimentConfig, source: str | None = None) -> None:
-    """Raise :class:`DataError` naming every value of camera, scene, render, dataset.cells that differs.
-
-    (``render`` is not compared for a dataset of imported images: nothing rendered them.)
-
-    The fix names the ``--set`` that reproduces the dataset's value.
-    """
-    where = source or MANIFEST
-    ours = config_to_dict(cfg)
-    problems = []
-    # Imported images (percopt import-data) were not rendered: the render section does not shape them.
-    imported = manifest.render.get("source") == "import-data"
-    for sec in COMPATIBLE_SECTIONS:
-        if imported and sec == "render":
-            continue
-        a = flat_fields(_section(manifest.config, sec), sec)
-        b = flat_fields(_section(ours, sec), sec)
-        for key in sorted(set(a) | set(b)):
-            if a.get(key) != b.get(key):
-                old = json.dumps(a.get(key))
-                problems.append(
-                    f"{where}: {key} is {old} but the config asks for {json.dumps(b.get(key))}; "
-                    f"regenerate the dataset or pass --set {key}={old}"
-                )
-    if problems:
-        raise DataError(*problems)

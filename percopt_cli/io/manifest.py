@@ -13,13 +13,18 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, ValidationError, model_validator
 
 from percopt_cli.core.atomic import PARTIAL_TAG
 from percopt_cli.core.errors import DataError
 from percopt_cli.core.reprs import short_repr
+
+if TYPE_CHECKING:
+    from percopt_cli.core.config import ExperimentConfig
+
+COMPATIBLE_SECTIONS = ("camera", "scene", "render", "dataset.cells")  # what shapes images and labels: must agree
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -258,3 +263,37 @@ def read_manifest(path: Path) -> tuple[DatasetManifest, bytes]:
     return DatasetManifest.from_dict(data, source=str(mf)), raw
 
 
+def _section(d: dict[str, Any], dotted: str) -> Any:
+    for part in dotted.split("."):
+        d = d.get(part, {}) if isinstance(d, dict) else {}
+    return d
+
+
+def check_compatible(manifest: DatasetManifest, cfg: ExperimentConfig, source: str | None = None) -> None:
+    """Raise :class:`DataError` naming every value of camera, scene, render, dataset.cells that differs.
+
+    (``render`` is not compared for a dataset of imported images: nothing rendered them.)
+
+    The fix names the ``--set`` that reproduces the dataset's value.
+    """
+    from percopt_cli.core.config import config_to_dict, flat_fields
+
+    where = source or MANIFEST
+    ours = config_to_dict(cfg)
+    problems = []
+    # Imported images (percopt import-data) were not rendered: the render section does not shape them.
+    imported = manifest.render.get("source") == "import-data"
+    for sec in COMPATIBLE_SECTIONS:
+        if imported and sec == "render":
+            continue
+        a = flat_fields(_section(manifest.config, sec), sec)
+        b = flat_fields(_section(ours, sec), sec)
+        for key in sorted(set(a) | set(b)):
+            if a.get(key) != b.get(key):
+                old = json.dumps(a.get(key))
+                problems.append(
+                    f"{where}: {key} is {old} but the config asks for {json.dumps(b.get(key))}; "
+                    f"regenerate the dataset or pass --set {key}={old}"
+                )
+    if problems:
+        raise DataError(*problems)

@@ -510,7 +510,7 @@ def train(cfg, dataset, workdir: Path, *, steps: int | None = None, epochs: int 
 
     The low-level entry (no estimate, no output directory handling): the whole job, as
     ``percopt train`` and ``percopt_cli.train`` run it, is
-    :func:`percopt_cli.perception.train_job.train_model`. Minimizes the head's loss
+    :func:`percopt_cli.io.train_job.train_model`. Minimizes the head's loss
     (:data:`~percopt_cli.perception.losses.LOSSES`) plus, with ``model.heading``,
     ``|h_hat - (cos theta, sin theta)|^2``; AdamW (no decay on biases and norms), one-cycle
     cosine schedule (:mod:`percopt_cli.perception.batches`). ``dataset``: an opened dataset,

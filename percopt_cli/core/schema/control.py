@@ -168,6 +168,13 @@ class SimulationConfig(Section):
     start_spread: Vec2 = Field(
         (0.02, 0.2), description="Spread of the initial conditions: position (metres) and heading (radians)."
     )
+
+    @field_validator("start_spread")
+    @classmethod
+    def _spread_nonnegative(cls, v: Vec2) -> Vec2:
+        if not all(x >= 0 for x in v):  # a uniform draw in +- spread: a negative width has no meaning
+            raise ValueError(f"both spreads must be >= 0 (position metres, heading radians), got {list(v)}")
+        return v
     log_images: bool = Field(True, description="Log the camera images to run.mcap.")
     image_encoding: Literal["raw", "png", "jpeg"] = Field(
         "png", description="How run.mcap stores the camera images: raw (foxglove.RawImage), png (lossless) or jpeg "

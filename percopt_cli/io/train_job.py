@@ -61,16 +61,15 @@ def lower_bound(cfg, ds=None):
 
 def train_footprint(cfg, source, arch, out: Path):
     """Memory and disk of training ``arch`` on ``source`` (a dataset, or fresh images: their
-    labels and held-out sets; :func:`percopt_cli.core.resources.train_footprint`)."""
-    from percopt_cli.core import resources
+    labels and held-out sets; :func:`percopt_cli.perception.footprint.train_footprint`)."""
     from percopt_cli.perception.footprint import network_footprint
+    from percopt_cli.perception.footprint import train_footprint as footprint
 
     net = network_footprint(arch)
     size = int(source.camera.size)
-    return resources.train_footprint(n_images=sum(source.sizes().values()), image_shape=(size, size, 3),
-                                     batch=cfg.train.batch_size,
-                                     params=net.params, train_per_image=net.train_per_image,
-                                     infer_per_image=net.infer_per_image, out=out)
+    return footprint(n_images=sum(source.sizes().values()), image_shape=(size, size, 3),
+                     batch=cfg.train.batch_size, params=net.params, train_per_image=net.train_per_image,
+                     infer_per_image=net.infer_per_image, out=out)
 
 
 def train_model(cfg, out: str | Path, *, data: str | Path | None = None, steps: int | None = None,
