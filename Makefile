@@ -14,13 +14,16 @@ INSTALL_NEEDS_MIB ?= 3072
 
 .PHONY: install warm demo paper test test-fast lint bench clean schema install-check
 
-$(STAMP): pyproject.toml requirements.lock
+LOCKS := requirements/runtime.lock requirements/extras.lock requirements/dev.lock
+
+$(STAMP): pyproject.toml $(LOCKS)
 	bash scripts/check_disk.sh $(INSTALL_NEEDS_MIB)
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned: its CPU build lies on this disk; anything looser pulls a CUDA build.
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -r requirements.lock
+	# the lock in three parts: what percopt needs to run, the optional extras, the suite and lint
+	$(BIN)/python -m pip install -q $(addprefix -r ,$(LOCKS))
 	$(BIN)/python -m pip install -q --no-deps -e .
 	# numba compiles the renderer's kernels once per machine (cached beside the modules): now,
 	# as a step of its own, not inside the first command's timings

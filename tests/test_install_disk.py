@@ -29,7 +29,7 @@ def test_the_disk_check_compares_free_space_with_the_need(tmp_path):
 
 
 def test_make_install_runs_the_check_before_it_makes_the_venv():
-    recipe = (ROOT / "Makefile").read_text().split("$(STAMP): pyproject.toml requirements.lock\n", 1)[1]
+    recipe = (ROOT / "Makefile").read_text().split("$(STAMP): pyproject.toml $(LOCKS)\n", 1)[1]
     steps = [line.strip() for line in recipe.splitlines()[:2]]
     assert steps == ["bash scripts/check_disk.sh $(INSTALL_NEEDS_MIB)", "$(PY) -m venv $(VENV)"]
     assert os.access(SCRIPT, os.R_OK)
