@@ -9,8 +9,8 @@ mkdir -p "$OUT"
 
 echo "== 1/6 gen-data: a small dataset"
 $P gen-data "$CFG" --out "$OUT/data" --n 6000 --preview
-echo "== 2/6 train: a short budget"
-$P train "$CFG" --data "$OUT/data" --out "$OUT/model" --budget 60s
+echo "== 2/6 train: 300 steps (a short, reproducible run; the default is train.steps = 10,000)"
+$P train "$CFG" --data "$OUT/data" --out "$OUT/model" --steps 300
 echo "== 3/6 simulate: the network in the loop, 4 episodes"
 $P simulate "$CFG" --model "$OUT/model" --out "$OUT/run" --episodes 4 --set perception.kind=network
 echo "== 4/6 report: figures and summary again from run.mcap alone"

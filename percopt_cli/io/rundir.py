@@ -45,6 +45,9 @@ def write_run_dir(out: Path, run: Any, exp: Any, *, force: bool = False, model_d
     from percopt_cli.io.runlog import write_run
     from percopt_cli.runs.report import summarize, write_figures
 
+    from percopt_cli.core.safepaths import check_overlap
+
+    check_overlap(Path(out), [("model directory", model_dir)])  # from Python too: never over the model
     summary = summarize(run)
     with atomic_dir(out, force=force) as tmp:
         if log_progress is None:

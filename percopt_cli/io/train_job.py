@@ -88,8 +88,11 @@ def train_model(cfg, out: str | Path, *, data: str | Path | None = None, steps: 
     from percopt_cli.perception.train import Trainer, resumable_dir
     from percopt_cli.perception.train_plan import check_cap, estimate, resolve_device, schedule_from
 
+    from percopt_cli.core.safepaths import check_overlap
+
     hooks = hooks or Hooks()
     out = Path(out)
+    check_overlap(out, [("dataset", data)])  # pc.train too: --out never replaces or lies inside its dataset
     ds = None
     if data is not None:
         ds = open_dataset(data, verify=True)  # checksums too: training reads every image anyway

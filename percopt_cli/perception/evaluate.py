@@ -93,6 +93,10 @@ def evaluate(est, model_dir: str | Path, *, dataset: Any = None, data: str | Pat
     if dataset is None and fresh == 0:
         raise ArgumentError("--fresh 0 without --data: nothing to evaluate; give --data DIR or --fresh N")
     data = Path(data) if data is not None else (Path(dataset.path) if dataset is not None else None)
+    if out is not None:  # pc.evaluate too: --out never replaces or lies inside the model or the dataset
+        from percopt_cli.core.safepaths import check_overlap
+
+        check_overlap(Path(out), [("model directory", model_dir), ("dataset", data)])
     thr = resolve_reject_below(parse_reject_below(reject_below), est)
     meta = est.meta
     dl, plan = _checked_plan(meta, model_dir, dataset, data, fresh, seed, delta)
