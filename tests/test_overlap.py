@@ -128,3 +128,16 @@ def test_a_sweep_whose_out_contains_its_sweep_file_is_refused(inputs):
             f"error: --out proj: contains the sweep file {inputs}/proj/s.yaml; choose another --out "
             "(replacing it would delete an input of this command)"], res.stderr
     assert tree(inputs) == before
+
+
+def test_a_sweep_whose_out_contains_its_base_config_is_refused(inputs):
+    (inputs / "sweeps").mkdir()
+    (inputs / "sweeps" / "s.yaml").write_text("base: ../proj/cfg.yaml\naxes:\n  controller.eta: [0.1, 0.2]\n")
+    before = tree(inputs)
+    res = CliRunner().invoke(app, ["sweep", "sweeps/s.yaml", "--out", "proj", "--scheduler", "sequential", "--force"],
+                             catch_exceptions=False)
+    assert res.exit_code == 2, res.output
+    assert res.stderr.strip().splitlines() == [
+        f"error: --out proj: contains the base config {inputs}/proj/cfg.yaml; choose another --out "
+        "(replacing it would delete an input of this command)"], res.stderr
+    assert tree(inputs) == before

@@ -98,6 +98,11 @@ def main(
         return
     if out is None:
         raise ArgumentError("--out SWEEP_DIR is required (or pass --dry-run)")
+    if plan.spec.base is not None:  # the base config the sweep file names is an input too
+        from percopt_cli.core.safepaths import check_overlap
+
+        base = Path(plan.spec.base)
+        check_overlap(out, [("base config", base if base.is_absolute() else Path(sweep_file).parent / base)])
     claim(out, force, check=False)  # one writer of --out, before its state is looked at
     sweep_mod.check_target(plan, out, resume=resume, force=force)
     check_points_fit(plan, spec)
