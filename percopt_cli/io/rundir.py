@@ -42,10 +42,9 @@ def write_run_dir(out: Path, run: Any, exp: Any, *, force: bool = False, model_d
 
     ``log_progress(description, total)``: a context manager yielding ``advance(n)`` for the
     log writer (None: none)."""
+    from percopt_cli.core.safepaths import check_overlap
     from percopt_cli.io.runlog import write_run
     from percopt_cli.runs.report import summarize, write_figures
-
-    from percopt_cli.core.safepaths import check_overlap
 
     check_overlap(Path(out), [("model directory", model_dir)])  # from Python too: never over the model
     summary = summarize(run)

@@ -82,13 +82,12 @@ def train_model(cfg, out: str | Path, *, data: str | Path | None = None, steps: 
     / ``train.budget`` (a cap, seconds or text such as ``'5m'``). Returns the
     :class:`~percopt_cli.perception.train.TrainResult`.
     """
+    from percopt_cli.core.safepaths import check_overlap
     from percopt_cli.io.dataset import open_dataset
     from percopt_cli.io.trainlog import train_log_metadata, write_train_log
     from percopt_cli.perception.sources import DatasetSource, FreshSource
     from percopt_cli.perception.train import Trainer, resumable_dir
     from percopt_cli.perception.train_plan import check_cap, estimate, resolve_device, schedule_from
-
-    from percopt_cli.core.safepaths import check_overlap
 
     hooks = hooks or Hooks()
     out = Path(out)
