@@ -86,9 +86,7 @@ def main(
     n_threads = set_threads(threads or cfg.train.threads)
     from percopt_cli.io.train_job import Hooks, train_model
     from percopt_cli.perception.run_dir import find_partial
-    from percopt_cli.perception.train_plan import set_torch_threads
 
-    set_torch_threads(n_threads)
     if resume and find_partial(out) is None:
         err_console.print(f"note: no checkpoint of {out} found; starting from the beginning", markup=False)
     bar = _TrainBar(quiet)
@@ -98,7 +96,7 @@ def main(
                       on_workdir=lambda d: setattr(bar, "workdir", d))
         try:
             result = train_model(cfg, out, data=data, steps=steps, epochs=epochs, budget=budget, device=device,
-                                 force=force, resume=resume, hooks=hooks)
+                                 force=force, resume=resume, hooks=hooks, threads=n_threads)
         except KeyboardInterrupt:
             bar.stack.close()
             err_console.print("interrupted before training started: nothing was written" if bar.workdir is None else

@@ -74,20 +74,17 @@ def train_footprint(cfg, source, arch, out: Path):
 
 def train_model(cfg, out: str | Path, *, data: str | Path | None = None, steps: int | None = None,
                 epochs: int | None = None, budget: str | float | None = None, device: str | None = None,
-                force: bool = False, resume: bool = False, hooks: Hooks | None = None):
+                force: bool = False, resume: bool = False, hooks: Hooks | None = None, threads: int | None = None):
     """Train ``p_hat`` and write the model directory ``out`` (``model.pt``, ``model.json``, ``train.mcap``).
 
     ``data``: a dataset directory; None trains on fresh images rendered from ``cfg``.
     ``steps`` / ``epochs`` / ``budget`` replace the config's ``train.steps`` / ``train.epochs``
-    / ``train.budget`` (a cap, seconds or text such as ``'5m'``). Returns the
+    / ``train.budget`` (a cap, seconds or text such as ``'5m'``); ``threads``: torch's thread
+    count, set once the inputs are checked (None: as it is). Returns the
     :class:`~percopt_cli.perception.train.TrainResult`.
     """
     from percopt_cli.core.safepaths import check_overlap
     from percopt_cli.io.dataset import open_dataset
-    from percopt_cli.io.trainlog import train_log_metadata, write_train_log
-    from percopt_cli.perception.sources import DatasetSource, FreshSource
-    from percopt_cli.perception.train import Trainer, resumable_dir
-    from percopt_cli.perception.train_plan import check_cap, estimate, resolve_device, schedule_from
 
     hooks = hooks or Hooks()
     out = Path(out)
@@ -98,6 +95,14 @@ def train_model(cfg, out: str | Path, *, data: str | Path | None = None, steps: 
         ds.check_compatible(cfg)
     if hooks.check_resources:
         hooks.check_resources(lower_bound(cfg, ds))  # a job that cannot fit: refused before the network is built
+    # torch is imported only now: a bad dataset or a job that cannot fit is refused in well under a second
+    from percopt_cli.io.trainlog import train_log_metadata, write_train_log
+    from percopt_cli.perception.sources import DatasetSource, FreshSource
+    from percopt_cli.perception.train import Trainer, resumable_dir
+    from percopt_cli.perception.train_plan import check_cap, estimate, resolve_device, schedule_from, set_torch_threads
+
+    if threads is not None:
+        set_torch_threads(threads)
     sched = schedule_from(cfg.train, steps=steps, epochs=epochs, budget=budget)
     dev = resolve_device(device, "--device") if device else resolve_device(cfg.train.device, "train.device")
     # Every check that can fail on the input runs before the output directory exists.
