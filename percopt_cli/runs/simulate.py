@@ -401,6 +401,18 @@ def _check_loop_fits(exp: Experiment, episodes: int, keep_images: int, label: st
                                         tuple(parts)))
 
 
+def _perceive_and_gate(exp: Experiment, state: LoopState, est: Estimator, frames, pose: np.ndarray, reject: float,
+                       needs_images: bool):
+    """``x_hat_k`` and its confidence, and which estimates are held: below ``reject_below``, or
+    gated by the plant's displacement bound (:func:`gate`); returns ``(x_hat, conf, held, gated)``."""
+    E = pose.shape[0]
+    x_hat, conf = perceive(est, frames, pose)
+    held = (conf < reject) & state.alive if (conf is not None and reject > 0) else np.zeros(E, dtype=bool)
+    gated = gate(exp, state, x_hat) if needs_images else np.zeros(E, dtype=bool)
+    state.x_hat_prev = x_hat.copy()
+    return x_hat, conf, held | gated, gated
+
+
 def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = None, *, episodes: int | None = None,
              label: str = "perception", keep_images: int = 0, keep_dense: bool = True, progress=None,
              rng: np.random.Generator | None = None, x0: np.ndarray | None = None) -> Trajectory:
@@ -457,11 +469,7 @@ def simulate(exp: Experiment | ExperimentConfig, estimator: Estimator | None = N
             if keep_images:
                 rec.keep_images(k, frames, keep_images)
         t1 = time.perf_counter()
-        x_hat, conf = perceive(est, frames, pose)
-        held = (conf < reject) & state.alive if (conf is not None and reject > 0) else np.zeros(E, dtype=bool)
-        gated = gate(exp, state, x_hat) if needs_images else np.zeros(E, dtype=bool)
-        held |= gated
-        state.x_hat_prev = x_hat.copy()
+        x_hat, conf, held, gated = _perceive_and_gate(exp, state, est, frames, pose, reject, needs_images)
         t2 = time.perf_counter()
         u, fault, held, predicted, x_used, geo_hat, halfplanes = decide(exp, state, x_hat, held, k, controller)
         t3 = time.perf_counter()
