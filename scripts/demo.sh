@@ -32,7 +32,7 @@ $P simulate "$CERT" --model "$OUT/model" --out "$OUT/certified-net" --episodes 4
 rc=0
 $P bounds "$CERT" --derive --model "$OUT/model" --log "$OUT/certified-net/run.mcap" --set bounds.eps.delta=0.01 || rc=$?
 if [ "$rc" -gt 1 ]; then exit "$rc"; fi
-[ "$rc" -eq 1 ] && echo "(bounds exit 1: a 60 s network's errors are too large for the route; the lines above say which assumption and where)"
+[ "$rc" -eq 1 ] && echo "(bounds exit 1: a 300-step network's errors are too large for the route; the lines above say which assumption and where)"
 
 echo
 echo "demo outputs:"
