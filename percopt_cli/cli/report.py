@@ -75,7 +75,7 @@ def main(run_dir: RunDirArg, salvage: SalvageOpt = False,
 
 
 def _report(mcap: Path, target: Path, salvage: bool, as_json: bool) -> None:
-    from percopt_cli.io.rundir import read_bounds_entry, rebuild_report
+    from percopt_cli.io.rundir import read_bounds_entry, rebuild_report, redraw_bounds
 
     def warn(line: str) -> None:
         err_console.print(line, markup=False)
@@ -83,7 +83,7 @@ def _report(mcap: Path, target: Path, salvage: bool, as_json: bool) -> None:
     def bounds(mcap, target, log, loop):
         got = read_bounds_entry(mcap.parent, log, warn)
         if got is not None:
-            _redraw_bounds(mcap, target, log, got[1], loop)
+            redraw_bounds(mcap, target, log, got[1], loop)
         return None if got is None else got[0]
 
     rep = rebuild_report(mcap, target, salvage=salvage, warn=warn, bounds=bounds)
@@ -93,23 +93,3 @@ def _report(mcap: Path, target: Path, salvage: bool, as_json: bool) -> None:
            f"wrote {target}/summary.json, trajectory.png, error.png" + (", bounds.png (from bounds.mcap)"
                                                                         if "bounds.png" in rep.written else ""),
            as_json=as_json, out=target)
-
-
-def _redraw_bounds(mcap: Path, out: Path, log, b, loop) -> None:
-    """bounds.png again from bounds.mcap and run.mcap (the dense path from the run)."""
-    import numpy as np
-
-    from percopt_cli.cli.bounds_view import plot_bounds
-    from percopt_cli.control.bounds.certificate import dense_errors
-    from percopt_cli.io.boundslog import run_arrays
-
-    run, x_star = run_arrays(mcap, log)
-    seqs = {n: v for n, v in b["sequences"].items() if "/" not in n and n != "simulated"}
-    beta = float((b["meta"].get("report") or {}).get("tight", {}).get("between_samples", {}).get("beta") or 0.0)
-    betas = {n: (0.0 if n == "printed" else beta) for n in seqs}
-    dz = dense_errors(loop, run, x_star)
-    dense = None if dz is None else (run.dense_t, dz[0][0], dz[1])
-    uncertified = [n for n, v in (b["meta"].get("report") or {}).items()
-                   if isinstance(v, dict) and v.get("certified") is False]
-    plot_bounds(out / "bounds.png", run.t, seqs, np.where(run.live, run.z_norm, np.nan), dense, betas, uncertified)
-

@@ -137,3 +137,23 @@ def read_bounds_entry(out: Path, log: Any, warn: Callable[[str], None] = print):
                  n: {"certified": v.get("certified"), "asymptotic": v.get("asymptotic")}
                  for n, v in (meta.get("report") or {}).items() if isinstance(v, dict) and "certified" in v}}
     return entry, b
+
+
+def redraw_bounds(mcap: Path, out: Path, log, b, loop) -> None:
+    """bounds.png again from bounds.mcap and run.mcap (the dense path from the run)."""
+    import numpy as np
+
+    from percopt_cli.control.bounds.certificate import dense_errors
+    from percopt_cli.io.boundsfig import plot_bounds
+    from percopt_cli.io.boundslog import run_arrays
+
+    run, x_star = run_arrays(mcap, log)
+    seqs = {n: v for n, v in b["sequences"].items() if "/" not in n and n != "simulated"}
+    beta = float((b["meta"].get("report") or {}).get("tight", {}).get("between_samples", {}).get("beta") or 0.0)
+    betas = {n: (0.0 if n == "printed" else beta) for n in seqs}
+    dz = dense_errors(loop, run, x_star)
+    dense = None if dz is None else (run.dense_t, dz[0][0], dz[1])
+    uncertified = [n for n, v in (b["meta"].get("report") or {}).items()
+                   if isinstance(v, dict) and v.get("certified") is False]
+    plot_bounds(out / "bounds.png", run.t, seqs, np.where(run.live, run.z_norm, np.nan), dense, betas, uncertified)
+
