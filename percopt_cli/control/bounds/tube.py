@@ -180,6 +180,27 @@ def _self_slack(loop: ControlLoop, c: np.ndarray, t: np.ndarray) -> np.ndarray:
     return _slack(loop, c, c, t)
 
 
+def _lag(a: np.ndarray) -> np.ndarray:
+    """``a`` one sample later: ``a_{k-1}`` at ``k`` (``a_0`` at 0)."""
+    return np.concatenate([a[:1], a[:-1]])
+
+
+def _scan(checks: dict[str, tuple[np.ndarray, float, np.ndarray]], names: list[str]):
+    """Each check's smallest slack over its samples and obstacles against what it needs:
+    ``(failures, margins)``, a failure naming the sample and the obstacle."""
+    failures, margins = [], {}
+    for what, (val, need, mask) in checks.items():
+        if val.shape[-1] == 0:
+            margins[what] = math.inf
+            continue
+        v = np.where(mask[:, None], val, np.inf)
+        k, i = np.unravel_index(int(np.argmin(v)), v.shape)
+        margins[what] = float(v[k, i] - need)
+        if not v[k, i] >= need:
+            failures.append(TubeFailure(what, int(k), names[i], float(v[k, i]), need))
+    return failures, margins
+
+
 def check_tube(loop: ControlLoop, inp: BoundInputs, sc: Scales, *, variant: str, eps_r: float, delta: float,
                vehicle_size: float, max_held: int | None, K1: int) -> TubeCheck | None:
     """Check the a priori tube of ``K1`` samples against the region ``delta`` (None: no time schedule)."""
@@ -200,12 +221,8 @@ def check_tube(loop: ControlLoop, inp: BoundInputs, sc: Scales, *, variant: str,
     w1, w2 = omega[:, 0], omega[:, 1]
     xerr = w2 / sd1 + inp.l_hu * w1
     U = dH * (w1 + ushift)  # h(u_k) around p_k
-    prev = np.concatenate([[0.0], np.ones(K1 - 1)])
 
-    def lag(a: np.ndarray) -> np.ndarray:
-        return np.concatenate([a[:1], a[:-1]])
-
-    motion = lag(U) + cn * (inp.e * lag(w2) + st) / sd1  # r_k around p_{k-1}: |x_k - h(u_k-1)| <= (e W + st) / sqrt d1
+    motion = _lag(U) + cn * (inp.e * _lag(w2) + st) / sd1  # r_k around p_{k-1}: |x_k - h(u_k-1)| <= (e W + st) / sqrt d1
     motion[0] = rho_r  # r_0 around the nominal start
     R = cn * xerr + pshift
     r_balls = [(0, R), (1, motion)]
@@ -242,13 +259,13 @@ def check_tube(loop: ControlLoop, inp: BoundInputs, sc: Scales, *, variant: str,
         return np.max(out, axis=0)
 
     checks: dict[str, tuple[np.ndarray, float, np.ndarray]] = {}
-    step = prev > 0
+    step = np.arange(K1) > 0  # samples with a previous one
     checks["the segment [r_k, x_hat_k] (each point in its own F_k)"] = (self_lower(hat), delta, np.ones(K1, bool))
     checks["h(u*_k) in F(r_k)"] = (pair_lower([(0, np.full(K1, pshift))], r_balls), delta, np.ones(K1, bool))
-    checks["h(u_k-1) in F(r_k)"] = (pair_lower([(1, lag(U))], r_balls), delta, step)
+    checks["h(u_k-1) in F(r_k)"] = (pair_lower([(1, _lag(U))], r_balls), delta, step)
     checks["h(u*_k-1) in F(r_k) (the drift)"] = (pair_lower([(1, np.full(K1, pshift))], r_balls), delta, step)
     if max_held is not None:
-        hull = [(1, np.maximum(lag(U), motion))]
+        hull = [(1, np.maximum(_lag(U), motion))]
         checks["the predicted step's [r_k, h(u_k-1)] (own F_k)"] = (self_lower(hull), delta, step)
     body = vehicle_size / math.sqrt(2)
     d_r = self_lower(r_balls) + loop.margin - body
@@ -258,17 +275,7 @@ def check_tube(loop: ControlLoop, inp: BoundInputs, sc: Scales, *, variant: str,
     d_b = d_b + loop.margin - body
     checks["the vehicle's body (corners) at r_k"] = (d_r, 0.0, np.ones(K1, bool))
     checks["the vehicle's body (corners) between samples"] = (d_b, 0.0, np.ones(K1, bool))
-    names = [o.name or f"obstacle {i}" for i, o in enumerate(loop.scene.config.obstacles)]
-    failures, margins = [], {}
-    for what, (val, need, mask) in checks.items():
-        if val.shape[-1] == 0:
-            margins[what] = math.inf
-            continue
-        v = np.where(mask[:, None], val, np.inf)
-        k, i = np.unravel_index(int(np.argmin(v)), v.shape)
-        margins[what] = float(v[k, i] - need)
-        if not v[k, i] >= need:
-            failures.append(TubeFailure(what, int(k), names[i], float(v[k, i]), need))
+    failures, margins = _scan(checks, [o.name or f"obstacle {i}" for i, o in enumerate(loop.scene.config.obstacles)])
     body_clear = float(min(np.min(d_r, initial=math.inf), np.min(d_b, initial=math.inf)))
     radius = np.minimum(R, motion)
     return TubeCheck(ok=not failures and bool(np.all(np.isfinite(bound))), bound=bound, omega=omega, radius=radius,
