@@ -83,32 +83,29 @@ class DiscObstacle(MovingMixin):
     radius: float = Field(..., gt=0, description="Radius, metres.")
 
 
-class PolygonObstacle(MovingMixin):
+class _ConvexVertices(MovingMixin):
+    """The check both polygon kinds share: their ``vertices`` form a convex polygon."""
+
+    @field_validator("vertices", check_fields=False)
+    @classmethod
+    def _convex(cls, v: list[Vec2]) -> list[Vec2]:
+        if _polygon_area(v) == 0.0 or not _is_convex(v):
+            raise ValueError("vertices must form a convex polygon with non-zero area and no repeated vertex")
+        return v
+
+
+class PolygonObstacle(_ConvexVertices):
     """A keep-out convex polygon (vertices in counter-clockwise or clockwise order)."""
 
     kind: Literal["polygon"] = "polygon"
     vertices: list[Vec2] = Field(..., min_length=3, description="Vertices at t = 0, metres; convex.")
 
-    @field_validator("vertices")
-    @classmethod
-    def _convex(cls, v: list[Vec2]) -> list[Vec2]:
-        if _polygon_area(v) == 0.0 or not _is_convex(v):
-            raise ValueError("vertices must form a convex polygon with non-zero area and no repeated vertex")
-        return v
 
-
-class EnclosureObstacle(MovingMixin):
+class EnclosureObstacle(_ConvexVertices):
     """A keep-in convex polygon (a curb): the vehicle must stay inside it."""
 
     kind: Literal["enclosure"] = "enclosure"
     vertices: list[Vec2] = Field(..., min_length=3, description="Vertices at t = 0, metres; convex.")
-
-    @field_validator("vertices")
-    @classmethod
-    def _convex(cls, v: list[Vec2]) -> list[Vec2]:
-        if _polygon_area(v) == 0.0 or not _is_convex(v):
-            raise ValueError("vertices must form a convex polygon with non-zero area and no repeated vertex")
-        return v
 
 
 Obstacle = Annotated[Union[DiscObstacle, PolygonObstacle, EnclosureObstacle], Field(discriminator="kind")]
